@@ -1,0 +1,3 @@
+"""conedata: cone keypoint labels, stores and releases."""
+
+__version__ = "0.1.0"

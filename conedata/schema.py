@@ -1,0 +1,297 @@
+"""The annotation JSON and the keypoint template: the only place either is defined."""
+
+from __future__ import annotations
+
+import json
+import math
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
+
+SCHEMA_VERSION = 1
+
+# The authors' order: up the left silhouette, then down the right one (seed-world.md §1.3).
+KEYPOINT_NAMES: tuple[str, ...] = (
+    "base_left",
+    "stripe_bottom_left",
+    "stripe_top_left",
+    "stripe_top_right",
+    "stripe_bottom_right",
+    "base_right",
+)
+NUM_KEYPOINTS = len(KEYPOINT_NAMES)
+# 0-based edges of the drawn skeleton: the outline plus the stripe's lower edge.
+SKELETON: tuple[tuple[int, int], ...] = ((0, 1), (1, 2), (2, 3), (3, 4), (4, 5), (5, 0), (1, 4))
+FLIP_IDX: tuple[int, ...] = (5, 4, 3, 2, 1, 0)
+# Point colours for drawing (UI, report): left side warm, right side cool.
+KEYPOINT_COLORS: tuple[str, ...] = (
+    "#e6194b",
+    "#f58231",
+    "#ffe119",
+    "#3cb44b",
+    "#42d4f4",
+    "#4363d8",
+)
+STRIPE_IDX: tuple[int, ...] = (1, 2, 3, 4)
+
+ConeColor = Literal["blue_cone", "yellow_cone", "orange_cone", "large_orange_cone", "unknown_cone"]
+CONE_COLORS: tuple[str, ...] = (
+    "blue_cone",
+    "yellow_cone",
+    "orange_cone",
+    "large_orange_cone",
+    "unknown_cone",
+)
+RejectReason = Literal["not_a_cone", "truncated", "occluded", "multiple_cones", "blurry", "other"]
+REJECT_REASONS: tuple[str, ...] = (
+    "not_a_cone",
+    "truncated",
+    "occluded",
+    "multiple_cones",
+    "blurry",
+    "other",
+)
+Status = Literal["labeled", "rejected"]
+
+# A click on the outer edge of a border pixel may land a hair outside [0, W]; half a pixel
+# is the most a careful labeler can be off without meaning a point outside the crop.
+BOUNDS_TOLERANCE = 0.5
+
+VISIBLE, OCCLUDED, NOT_IN_CROP = 2, 1, 0
+
+
+class SchemaError(ValueError):
+    """An annotation that does not follow the schema; `messages` names each field at fault."""
+
+    def __init__(self, messages: list[str]) -> None:
+        super().__init__("; ".join(messages))
+        self.messages = messages
+
+
+def _point_label(i: int) -> str:
+    name = KEYPOINT_NAMES[i] if 0 <= i < NUM_KEYPOINTS else "?"
+    return f"keypoints[{i}] ({name})"
+
+
+def _fail(kind: str, message: str) -> PydanticCustomError:
+    return PydanticCustomError(kind, message)
+
+
+class Annotation(BaseModel):
+    """One crop's annotation: six keypoints, or a rejection with a reason."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    schema_version: Literal[1] = SCHEMA_VERSION
+    image: str | None = None
+    width: int | None = Field(default=None, gt=0)
+    height: int | None = Field(default=None, gt=0)
+    status: Status = "labeled"
+    keypoints: list[tuple[float, float]] | None = None
+    visibility: list[Literal[0, 1, 2]] | None = None
+    color: ConeColor | None = None
+    reject_reason: RejectReason | None = None
+    labeler: str | None = Field(default=None, max_length=100)
+    source: str | None = Field(default=None, max_length=500)
+    updated_at: datetime | None = None
+    revision: int = Field(default=0, ge=0)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _upgrade_legacy(cls, data: Any) -> Any:
+        """Read the authors' files, which hold only `keypoints` and/or `status`."""
+        if not isinstance(data, dict) or "schema_version" in data:
+            return data
+        data = dict(data)
+        data["schema_version"] = SCHEMA_VERSION
+        if data.get("status") == "rejected":
+            # Their rejects carry no reason and sometimes an empty point list.
+            data.setdefault("reject_reason", "other")
+            if not data.get("keypoints"):
+                data.pop("keypoints", None)
+        elif data.get("keypoints") is not None:
+            data.setdefault("status", "labeled")
+            if isinstance(data["keypoints"], list):
+                data.setdefault("visibility", [VISIBLE] * len(data["keypoints"]))
+        return data
+
+    @field_validator("keypoints", mode="before")
+    @classmethod
+    def _check_points(cls, value: Any) -> Any:
+        if value is None:
+            return value
+        if not isinstance(value, list):
+            raise _fail("keypoints_type", "keypoints must be a list of six [x, y] pairs")
+        if len(value) != NUM_KEYPOINTS:
+            raise _fail(
+                "keypoints_count",
+                f"keypoints must hold exactly {NUM_KEYPOINTS} points, got {len(value)}",
+            )
+        for i, point in enumerate(value):
+            if not isinstance(point, list | tuple) or len(point) != 2:
+                raise _fail("keypoint_shape", f"{_point_label(i)} must be an [x, y] pair")
+            for axis, v in zip("xy", point, strict=True):
+                if isinstance(v, bool) or not isinstance(v, int | float):
+                    raise _fail("keypoint_type", f"{_point_label(i)}: {axis}={v!r} is not a number")
+                if not math.isfinite(v):
+                    raise _fail("keypoint_finite", f"{_point_label(i)}: {axis}={v} is not finite")
+        return value
+
+    @field_validator("visibility", mode="before")
+    @classmethod
+    def _check_visibility(cls, value: Any) -> Any:
+        if value is None:
+            return value
+        if not isinstance(value, list) or len(value) != NUM_KEYPOINTS:
+            raise _fail("visibility_count", f"visibility must hold exactly {NUM_KEYPOINTS} values")
+        for i, v in enumerate(value):
+            if isinstance(v, bool) or v not in (0, 1, 2):
+                name = KEYPOINT_NAMES[i]
+                raise _fail(
+                    "visibility_value",
+                    f"visibility[{i}] ({name}): {v!r} is not 0 (not in crop), 1 (occluded) or 2 (visible)",
+                )
+        return value
+
+    @model_validator(mode="after")
+    def _check_consistency(self) -> Annotation:
+        if self.status == "rejected":
+            if self.reject_reason is None:
+                raise _fail("reject_reason", "a rejected annotation needs a reject_reason")
+            if self.keypoints:
+                raise _fail("rejected_points", "a rejected annotation has no keypoints")
+            return self
+        if self.reject_reason is not None:
+            raise _fail("reject_reason", "reject_reason is only allowed when status is 'rejected'")
+        if self.keypoints is None:
+            raise _fail("keypoints_missing", "a labeled annotation needs six keypoints")
+        if self.visibility is None:
+            raise _fail("visibility_missing", "a labeled annotation needs six visibility values")
+        if self.width is not None and self.height is not None:
+            problems = bounds_problems(self.keypoints, self.visibility, self.width, self.height)
+            if problems:
+                raise _fail("keypoint_bounds", problems[0])
+        return self
+
+    @property
+    def name(self) -> str | None:
+        """The crop's file name, the part of `image` after `cone_img/`."""
+        return self.image.rsplit("/", 1)[-1] if self.image else None
+
+    def to_json(self) -> bytes:
+        """The bytes stored in `annotations/<image>.json`."""
+        return self.model_dump_json(indent=2, exclude_none=False).encode() + b"\n"
+
+
+def bounds_problems(
+    keypoints: list[tuple[float, float]],
+    visibility: list[int],
+    width: int,
+    height: int,
+    tolerance: float = BOUNDS_TOLERANCE,
+) -> list[str]:
+    """Messages for visible or occluded points outside [0, W] x [0, H] (plus the tolerance)."""
+    out = []
+    for i, ((x, y), v) in enumerate(zip(keypoints, visibility, strict=True)):
+        if v == NOT_IN_CROP:
+            continue  # its position is a guess beyond the crop, or nothing at all
+        if not -tolerance <= x <= width + tolerance:
+            out.append(f"{_point_label(i)}: x={x:g} is outside the image width {width}")
+        if not -tolerance <= y <= height + tolerance:
+            out.append(f"{_point_label(i)}: y={y:g} is outside the image height {height}")
+    return out
+
+
+def format_errors(err: ValidationError) -> list[str]:
+    """One line per problem, each naming its field: `keypoints: ...`."""
+    lines = []
+    for e in err.errors(include_url=False):
+        loc = ".".join(str(p) for p in e["loc"])
+        msg = e["msg"]
+        # Our own messages already name the field and point; pydantic's need the location.
+        if e["type"] in _OWN_TYPES or not loc:
+            lines.append(msg)
+        else:
+            lines.append(f"{loc}: {msg}")
+    return lines
+
+
+_OWN_TYPES = {
+    "keypoints_type",
+    "keypoints_count",
+    "keypoint_shape",
+    "keypoint_type",
+    "keypoint_finite",
+    "visibility_count",
+    "visibility_value",
+    "reject_reason",
+    "rejected_points",
+    "keypoints_missing",
+    "visibility_missing",
+    "keypoint_bounds",
+}
+
+
+def parse_annotation(data: bytes | str | dict[str, Any]) -> Annotation:
+    """Validate JSON bytes, text or a dict; raise SchemaError with readable messages."""
+    if isinstance(data, bytes | str):
+        try:
+            # json.loads accepts NaN; the point validator then names the point that holds it.
+            data = json.loads(data)
+        except (ValueError, UnicodeDecodeError) as e:
+            raise SchemaError([f"not valid JSON: {e}"]) from None
+    if not isinstance(data, dict):
+        raise SchemaError([f"an annotation must be a JSON object, got {type(data).__name__}"])
+    try:
+        return Annotation.model_validate(data)
+    except ValidationError as e:
+        raise SchemaError(format_errors(e)) from None
+
+
+def annotation_key(image_name: str) -> str:
+    """`annotations/<image file name>.json` for a crop name or `cone_img/` key."""
+    return f"annotations/{image_name.rsplit('/', 1)[-1]}.json"
+
+
+def image_key(image_name: str) -> str:
+    """`cone_img/<name>` for a crop file name."""
+    return f"cone_img/{image_name.rsplit('/', 1)[-1]}"
+
+
+class Template(BaseModel):
+    """The keypoint template served to the UI and written into releases."""
+
+    model_config = ConfigDict(frozen=True)
+
+    schema_version: int = SCHEMA_VERSION
+    keypoints: tuple[str, ...] = KEYPOINT_NAMES
+    skeleton: tuple[tuple[int, int], ...] = SKELETON
+    flip_idx: tuple[int, ...] = FLIP_IDX
+    keypoint_colors: tuple[str, ...] = KEYPOINT_COLORS
+    cone_colors: tuple[str, ...] = CONE_COLORS
+    reject_reasons: tuple[str, ...] = REJECT_REASONS
+    visibility: dict[int, str] = Field(
+        default_factory=lambda: {2: "visible", 1: "occluded", 0: "not in crop"}
+    )
+    bounds_tolerance: float = BOUNDS_TOLERANCE
+    convention: str = (
+        "continuous, corner origin: (0, 0) is the top-left corner of the top-left pixel; "
+        "pixel (row i, col j) covers [j, j+1) x [i, i+1); points lie in [0, W] x [0, H]"
+    )
+
+
+TEMPLATE = Template()
+
+
+def json_schema() -> dict[str, Any]:
+    """The JSON Schema of the annotation file."""
+    return Annotation.model_json_schema()

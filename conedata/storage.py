@@ -1,0 +1,407 @@
+"""The store: a local folder or an S3 prefix, with conditional writes as the one concurrency tool.
+
+Every save and claim in conedata is a conditional write, so this module is the only place that
+knows how concurrency is made safe: S3's `If-Match` / `If-None-Match: *`, or locally an
+exclusive lock file per key around a compare-then-`os.replace`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import os
+import tempfile
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+from urllib.parse import urlparse
+
+MAX_KEY_LENGTH = 1024
+# Enough for the app's worker threads and the pipeline's concurrent copies at once.
+S3_POOL_SIZE = 64
+
+
+class StoreError(Exception):
+    """Base of every store error."""
+
+
+class NotFound(StoreError, KeyError):
+    """No object under that key."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else "not found"
+
+
+class PreconditionFailed(StoreError):
+    """A conditional write lost: the object changed, or exists when it should not."""
+
+
+class StoreUnavailable(StoreError):
+    """The store cannot be reached (endpoint down, timeouts, I/O failure)."""
+
+
+class InvalidKey(StoreError, ValueError):
+    """A key that could escape the store's root or prefix."""
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One listed object; `etag` is None where listing cannot know it without reading."""
+
+    key: str
+    size: int
+    etag: str | None = None
+
+
+@runtime_checkable
+class Store(Protocol):
+    """A flat key space of bytes with conditional writes."""
+
+    url: str
+
+    def list(self, prefix: str = "", *, start_after: str | None = None) -> Iterator[str]:
+        """Keys under `prefix` in lexicographic order, streamed page by page."""
+        ...
+
+    def entries(self, prefix: str = "") -> Iterator[Entry]:
+        """Like `list`, with sizes (and ETags where cheap)."""
+        ...
+
+    def get(self, key: str) -> tuple[bytes, str]:
+        """The object's bytes and ETag; NotFound if missing."""
+        ...
+
+    def etag(self, key: str) -> str | None:
+        """The current ETag, or None if there is no object."""
+        ...
+
+    def put(
+        self, key: str, data: bytes, *, if_match: str | None = None, if_none_match: bool = False
+    ) -> str:
+        """Write and return the new ETag; PreconditionFailed if a condition does not hold."""
+        ...
+
+    def delete(self, key: str, *, if_match: str | None = None) -> None:
+        """Remove the object; NotFound if missing, PreconditionFailed on a stale ETag."""
+        ...
+
+
+def check_key(key: str) -> str:
+    """Return `key` if it is a safe relative key, else raise InvalidKey."""
+    if not isinstance(key, str) or not key:
+        raise InvalidKey("empty key")
+    if len(key) > MAX_KEY_LENGTH:
+        raise InvalidKey(f"key longer than {MAX_KEY_LENGTH} characters")
+    if "\x00" in key or "\\" in key:
+        raise InvalidKey(f"key contains a NUL or backslash: {key!r}")
+    if key.startswith("/") or (len(key) > 1 and key[1] == ":"):
+        raise InvalidKey(f"key is absolute: {key!r}")
+    parts = key.split("/")
+    if any(p in ("", ".", "..") for p in parts):
+        raise InvalidKey(f"key has an empty, '.' or '..' segment: {key!r}")
+    if parts[0].startswith("."):
+        raise InvalidKey(f"key starts with a reserved '.' folder: {key!r}")
+    if any(ord(c) < 32 for c in key):
+        raise InvalidKey(f"key contains control characters: {key!r}")
+    return key
+
+
+def _check_prefix(prefix: str) -> str:
+    if prefix == "":
+        return prefix
+    check_key(prefix.rstrip("/") or "x")
+    return prefix
+
+
+def md5_etag(data: bytes) -> str:
+    """The ETag S3 gives a single-part upload: the hex MD5 of the bytes."""
+    return hashlib.md5(data, usedforsecurity=False).hexdigest()
+
+
+def _norm_etag(etag: str | None) -> str | None:
+    return etag.strip().strip('"') if etag else etag
+
+
+class LocalStore:
+    """A folder; conditional writes hold an exclusive flock on a per-key lock file."""
+
+    def __init__(self, root: str | os.PathLike[str]) -> None:
+        self.root = Path(root).resolve()
+        self.url = str(self.root)
+        self._locks = self.root / ".locks"
+        self._tmp = self.root / ".tmp"
+
+    def __repr__(self) -> str:
+        return f"LocalStore({self.url!r})"
+
+    def _path(self, key: str) -> Path:
+        path = self.root / check_key(key)
+        # Symlinks inside the root could still point out of it.
+        if not path.resolve().is_relative_to(self.root):
+            raise InvalidKey(f"key resolves outside the store: {key!r}")
+        return path
+
+    @contextlib.contextmanager
+    def _locked(self, key: str) -> Iterator[None]:
+        self._locks.mkdir(parents=True, exist_ok=True)
+        name = hashlib.sha1(key.encode()).hexdigest()
+        try:
+            fd = os.open(self._locks / name, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise StoreUnavailable(f"cannot lock {key!r} in {self.url}: {e}") from e
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            yield
+        finally:
+            os.close(fd)  # closing the descriptor releases the flock
+
+    def list(self, prefix: str = "", *, start_after: str | None = None) -> Iterator[str]:
+        for entry in self._walk(_check_prefix(prefix), start_after):
+            yield entry.key
+
+    def entries(self, prefix: str = "") -> Iterator[Entry]:
+        yield from self._walk(_check_prefix(prefix), None)
+
+    def _walk(self, prefix: str, start_after: str | None) -> Iterator[Entry]:
+        # Walk only the folders the prefix can reach, in sorted order so listing matches S3's.
+        base, _, _ = prefix.rpartition("/")
+        start = self.root / base if base else self.root
+
+        def walk(folder: Path, rel: str) -> Iterator[Entry]:
+            try:
+                with os.scandir(folder) as it:
+                    # A folder sorts as "name/", so the walk yields full keys in S3's order.
+                    items = sorted(it, key=lambda d: d.name + ("/" if d.is_dir() else ""))
+            except FileNotFoundError:
+                return
+            except OSError as e:
+                raise StoreUnavailable(f"cannot list {folder} in {self.url}: {e}") from e
+            for d in items:
+                if not rel and d.name.startswith("."):
+                    continue  # .locks, .tmp
+                key = f"{rel}{d.name}"
+                if d.is_dir(follow_symlinks=False):
+                    sub = key + "/"
+                    if (sub.startswith(prefix) or prefix.startswith(sub)) and not (
+                        start_after and sub < start_after[: len(sub)]
+                    ):
+                        yield from walk(Path(d.path), sub)
+                elif key.startswith(prefix) and (start_after is None or key > start_after):
+                    yield Entry(key, d.stat().st_size)
+
+        yield from walk(start, base + "/" if base else "")
+
+    def get(self, key: str) -> tuple[bytes, str]:
+        path = self._path(key)
+        try:
+            data = path.read_bytes()
+        except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+            raise NotFound(key) from None
+        except OSError as e:
+            raise StoreUnavailable(f"cannot read {key!r} in {self.url}: {e}") from e
+        return data, md5_etag(data)
+
+    def etag(self, key: str) -> str | None:
+        try:
+            return self.get(key)[1]
+        except NotFound:
+            return None
+
+    def put(
+        self, key: str, data: bytes, *, if_match: str | None = None, if_none_match: bool = False
+    ) -> str:
+        path = self._path(key)
+        if_match = _norm_etag(if_match)
+        conditional = if_match is not None or if_none_match
+        with self._locked(key) if conditional else contextlib.nullcontext():
+            if conditional:
+                current = self.etag(key)
+                if if_none_match and current is not None:
+                    raise PreconditionFailed(f"{key} already exists")
+                if if_match is not None and current != if_match:
+                    raise PreconditionFailed(f"{key} changed (ETag {current}, expected {if_match})")
+            self._write_atomic(path, data)
+        return md5_etag(data)
+
+    def _write_atomic(self, path: Path, data: bytes) -> None:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._tmp.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=self._tmp)
+            try:
+                with os.fdopen(fd, "wb") as f:
+                    f.write(data)
+                    f.flush()
+                    os.fsync(f.fileno())
+                os.chmod(tmp, 0o644)
+                os.replace(tmp, path)
+            except BaseException:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(tmp)
+                raise
+        except OSError as e:
+            raise StoreUnavailable(f"cannot write {path} in {self.url}: {e}") from e
+
+    def delete(self, key: str, *, if_match: str | None = None) -> None:
+        path = self._path(key)
+        if_match = _norm_etag(if_match)
+        with self._locked(key):
+            if if_match is not None:
+                current = self.etag(key)
+                if current is None:
+                    raise NotFound(key)
+                if current != if_match:
+                    raise PreconditionFailed(f"{key} changed (ETag {current}, expected {if_match})")
+            try:
+                path.unlink()
+            except FileNotFoundError:
+                raise NotFound(key) from None
+            except OSError as e:
+                raise StoreUnavailable(f"cannot delete {key!r} in {self.url}: {e}") from e
+
+
+class S3Store:
+    """An S3 bucket and prefix; conditional writes are S3's conditional PUT."""
+
+    def __init__(self, client: Any, bucket: str, prefix: str = "", *, url: str | None = None):
+        if prefix and not prefix.endswith("/"):
+            prefix += "/"
+        self.client = client
+        self.bucket = bucket
+        self.prefix = _check_prefix(prefix)
+        self.url = url or f"s3://{bucket}/{prefix}"
+        self.endpoint = client.meta.endpoint_url
+
+    def __repr__(self) -> str:
+        return f"S3Store({self.url!r}, endpoint={self.endpoint!r})"
+
+    def _key(self, key: str) -> str:
+        return self.prefix + check_key(key)
+
+    def _error(self, e: Exception, key: str) -> StoreError:
+        from botocore.exceptions import ClientError
+
+        if isinstance(e, ClientError):
+            code = str(e.response.get("Error", {}).get("Code", ""))
+            status = e.response.get("ResponseMetadata", {}).get("HTTPStatusCode", 0)
+            if code in ("NoSuchKey", "404", "NotFound"):
+                return NotFound(key)
+            if code in ("PreconditionFailed", "ConditionalRequestConflict") or status in (409, 412):
+                return PreconditionFailed(f"{key}: {code or status}")
+            if code == "NoSuchBucket":
+                return StoreError(f"bucket {self.bucket!r} does not exist at {self.endpoint}")
+            if code in ("AccessDenied", "InvalidAccessKeyId", "SignatureDoesNotMatch"):
+                return StoreError(f"access to {self.url} at {self.endpoint} denied: {code}")
+            if status >= 500 or code in ("SlowDown", "ServiceUnavailable", "InternalError"):
+                return StoreUnavailable(f"S3 at {self.endpoint} failed ({code}) for {self.url}")
+            return StoreError(f"S3 error {code} for {key!r} in {self.url}: {e}")
+        return StoreUnavailable(f"cannot reach S3 at {self.endpoint} for {self.url}: {e}")
+
+    def _call(self, key: str, fn: Any, **kwargs: Any) -> Any:
+        from botocore.exceptions import BotoCoreError, ClientError
+
+        try:
+            return fn(Bucket=self.bucket, **kwargs)
+        except (ClientError, BotoCoreError) as e:
+            raise self._error(e, key) from e
+
+    def list(self, prefix: str = "", *, start_after: str | None = None) -> Iterator[str]:
+        for entry in self._entries(prefix, start_after):
+            yield entry.key
+
+    def entries(self, prefix: str = "") -> Iterator[Entry]:
+        yield from self._entries(prefix, None)
+
+    def _entries(self, prefix: str, start_after: str | None) -> Iterator[Entry]:
+        from botocore.exceptions import BotoCoreError, ClientError
+
+        kwargs: dict[str, Any] = {"Bucket": self.bucket, "Prefix": self.prefix + _check_prefix(prefix)}
+        if start_after:
+            kwargs["StartAfter"] = self.prefix + start_after
+        pages = self.client.get_paginator("list_objects_v2").paginate(**kwargs)
+        n = len(self.prefix)
+        try:
+            for page in pages:
+                for obj in page.get("Contents", []):
+                    yield Entry(obj["Key"][n:], obj["Size"], _norm_etag(obj.get("ETag")))
+        except (ClientError, BotoCoreError) as e:
+            raise self._error(e, prefix) from e
+
+    def get(self, key: str) -> tuple[bytes, str]:
+        from botocore.exceptions import BotoCoreError
+
+        resp = self._call(key, self.client.get_object, Key=self._key(key))
+        try:
+            data = resp["Body"].read()
+        except BotoCoreError as e:
+            raise self._error(e, key) from e
+        return data, _norm_etag(resp["ETag"]) or md5_etag(data)
+
+    def etag(self, key: str) -> str | None:
+        try:
+            resp = self._call(key, self.client.head_object, Key=self._key(key))
+        except NotFound:
+            return None
+        return _norm_etag(resp["ETag"])
+
+    def put(
+        self, key: str, data: bytes, *, if_match: str | None = None, if_none_match: bool = False
+    ) -> str:
+        kwargs: dict[str, Any] = {"Key": self._key(key), "Body": data}
+        if if_none_match:
+            kwargs["IfNoneMatch"] = "*"
+        if if_match is not None:
+            kwargs["IfMatch"] = f'"{_norm_etag(if_match)}"'
+        try:
+            resp = self._call(key, self.client.put_object, **kwargs)
+        except NotFound:
+            # S3 answers If-Match on a missing key with 404; the condition failed all the same.
+            raise PreconditionFailed(f"{key} does not exist (expected ETag {if_match})") from None
+        return _norm_etag(resp.get("ETag")) or md5_etag(data)
+
+    def delete(self, key: str, *, if_match: str | None = None) -> None:
+        # S3 DELETE answers 204 for a missing key; look first so both stores agree.
+        current = self.etag(key)
+        if current is None:
+            raise NotFound(key)
+        kwargs: dict[str, Any] = {"Key": self._key(key)}
+        if if_match is not None:
+            if current != _norm_etag(if_match):
+                raise PreconditionFailed(f"{key} changed (ETag {current}, expected {if_match})")
+            kwargs["IfMatch"] = f'"{_norm_etag(if_match)}"'
+        self._call(key, self.client.delete_object, **kwargs)
+
+
+def s3_client(endpoint_url: str | None = None, *, pool_size: int = S3_POOL_SIZE) -> Any:
+    """A boto3 S3 client sized for concurrent work, failing fast on a dead endpoint."""
+    import boto3
+    from botocore.config import Config
+
+    config = Config(
+        max_pool_connections=pool_size,
+        connect_timeout=3,
+        read_timeout=30,
+        retries={"max_attempts": 3, "mode": "standard"},
+        s3={"addressing_style": "path"},
+        # Signing the payload hash keeps SeaweedFS and moto happy without chunked trailers.
+        request_checksum_calculation="when_required",
+        response_checksum_validation="when_required",
+    )
+    return boto3.client("s3", endpoint_url=endpoint_url, config=config)
+
+
+def open_store(url: str | os.PathLike[str], endpoint_url: str | None = None) -> Store:
+    """S3Store for `s3://bucket/prefix`, LocalStore for a folder path or `file://` URL."""
+    url = os.fspath(url)
+    parsed = urlparse(url)
+    if parsed.scheme == "s3":
+        if not parsed.netloc:
+            raise StoreError(f"S3 URL has no bucket: {url!r}")
+        return S3Store(s3_client(endpoint_url), parsed.netloc, parsed.path.lstrip("/"), url=url)
+    if parsed.scheme == "file":
+        return LocalStore(parsed.path)
+    if parsed.scheme and len(parsed.scheme) > 1:
+        raise StoreError(f"unsupported store URL {url!r}: use a folder path or s3://bucket/prefix")
+    return LocalStore(url)

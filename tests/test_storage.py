@@ -1,0 +1,280 @@
+"""The store contract, run on a folder, on moto and on a real SeaweedFS S3 server."""
+
+from __future__ import annotations
+
+import multiprocessing
+import socket
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import pytest
+
+from conedata.storage import (
+    InvalidKey,
+    LocalStore,
+    NotFound,
+    PreconditionFailed,
+    S3Store,
+    Store,
+    StoreError,
+    StoreUnavailable,
+    md5_etag,
+    open_store,
+    s3_client,
+)
+
+BAD_KEYS = [
+    "../escape.json",
+    "cone_img/../../etc/passwd",
+    "/etc/passwd",
+    "cone_img\\x.jpg",
+    "cone_img/x\x00.jpg",
+    "",
+    "a//b",
+    "./a",
+    ".locks/x",
+    "C:/windows",
+    "x" * 2000,
+]
+
+
+def test_put_get_roundtrip(store: Store) -> None:
+    etag = store.put("cone_img/a.jpg", b"\xff\xd8bytes")
+    data, got = store.get("cone_img/a.jpg")
+    assert data == b"\xff\xd8bytes"
+    assert got == etag == md5_etag(b"\xff\xd8bytes")
+    assert store.etag("cone_img/a.jpg") == etag
+    assert store.etag("cone_img/missing.jpg") is None
+
+
+def test_get_missing_is_not_found(store: Store) -> None:
+    with pytest.raises(NotFound):
+        store.get("annotations/nothing.json")
+
+
+def test_if_none_match_creates_once(store: Store) -> None:
+    store.put("claims/a.jpg.json", b"first", if_none_match=True)
+    with pytest.raises(PreconditionFailed):
+        store.put("claims/a.jpg.json", b"second", if_none_match=True)
+    assert store.get("claims/a.jpg.json")[0] == b"first"
+
+
+def test_if_match_updates_only_current(store: Store) -> None:
+    e1 = store.put("annotations/a.jpg.json", b"v1", if_none_match=True)
+    e2 = store.put("annotations/a.jpg.json", b"v2", if_match=e1)
+    with pytest.raises(PreconditionFailed):
+        store.put("annotations/a.jpg.json", b"v3", if_match=e1)
+    assert store.get("annotations/a.jpg.json") == (b"v2", e2)
+    # Quoted HTTP-style ETags are accepted too.
+    store.put("annotations/a.jpg.json", b"v4", if_match=f'"{e2}"')
+    assert store.get("annotations/a.jpg.json")[0] == b"v4"
+
+
+def test_if_match_on_missing_key_fails(store: Store) -> None:
+    with pytest.raises(PreconditionFailed):
+        store.put("annotations/none.json", b"x", if_match=md5_etag(b"x"))
+    assert store.etag("annotations/none.json") is None
+
+
+def test_delete(store: Store) -> None:
+    etag = store.put("claims/c.json", b"c")
+    with pytest.raises(PreconditionFailed):
+        store.delete("claims/c.json", if_match=md5_etag(b"other"))
+    store.delete("claims/c.json", if_match=etag)
+    assert store.etag("claims/c.json") is None
+    with pytest.raises(NotFound):
+        store.delete("claims/c.json")
+
+
+def test_list_sorted_with_prefix_and_start_after(store: Store) -> None:
+    keys = ["cone_img/b.jpg", "cone_img/a.jpg", "cone_img/a.b.jpg", "cone_img/a-1.jpg",
+            "annotations/a.jpg.json", "cone_imgs/z.jpg"]
+    for k in keys:
+        store.put(k, k.encode())
+    assert list(store.list("cone_img/")) == sorted(k for k in keys if k.startswith("cone_img/"))
+    assert list(store.list()) == sorted(keys)
+    assert list(store.list("cone_img/", start_after="cone_img/a.jpg")) == ["cone_img/b.jpg"]
+    assert list(store.list("cone_img/a")) == ["cone_img/a-1.jpg", "cone_img/a.b.jpg",
+                                              "cone_img/a.jpg"]
+    sizes = {e.key: e.size for e in store.entries("annotations/")}
+    assert sizes == {"annotations/a.jpg.json": len(b"annotations/a.jpg.json")}
+
+
+@pytest.mark.parametrize("kind", ["local", "moto"])
+def test_nested_keys_in_full_key_order(request: pytest.FixtureRequest, kind: str) -> None:
+    """Folders sort by full key as on AWS ("a.b" < "a/x"); SeaweedFS lists folders first."""
+    store = request.getfixturevalue(f"{kind}_store")
+    keys = ["d/a/x.jpg", "d/a.b.jpg", "d/a", "d/b.jpg"]
+    for k in keys[:2] + keys[3:]:
+        store.put(k, b"x")
+    assert list(store.list("d/")) == ["d/a.b.jpg", "d/a/x.jpg", "d/b.jpg"]
+    assert list(store.list("d/", start_after="d/a.b.jpg")) == ["d/a/x.jpg", "d/b.jpg"]
+
+
+def test_list_streams_past_one_page(store: Store) -> None:
+    # S3 pages hold 1000 keys: 1100 forces a second page on both S3 stores.
+    keys = [f"cone_img/{i:05d}.jpg" for i in range(1100)]
+    with ThreadPoolExecutor(16) as pool:
+        list(pool.map(lambda k: store.put(k, b"x"), keys))
+    it = store.list("cone_img/")
+    assert next(it) == keys[0]  # a generator: the first key comes before the listing ends
+    assert [keys[0], *it] == keys
+
+
+@pytest.mark.parametrize("key", BAD_KEYS, ids=repr)
+def test_bad_keys_refused(store: Store, key: str) -> None:
+    with pytest.raises(InvalidKey):
+        store.put(key, b"x")
+    with pytest.raises(InvalidKey):
+        store.get(key)
+    with pytest.raises(InvalidKey):
+        store.delete(key)
+    assert list(store.list()) == []
+
+
+def test_threads_racing_on_one_key(store: Store) -> None:
+    """Of 16 threads creating one claim, exactly one wins; of 16 updating one ETag, one wins."""
+
+    def create(i: int) -> bool:
+        try:
+            store.put("claims/race.json", f"t{i}".encode(), if_none_match=True)
+            return True
+        except PreconditionFailed:
+            return False
+
+    with ThreadPoolExecutor(16) as pool:
+        assert sum(pool.map(create, range(16))) == 1
+    etag = store.etag("claims/race.json")
+
+    def update(i: int) -> bool:
+        try:
+            store.put("claims/race.json", f"u{i}".encode(), if_match=etag)
+            return True
+        except PreconditionFailed:
+            return False
+
+    with ThreadPoolExecutor(16) as pool:
+        assert sum(pool.map(update, range(16))) == 1
+
+
+def _race(root: str, who: str, start: float, n: int, queue: multiprocessing.Queue) -> None:
+    store = LocalStore(root)
+    while time.time() < start:
+        pass
+    wins = []
+    for i in range(n):
+        try:
+            store.put(f"claims/{i}.json", (who * 4096).encode(), if_none_match=True)
+            wins.append(i)
+        except PreconditionFailed:
+            pass
+    queue.put((who, wins))
+
+
+def test_two_processes_racing_locally(tmp_path: Path) -> None:
+    """Two processes create the same 200 keys at once: each key has one winner, never torn."""
+    ctx = multiprocessing.get_context("spawn")
+    queue = ctx.Queue()
+    start = time.time() + 1.5
+    procs = [ctx.Process(target=_race, args=(str(tmp_path), w, start, 200, queue)) for w in "ab"]
+    for p in procs:
+        p.start()
+    results = dict(queue.get(timeout=60) for _ in procs)
+    for p in procs:
+        p.join(10)
+    assert sorted(results["a"] + results["b"]) == list(range(200))
+    store = LocalStore(tmp_path)
+    for i in range(200):
+        data, _ = store.get(f"claims/{i}.json")
+        winner = "a" if i in results["a"] else "b"
+        assert data == (winner * 4096).encode()
+    assert not list((tmp_path / ".tmp").iterdir())  # no temp file left behind
+
+
+def test_local_write_is_atomic(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A write that fails half way leaves the old bytes and no temp file."""
+    store = LocalStore(tmp_path)
+    store.put("annotations/a.json", b"old")
+
+    def boom(*args: object) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr("conedata.storage.os.replace", boom)
+    with pytest.raises(StoreUnavailable, match="No space left"):
+        store.put("annotations/a.json", b"new" * 1000)
+    monkeypatch.undo()
+    assert store.get("annotations/a.json")[0] == b"old"
+    assert not list((tmp_path / ".tmp").iterdir())
+
+
+def test_local_symlink_escape_refused(tmp_path: Path) -> None:
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    root = tmp_path / "store"
+    root.mkdir()
+    (root / "cone_img").symlink_to(outside)
+    with pytest.raises(InvalidKey):
+        LocalStore(root).put("cone_img/x.jpg", b"x")
+    assert not list(outside.iterdir())
+
+
+def _dead_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_dead_endpoint_is_unavailable_not_a_hang() -> None:
+    endpoint = f"http://127.0.0.1:{_dead_port()}"
+    store = open_store("s3://cones/x", endpoint_url=endpoint)
+    t = time.monotonic()
+    for op in (lambda: store.get("a"), lambda: store.put("a", b"x"), lambda: list(store.list())):
+        with pytest.raises(StoreUnavailable, match=endpoint.replace(".", r"\.")):
+            op()
+    assert time.monotonic() - t < 60
+
+
+def test_missing_bucket_is_a_clear_error() -> None:
+    from moto import mock_aws
+
+    with mock_aws():
+        store = open_store("s3://no-such-bucket-here/x")
+        with pytest.raises(StoreError, match="no-such-bucket-here"):
+            store.get("a")
+        with pytest.raises(StoreError, match="no-such-bucket-here"):
+            list(store.list())
+
+
+def test_pool_sized_for_concurrency() -> None:
+    assert s3_client("http://127.0.0.1:9").meta.config.max_pool_connections >= 32
+
+
+@pytest.mark.parametrize(
+    ("url", "kind", "where"),
+    [("s3://cones/data/v1", S3Store, "data/v1/"), ("s3://cones", S3Store, ""),
+     ("./data", LocalStore, None), ("file:///tmp/x", LocalStore, None)],
+)
+def test_open_store(url: str, kind: type, where: str | None) -> None:
+    store = open_store(url, endpoint_url="http://127.0.0.1:9")
+    assert isinstance(store, kind)
+    if where is not None:
+        assert store.prefix == where  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("url", ["s3://", "ftp://host/x", "s3:///nobucket"])
+def test_open_store_bad_url(url: str) -> None:
+    with pytest.raises(StoreError):
+        open_store(url)
+
+
+def test_prefix_keeps_stores_apart(seaweed_endpoint: str) -> None:
+    from conftest import new_bucket
+
+    bucket = new_bucket(seaweed_endpoint)
+    a = open_store(f"s3://{bucket}/a", seaweed_endpoint)
+    b = open_store(f"s3://{bucket}/ab", seaweed_endpoint)
+    a.put("k", b"1")
+    b.put("k", b"2")
+    assert list(a.list()) == ["k"] and a.get("k")[0] == b"1"
+    assert list(b.list()) == ["k"] and b.get("k")[0] == b"2"
