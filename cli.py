@@ -6,7 +6,6 @@ import json
 import sys
 from collections.abc import Callable
 from functools import wraps
-from pathlib import Path
 from typing import Any
 
 import click
@@ -52,17 +51,17 @@ def main() -> None:
 
 
 @main.command()
-@click.option("--out", type=click.Path(path_type=Path), default=Path("data"), show_default=True)
+@click.option("--out", default="data", show_default=True, help="Folder or s3://bucket/prefix.")
 @click.option("--count", type=click.IntRange(1, 1_000_000), default=300, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 @endpoint_option
 @clear_errors
-def demo(out: Path, count: int, seed: int, endpoint_url: str | None) -> None:
+def demo(out: str, count: int, seed: int, endpoint_url: str | None) -> None:
     """Write a demo store of synthetic cone crops: half labelled, a few rejected, the rest new."""
     from conedata import synth
     from conedata.storage import open_store
 
-    counts = synth.write_demo_store(open_store(str(out), endpoint_url), count, seed)
+    counts = synth.write_demo_store(open_store(out, endpoint_url), count, seed)
     click.echo(f"wrote {count} crops to {out}: " + ", ".join(f"{v} {k}" for k, v in counts.items()))
 
 
