@@ -1,0 +1,196 @@
+"""Geometric transforms of an image and its keypoints together; the only coordinate maths.
+
+Coordinates are continuous with the origin at the top-left corner of the top-left pixel: pixel
+(row i, col j) covers [j, j+1) x [i, i+1) and its centre is (j + 0.5, i + 0.5). Every transform
+here moves the image with OpenCV or numpy slicing and moves the points with the exact formula of
+that convention, so a point on the centre of a pixel stays on the centre of the same pixel:
+
+    rotate 90 clockwise   x' = H - y,  y' = x        (image becomes H wide, W tall)
+    rotate 180            x' = W - x,  y' = H - y
+    rotate 270 clockwise  x' = y,      y' = W - x
+    mirror (left-right)   x' = W - x,  then points re-indexed by flip_idx
+    resize to W2 x H2     x' = x * W2 / W,  y' = y * H2 / H
+    crop to [x0, x1) x [y0, y1)   x' = x - x0,  y' = y - y0
+
+Rotations keep point identity: index k of a rotated copy is the same physical point of the cone
+as index k of the original (a rotated "base_left" is still the left base corner of the cone, even
+though it may now sit on the right of the picture). Mirroring is different: the mirrored cone is
+a new upright-looking cone whose left side was the old right side, so points are permuted by
+flip_idx and index k keeps its *name* (base_left stays the left base).
+
+albumentations and torchvision mix the pixel-index (W - 1 - x) and continuous (x * s) formulas
+(toolkit-anchors.md §2.4); we never delegate the points to them.
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+
+from conedata.schema import FLIP_IDX, NOT_IN_CROP
+
+ROTATIONS = (0, 90, 180, 270)
+_CV2_ROTATE = {
+    90: cv2.ROTATE_90_CLOCKWISE,
+    180: cv2.ROTATE_180,
+    270: cv2.ROTATE_90_COUNTERCLOCKWISE,
+}
+
+
+def as_points(keypoints: Sequence[Sequence[float]] | np.ndarray) -> np.ndarray:
+    """Keypoints as a float64 (K, 2) array (a copy)."""
+    pts = np.array(keypoints, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise ValueError(f"keypoints must have shape (K, 2), got {pts.shape}")
+    return pts
+
+
+def rotate_points(points: np.ndarray, angle: int, width: int, height: int) -> np.ndarray:
+    """Points of a W x H image after rotating the image `angle` degrees clockwise."""
+    x, y = points[:, 0], points[:, 1]
+    if angle == 0:
+        return points.copy()
+    if angle == 90:
+        return np.stack([height - y, x], axis=1)
+    if angle == 180:
+        return np.stack([width - x, height - y], axis=1)
+    if angle == 270:
+        return np.stack([y, width - x], axis=1)
+    raise ValueError(f"rotation must be one of {ROTATIONS}, got {angle}")
+
+
+def rotate(image: np.ndarray, points: np.ndarray, angle: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rotate image and points by 0/90/180/270 degrees clockwise."""
+    height, width = image.shape[:2]
+    pts = rotate_points(points, angle, width, height)
+    out = image if angle == 0 else cv2.rotate(image, _CV2_ROTATE[angle])
+    return out, pts
+
+
+def resize_points(points: np.ndarray, width: int, height: int, new_w: int, new_h: int) -> np.ndarray:
+    """Points after scaling a W x H image to new_w x new_h."""
+    return points * np.array([new_w / width, new_h / height])
+
+
+def resize(
+    image: np.ndarray, points: np.ndarray, new_w: int, new_h: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Resize (aspect not kept, as the paper's 80 x 80 input); area filter when shrinking."""
+    height, width = image.shape[:2]
+    pts = resize_points(points, width, height, new_w, new_h)
+    if (width, height) == (new_w, new_h):
+        return image, pts
+    # Both filters are half-pixel aligned (pixel centres map to pixel centres), which is what
+    # makes x * W2 / W exact for the continuous convention. OpenCV's area filter moves a blob's
+    # centroid by up to 0.37 px when the scale is below 2 on an axis or enlarges one axis
+    # [measured]; bilinear stays within 0.02 px, so area is used only for a 2x+ shrink.
+    shrink = width >= 2 * new_w and height >= 2 * new_h
+    interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+    return cv2.resize(image, (new_w, new_h), interpolation=interp), pts
+
+
+def mirror_points(
+    points: np.ndarray, visibility: Sequence[int], width: int, flip_idx: Sequence[int] = FLIP_IDX
+) -> tuple[np.ndarray, list[int]]:
+    """Points and visibility of a left-right mirrored image, re-indexed by flip_idx."""
+    flipped = points.copy()
+    flipped[:, 0] = width - flipped[:, 0]
+    order = list(flip_idx)
+    return flipped[order], [int(visibility[i]) for i in order]
+
+
+def mirror(
+    image: np.ndarray,
+    points: np.ndarray,
+    visibility: Sequence[int],
+    flip_idx: Sequence[int] = FLIP_IDX,
+) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """Mirror image left-right; points move to W - x and swap names by flip_idx."""
+    pts, vis = mirror_points(points, visibility, image.shape[1], flip_idx)
+    return cv2.flip(image, 1), pts, vis
+
+
+def crop(
+    image: np.ndarray, points: np.ndarray, box: tuple[int, int, int, int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Cut the integer box (x0, y0, x1, y1) out of the image; points shift by (x0, y0)."""
+    x0, y0, x1, y1 = box
+    height, width = image.shape[:2]
+    if not (0 <= x0 < x1 <= width and 0 <= y0 < y1 <= height):
+        raise ValueError(f"crop box {box} is not inside the {width}x{height} image")
+    return image[y0:y1, x0:x1], points - np.array([x0, y0], dtype=np.float64)
+
+
+def jitter_box(
+    points: np.ndarray,
+    visibility: Sequence[int],
+    width: int,
+    height: int,
+    fraction: float,
+    rng: random.Random,
+    min_size: int = 10,
+) -> tuple[int, int, int, int]:
+    """A random integer box with margins up to `fraction` of each side taken off, never
+    cutting a keypoint in the crop (visibility 1 or 2).
+
+    Randomised boundary cropping as in the paper: each side independently loses a margin drawn
+    uniformly from [0, fraction * size], capped so every visible or occluded point stays inside
+    the box (a point exactly on the new border is still inside, [0, W] being valid) and the box
+    keeps at least `min_size` pixels a side where the image has them.
+    """
+    inside = points[[v != NOT_IN_CROP for v in visibility]]
+    if len(inside):
+        min_x, min_y = inside.min(axis=0)
+        max_x, max_y = inside.max(axis=0)
+    else:
+        min_x, min_y, max_x, max_y = width, height, 0.0, 0.0
+    limits = (
+        (max(0, int(np.floor(min_x))), width),  # left: x0 <= min_x
+        (max(0, int(np.floor(min_y))), height),  # top
+        (max(0, int(np.floor(width - max_x))), width),  # right: x1 >= max_x
+        (max(0, int(np.floor(height - max_y))), height),  # bottom
+    )
+    draws = [rng.random() for _ in range(4)]  # always four draws: the stream never desyncs
+    margins = [
+        min(cap, int(d * fraction * size)) for d, (cap, size) in zip(draws, limits, strict=True)
+    ]
+    left, top, right, bottom = margins
+    # Keep a usable crop: give margin back, right/bottom first, if the box got too small.
+    while width - left - right < min(min_size, width) and (left or right):
+        if right:
+            right -= 1
+        else:
+            left -= 1
+    while height - top - bottom < min(min_size, height) and (top or bottom):
+        if bottom:
+            bottom -= 1
+        else:
+            top -= 1
+    return left, top, width - right, height - bottom
+
+
+def apply(
+    image: np.ndarray,
+    points: np.ndarray,
+    visibility: Sequence[int],
+    *,
+    rotation: int = 0,
+    mirrored: bool = False,
+    box: tuple[int, int, int, int] | None = None,
+    size: int = 0,
+    flip_idx: Sequence[int] = FLIP_IDX,
+) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """One output of the release: crop, then mirror, then rotate, then resize to size x size
+    (size 0 keeps the native size)."""
+    vis = [int(v) for v in visibility]
+    if box is not None:
+        image, points = crop(image, points, box)
+    if mirrored:
+        image, points, vis = mirror(image, points, vis, flip_idx)
+    image, points = rotate(image, points, rotation)
+    if size:
+        image, points = resize(image, points, size, size)
+    return image, points, vis
