@@ -74,5 +74,32 @@ def schema() -> None:
     click.echo()
 
 
+# ---- dataset pipeline: validate, build, copy, crop, report (issue 4) ------------------------
+
+
+@main.command()
+@store_option
+@endpoint_option
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Write the full report here.")
+@click.option("--strict", is_flag=True, help="Exit 1 if any error is found.")
+@clear_errors
+def validate(store_url: str, endpoint_url: str | None, json_path: str | None, strict: bool) -> None:
+    """Read every annotation and image; report problems by reason."""
+    from conedata import filters
+    from conedata.storage import open_store
+
+    rep = filters.validate(open_store(store_url, endpoint_url), progress=True)
+    click.echo(filters.format_table(rep))
+    if json_path:
+        with open(json_path, "w") as f:
+            json.dump(rep, f, indent=2)
+        click.echo(f"full report: {json_path}")
+    if strict and rep["errors"]:
+        raise SystemExit(1)
+
+
+# ---- end of dataset pipeline ----------------------------------------------------------------
+
+
 if __name__ == "__main__":
     main()

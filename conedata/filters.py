@@ -1,0 +1,401 @@
+"""Validate a store: every annotation and image, each problem under a named reason.
+
+Reasons have a severity: `error` (the crop cannot go into a release), `warning` (implausible
+geometry: kept unless the build says `--drop warnings`) and `info` (rejected or unlabelled crops,
+left out by design). The scan is the first step of `conedata build` and the whole of
+`conedata validate`; its report is machine-readable JSON in the manner of Datumaro's `validate`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import struct
+from collections import Counter, deque
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+import cv2
+import numpy as np
+from pydantic import ValidationError
+
+from conedata import geometry
+from conedata.schema import Annotation, bounds_problems, format_errors
+from conedata.storage import Store, StoreError
+
+MIN_SIDE = 10  # Ultralytics and RektNet both drop crops under 10 px (toolkit-anchors.md §0)
+MAX_SIDE = 4096  # crops are 20-300 px; a bigger "crop" is a frame or a decompression bomb
+MAX_BYTES = 20 * 1024 * 1024
+EXAMPLES = 5
+THREADS = 32
+
+REASONS: dict[str, tuple[str, str]] = {
+    "invalid_json": ("error", "annotation file is not valid JSON"),
+    "keypoint_count": ("error", "annotation does not hold exactly six keypoints"),
+    "keypoint_not_finite": ("error", "a keypoint coordinate is NaN or infinite"),
+    "keypoint_outside_image": ("error", "a keypoint lies outside the image"),
+    "bad_visibility": ("error", "visibility missing or not 0/1/2 for each point"),
+    "schema_error": ("error", "annotation does not follow the schema"),
+    "missing_image": ("error", "annotation without an image"),
+    "unreadable": ("error", "the store could not return the object"),
+    "undecodable_image": ("error", "image bytes do not decode (truncated, not an image)"),
+    "image_too_large": ("error", f"image over {MAX_SIDE} px a side or {MAX_BYTES >> 20} MB"),
+    "size_mismatch": ("error", "image size differs from the annotation's width/height"),
+    "too_small": ("error", f"crop under {MIN_SIDE} px a side"),
+    "duplicate_image": ("error", "the same image bytes under another name (kept: the first)"),
+    "name_collision": ("error", "two crops with the same name stem (kept: the first)"),
+    "stray_file": ("warning", "a file under annotations/ that is not <image>.json"),
+    "unlabelled": ("info", "image without annotation"),
+}
+_SCHEMA_REASONS = {
+    "keypoints_count": "keypoint_count",
+    "keypoint_finite": "keypoint_not_finite",
+    "keypoint_bounds": "keypoint_outside_image",
+    "visibility_count": "bad_visibility",
+    "visibility_value": "bad_visibility",
+    "visibility_missing": "bad_visibility",
+}
+
+
+def reason_info(reason: str) -> tuple[str, str]:
+    """(severity, description) of a reason, including `rejected:<why>` and `geometry:<code>`."""
+    if reason.startswith("rejected:"):
+        return "info", f"rejected by a labeler as {reason.split(':', 1)[1]}"
+    if reason.startswith("geometry:"):
+        return "warning", f"implausible cone geometry ({reason.split(':', 1)[1]})"
+    return REASONS[reason]
+
+
+@dataclass(frozen=True, slots=True)
+class Problem:
+    """One finding: which reason, which object, what exactly."""
+
+    reason: str
+    key: str
+    message: str
+
+    @property
+    def severity(self) -> str:
+        return reason_info(self.reason)[0]
+
+    def to_dict(self) -> dict[str, str]:
+        return {"reason": self.reason, "severity": self.severity, "key": self.key,
+                "message": self.message}
+
+
+@dataclass(frozen=True, slots=True)
+class Crop:
+    """A labelled crop whose annotation passed the schema; small and picklable."""
+
+    name: str
+    source: str | None
+    color: str | None
+    labeler: str | None
+    keypoints: tuple[tuple[float, float], ...]
+    visibility: tuple[int, ...]
+    width: int | None
+    height: int | None
+    annotation_sha256: str
+
+    @property
+    def image_key(self) -> str:
+        return f"cone_img/{self.name}"
+
+    @property
+    def annotation_key(self) -> str:
+        return f"annotations/{self.name}.json"
+
+
+@dataclass
+class Scan:
+    """The annotation pass: usable crops, problems so far, and everything counted."""
+
+    crops: list[Crop] = field(default_factory=list)
+    problems: list[Problem] = field(default_factory=list)
+    images: dict[str, int] = field(default_factory=dict)  # name -> size in bytes
+    annotations: int = 0
+    statuses: Counter[str] = field(default_factory=Counter)
+    unlabelled: list[str] = field(default_factory=list)
+
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+def bounded_map(
+    fn: Callable[[T], R], items: Iterable[T], threads: int = THREADS, window: int = 0
+) -> Iterator[R]:
+    """`map(fn, items)` on a thread pool, in order, with at most `window` results held."""
+    window = window or threads * 4
+    with ThreadPoolExecutor(threads) as pool:
+        pending: deque[Future[R]] = deque()
+        for item in items:
+            pending.append(pool.submit(fn, item))
+            if len(pending) >= window:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+
+
+def _get(store: Store, key: str) -> bytes | StoreError:
+    try:
+        return store.get(key)[0]
+    except StoreError as e:  # reported per object, never fatal for the run
+        return e
+
+
+def parse(key: str, data: bytes) -> Annotation | Problem:
+    """The annotation, or the problem that names why it is not one."""
+    try:
+        raw = json.loads(data)
+    except (ValueError, UnicodeDecodeError) as e:
+        return Problem("invalid_json", key, f"not valid JSON: {e}")
+    if not isinstance(raw, dict):
+        return Problem("invalid_json", key, f"a JSON {type(raw).__name__}, not an object")
+    try:
+        return Annotation.model_validate(raw)
+    except ValidationError as e:
+        types = [err["type"] for err in e.errors(include_url=False)]
+        reason = next((_SCHEMA_REASONS[t] for t in types if t in _SCHEMA_REASONS), "schema_error")
+        return Problem(reason, key, "; ".join(format_errors(e)))
+
+
+def scan(store: Store, *, threads: int = THREADS, progress: Callable[[int], None] | None = None) -> Scan:
+    """List the store and read every annotation (concurrently); no image is read yet."""
+    out = Scan()
+    for entry in store.entries("cone_img/"):
+        out.images[entry.key[len("cone_img/"):]] = entry.size
+    ann_keys = []
+    for key in store.list("annotations/"):
+        name = key[len("annotations/"):]
+        if not name.endswith(".json") or "/" in name:
+            out.problems.append(Problem("stray_file", key, "not named annotations/<image>.json"))
+            continue
+        ann_keys.append(key)
+    out.annotations = len(ann_keys)
+    labelled = set()
+    stems: dict[str, str] = {}
+    for key, data in zip(ann_keys, bounded_map(lambda k: _get(store, k), ann_keys, threads),
+                         strict=True):
+        if progress:
+            progress(1)
+        name = key[len("annotations/"):-len(".json")]
+        labelled.add(name)
+        if isinstance(data, StoreError):
+            out.problems.append(Problem("unreadable", key, str(data)))
+            continue
+        ann = parse(key, data)
+        if isinstance(ann, Problem):
+            out.problems.append(ann)
+            continue
+        out.statuses[ann.status] += 1
+        if ann.status == "rejected":
+            out.problems.append(Problem(f"rejected:{ann.reject_reason}", key, ann.reject_reason or ""))
+            continue
+        if name not in out.images:
+            out.problems.append(Problem("missing_image", key, f"no cone_img/{name} in the store"))
+            continue
+        stem = name.rsplit(".", 1)[0]
+        if stem in stems:
+            out.problems.append(Problem(
+                "name_collision", key, f"{name} and {stems[stem]} would share release names"))
+            continue
+        stems[stem] = name
+        out.crops.append(Crop(
+            name=name,
+            source=ann.source,
+            color=ann.color,
+            labeler=ann.labeler,
+            keypoints=tuple((float(x), float(y)) for x, y in ann.keypoints or ()),
+            visibility=tuple(int(v) for v in ann.visibility or ()),
+            width=ann.width,
+            height=ann.height,
+            annotation_sha256=hashlib.sha256(data).hexdigest(),
+        ))
+    out.unlabelled = [n for n in out.images if n not in labelled]
+    out.problems += [Problem("unlabelled", f"cone_img/{n}", "no annotation") for n in out.unlabelled]
+    return out
+
+
+def image_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a JPEG or PNG header without decoding; None if not found."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24:
+        return struct.unpack(">II", data[16:24])
+    if data[:2] != b"\xff\xd8":
+        return None
+    i = 2
+    while i + 9 < len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:
+            i += 1
+            continue
+        length = struct.unpack(">H", data[i + 2:i + 4])[0]
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            h, w = struct.unpack(">HH", data[i + 5:i + 9])
+            return w, h
+        i += 2 + length
+    return None
+
+
+def _complete(data: bytes) -> bool:
+    """A JPEG ends with EOI and a PNG with IEND; libjpeg would silently grey-fill the rest."""
+    tail = data.rstrip(b"\x00")
+    if data[:2] == b"\xff\xd8":
+        return tail.endswith(b"\xff\xd9")
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return b"IEND" in tail[-12:]
+    return True
+
+
+def decode(key: str, data: bytes) -> np.ndarray | Problem:
+    """Decode to a BGR uint8 array, refusing truncated, non-image and oversized bytes."""
+    if len(data) > MAX_BYTES:
+        return Problem("image_too_large", key, f"{len(data)} bytes")
+    size = image_size(data)
+    if size and max(size) > MAX_SIDE:
+        return Problem("image_too_large", key, f"{size[0]}x{size[1]} px")
+    if not _complete(data):
+        return Problem("undecodable_image", key, "truncated: the file ends before the image does")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        head = data[:16]
+        return Problem("undecodable_image", key, f"not a decodable image (starts {head!r})")
+    if max(img.shape[:2]) > MAX_SIDE:
+        return Problem("image_too_large", key, f"{img.shape[1]}x{img.shape[0]} px")
+    return img
+
+
+def check_crop(crop: Crop, width: int, height: int) -> tuple[list[Problem], list[Problem]]:
+    """(errors, warnings) of a labelled crop against its real image size."""
+    key = crop.annotation_key
+    if min(width, height) < MIN_SIDE:
+        return [Problem("too_small", crop.image_key, f"{width}x{height} px")], []
+    if crop.width is not None and crop.height is not None and (crop.width, crop.height) != (width, height):
+        return [Problem("size_mismatch", key,
+                        f"annotation says {crop.width}x{crop.height}, image is {width}x{height}")], []
+    outside = bounds_problems(list(crop.keypoints), list(crop.visibility), width, height)
+    if outside:
+        return [Problem("keypoint_outside_image", key, "; ".join(outside))], []
+    warnings = [
+        Problem(f"geometry:{w.code}", key, w.message)
+        for w in geometry.check(list(crop.keypoints), list(crop.visibility), width, height, crop.color)
+    ]
+    return [], warnings
+
+
+class Duplicates:
+    """Remembers image digests in the order crops are seen; the first name keeps the bytes."""
+
+    def __init__(self) -> None:
+        self.first: dict[str, str] = {}
+
+    def see(self, name: str, digest: str) -> Problem | None:
+        kept = self.first.setdefault(digest, name)
+        if kept == name:
+            return None
+        return Problem("duplicate_image", f"cone_img/{name}", f"same bytes as cone_img/{kept}")
+
+
+def _image_check(store: Store, name: str) -> tuple[str, str | None, tuple[int, int] | None, Problem | None]:
+    key = f"cone_img/{name}"
+    data = _get(store, key)
+    if isinstance(data, StoreError):
+        return name, None, None, Problem("unreadable", key, str(data))
+    digest = hashlib.sha256(data).hexdigest()
+    img = decode(key, data)
+    if isinstance(img, Problem):
+        return name, digest, None, img
+    return name, digest, (img.shape[1], img.shape[0]), None
+
+
+def validate(store: Store, *, threads: int = THREADS, progress: bool = False) -> dict[str, Any]:
+    """Read every annotation and every image; the full report as a JSON-able dict."""
+    from tqdm import tqdm
+
+    bar = tqdm(desc="annotations", unit="file", disable=not progress, leave=False)
+    result = scan(store, threads=threads, progress=bar.update)
+    bar.close()
+    problems = list(result.problems)
+    crops = {c.name: c for c in result.crops}
+    dups = Duplicates()
+    too_big = {n for n, size in result.images.items() if size > MAX_BYTES}
+    problems += [Problem("image_too_large", f"cone_img/{n}", f"{result.images[n]} bytes")
+                 for n in sorted(too_big)]
+    names = [n for n in result.images if n not in too_big]
+    usable = warned = 0
+    checks = bounded_map(lambda n: _image_check(store, n), names, threads)
+    for name, digest, size, problem in tqdm(checks, total=len(names), desc="images", unit="img",
+                                            disable=not progress, leave=False):
+        found = [problem] if problem else []
+        dup = dups.see(name, digest) if digest else None
+        if dup and not problem:
+            found.append(dup)
+        crop = crops.get(name)
+        if crop is not None and not found and size is not None:
+            errors, warnings = check_crop(crop, *size)
+            found += errors + warnings
+            if not errors:
+                usable += 1
+                warned += bool(warnings)
+        problems += found
+    return report(store.url, problems, {
+        "images": len(result.images),
+        "annotations": result.annotations,
+        "labeled": result.statuses["labeled"],
+        "rejected": result.statuses["rejected"],
+        "unlabelled": len(result.unlabelled),
+        "usable": usable,
+        "usable_with_warnings": warned,
+    })
+
+
+def report(store_url: str, problems: list[Problem], counts: dict[str, int]) -> dict[str, Any]:
+    """The JSON report: counts, one entry per reason (count + examples), every problem."""
+    problems = sorted(problems, key=lambda p: (p.key, p.reason))
+    by_reason: dict[str, list[Problem]] = {}
+    for p in problems:
+        by_reason.setdefault(p.reason, []).append(p)
+    order = {"error": 0, "warning": 1, "info": 2}
+    reasons = {}
+    for reason in sorted(by_reason, key=lambda r: (order[reason_info(r)[0]], r)):
+        items = by_reason[reason]
+        severity, description = reason_info(reason)
+        reasons[reason] = {
+            "severity": severity,
+            "description": description,
+            "count": len(items),
+            "examples": [{"key": p.key, "message": p.message} for p in items[:EXAMPLES]],
+        }
+    severities = Counter(p.severity for p in problems)
+    return {
+        "store": store_url,
+        "counts": counts,
+        "errors": severities["error"],
+        "warnings": severities["warning"],
+        "reasons": reasons,
+        "problems": [p.to_dict() for p in problems],
+    }
+
+
+def format_table(rep: dict[str, Any], width: int = 100) -> str:
+    """The report as a plain-text table for the terminal."""
+    lines = [f"store {rep['store']}"]
+    lines.append("  " + "  ".join(f"{k} {v}" for k, v in rep["counts"].items()))
+    if not rep["reasons"]:
+        lines.append("no problems found")
+        return "\n".join(lines)
+    lines.append(f"{'severity':<8} {'reason':<28} {'count':>6}  example")
+    for reason, info in rep["reasons"].items():
+        ex = info["examples"][0]
+        text = f"{ex['key']}: {ex['message']}"
+        room = max(20, width - 46)
+        if len(text) > room:
+            text = text[: room - 1] + "…"
+        lines.append(f"{info['severity']:<8} {reason:<28} {info['count']:>6}  {text}")
+    lines.append(f"{rep['errors']} errors, {rep['warnings']} warnings")
+    return "\n".join(lines)
+
