@@ -64,10 +64,12 @@ _PLATE_SIDE, _PLATE_TOP = (28, 28, 30), (48, 48, 50)
 # Layers of the coverage image, drawn in this order (later ones hide earlier ones).
 LAYERS = ("plate_side", "plate_top", "body", "stripe")
 
+# What shows above a horizon near the top of a crop: overcast sky, trees, a grey building.
+_FAR = ((175, 185, 195), (140, 165, 200), (50, 75, 45), (95, 100, 100))
+
 TRUNCATE_P = 0.06
 JPEG_P = 0.8
 LABELED_SHARE, REJECTED_SHARE = 0.5, 0.05
-_UNIT = ((0.0, 0.0), (1.0, 0.0), (0.0, 1.0))
 
 
 @dataclass(frozen=True)
@@ -214,12 +216,14 @@ def _fit(cone: _Cone, rng: np.random.Generator, height: int) -> tuple[np.ndarray
             hb = cone.half_width[2]
             # Always past the base points, so a cut-off bottom never leaves them in the crop.
             drop = round(rng.uniform(hb + 0.03, 0.32) * (y1 - y0) * scale)
-            height = max(MIN_SIZE, height - drop)
+            cut = height - drop >= MIN_SIZE
+            height -= drop if cut else 0
         else:
             drop = round(rng.uniform(0.12, 0.3) * width)
-            if side == "left":
+            cut = width - drop >= 8
+            if cut and side == "left":
                 affine[0, 2] -= drop
-            width = max(8, width - drop)
+            width -= drop if cut else 0
     return affine, width, height, cut
 
 
@@ -260,7 +264,8 @@ def _background(rng: np.random.Generator, scene: _Scene, height: int, width: int
         img = base + fine * rng.uniform(7, 16) + _lowfreq(rng, height, width, 6)[..., None] * 10
         img = img + (rng.random((height, width, 1)) < 0.01) * rng.uniform(20, 50)  # grit
     elif scene.ground == "grass":
-        base = np.array([rng.uniform(55, 95), rng.uniform(100, 145), rng.uniform(35, 60)])
+        green = rng.uniform(95, 135)
+        base = np.array([green * rng.uniform(0.55, 0.85), green, green * rng.uniform(0.4, 0.6)])
         # Blades: noise smeared vertically, mostly in the green channel.
         blades = cv2.blur(rng.normal(0, 1, (height, width)).astype(np.float32), (1, 5))[..., None]
         img = base * (1.0 + 0.22 * blades + 0.12 * _lowfreq(rng, height, width, 5)[..., None])
@@ -272,7 +277,8 @@ def _background(rng: np.random.Generator, scene: _Scene, height: int, width: int
     if rng.random() < 0.3:
         # A far background (trees, fences, sky) behind a horizon near the top of the crop.
         horizon = rng.uniform(0.05, 0.4) * height
-        far = rng.uniform(60, 200, 3) + _lowfreq(rng, height, width, 8)[..., None] * 25
+        far_rgb = _FAR[int(rng.integers(len(_FAR)))]
+        far = _jitter(far_rgb, rng, 0.12) + _lowfreq(rng, height, width, 8)[..., None] * 20
         rows = np.arange(height, dtype=np.float32)[:, None, None]
         ramp = np.clip((rows - horizon) / 2.0 + 0.5, 0, 1)
         img = img * ramp + far * (1 - ramp)

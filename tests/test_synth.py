@@ -101,6 +101,16 @@ def _pixel_class(rendered: synth.Rendered, x: float, y: float) -> str:
     return min(rendered.palette, key=lambda k: float(np.sum((rgb - rendered.palette[k]) ** 2)))
 
 
+def _whole_cone(seed: int, color: str, height: int) -> synth.Rendered:
+    """A clean render of a cone that is not cut off by the crop edge."""
+    for attempt in range(20):
+        rng = np.random.default_rng([seed, height, attempt])
+        r = synth.render_cone(rng, clean=True, color=color, height=height)
+        if NOT_IN_CROP not in r.visibility:
+            return r
+    raise AssertionError("every render was truncated")
+
+
 CLEAN_CASES = [
     (h, color, seed) for h in (40, 90, 300) for color in synth.COLOR_WEIGHTS for seed in range(3)
 ]
@@ -108,11 +118,7 @@ CLEAN_CASES = [
 
 @pytest.mark.parametrize(("height", "color", "seed"), CLEAN_CASES)
 def test_keypoints_sit_on_colour_edges(height: int, color: str, seed: int) -> None:
-    r = synth.render_cone(
-        np.random.default_rng([seed, height]), clean=True, color=color, height=height
-    )
-    if NOT_IN_CROP in r.visibility:
-        pytest.skip("truncated crop")
+    r = _whole_cone(seed, color, height)
     # A step of 1.5 px inward clears the slanted silhouette's anti-aliased pixel, 2 px
     # vertically clears the stripe edge's sag; anything further off than that fails.
     dx, dy = 1.5, 2.0
