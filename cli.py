@@ -58,10 +58,13 @@ def main() -> None:
 @clear_errors
 def demo(out: str, count: int, seed: int, endpoint_url: str | None) -> None:
     """Write a demo store of synthetic cone crops: half labelled, a few rejected, the rest new."""
+    import os
+
     from conedata import synth
     from conedata.storage import open_store
 
-    counts = synth.write_demo_store(open_store(out, endpoint_url), count, seed)
+    store = open_store(out, endpoint_url)
+    counts = synth.write_demo_store(store, count, seed, workers=os.cpu_count() or 1)
     click.echo(f"wrote {count} crops to {out}: " + ", ".join(f"{v} {k}" for k, v in counts.items()))
 
 
@@ -99,6 +102,86 @@ def validate(store_url: str, endpoint_url: str | None, json_path: str | None, st
 
 
 # ---- end of dataset pipeline ----------------------------------------------------------------
+
+
+# ---- labeling app: serve, users (issue 3) ---------------------------------------------------
+
+
+@main.command()
+@store_option
+@endpoint_option
+@click.option("--host", default="127.0.0.1", show_default=True, help="Address to bind.")
+@click.option("--port", type=click.IntRange(0, 65535), default=5000, show_default=True)
+@click.option("--users", "users_file", type=click.Path(dir_okay=False),
+              envvar="CONEDATA_USERS", help="Users file made by `conedata users add`.")
+@click.option("--no-auth", is_flag=True, help="No logins, labelers type a name (loopback only).")
+@click.option("--workers", type=click.IntRange(1, 64), default=2, show_default=True)
+@click.option("--threads", type=click.IntRange(1, 256), default=8, show_default=True,
+              help="Threads per worker.")
+@click.option("--access-log", is_flag=True, help="Log every request to stdout.")
+@click.option("--debug", is_flag=True, help="Flask's development server instead of gunicorn.")
+@clear_errors
+def serve(store_url: str, endpoint_url: str | None, host: str, port: int,
+          users_file: str | None, no_auth: bool, workers: int, threads: int,
+          access_log: bool, debug: bool) -> None:
+    """Serve the labeling app on http://HOST:PORT (gunicorn, WORKERS processes)."""
+    from pathlib import Path
+
+    from app.serve import ServeError, app_config, run
+
+    try:
+        config = app_config(store=store_url, endpoint_url=endpoint_url, users=users_file and Path(users_file),
+                            no_auth=no_auth, host=host)
+    except ServeError as e:
+        raise click.UsageError(str(e)) from None
+    click.echo(f"serving {store_url} on http://{host}:{port} "
+               f"({'debug' if debug else f'{workers} workers'}, "
+               f"{'no auth' if no_auth else f'users from {users_file}'})")
+    run(config, host=host, port=port, workers=workers, threads=threads, debug=debug,
+        access_log=access_log)
+
+
+@main.group()
+def users() -> None:
+    """Manage the labeling app's users file."""
+
+
+users_file_option = click.option(
+    "--users", "users_file", type=click.Path(dir_okay=False),
+    default="users.json", show_default=True, envvar="CONEDATA_USERS")
+
+
+@users.command("add")
+@click.argument("name")
+@click.option("--role", type=click.Choice(["labeler", "reviewer", "admin"]), default="labeler",
+              show_default=True)
+@users_file_option
+@click.password_option(envvar="CONEDATA_PASSWORD", help="Prompted for when not given.")
+@clear_errors
+def users_add(name: str, role: str, users_file: str, password: str) -> None:
+    """Add a user (or set their role and password); passwords are stored hashed."""
+    from pathlib import Path
+
+    from app.auth import add_user
+
+    new = add_user(Path(users_file), name, password, role)
+    click.echo(f"{'added' if new else 'updated'} {name} ({role}) in {users_file}")
+
+
+@users.command("list")
+@users_file_option
+@clear_errors
+def users_list(users_file: str) -> None:
+    """List the users and their roles."""
+    from pathlib import Path
+
+    from app.auth import read_users
+
+    for name, user in sorted(read_users(Path(users_file)).items()):
+        click.echo(f"{name}\t{user['role']}")
+
+
+# ---- end of labeling app --------------------------------------------------------------------
 
 
 if __name__ == "__main__":

@@ -470,6 +470,9 @@ def demo_annotation(
     return None
 
 
+DEMO_TIME = datetime(2026, 1, 1, tzinfo=UTC)
+
+
 def _demo_kind(u: float) -> str:
     if u < REJECTED_SHARE:
         return "rejected"
@@ -481,7 +484,8 @@ def write_demo_store(
 ) -> dict[str, int]:
     """Write `count` crops and a mix of ground-truth labels, rejections and unlabelled crops."""
     counts = {"images": 0, "labeled": 0, "rejected": 0, "unlabeled": 0}
-    now = datetime.now(UTC).replace(microsecond=0)
+    # A fixed time, not the clock: the same seed must give the same bytes.
+    now = DEMO_TIME
     crops = generate(count, seed, workers=workers)
     for i, crop in enumerate(
         tqdm(crops, total=count, disable=not progress, desc="synth", unit="crop")
