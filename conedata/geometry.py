@@ -8,16 +8,15 @@ from typing import Any
 
 import numpy as np
 
-from conedata.schema import BOUNDS_TOLERANCE, FLIP_IDX, NOT_IN_CROP, NUM_KEYPOINTS, VISIBLE
-
-# Keypoint heights as fractions of the crop height, measured up from the crop bottom
-# (seed-world.md §3.2: medians over ~88k small and ~4.8k large labelled cones). The order is
-# (base, stripe bottom, stripe top). Large orange cones are labelled on their LOWER stripe
-# (see conedata/synth.py); their base height is ours, scaled from the small cone's plate.
-SMALL_CONE_HEIGHTS: tuple[float, float, float] = (0.178, 0.451, 0.703)
-LARGE_CONE_HEIGHTS: tuple[float, float, float] = (0.13, 0.266, 0.428)
-# The upper stripe of a large cone (not a keypoint; synth draws it).
-LARGE_CONE_UPPER_STRIPE: tuple[float, float] = (0.581, 0.742)
+from conedata.schema import (
+    BOUNDS_TOLERANCE,
+    FLIP_IDX,
+    LARGE_CONE_HEIGHTS,
+    NOT_IN_CROP,
+    NUM_KEYPOINTS,
+    SMALL_CONE_HEIGHTS,
+    VISIBLE,
+)
 
 # Detector boxes jitter by a few percent and labelers click to a pixel or two on 30 px crops;
 # 0.12 of the crop height still separates the base from the stripe bottom (0.27 apart).

@@ -43,6 +43,15 @@ KEYPOINT_COLORS: tuple[str, ...] = (
 )
 STRIPE_IDX: tuple[int, ...] = (1, 2, 3, 4)
 
+# Keypoint heights as fractions of the crop height, measured up from the crop bottom
+# (seed-world.md §3.2: medians over ~88k small and ~4.8k large labelled cones), in the order
+# (base, stripe bottom, stripe top). Large orange cones are labelled on their LOWER stripe;
+# their base height is ours, scaled from the small cone's plate.
+SMALL_CONE_HEIGHTS: tuple[float, float, float] = (0.178, 0.451, 0.703)
+LARGE_CONE_HEIGHTS: tuple[float, float, float] = (0.13, 0.266, 0.428)
+# The upper stripe of a large cone: not a keypoint, drawn by synth and shown on the diagram.
+LARGE_CONE_UPPER_STRIPE: tuple[float, float] = (0.581, 0.742)
+
 ConeColor = Literal["blue_cone", "yellow_cone", "orange_cone", "large_orange_cone", "unknown_cone"]
 CONE_COLORS: tuple[str, ...] = (
     "blue_cone",
@@ -283,6 +292,9 @@ class Template(BaseModel):
         default_factory=lambda: {2: "visible", 1: "occluded", 0: "not in crop"}
     )
     bounds_tolerance: float = BOUNDS_TOLERANCE
+    small_cone_heights: tuple[float, float, float] = SMALL_CONE_HEIGHTS
+    large_cone_heights: tuple[float, float, float] = LARGE_CONE_HEIGHTS
+    large_cone_rule: str = "large orange cones are labelled on their lower stripe"
     convention: str = (
         "continuous, corner origin: (0, 0) is the top-left corner of the top-left pixel; "
         "pixel (row i, col j) covers [j, j+1) x [i, i+1); points lie in [0, W] x [0, H]"

@@ -31,10 +31,12 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from conedata.geometry import LARGE_CONE_HEIGHTS, LARGE_CONE_UPPER_STRIPE, SMALL_CONE_HEIGHTS
 from conedata.schema import (
+    LARGE_CONE_HEIGHTS,
+    LARGE_CONE_UPPER_STRIPE,
     NOT_IN_CROP,
     REJECT_REASONS,
+    SMALL_CONE_HEIGHTS,
     VISIBLE,
     Annotation,
     annotation_key,
