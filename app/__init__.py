@@ -1,0 +1,92 @@
+"""The labeling app: a Flask factory over one conedata store."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from typing import Any
+
+from flask import Flask, current_app
+
+from conedata.storage import Store, open_store
+
+# Big enough for any annotation (about 1 KB), small enough that nobody can stream junk at us.
+MAX_BODY = 64 * 1024
+DEFAULT_CLAIM_TTL = 600.0
+
+
+def _env_config() -> dict[str, Any]:
+    """The configuration `gunicorn 'app:create_app()'` gets: environment variables only."""
+    env = os.environ
+    config: dict[str, Any] = {"STORE": env.get("CONEDATA_STORE", "./data")}
+    endpoint = env.get("CONEDATA_ENDPOINT_URL") or env.get("AWS_ENDPOINT_URL")
+    if endpoint:
+        config["ENDPOINT_URL"] = endpoint
+    if env.get("CONEDATA_USERS"):
+        config["USERS_FILE"] = env["CONEDATA_USERS"]
+    config["NO_AUTH"] = env.get("CONEDATA_NO_AUTH", "").lower() in ("1", "true", "yes")
+    if env.get("CONEDATA_SECRET_FILE"):
+        config["SECRET_FILE"] = env["CONEDATA_SECRET_FILE"]
+    if env.get("CONEDATA_CLAIM_TTL"):
+        config["CLAIM_TTL"] = float(env["CONEDATA_CLAIM_TTL"])
+    if env.get("CONEDATA_SECURE_COOKIES", "").lower() in ("1", "true", "yes"):
+        config["SESSION_COOKIE_SECURE"] = True
+    return config
+
+
+def create_app(config: Mapping[str, Any] | None = None) -> Flask:
+    """Create the labeling app.
+
+    `config` keys: STORE (folder, s3:// URL or a Store object), ENDPOINT_URL, USERS_FILE,
+    NO_AUTH, SECRET_KEY or SECRET_FILE, CLAIM_TTL (seconds). Without `config` everything comes
+    from CONEDATA_* environment variables (what the Dockerfile and `conedata serve` use).
+    """
+    app = Flask(__name__)
+    app.config.from_mapping(
+        STORE="./data",
+        ENDPOINT_URL=None,
+        USERS_FILE=None,
+        NO_AUTH=False,
+        SECRET_FILE=None,
+        CLAIM_TTL=DEFAULT_CLAIM_TTL,
+        MAX_CONTENT_LENGTH=MAX_BODY,
+        SESSION_COOKIE_HTTPONLY=True,
+        SESSION_COOKIE_SAMESITE="Lax",
+        SESSION_COOKIE_NAME="conedata_session",
+    )
+    app.config.update(_env_config() if config is None else dict(config))
+    app.json.sort_keys = False  # type: ignore[attr-defined]
+
+    from . import auth
+
+    if not app.config.get("SECRET_KEY"):
+        app.config["SECRET_KEY"] = auth.secret_key(app)
+    if not app.config["NO_AUTH"] and not app.config["USERS_FILE"]:
+        raise RuntimeError(
+            "no users file: pass USERS_FILE (conedata serve --users FILE) or NO_AUTH on loopback"
+        )
+
+    store = app.config["STORE"]
+    if not isinstance(store, Store):
+        store = open_store(str(store), app.config["ENDPOINT_URL"])
+    app.extensions["store"] = store
+
+    from .claims import ClaimQueue
+    from .index import AnnotationIndex
+
+    app.extensions["claims"] = ClaimQueue(store, ttl=float(app.config["CLAIM_TTL"]))
+    app.extensions["index"] = AnnotationIndex(store)
+    app.extensions["users"] = auth.Users(app.config["USERS_FILE"])
+
+    from . import api, errors, pages
+
+    app.register_blueprint(pages.bp)
+    app.register_blueprint(api.bp)
+    auth.init_app(app)
+    errors.init_app(app)
+    return app
+
+
+def get_store() -> Store:
+    """The store of the running app."""
+    return current_app.extensions["store"]  # type: ignore[no-any-return]

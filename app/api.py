@@ -1,0 +1,486 @@
+"""The JSON API under /api: session, template, claims, images, annotations, progress."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import threading
+import time
+from collections import OrderedDict
+from datetime import UTC, datetime
+from typing import Any
+
+from flask import Blueprint, Response, abort, current_app, jsonify, request, session
+from PIL import Image, UnidentifiedImageError
+
+from conedata.schema import TEMPLATE, SchemaError, annotation_key, image_key, parse_annotation
+from conedata.storage import NotFound, PreconditionFailed, StoreError, check_key
+
+from . import auth, geom
+from .claims import ClaimQueue, iso
+from .colors import guess_color
+from .errors import error_response, log
+from .index import AnnotationIndex, stats_key
+
+bp = Blueprint("api", __name__, url_prefix="/api")
+
+MIME = {".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".png": "image/png",
+        ".webp": "image/webp", ".bmp": "image/bmp"}
+SERVER_FIELDS = ("labeler", "updated_at", "revision", "width", "height", "image")
+MAX_LIST = 500
+
+
+def _queue() -> ClaimQueue:
+    return current_app.extensions["claims"]  # type: ignore[no-any-return]
+
+
+def _index() -> AnnotationIndex:
+    return current_app.extensions["index"]  # type: ignore[no-any-return]
+
+
+def _store() -> Any:
+    return current_app.extensions["store"]
+
+
+def _name(image: str) -> str:
+    """The crop file name of `cone_img/<name>` or `<name>`; 400 for anything else."""
+    name = image[len("cone_img/"):] if image.startswith("cone_img/") else image
+    if not name or "/" in name:
+        abort(400, f"invalid image {image!r}: crops live directly under cone_img/")
+    check_key(image_key(name))  # InvalidKey -> 400
+    return name
+
+
+def _etag_header(etag: str) -> str:
+    return f'"{etag}"'
+
+
+def _unquote(value: str | None) -> str | None:
+    if value is None:
+        return None
+    value = value.strip()
+    if value.startswith("W/"):
+        value = value[2:]
+    return value.strip('"') or None
+
+
+# --- image bytes and sizes (crops are never rewritten, so both caches are always valid) --------
+
+
+class _ImageCache:
+    def __init__(self, size: int = 512) -> None:
+        self._lock = threading.Lock()
+        self._bytes: OrderedDict[str, tuple[bytes, str]] = OrderedDict()
+        self._sizes: dict[str, tuple[int, int]] = {}
+        self._max = size
+
+    def get(self, store: Any, name: str) -> tuple[bytes, str]:
+        key = image_key(name)
+        with self._lock:
+            hit = self._bytes.get(key)
+            if hit is not None:
+                self._bytes.move_to_end(key)
+                return hit
+        data, etag = store.get(key)
+        with self._lock:
+            self._bytes[key] = (data, etag)
+            if len(self._bytes) > self._max:
+                self._bytes.popitem(last=False)
+        return data, etag
+
+    def size(self, store: Any, name: str) -> tuple[int, int]:
+        with self._lock:
+            got = self._sizes.get(name)
+        if got is not None:
+            return got
+        data, _ = self.get(store, name)
+        try:
+            with Image.open(io.BytesIO(data)) as im:  # reads the header, not the pixels
+                got = (int(im.width), int(im.height))
+        except (UnidentifiedImageError, OSError):
+            abort(422, f"cone_img/{name} is not an image the server can read")
+        with self._lock:
+            if len(self._sizes) > 500_000:
+                self._sizes.clear()
+            self._sizes[name] = got
+        return got
+
+
+def _images() -> _ImageCache:
+    cache = current_app.extensions.get("image_cache")
+    if cache is None:
+        cache = current_app.extensions["image_cache"] = _ImageCache()
+    return cache  # type: ignore[no-any-return]
+
+
+def _json_body(*, required: bool = True) -> Any:
+    raw = request.get_data(cache=True)
+    if not raw.strip():
+        if required:
+            abort(400, "empty request body: send JSON")
+        return {}
+    try:
+        return json.loads(raw)
+    except (ValueError, UnicodeDecodeError) as e:
+        abort(400, f"request body is not valid JSON: {e}")
+
+
+# --- session ---------------------------------------------------------------------------------
+
+
+def _session_body() -> dict[str, Any]:
+    name, role = auth.current_user()
+    return {"labeler": name, "role": role, "csrf_token": auth.csrf_token(),
+            "auth": not current_app.config["NO_AUTH"]}
+
+
+@bp.get("/session")
+def get_session() -> Any:
+    return jsonify(_session_body())
+
+
+@bp.post("/session")
+def post_session() -> Any:
+    """No-auth: `{"labeler": NAME}` sets the name. Otherwise `{"labeler", "password"}` logs in."""
+    body = _json_body()
+    if not isinstance(body, dict):
+        abort(400, "send a JSON object")
+    name = body.get("labeler")
+    if not auth.valid_name(name):
+        abort(400, "labeler must be 1-40 letters, digits, '_', '.', '-' or spaces")
+    if current_app.config["NO_AUTH"]:
+        auth.log_in(name, "reviewer")
+    else:
+        password = body.get("password")
+        users = current_app.extensions["users"]
+        role = users.check(name, password) if isinstance(password, str) else None
+        if role is None:
+            abort(401, "wrong name or password")
+        auth.log_in(name, role)
+    return jsonify(_session_body())
+
+
+@bp.delete("/session")
+def delete_session() -> Any:
+    session.clear()
+    return jsonify(_session_body())
+
+
+@bp.get("/template")
+def template() -> Any:
+    body = TEMPLATE.model_dump(mode="json")
+    body["swap_code"] = geom.SWAP_CODE
+    return jsonify(body)
+
+
+# --- claims -----------------------------------------------------------------------------------
+
+
+@bp.post("/next")
+@auth.login_required
+def next_crop() -> Any:
+    body = _json_body(required=False)
+    exclude = body.get("exclude", []) if isinstance(body, dict) else []
+    if not isinstance(exclude, list) or not all(isinstance(x, str) for x in exclude):
+        abort(400, "exclude must be a list of image keys")
+    labeler, _ = auth.current_user()
+    queue = _queue()
+    for _ in range(5):
+        claim = queue.next(labeler, exclude=set(exclude[:100]))
+        if claim is None:
+            return Response(status=204)
+        try:
+            width, height = _images().size(_store(), claim.name)
+            color = guess_color(_images().get(_store(), claim.name)[0])
+        except NotFound:
+            queue.release(claim.name, claim)  # listed, then deleted: try another
+            continue
+        return jsonify({
+            "color": color,
+            "image": claim.image,
+            "url": f"/api/images/{claim.image}",
+            "width": width,
+            "height": height,
+            "claim_expires_at": iso(claim.expires),
+        })
+    return Response(status=204)
+
+
+@bp.delete("/claims/<path:image>")
+@auth.login_required
+def release_claim(image: str) -> Any:
+    name = _name(image)
+    labeler, role = auth.current_user()
+    claim = _queue().current(name)
+    if claim is None:
+        abort(404, f"no claim on {image_key(name)}")
+    if claim.labeler != labeler and claim.live() and role != "admin":
+        return error_response(409, f"{image_key(name)} is claimed by {claim.labeler}",
+                              claimed_by=claim.labeler, claim_expires_at=iso(claim.expires))
+    _queue().release(name, claim, skipped=request.args.get("skip") == "1")
+    return Response(status=204)
+
+
+@bp.put("/claims/<path:image>")
+@auth.login_required
+def renew_claim(image: str) -> Any:
+    name = _name(image)
+    labeler, _ = auth.current_user()
+    _images().size(_store(), name)  # 404 for a crop that does not exist
+    claim = _queue().renew(name, labeler)
+    if claim is None:
+        current = _queue().current(name)
+        who = current.labeler if current else None
+        return error_response(409, f"{image_key(name)} is claimed by {who}", claimed_by=who)
+    return jsonify({"image": claim.image, "claim_expires_at": iso(claim.expires)})
+
+
+# --- images -----------------------------------------------------------------------------------
+
+
+@bp.get("/images/<path:key>")
+@auth.login_required
+def get_image(key: str) -> Any:
+    name = _name(key)
+    suffix = "." + name.rsplit(".", 1)[-1].lower() if "." in name else ""
+    if suffix not in MIME:
+        abort(404, f"{key} is not a crop")
+    data, etag = _images().get(_store(), name)
+    resp = Response(data, mimetype=MIME[suffix])
+    resp.set_etag(etag)
+    # Crops are never rewritten: cache them for good (private: the API needs a session).
+    resp.headers["Cache-Control"] = "private, max-age=31536000, immutable"
+    resp.headers["X-Content-Type-Options"] = "nosniff"
+    return resp.make_conditional(request)
+
+
+# --- annotations ------------------------------------------------------------------------------
+
+
+def _read_annotation(name: str) -> tuple[dict[str, Any], str] | None:
+    try:
+        data, etag = _store().get(annotation_key(name))
+    except NotFound:
+        return None
+    try:
+        return parse_annotation(data).model_dump(mode="json"), etag
+    except SchemaError as e:
+        # A hand-edited file the schema refuses: show it raw so a reviewer can fix it.
+        try:
+            raw = json.loads(data)
+        except ValueError:
+            raw = None
+        return {"invalid": e.messages, "raw": raw}, etag
+
+
+@bp.get("/annotations/<path:image>")
+@auth.login_required
+def get_annotation(image: str) -> Any:
+    name = _name(image)
+    got = _read_annotation(name)
+    if got is None:
+        abort(404, f"no annotation for {image_key(name)}")
+    body, etag = got
+    resp = jsonify(body)
+    resp.headers["ETag"] = _etag_header(etag)
+    resp.headers["Cache-Control"] = "no-store"
+    return resp
+
+
+def _conflict(name: str, message: str) -> Response:
+    got = _read_annotation(name)
+    current, etag = got if got else (None, None)
+    resp = error_response(412, message, current=current, etag=etag)
+    if etag:
+        resp.headers["ETag"] = _etag_header(etag)
+    return resp
+
+
+@bp.put("/annotations/<path:image>")
+@auth.login_required
+def put_annotation(image: str) -> Any:
+    name = _name(image)
+    labeler, role = auth.current_user()
+    store = _store()
+    body = _json_body()
+    if not isinstance(body, dict):
+        abort(400, "an annotation must be a JSON object")
+    if_match = _unquote(request.headers.get("If-Match"))
+    creating = request.headers.get("If-None-Match", "").strip() == "*"
+    if not if_match and not creating:
+        abort(428, "send If-None-Match: * for a first save, If-Match: <etag> for later ones")
+    try:
+        width, height = _images().size(store, name)
+    except NotFound:
+        abort(404, f"no crop {image_key(name)}")
+
+    claim = _queue().current(name)
+    if claim is not None and claim.live() and claim.labeler != labeler:
+        return error_response(409, f"{image_key(name)} is claimed by {claim.labeler} until "
+                              f"{iso(claim.expires)}", claimed_by=claim.labeler,
+                              claim_expires_at=iso(claim.expires))
+    try:
+        cur_bytes, cur_etag = store.get(annotation_key(name))
+    except NotFound:
+        cur_bytes, cur_etag = None, None
+    if creating and cur_etag is not None:
+        return _conflict(name, f"{image_key(name)} was saved by someone else meanwhile")
+    if if_match and if_match != cur_etag:
+        return _conflict(name, f"{image_key(name)} changed since you loaded it")
+    previous = None
+    if cur_bytes is not None:
+        try:
+            previous = parse_annotation(cur_bytes)
+        except SchemaError:
+            previous = None
+    if (previous is not None and role == "labeler" and previous.labeler
+            and previous.labeler != labeler):
+        abort(403, f"{image_key(name)} was labelled by {previous.labeler}; only reviewers may "
+                   "edit another labeler's crop")
+
+    fields = {k: v for k, v in body.items() if k not in SERVER_FIELDS}
+    fields.setdefault("schema_version", 1)
+    if previous is not None and previous.source and "source" not in fields:
+        fields["source"] = previous.source
+    now = datetime.now(UTC)
+    fields.update(image=image_key(name), width=width, height=height, labeler=labeler,
+                  updated_at=now.strftime("%Y-%m-%dT%H:%M:%S.%fZ"),
+                  revision=(previous.revision if previous else 0) + 1)
+    ann = parse_annotation(fields)  # SchemaError -> 400 with the messages
+    try:
+        etag = store.put(annotation_key(name), ann.to_json(),
+                         if_match=cur_etag, if_none_match=cur_etag is None)
+    except PreconditionFailed:
+        return _conflict(name, f"{image_key(name)} changed while saving")
+
+    seconds = _seconds(claim if claim and claim.labeler == labeler else None)
+    _after_save(name, ann, etag, claim if claim and claim.labeler == labeler else None, seconds)
+    report = geom.report(list(ann.keypoints), list(ann.visibility), width, height, ann.color) \
+        if ann.status == "labeled" else {"warnings": [], "score": None, "swap": False}
+    resp = jsonify({"annotation": ann.model_dump(mode="json"), "etag": etag,
+                    "warnings": report["warnings"], "score": report["score"]})
+    resp.status_code = 201 if cur_etag is None else 200
+    resp.headers["ETag"] = _etag_header(etag)
+    return resp
+
+
+def _seconds(claim: Any) -> float | None:
+    """Time spent on the crop: the page's own measure, else since the claim was made."""
+    sent = request.headers.get("X-Labeling-Seconds")
+    if sent:
+        try:
+            value = float(sent)
+        except ValueError:
+            value = math.nan
+        if math.isfinite(value) and 0 <= value <= 3600:
+            return round(value, 3)
+    if claim is not None:
+        return round(max(time.time() - claim.claimed_at, 0.0), 3)
+    return None
+
+
+def _after_save(name: str, ann: Any, etag: str, claim: Any, seconds: float | None) -> None:
+    """Release the claim and record the time; the save already stands if these fail."""
+    queue = _queue()
+    queue.saved(name)
+    _index().update(name, ann, etag, seconds)
+    try:
+        if claim is not None:
+            queue.release(name, claim)
+        if seconds is not None:
+            record = {"image": image_key(name), "labeler": ann.labeler, "seconds": seconds,
+                      "status": ann.status, "saved_at": iso(time.time())}
+            _store().put(stats_key(name), json.dumps(record).encode())
+    except StoreError as e:
+        log.warning("saved %s but could not release its claim or record stats: %s", name, e)
+
+
+def _flag(value: str | None) -> bool | None:
+    if value in (None, ""):
+        return None
+    if value.lower() in ("1", "true", "yes"):
+        return True
+    if value.lower() in ("0", "false", "no"):
+        return False
+    abort(400, f"warnings must be 1 or 0, not {value!r}")
+
+
+@bp.get("/annotations")
+@auth.login_required
+def list_annotations() -> Any:
+    args = request.args
+    status = args.get("status") or None
+    if status not in (None, "labeled", "rejected", "invalid"):
+        abort(400, "status must be labeled, rejected or invalid")
+    who = args.get("labeler") or None
+    color = args.get("color") or None
+    warned = _flag(args.get("warnings"))
+    after = args.get("after") or ""
+    try:
+        limit = min(max(int(args.get("limit", 100)), 1), MAX_LIST)
+    except ValueError:
+        abort(400, "limit must be an integer")
+    items: list[dict[str, Any]] = []
+    matched = 0
+    labelers: set[str] = set()
+    more = None
+    for rec in _index().records():
+        a = rec.annotation
+        if a is not None and a.labeler:
+            labelers.add(a.labeler)
+        if status == "invalid":
+            if a is not None:
+                continue
+        elif a is None or (status and a.status != status):
+            continue
+        if a is not None and ((who and a.labeler != who) or (color and a.color != color)):
+            continue
+        if warned is not None and bool(rec.warnings) != warned:
+            continue
+        matched += 1
+        if rec.name <= after:
+            continue
+        if len(items) >= limit:
+            more = more or items[-1]["name"]
+            continue
+        items.append({
+            "name": rec.name,
+            "image": image_key(rec.name),
+            "url": f"/api/images/{image_key(rec.name)}",
+            "etag": rec.etag,
+            "annotation": a.model_dump(mode="json") if a is not None else None,
+            "error": rec.error,
+            "warnings": rec.warnings,
+        })
+    return jsonify({"items": items, "matched": matched, "next": more,
+                    "labelers": sorted(labelers)})
+
+
+@bp.get("/progress")
+@auth.login_required
+def progress() -> Any:
+    total = _index().total_images()
+    return jsonify(_index().progress(total))
+
+
+@bp.post("/geometry")
+@auth.login_required
+def geometry() -> Any:
+    """Warnings for six points: `{"keypoints", "visibility", "width", "height", "color"}`."""
+    body = _json_body()
+    if not isinstance(body, dict):
+        abort(400, "send a JSON object")
+    try:
+        ann = parse_annotation({
+            "schema_version": 1, "status": "labeled", "keypoints": body.get("keypoints"),
+            "visibility": body.get("visibility"), "color": body.get("color"),
+        })
+        width, height = body.get("width"), body.get("height")
+        if width is not None and (not isinstance(width, int) or not isinstance(height, int)
+                                  or width <= 0 or height <= 0):
+            raise SchemaError(["width and height must be positive integers"])
+    except SchemaError as e:
+        return error_response(400, "invalid points", e.messages)
+    return jsonify(geom.report(list(ann.keypoints), list(ann.visibility), width, height,
+                               ann.color))

@@ -1,0 +1,231 @@
+"""Users, sessions, CSRF and the secret key."""
+
+from __future__ import annotations
+
+import contextlib
+import hmac
+import ipaddress
+import json
+import os
+import re
+import secrets
+import socket
+import tempfile
+from collections.abc import Callable
+from functools import wraps
+from pathlib import Path
+from typing import Any
+
+from flask import Flask, abort, current_app, request, session
+from werkzeug.security import check_password_hash, generate_password_hash
+
+ROLES = ("labeler", "reviewer", "admin")
+NAME_RE = re.compile(r"^[\w][\w.\- ]{0,39}$")
+SAFE_METHODS = {"GET", "HEAD", "OPTIONS"}
+
+
+def valid_name(name: Any) -> bool:
+    """A labeler name: 1-40 word characters, dots, dashes or spaces, starting with a word one."""
+    return isinstance(name, str) and bool(NAME_RE.match(name)) and name == name.strip()
+
+
+# --- the secret key ---------------------------------------------------------------------------
+
+
+def secret_key(app: Flask) -> str:
+    """The secret key for `app` (see `secret_key_for`)."""
+    return secret_key_for(app.config, app.instance_path)
+
+
+def secret_key_for(config: Any, instance_path: str) -> str:
+    """CONEDATA_SECRET_KEY, else a key generated once and kept in a 0600 file.
+
+    The file is SECRET_FILE, else `<users file>.secret`, else `secret_key` in the instance
+    folder. Several workers may start at once: the first link wins and all read the same key.
+    """
+    env = os.environ.get("CONEDATA_SECRET_KEY")
+    if env:
+        if len(env) < 16:
+            raise RuntimeError("CONEDATA_SECRET_KEY must be at least 16 characters")
+        return env
+    if config.get("SECRET_FILE"):
+        path = Path(config["SECRET_FILE"])
+    elif config.get("USERS_FILE"):
+        path = Path(str(config["USERS_FILE"]) + ".secret")
+    else:
+        path = Path(instance_path) / "secret_key"
+    return ensure_secret_file(path)
+
+
+def ensure_secret_file(path: Path) -> str:
+    """Read the key in `path`, creating it (mode 0600, atomically) if it does not exist."""
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".secret-")
+        try:
+            os.fchmod(fd, 0o600)
+            os.write(fd, secrets.token_hex(32).encode())
+            os.close(fd)
+            # Fails if another worker got there first: then everyone uses theirs.
+            with contextlib.suppress(FileExistsError):
+                os.link(tmp, path)
+        finally:
+            os.unlink(tmp)
+    mode = path.stat().st_mode & 0o777
+    if mode & 0o077:
+        raise RuntimeError(f"secret key file {path} is readable by others (mode {mode:o}); chmod 600")
+    key = path.read_text().strip()
+    if len(key) < 32:
+        raise RuntimeError(f"secret key file {path} holds a key shorter than 32 characters")
+    return key
+
+
+# --- users -------------------------------------------------------------------------------------
+
+
+class Users:
+    """The users file: JSON `{"users": {name: {"role", "password_hash"}}}`, re-read on change."""
+
+    def __init__(self, path: str | os.PathLike[str] | None) -> None:
+        self.path = Path(path) if path else None
+        self._mtime: float | None = None
+        self._users: dict[str, dict[str, str]] = {}
+
+    def _load(self) -> dict[str, dict[str, str]]:
+        if self.path is None:
+            return {}
+        try:
+            mtime = self.path.stat().st_mtime
+        except FileNotFoundError:
+            return {}
+        if mtime != self._mtime:
+            self._users = read_users(self.path)
+            self._mtime = mtime
+        return self._users
+
+    def check(self, name: str, password: str) -> str | None:
+        """The user's role if the password is right, else None."""
+        user = self._load().get(name)
+        if user is None:
+            # Same work either way, so timing does not tell which names exist.
+            check_password_hash(_DUMMY_HASH, password)
+            return None
+        if check_password_hash(user["password_hash"], password):
+            return user["role"]
+        return None
+
+    def role(self, name: str) -> str | None:
+        user = self._load().get(name)
+        return user["role"] if user else None
+
+
+_DUMMY_HASH = generate_password_hash("not a password")
+
+
+def read_users(path: Path) -> dict[str, dict[str, str]]:
+    """The users in a users file, {} if it does not exist."""
+    if not path.exists():
+        return {}
+    data = json.loads(path.read_text())
+    users = data.get("users", {}) if isinstance(data, dict) else {}
+    return {k: v for k, v in users.items() if isinstance(v, dict) and v.get("role") in ROLES}
+
+
+def add_user(path: Path, name: str, password: str, role: str) -> bool:
+    """Add or update a user (hashed password) in the users file; True if the user is new."""
+    if not valid_name(name):
+        raise ValueError(f"invalid user name {name!r}: 1-40 letters, digits, '_', '.', '-', ' '")
+    if role not in ROLES:
+        raise ValueError(f"role must be one of {', '.join(ROLES)}")
+    if len(password) < 8:
+        raise ValueError("password must be at least 8 characters")
+    users = read_users(path)
+    new = name not in users
+    users[name] = {"role": role, "password_hash": generate_password_hash(password)}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".users-")
+    with os.fdopen(fd, "w") as f:
+        json.dump({"users": users}, f, indent=2, sort_keys=True)
+        f.write("\n")
+    os.chmod(tmp, 0o600)
+    os.replace(tmp, path)
+    return new
+
+
+# --- sessions and CSRF ---------------------------------------------------------------------------
+
+
+def csrf_token() -> str:
+    """This session's CSRF token, created on first use."""
+    token = session.get("csrf")
+    if not token:
+        token = session["csrf"] = secrets.token_urlsafe(32)
+    return token
+
+
+def current_user() -> tuple[str | None, str | None]:
+    """(labeler, role) of this session; (None, None) when nobody is logged in."""
+    name = session.get("labeler")
+    if not name:
+        return None, None
+    if current_app.config["NO_AUTH"]:
+        return name, "reviewer"
+    role = current_app.extensions["users"].role(name)
+    if role is None:  # removed from the users file since logging in
+        return None, None
+    return name, role
+
+
+def log_in(name: str, role: str | None) -> None:
+    session.clear()
+    session["labeler"] = name
+    session["csrf"] = secrets.token_urlsafe(32)
+    session.permanent = True
+
+
+def _check_csrf() -> None:
+    if request.method in SAFE_METHODS:
+        return
+    sent = request.headers.get("X-CSRF-Token") or request.form.get("csrf_token", "")
+    expected = session.get("csrf")
+    if not expected or not sent or not hmac.compare_digest(str(sent), str(expected)):
+        abort(403, "missing or wrong CSRF token: send the X-CSRF-Token from GET /api/session")
+
+
+def login_required(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """Views that need a labeler: 401 JSON for the API (pages redirect, see pages.py)."""
+
+    @wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        name, _ = current_user()
+        if name is None:
+            abort(401, "log in first" if not current_app.config["NO_AUTH"]
+                  else "set your labeler name first: POST /api/session {\"labeler\": NAME}")
+        return fn(*args, **kwargs)
+
+    return wrapper
+
+
+def init_app(app: Flask) -> None:
+    app.before_request(_check_csrf)
+
+    @app.context_processor
+    def _inject() -> dict[str, Any]:
+        name, role = current_user()
+        return {"labeler": name, "role": role, "csrf_token": csrf_token,
+                "no_auth": app.config["NO_AUTH"]}
+
+
+def is_loopback(host: str) -> bool:
+    """True if `host` (name or address) resolves only to loopback addresses."""
+    if host in ("localhost", "localhost.localdomain"):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        pass
+    try:
+        infos = socket.getaddrinfo(host, None)
+    except OSError:
+        return False
+    return bool(infos) and all(ipaddress.ip_address(i[4][0]).is_loopback for i in infos)

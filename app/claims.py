@@ -1,0 +1,286 @@
+"""The claim queue: hand each unlabelled crop to one labeler at a time, over any number of
+processes sharing one store.
+
+The store is the only source of truth. A claim is the conditional create of
+`claims/<name>.json` (`If-None-Match: *`); an expired claim is taken over with `If-Match` on the
+ETag we read, so of two processes racing for one crop exactly one wins. What this module keeps in
+memory is only a cache that makes claiming cheap: the `cone_img/` listing, read lazily page by
+page behind a cursor (never the whole store per request), the names known to be annotated (merged
+from an equally lazy `annotations/` listing), and claims known to be held by others until they
+expire. A stale cache costs an extra request, never a double claim.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
+
+from conedata.schema import annotation_key
+from conedata.storage import NotFound, PreconditionFailed, Store
+
+IMG_PREFIX = "cone_img/"
+CLAIM_PREFIX = "claims/"
+ANN_PREFIX = "annotations/"
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp", ".bmp")
+# Look for crops added behind the cursor this often (a cheap listing after the last name).
+REFRESH_SECONDS = 15.0
+# A labeler's cached claims: how many to resume before handing out new ones.
+MAX_HELD = 8
+
+
+def claim_key(name: str) -> str:
+    return f"{CLAIM_PREFIX}{name}.json"
+
+
+def iso(ts: float) -> str:
+    return datetime.fromtimestamp(ts, UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+@dataclass(frozen=True)
+class Claim:
+    """A claim as stored in `claims/<name>.json`."""
+
+    name: str
+    labeler: str
+    claimed_at: float
+    expires: float
+    etag: str | None = None
+
+    @property
+    def image(self) -> str:
+        return IMG_PREFIX + self.name
+
+    def live(self, now: float | None = None) -> bool:
+        return self.expires > (time.time() if now is None else now)
+
+    def to_json(self) -> bytes:
+        return json.dumps({
+            "image": self.image, "labeler": self.labeler,
+            "claimed_at": iso(self.claimed_at), "expires_at": iso(self.expires),
+            "claimed_ts": self.claimed_at, "expires_ts": self.expires,
+        }).encode()
+
+    @classmethod
+    def parse(cls, name: str, data: bytes, etag: str | None) -> Claim:
+        try:
+            d = json.loads(data)
+            return cls(name, str(d["labeler"]), float(d["claimed_ts"]), float(d["expires_ts"]), etag)
+        except (ValueError, KeyError, TypeError):
+            # An unreadable claim protects nothing: treat it as long expired.
+            return cls(name, "", 0.0, 0.0, etag)
+
+
+class ClaimQueue:
+    """Claims crops for labelers; one per process, shared by its threads."""
+
+    def __init__(self, store: Store, ttl: float = 600.0) -> None:
+        self.store = store
+        self.ttl = ttl
+        self._lock = threading.Lock()
+        self._names: list[str] = []  # cone_img/ names read so far, sorted
+        self._listing: Iterator[str] | None = None
+        self._complete = False
+        self._last_refresh = 0.0
+        self._ann_iter: Iterator[str] | None = None
+        self._ann_last = ""  # last annotations/ key merged into _done
+        self._done: set[str] = set()
+        self._held: dict[str, float] = {}  # name -> expiry of someone else's live claim
+        self._inflight: set[str] = set()
+        self._mine: dict[str, dict[str, Claim]] = {}  # labeler -> name -> claim
+        self._skipped: dict[str, set[str]] = {}
+        self._pos = 0
+
+    # --- the cached listing ---------------------------------------------------------------
+
+    def _more_names(self, n: int = 1000) -> bool:
+        """Read up to `n` more crop names behind the cursor; False when the listing is done."""
+        if self._complete:
+            return False
+        if self._listing is None:
+            last = IMG_PREFIX + self._names[-1] if self._names else None
+            self._listing = self.store.list(IMG_PREFIX, start_after=last)
+        got = 0
+        for key in self._listing:
+            name = key[len(IMG_PREFIX):]
+            if "/" in name or not name.lower().endswith(IMAGE_SUFFIXES):
+                continue
+            self._names.append(name)
+            got += 1
+            if got >= n:
+                return True
+        self._listing = None
+        self._complete = True
+        self._last_refresh = time.monotonic()
+        return got > 0
+
+    def _refresh(self) -> None:
+        """After a complete pass, look for crops added after the last known name."""
+        if self._complete and time.monotonic() - self._last_refresh > REFRESH_SECONDS:
+            self._complete = False
+            self._more_names()
+
+    def _known_done(self, name: str) -> bool:
+        """Merge the annotations/ listing up to `name` (both are sorted) and look it up."""
+        target = annotation_key(name)
+        while self._ann_last < target:
+            if self._ann_iter is None:
+                self._ann_iter = self.store.list(ANN_PREFIX, start_after=self._ann_last or None)
+            key = next(self._ann_iter, None)
+            if key is None:
+                self._ann_iter = None
+                self._ann_last = "\U0010ffff"  # listing exhausted; HEAD checks cover the rest
+                break
+            self._ann_last = key
+            if key.endswith(".json"):
+                self._done.add(key[len(ANN_PREFIX):-5])
+        return name in self._done
+
+    def _candidates(self, labeler: str, exclude: set[str] | frozenset[str]) -> Iterator[str]:
+        """Names worth trying, starting after the last one handed out, one full lap."""
+        now = time.time()
+        skipped = self._skipped.get(labeler, set())
+        seen = 0
+        while True:
+            if self._pos >= len(self._names) and not self._more_names():
+                if not self._names:
+                    return
+                self._pos = 0
+            if self._complete and seen >= len(self._names):
+                return
+            name = self._names[self._pos]
+            self._pos += 1
+            seen += 1
+            if name in self._inflight or name in skipped or IMG_PREFIX + name in exclude:
+                continue
+            if self._held.get(name, 0) > now or self._known_done(name):
+                continue
+            yield name
+
+    # --- claiming -----------------------------------------------------------------------------
+
+    def next(self, labeler: str, *, exclude: set[str] | frozenset[str] = frozenset()) -> Claim | None:
+        """Claim the next unlabelled crop for `labeler`; None when nothing is left.
+
+        A claim the labeler already holds (and has not got in `exclude`) is handed back first,
+        so a reloaded page resumes where it was.
+        """
+        now = time.time()
+        with self._lock:
+            for claim in list(self._mine.get(labeler, {}).values()):
+                if claim.image not in exclude and claim.expires > now + 30:
+                    return claim
+            self._refresh()
+        while True:
+            with self._lock:
+                name = next(self._candidates(labeler, exclude), None)
+                if name is None:
+                    return None
+                self._inflight.add(name)
+            try:
+                claim = self._try_claim(name, labeler)
+            finally:
+                with self._lock:
+                    self._inflight.discard(name)
+            if claim is not None:
+                with self._lock:
+                    mine = self._mine.setdefault(labeler, {})
+                    mine[name] = claim
+                    if len(mine) > MAX_HELD:
+                        mine.pop(next(iter(mine)))
+                return claim
+
+    def _try_claim(self, name: str, labeler: str) -> Claim | None:
+        store = self.store
+        if store.etag(annotation_key(name)) is not None:
+            self._mark_done(name)
+            return None
+        now = time.time()
+        claim = Claim(name, labeler, now, now + self.ttl)
+        try:
+            etag = store.put(claim_key(name), claim.to_json(), if_none_match=True)
+        except PreconditionFailed:
+            try:
+                data, old_etag = store.get(claim_key(name))
+            except NotFound:
+                return None  # released a moment ago; the next lap may get it
+            old = Claim.parse(name, data, old_etag)
+            if old.live(now) and old.labeler != labeler:
+                with self._lock:
+                    self._held[name] = old.expires
+                return None
+            if old.live(now):
+                claim = Claim(name, labeler, old.claimed_at, now + self.ttl)
+            try:
+                etag = store.put(claim_key(name), claim.to_json(), if_match=old_etag)
+            except PreconditionFailed:
+                return None  # someone else took it over first
+        # A save by someone whose claim we replaced may have landed in between.
+        if store.etag(annotation_key(name)) is not None:
+            self._mark_done(name)
+            self._delete_quietly(name, etag)
+            return None
+        return Claim(name, labeler, claim.claimed_at, claim.expires, etag)
+
+    def _mark_done(self, name: str) -> None:
+        with self._lock:
+            self._done.add(name)
+            self._held.pop(name, None)
+            for mine in self._mine.values():
+                mine.pop(name, None)
+
+    def _delete_quietly(self, name: str, etag: str | None) -> None:
+        with contextlib.suppress(NotFound, PreconditionFailed):
+            self.store.delete(claim_key(name), if_match=etag)
+
+    # --- reading, renewing, releasing ----------------------------------------------------------
+
+    def current(self, name: str) -> Claim | None:
+        """The claim stored for `name` (live or not), None if there is none."""
+        try:
+            data, etag = self.store.get(claim_key(name))
+        except NotFound:
+            return None
+        return Claim.parse(name, data, etag)
+
+    def renew(self, name: str, labeler: str) -> Claim | None:
+        """Extend the labeler's own claim (or claim it if free); None if someone else holds it."""
+        old = self.current(name)
+        now = time.time()
+        if old is not None and old.live(now) and old.labeler != labeler:
+            return None
+        claim = Claim(name, labeler, old.claimed_at if old and old.labeler == labeler else now,
+                      now + self.ttl)
+        try:
+            if old is None:
+                etag = self.store.put(claim_key(name), claim.to_json(), if_none_match=True)
+            else:
+                etag = self.store.put(claim_key(name), claim.to_json(), if_match=old.etag)
+        except PreconditionFailed:
+            return None
+        claim = Claim(name, labeler, claim.claimed_at, claim.expires, etag)
+        with self._lock:
+            self._mine.setdefault(labeler, {})[name] = claim
+        return claim
+
+    def release(self, name: str, claim: Claim, *, skipped: bool = False) -> None:
+        """Delete `claim` (only if unchanged since read)."""
+        self._delete_quietly(name, claim.etag)
+        with self._lock:
+            self._mine.get(claim.labeler, {}).pop(name, None)
+            if skipped:
+                self._skipped.setdefault(claim.labeler, set()).add(name)
+
+    def saved(self, name: str) -> None:
+        """The crop now has an annotation: never hand it out again."""
+        self._mark_done(name)
+
+    def stats(self) -> dict[str, Any]:
+        with self._lock:
+            return {"listed": len(self._names), "complete": self._complete,
+                    "known_done": len(self._done)}

@@ -1,0 +1,73 @@
+"""Errors: one JSON shape for the API, one HTML page for the rest, never a traceback."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from flask import Flask, Response, jsonify, render_template, request
+from werkzeug.exceptions import HTTPException, InternalServerError
+
+from conedata.schema import SchemaError
+from conedata.storage import InvalidKey, NotFound, StoreError, StoreUnavailable
+
+log = logging.getLogger("conedata.app")
+
+
+def error_response(status: int, message: str, details: Any = None, **extra: Any) -> Response:
+    """`{"error": <HTTP phrase>, "message": ..., "details": ...}` with `status`."""
+    from http import HTTPStatus
+
+    body = {"error": HTTPStatus(status).phrase, "message": message, "details": details, **extra}
+    resp = jsonify(body)
+    resp.status_code = status
+    return resp
+
+
+def _wants_json() -> bool:
+    return request.path.startswith("/api/") or request.accept_mimetypes.best == "application/json"
+
+
+def _render(status: int, message: str, details: Any = None) -> Any:
+    if _wants_json():
+        return error_response(status, message, details)
+    return render_template("error.html", status=status, message=message), status
+
+
+def init_app(app: Flask) -> None:
+    @app.errorhandler(HTTPException)
+    def _http(e: HTTPException) -> Any:
+        if e.code == 413:
+            return _render(413, f"request body larger than {app.config['MAX_CONTENT_LENGTH']} bytes")
+        resp = _render(e.code or 500, e.description or "")
+        return resp
+
+    @app.errorhandler(StoreUnavailable)
+    def _unavailable(e: StoreUnavailable) -> Any:
+        log.warning("store unavailable: %s", e)
+        resp = _render(503, f"the store is unavailable, try again shortly: {e}")
+        if isinstance(resp, Response):
+            resp.headers["Retry-After"] = "5"
+        return resp
+
+    @app.errorhandler(InvalidKey)
+    def _invalid_key(e: InvalidKey) -> Any:
+        return _render(400, f"invalid key: {e}")
+
+    @app.errorhandler(NotFound)
+    def _not_found(e: NotFound) -> Any:
+        return _render(404, f"not found: {e}")
+
+    @app.errorhandler(SchemaError)
+    def _schema(e: SchemaError) -> Any:
+        return _render(400, "invalid annotation", e.messages)
+
+    @app.errorhandler(StoreError)
+    def _store(e: StoreError) -> Any:
+        # Bucket missing, access denied: the operator must act; the labeler can only wait.
+        log.error("store error: %s", e)
+        return _render(503, f"store error: {e}")
+
+    @app.errorhandler(InternalServerError)
+    def _internal(e: InternalServerError) -> Any:
+        return _render(500, "internal error; the server log has the details")

@@ -1,0 +1,101 @@
+"""The HTML pages: label, review, progress, login."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from functools import wraps
+from typing import Any
+from urllib.parse import urlparse
+
+from flask import (
+    Blueprint,
+    current_app,
+    flash,
+    redirect,
+    render_template,
+    request,
+    session,
+    url_for,
+)
+
+from . import auth
+
+bp = Blueprint("pages", __name__)
+
+
+def page_login_required(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """Pages redirect to the login page; with --no-auth the page asks for a name itself."""
+
+    @wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        if not current_app.config["NO_AUTH"] and auth.current_user()[0] is None:
+            return redirect(url_for("pages.login", next=request.full_path.rstrip("?")))
+        return fn(*args, **kwargs)
+
+    return wrapper
+
+
+@bp.get("/")
+def index() -> Any:
+    return redirect(url_for("pages.label"))
+
+
+@bp.get("/label")
+@page_login_required
+def label() -> Any:
+    return render_template("label.html", page="label")
+
+
+@bp.get("/review")
+@page_login_required
+def review() -> Any:
+    return render_template("review.html", page="review")
+
+
+@bp.get("/progress")
+@page_login_required
+def progress() -> Any:
+    return render_template("progress.html", page="progress")
+
+
+def _safe_next(target: str | None) -> str:
+    # Only same-site paths: never an open redirect to another host.
+    if not target or urlparse(target).netloc or not target.startswith("/") or target.startswith("//"):
+        return url_for("pages.label")
+    return target
+
+
+@bp.route("/login", methods=["GET", "POST"])
+def login() -> Any:
+    if current_app.config["NO_AUTH"]:
+        return redirect(url_for("pages.label"))
+    if request.method == "POST":
+        name = request.form.get("username", "")
+        password = request.form.get("password", "")
+        role = current_app.extensions["users"].check(name, password) if auth.valid_name(name) else None
+        if role is None:
+            flash("Wrong name or password.")
+            return render_template("login.html", page="login"), 401
+        auth.log_in(name, role)
+        return redirect(_safe_next(request.args.get("next")))
+    return render_template("login.html", page="login")
+
+
+@bp.post("/logout")
+def logout() -> Any:
+    session.clear()
+    return redirect(url_for("pages.login") if not current_app.config["NO_AUTH"] else url_for("pages.label"))
+
+
+@bp.after_app_request
+def _security_headers(resp: Any) -> Any:
+    resp.headers.setdefault("X-Content-Type-Options", "nosniff")
+    resp.headers.setdefault("X-Frame-Options", "DENY")
+    resp.headers.setdefault("Referrer-Policy", "same-origin")
+    if resp.mimetype == "text/html":
+        resp.headers.setdefault(
+            "Content-Security-Policy",
+            "default-src 'self'; img-src 'self' data: blob:; style-src 'self'; "
+            "script-src 'self'; frame-ancestors 'none'",
+        )
+    return resp
