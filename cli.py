@@ -101,6 +101,42 @@ def validate(store_url: str, endpoint_url: str | None, json_path: str | None, st
         raise SystemExit(1)
 
 
+@main.command()
+@store_option
+@endpoint_option
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Release folder.")
+@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False),
+              help="JSON or TOML file of settings; flags override it.")
+@click.option("--size", type=click.IntRange(0, 4096), help="Output side in px, 0 = native. [80]")
+@click.option("--rotations", help="Clockwise rotations for augmented splits. [0,90,180,270]")
+@click.option("--augment-splits", help="Splits that get rotations/jitter/mirror. [train]")
+@click.option("--crop-jitter", type=float, help="Max margin cut off each side, fraction. [0]")
+@click.option("--crop-variants", type=click.IntRange(0, 20), help="Jittered copies per crop. [0]")
+@click.option("--mirror/--no-mirror", default=None, help="Add mirrored copies (flip_idx). [no]")
+@click.option("--split", help="train,val,test percentages. [70,20,10]")
+@click.option("--salt", help="Split salt; changing it makes a new split. [conedata-v1]")
+@click.option("--keypoints", type=click.Choice(["all", "stripe"]), help="All six or the four stripe points.")
+@click.option("--drop", type=click.Choice(["errors", "warnings"]), help="Also drop geometry warnings?")
+@click.option("--formats", help="Any of native,coco,yolo,legacy,npz. [all]")
+@click.option("--quality", type=click.IntRange(1, 100), help="JPEG quality. [95]")
+@click.option("--kaggle-id", help="OWNER/SLUG for dataset-metadata.json.")
+@click.option("--license", "license_", help="Kaggle license name. [CC-BY-4.0]")
+@click.option("--archive", type=click.Choice(["zip"]), help="Also write <out>.zip.")
+@click.option("--workers", type=click.IntRange(0, 256), default=0, help="Processes; 0 = all cores.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing release folder.")
+@clear_errors
+def build(store_url: str, endpoint_url: str | None, out: str, config_file: str | None,
+          workers: int, overwrite: bool, license_: str | None, **settings: Any) -> None:
+    """Build a release: filter, split by source frame, augment, export."""
+    from conedata.build import BuildConfig, build
+    from conedata.storage import open_store
+
+    cfg = BuildConfig.load(config_file, license=license_, **settings)
+    summary = build(open_store(store_url, endpoint_url), out, cfg, workers=workers,
+                    overwrite=overwrite, progress=True)
+    click.echo(summary.table())
+
+
 # ---- end of dataset pipeline ----------------------------------------------------------------
 
 

@@ -1,0 +1,634 @@
+"""`conedata build`: filter -> split -> augment -> export, streaming, on every core.
+
+The release is a pure function of (store contents, config). Crops are processed in chunks of a
+fixed size in name order; worker processes fetch, decode, transform, encode and write the images
+of a chunk, and the main process consumes the chunks strictly in order, so the bytes do not
+depend on the number of workers. Randomness (boundary crops) is seeded per crop from the salt and
+the crop name. The build happens in `<out>.partial` and is renamed into place only when done.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing
+import os
+import platform
+import random
+import shutil
+import sys
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from conedata import __version__, augment, export, filters
+from conedata.filters import Crop, Problem
+from conedata.schema import CONE_COLORS, KEYPOINT_COLORS, SCHEMA_VERSION, TEMPLATE
+from conedata.split import DEFAULT_SALT, SPLITS, bucket, group_of, parse_ratios, split_of_bucket
+from conedata.storage import LocalStore, S3Store, Store, s3_client
+
+CHUNK = 64  # crops per task: part of the release order, so never derived from --workers
+KAGGLE_LICENSES = ("CC0-1.0", "CC-BY-4.0", "CC-BY-SA-4.0", "CC-BY-NC-SA-4.0", "ODbL-1.0",
+                   "apache-2.0", "GPL-3.0", "copyright-authors", "other", "unknown")
+
+
+class BuildError(ValueError):
+    """A build that cannot start: bad settings or an output folder in the way."""
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """Every setting that shapes the release (written into the manifest)."""
+
+    size: int = 80
+    rotations: tuple[int, ...] = (0, 90, 180, 270)
+    augment_splits: tuple[str, ...] = ("train",)
+    crop_jitter: float = 0.0
+    crop_variants: int = 0
+    mirror: bool = False
+    split: tuple[int, int, int] = (70, 20, 10)
+    salt: str = DEFAULT_SALT
+    keypoints: str = "all"
+    drop: str = "errors"
+    formats: tuple[str, ...] = export.FORMATS
+    quality: int = 95
+    kaggle_id: str = "your-kaggle-user/cone-keypoints"
+    license: str = "CC-BY-4.0"
+    title: str = "Cone keypoints (Formula Student)"
+    archive: str | None = None
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str] | None, **overrides: Any) -> BuildConfig:
+        """Defaults, then a JSON or TOML file, then the non-None overrides (CLI flags)."""
+        values: dict[str, Any] = {}
+        if path:
+            text = Path(path).read_bytes()
+            if str(path).endswith(".toml"):
+                import tomllib
+
+                values = tomllib.loads(text.decode())
+            else:
+                values = json.loads(text)
+            values = {k.replace("-", "_"): v for k, v in values.items()}
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise BuildError(f"unknown build settings: {', '.join(unknown)}")
+        return cls()._with(values)
+
+    def _with(self, values: dict[str, Any]) -> BuildConfig:
+        def csv_of(v: Any) -> tuple[str, ...]:
+            items = v.split(",") if isinstance(v, str) else v
+            return tuple(str(x).strip() for x in items if str(x).strip())
+
+        conv: dict[str, Callable[[Any], Any]] = {
+            "rotations": lambda v: tuple(int(x) for x in csv_of(v)),
+            "augment_splits": csv_of,
+            "formats": csv_of,
+            "split": parse_ratios,
+        }
+        cfg = replace(self, **{k: conv.get(k, lambda v: v)(v) for k, v in values.items()})
+        cfg.check()
+        return cfg
+
+    def check(self) -> None:
+        """Raise BuildError naming the first bad setting."""
+        bad = [r for r in self.rotations if r not in augment.ROTATIONS]
+        if bad or not self.rotations:
+            raise BuildError(f"--rotations takes values from 0,90,180,270, got {self.rotations}")
+        if not set(self.augment_splits) <= set(SPLITS):
+            raise BuildError(f"--augment-splits takes train,val,test, got {self.augment_splits}")
+        if not self.formats or not set(self.formats) <= set(export.FORMATS):
+            raise BuildError(f"--formats takes {','.join(export.FORMATS)}, got {self.formats}")
+        if not 0 <= self.size <= 4096:
+            raise BuildError(f"--size must be 0 (native) or a side in px, got {self.size}")
+        if "npz" in self.formats and not self.size:
+            raise BuildError("npz needs one image size: give --size, or drop npz from --formats")
+        if self.keypoints not in ("all", "stripe"):
+            raise BuildError(f"--keypoints is all or stripe, got {self.keypoints!r}")
+        if self.keypoints == "stripe" and "legacy" in self.formats:
+            raise BuildError("legacy needs --keypoints all: the authors' loader expects six points")
+        if self.drop not in ("errors", "warnings"):
+            raise BuildError(f"--drop is errors or warnings, got {self.drop!r}")
+        if not 0 <= self.crop_jitter < 0.5:
+            raise BuildError(f"--crop-jitter is a fraction in [0, 0.5), got {self.crop_jitter}")
+        if self.crop_variants < 0 or (self.crop_variants and not self.crop_jitter):
+            raise BuildError("--crop-variants needs a --crop-jitter above 0")
+        if not 1 <= self.quality <= 100:
+            raise BuildError(f"--quality is 1-100, got {self.quality}")
+        owner, _, slug = self.kaggle_id.partition("/")
+        if not owner or not 3 <= len(slug) <= 50 or "/" in slug:
+            raise BuildError(f"--kaggle-id must be OWNER/SLUG (slug 3-50 chars), got {self.kaggle_id!r}")
+        if self.license not in KAGGLE_LICENSES:
+            raise BuildError(f"--license must be one of {', '.join(KAGGLE_LICENSES)}")
+        if not 6 <= len(self.title) <= 50:
+            raise BuildError("the title must be 6-50 characters (Kaggle)")
+        if self.archive not in (None, "zip"):
+            raise BuildError(f"--archive is zip, got {self.archive!r}")
+
+    def views(self, split: str) -> list[tuple[int, bool, int]]:
+        """(variant, mirrored, rotation) of every output a crop of this split gets."""
+        if split not in self.augment_splits:
+            return [(0, False, 0)]
+        variants = range(self.crop_variants + 1)
+        mirrors = (False, True) if self.mirror else (False,)
+        return [(v, m, r) for v in variants for m in mirrors for r in self.rotations]
+
+    def command(self) -> str:
+        """The `conedata build` line that rebuilds this release."""
+        d = BuildConfig()
+        parts = ["conedata build --store STORE --out DIR"]
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if v == getattr(d, f.name) and f.name not in ("size", "rotations", "split", "salt"):
+                continue
+            flag = "--" + f.name.replace("_", "-")
+            if isinstance(v, bool):
+                parts.append(flag) if v else None
+            elif isinstance(v, tuple):
+                parts.append(f"{flag} {','.join(str(x) for x in v)}")
+            elif v is not None:
+                parts.append(f"{flag} {v}")
+        return " ".join(parts)
+
+
+def store_spec(store: Store) -> tuple[Any, ...]:
+    """What a worker process needs to open the same store itself."""
+    if isinstance(store, LocalStore):
+        return ("local", str(store.root))
+    if isinstance(store, S3Store):
+        return ("s3", store.bucket, store.prefix, store.endpoint)
+    raise TypeError(f"cannot hand {store!r} to a worker process")
+
+
+def _open_spec(spec: tuple[Any, ...]) -> Store:
+    if spec[0] == "local":
+        return LocalStore(spec[1])
+    endpoint = spec[3]
+    # boto3 fills a None endpoint with the AWS default; in-process moto patches that one.
+    if endpoint and "amazonaws.com" in endpoint:
+        endpoint = None
+    return S3Store(s3_client(endpoint), spec[1], spec[2])
+
+
+@dataclass
+class CropResult:
+    """What a worker hands back for one crop: a digest, problems, outputs and written files."""
+
+    name: str
+    digest: str | None
+    errors: list[Problem] = field(default_factory=list)
+    warnings: list[Problem] = field(default_factory=list)
+    outputs: list[export.Output] = field(default_factory=list)
+    files: list[tuple[str, str, int]] = field(default_factory=list)  # (path, sha256, size)
+    arrays: list[np.ndarray] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class Task:
+    crops: list[tuple[Crop, str]]
+    config: BuildConfig
+    root: str
+    threads: int
+
+
+_STORE: Store | None = None
+
+
+def _init_worker(spec: tuple[Any, ...]) -> None:
+    global _STORE
+    _STORE = _open_spec(spec)
+    cv2.setNumThreads(1)
+
+
+def _fetch(store: Store, key: str) -> bytes | Problem:
+    try:
+        return store.get(key)[0]
+    except Exception as e:  # every store failure is this crop's problem, not the build's
+        return Problem("unreadable", key, f"{type(e).__name__}: {e}")
+
+
+def process_chunk(task: Task, store: Store | None = None) -> list[CropResult]:
+    """Fetch, check, transform, encode and write every output of a chunk of crops."""
+    store = store or _STORE
+    assert store is not None
+    cfg, root = task.config, Path(task.root)
+    keep, _, _, _ = export.keypoint_layout(cfg.keypoints)
+    datas = filters.bounded_map(lambda c: _fetch(store, c[0].image_key), task.crops, task.threads)
+    results = []
+    for (crop, split), data in zip(task.crops, datas, strict=True):
+        if isinstance(data, Problem):
+            results.append(CropResult(crop.name, None, errors=[data]))
+            continue
+        res = CropResult(crop.name, hashlib.sha256(data).hexdigest())
+        results.append(res)
+        img = filters.decode(crop.image_key, data)
+        if isinstance(img, Problem):
+            res.errors.append(img)
+            continue
+        h, w = img.shape[:2]
+        res.errors, res.warnings = filters.check_crop(crop, w, h)
+        if res.errors or (res.warnings and cfg.drop == "warnings"):
+            continue
+        _render(crop, split, img, cfg, keep, root, res)
+    return results
+
+
+def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Sequence[int],
+            root: Path, res: CropResult) -> None:
+    h, w = img.shape[:2]
+    pts = np.array(crop.keypoints, dtype=np.float64)
+    stem = crop.name.rsplit(".", 1)[0]
+    params = [cv2.IMWRITE_JPEG_QUALITY, cfg.quality]
+    boxes: dict[int, tuple[int, int, int, int] | None] = {0: None}
+    for variant, mirrored, rotation in cfg.views(split):
+        if variant not in boxes:
+            seed = hashlib.sha256(f"{cfg.salt}:{crop.name}:{variant}".encode()).digest()
+            rng = random.Random(int.from_bytes(seed[:8], "big"))
+            boxes[variant] = augment.jitter_box(pts, crop.visibility, w, h, cfg.crop_jitter, rng)
+        out_img, out_pts, vis = augment.apply(
+            img, pts, crop.visibility, rotation=rotation, mirrored=mirrored,
+            box=boxes[variant], size=cfg.size)
+        oid = f"{stem}_r{rotation:03d}" + (f"_c{variant}" if variant else "") + ("_m" if mirrored else "")
+        ok, enc = cv2.imencode(".jpg", out_img, params)
+        if not ok:
+            raise RuntimeError(f"JPEG encoding failed for {oid}")
+        jpeg = enc.tobytes()
+        digest = hashlib.sha256(jpeg).hexdigest()
+        out = export.Output(
+            id=oid, file=f"{oid}.jpg", split=split, crop=crop.name,
+            source=group_of(crop.name, crop.source), color=crop.color or "unknown_cone",
+            labeler=crop.labeler or "", rotation=rotation, variant=variant, mirrored=mirrored,
+            width=out_img.shape[1], height=out_img.shape[0],
+            keypoints=tuple((float(out_pts[k, 0]), float(out_pts[k, 1])) for k in keep),
+            visibility=tuple(vis[k] for k in keep))
+        paths = export.image_paths(cfg.formats, split, out.file)
+        for i, rel in enumerate(paths):
+            if i == 0:
+                (root / rel).write_bytes(jpeg)
+            else:
+                try:
+                    os.link(root / paths[0], root / rel)  # same bytes, one copy on disk
+                except OSError:
+                    (root / rel).write_bytes(jpeg)
+            res.files.append((rel, digest, len(jpeg)))
+        for rel, data in export.label_files(out, cfg.formats).items():
+            (root / rel).write_bytes(data)
+            res.files.append((rel, hashlib.sha256(data).hexdigest(), len(data)))
+        res.outputs.append(out)
+        if "npz" in cfg.formats:
+            res.arrays.append(cv2.cvtColor(out_img, cv2.COLOR_BGR2RGB))
+
+
+def _run(tasks: list[Task], store: Store, workers: int) -> Iterator[list[CropResult]]:
+    """The chunks' results in task order, with at most 2 x workers chunks in flight."""
+    if workers <= 1:
+        for task in tasks:
+            yield process_chunk(task, store)
+        return
+    ctx = multiprocessing.get_context("fork")
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+                             initargs=(store_spec(store),)) as pool:
+        pending: deque[Future[list[CropResult]]] = deque()
+        for task in tasks:
+            pending.append(pool.submit(process_chunk, task))
+            if len(pending) >= 2 * workers:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+
+
+@dataclass
+class Summary:
+    """What a build did, for the table at the end and for the manifest."""
+
+    out: str
+    crops: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SPLITS, 0))
+    groups: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SPLITS, 0))
+    outputs: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SPLITS, 0))
+    dropped: dict[str, int] = field(default_factory=dict)
+    excluded: dict[str, int] = field(default_factory=dict)  # rejected / unlabelled, by design
+    warnings: dict[str, int] = field(default_factory=dict)
+    errors: int = 0
+    zip: str | None = None
+
+    def realised(self) -> dict[str, float]:
+        total = sum(self.crops.values()) or 1
+        return {s: round(self.crops[s] / total, 4) for s in SPLITS}
+
+    def table(self) -> str:
+        r = self.realised()
+        lines = [f"{'split':<6} {'crops':>7} {'groups':>7} {'outputs':>8} {'share':>7}"]
+        for s in SPLITS:
+            lines.append(f"{s:<6} {self.crops[s]:>7} {self.groups[s]:>7} {self.outputs[s]:>8} "
+                         f"{r[s]:>7.1%}")
+        lines.append(f"{'total':<6} {sum(self.crops.values()):>7} {sum(self.groups.values()):>7} "
+                     f"{sum(self.outputs.values()):>8}")
+        for title, counts in (("dropped (errors)", self.dropped), ("warnings", self.warnings),
+                              ("left out by design", self.excluded)):
+            if counts:
+                lines.append(f"{title}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
+        lines.append(f"release: {self.out}" + (f"  zip: {self.zip}" if self.zip else ""))
+        return "\n".join(lines)
+
+
+def build(store: Store, out: str | os.PathLike[str], cfg: BuildConfig, *, workers: int = 0,
+          overwrite: bool = False, progress: bool = False) -> Summary:
+    """Build the release of `store` into the folder `out`."""
+    from tqdm import tqdm
+
+    cfg.check()
+    workers = workers or os.cpu_count() or 1
+    out = Path(out).resolve()
+    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
+        raise BuildError(f"{out} exists and is not empty (use --overwrite to replace it)")
+    stage = out.with_name(out.name + ".partial")
+    shutil.rmtree(stage, ignore_errors=True)
+    stage.mkdir(parents=True)
+    try:
+        summary = _build(store, out, stage, cfg, workers, progress, tqdm)
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(stage, out)
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
+    if cfg.archive == "zip":
+        files = [str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()]
+        target = out.with_name(out.name + ".zip")
+        export.write_zip(out, target, files)
+        summary.zip = str(target)
+    return summary
+
+
+def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int, progress: bool,
+           tqdm: Any) -> Summary:
+    summary = Summary(out=str(out))
+    bar = tqdm(desc="annotations", unit="file", disable=not progress, leave=False)
+    scan = filters.scan(store, progress=bar.update)
+    bar.close()
+    problems = list(scan.problems)
+    crops = sorted(scan.crops, key=lambda c: c.name)
+    too_big = [c for c in crops if scan.images.get(c.name, 0) > filters.MAX_BYTES]
+    problems += [Problem("image_too_large", c.image_key, f"{scan.images[c.name]} bytes") for c in too_big]
+    crops = [c for c in crops if scan.images.get(c.name, 0) <= filters.MAX_BYTES]
+    # Split per group, before any augmentation: every copy of a crop inherits its split.
+    placed = [(c, split_of_bucket(bucket(group_of(c.name, c.source), cfg.salt), cfg.split))
+              for c in crops]
+    _, names, _, _ = export.keypoint_layout(cfg.keypoints)
+    for s in SPLITS:
+        for rel in export.image_paths(cfg.formats, s, "x"):
+            (stage / rel).parent.mkdir(parents=True, exist_ok=True)
+        if "yolo" in cfg.formats:
+            (stage / f"yolo/labels/{s}").mkdir(parents=True, exist_ok=True)
+    if "legacy" in cfg.formats:
+        (stage / "legacy/annotations").mkdir(parents=True, exist_ok=True)
+    threads = 16 if isinstance(store, S3Store) else 2
+    tasks = [Task(placed[i:i + CHUNK], cfg, str(stage), threads) for i in range(0, len(placed), CHUNK)]
+    writer = export.Writer(stage, cfg.formats, names, cfg.size, cfg.license)
+    dups = filters.Duplicates()
+    groups: dict[str, set[str]] = {s: set() for s in SPLITS}
+    mean = _MeanShape(len(names))
+    split_of = {c.name: s for c, s in placed}
+    crop_of = {c.name: c for c in crops}
+    stage_manifest = open(stage / ".manifest-files", "w")  # noqa: SIM115 - closed below
+    inputs = open(stage / "inputs.csv", "w", newline="")  # noqa: SIM115 - closed below
+    inputs.write("crop,group,bucket,split,image_sha256,annotation_sha256\n")
+    bar = tqdm(total=len(placed), desc="build", unit="crop", disable=not progress)
+    for results in _run(tasks, store, workers):
+        for res in results:
+            bar.update(1)
+            dup = dups.see(res.name, res.digest) if res.digest and not res.errors else None
+            if dup:
+                res.errors = [dup]
+                for rel, _, _ in res.files:
+                    (stage / rel).unlink()
+                res.files, res.outputs, res.arrays = [], [], []
+            problems += res.errors + res.warnings
+            if res.errors or not res.outputs:
+                continue
+            crop, split = crop_of[res.name], split_of[res.name]
+            group = group_of(crop.name, crop.source)
+            summary.crops[split] += 1
+            groups[split].add(group)
+            arrays: list[np.ndarray | None] = list(res.arrays) or [None] * len(res.outputs)
+            for o, arr in zip(res.outputs, arrays, strict=True):
+                writer.add(o, arr)
+                summary.outputs[split] += 1
+                if o.rotation == 0 and not o.variant and not o.mirrored:
+                    mean.add(o)
+            for rel, digest, size in res.files:
+                stage_manifest.write(json.dumps([rel, digest, size]) + "\n")
+            inputs.write(f"{_csv(crop.name)},{_csv(group)},{bucket(group, cfg.salt)},{split},"
+                         f"{res.digest},{crop.annotation_sha256}\n")
+    bar.close()
+    inputs.close()
+    writer.finish()
+    summary.groups = {s: len(g) for s, g in groups.items()}
+    _tally(summary, problems, cfg)
+    rep = filters.report("", problems, {"crops_in_release": sum(summary.crops.values())})
+    rep.pop("store")
+    (stage / "validation.json").write_text(json.dumps(rep, indent=1) + "\n")
+    (stage / "keypoints.png").write_bytes(mean.picture(names))
+    (stage / "dataset-metadata.json").write_text(json.dumps(export.kaggle_metadata(
+        title=cfg.title, kaggle_id=cfg.kaggle_id, license_name=cfg.license,
+        subtitle="Cone crops with six keypoints, train/val/test, for FS driverless",
+        description=_readme(cfg, summary, names, short=True), names=names, splits=SPLITS,
+        native="native" in cfg.formats), indent=2) + "\n")
+    (stage / "README.md").write_text(_readme(cfg, summary, names))
+    stage_manifest.close()
+    _manifest(stage, cfg, summary, names)
+    return summary
+
+
+def _csv(v: str) -> str:
+    return '"' + v.replace('"', '""') + '"' if any(c in v for c in ',"\n') else v
+
+
+def _tally(summary: Summary, problems: list[Problem], cfg: BuildConfig) -> None:
+    for p in problems:
+        sev = p.severity
+        if sev == "error":
+            summary.dropped[p.reason] = summary.dropped.get(p.reason, 0) + 1
+            summary.errors += 1
+        elif sev == "warning":
+            bucket_ = summary.dropped if cfg.drop == "warnings" and p.reason.startswith("geometry:") else summary.warnings
+            bucket_[p.reason] = bucket_.get(p.reason, 0) + 1
+        else:
+            key = p.reason.split(":")[0]
+            summary.excluded[key] = summary.excluded.get(key, 0) + 1
+
+
+class _MeanShape:
+    """Mean normalised point positions of the unrotated outputs (for the datacard picture)."""
+
+    def __init__(self, k: int) -> None:
+        self.sum, self.n = np.zeros((k, 2)), np.zeros(k)
+
+    def add(self, o: export.Output) -> None:
+        for i, ((x, y), v) in enumerate(zip(o.keypoints, o.visibility, strict=True)):
+            if v:
+                self.sum[i] += (x / o.width, y / o.height)
+                self.n[i] += 1
+
+    def picture(self, names: Sequence[str]) -> bytes:
+        size, pad = 360, 20
+        img = np.full((size, size + 200, 3), 255, np.uint8)
+        mean = np.where(self.n[:, None] > 0, self.sum / np.maximum(self.n, 1)[:, None], 0.5)
+        pts = [(int(pad + x * (size - 2 * pad)), int(pad + y * (size - 2 * pad))) for x, y in mean]
+        cv2.rectangle(img, (pad, pad), (size - pad, size - pad), (200, 200, 200), 1)
+        _, _, _, skeleton = export.keypoint_layout("all" if len(names) == 6 else "stripe")
+        for a, b in skeleton:
+            cv2.line(img, pts[a], pts[b], (120, 120, 120), 2, cv2.LINE_AA)
+        colors = [KEYPOINT_COLORS[i] for i in export.keypoint_layout(
+            "all" if len(names) == 6 else "stripe")[0]]
+        for i, ((x, y), name, hexc) in enumerate(zip(pts, names, colors, strict=True)):
+            bgr = tuple(int(hexc[j:j + 2], 16) for j in (5, 3, 1))
+            cv2.circle(img, (x, y), 7, bgr, -1, cv2.LINE_AA)
+            cv2.putText(img, str(i), (x + 9, y - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 2,
+                        cv2.LINE_AA)
+            cv2.putText(img, f"{i} {name}", (size, 40 + 26 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                        bgr, 2, cv2.LINE_AA)
+        return cv2.imencode(".png", img)[1].tobytes()
+
+
+def versions() -> dict[str, str]:
+    import PIL
+    import pydantic
+
+    return {"conedata": __version__, "python": platform.python_version(), "numpy": np.__version__,
+            "opencv": cv2.__version__, "pillow": PIL.__version__, "pydantic": pydantic.__version__,
+            "platform": sys.platform}
+
+
+def _manifest(stage: Path, cfg: BuildConfig, summary: Summary, names: Sequence[str]) -> None:
+    known = stage / ".manifest-files"
+    listed: set[str] = set()
+    with open(known) as f:
+        for line in f:
+            listed.add(json.loads(line)[0])
+    extra = sorted(str(p.relative_to(stage)) for p in stage.rglob("*")
+                   if p.is_file() and p.name != ".manifest-files"
+                   and str(p.relative_to(stage)) not in listed)
+    head = {
+        "name": cfg.title,
+        "tool": f"conedata {__version__}",
+        "versions": versions(),
+        "schema_version": SCHEMA_VERSION,
+        "config": asdict(cfg),
+        "command": cfg.command(),
+        "convention": TEMPLATE.convention,
+        "keypoints": list(names),
+        "rotation_note": export.ROTATION_NOTE,
+        "colors": list(CONE_COLORS),
+        "split": {"rule": "int.from_bytes(sha256(f'{salt}:{group}')[:8], 'big') % 100",
+                  "group": "the crop's source frame (its own name when unknown)",
+                  "salt": cfg.salt, "ratios": list(cfg.split), "realised": summary.realised(),
+                  "crops": summary.crops, "groups": summary.groups, "outputs": summary.outputs},
+        "dropped": summary.dropped,
+        "inputs": {"file": "inputs.csv", "crops": sum(summary.crops.values()),
+                   "sha256": export.sha256_file(stage / "inputs.csv")},
+    }
+    with open(stage / "manifest.json", "w") as dst:
+        dst.write(json.dumps(head, indent=2)[:-2] + ',\n  "files": {')
+        first = True
+        with open(known) as f:
+            entries = (json.loads(line) for line in f)
+            for rel, digest, size in entries:
+                dst.write(("\n" if first else ",\n") + f'    {json.dumps(rel)}: '
+                          f'{{"sha256": "{digest}", "size": {size}}}')
+                first = False
+        for rel in extra:
+            p = stage / rel
+            dst.write(("\n" if first else ",\n") + f'    {json.dumps(rel)}: '
+                      f'{{"sha256": "{export.sha256_file(p)}", "size": {p.stat().st_size}}}')
+            first = False
+        dst.write("\n  }\n}\n")
+    known.unlink()
+
+
+def _readme(cfg: BuildConfig, summary: Summary, names: Sequence[str], short: bool = False) -> str:
+    r = summary.realised()
+    rows = "\n".join(f"| {s} | {summary.crops[s]} | {summary.groups[s]} | {summary.outputs[s]} | "
+                     f"{r[s]:.1%} |" for s in SPLITS)
+    table = ("| split | crops | source frames | images | share of crops |\n|---|---|---|---|---|\n"
+             + rows)
+    order = "\n".join(f"| {i} | `{n}` |" for i, n in enumerate(names))
+    _, _, flip, skeleton = export.keypoint_layout(cfg.keypoints)
+    size = f"{cfg.size} x {cfg.size} px" if cfg.size else "their native size"
+    intro = (f"Cone crops from Formula Student camera frames, each with {len(names)} keypoints, "
+             f"resized to {size}, split {cfg.split[0]}/{cfg.split[1]}/{cfg.split[2]} by source "
+             f"frame. Built by conedata {__version__}.")
+    if short:
+        return intro + "\n\n" + table + "\n\nSee README.md for the conventions.\n"
+    formats = {
+        "native": "`native/<split>/images/*.jpg`, `native/<split>/labels.csv` and `labels.jsonl` "
+                  "(one row per image; columns in `dataset-metadata.json`)",
+        "coco": "`coco/annotations/<split>.json` (COCO keypoints: flat x, y, v triples; v = 0 "
+                "points are 0, 0, 0; bbox = the whole crop) with images in `coco/images/<split>/`",
+        "yolo": "`yolo/data.yaml` (`kpt_shape: [K, 3]`, `flip_idx`, class = cone colour), "
+                "`yolo/images/<split>/`, `yolo/labels/<split>/*.txt` normalised to [0, 1]",
+        "legacy": "`legacy/cone_img/`, `legacy/annotations/<image>.json` (`keypoints`, "
+                  "`status`), `legacy/splits/<split>.txt`: loads in the authors' `ConeDataset`",
+        "npz": "`npz/<split>.npz`: `images` (N, S, S, 3) uint8 RGB, `keypoints` (N, K, 2) "
+               "float32 px, `visibility` (N, K) uint8, `ids` (N,)",
+    }
+    fmt = "\n".join(f"- **{f}**: {formats[f]}" for f in export.FORMATS if f in cfg.formats)
+    aug = ", ".join(cfg.augment_splits) or "no split"
+    return f"""# {cfg.title}
+
+{intro}
+
+{table}
+
+Crops left out: {sum(summary.dropped.values())} with errors, {sum(summary.excluded.values())}
+rejected or unlabelled (`validation.json` lists every one with its reason).
+
+## Keypoints
+
+![keypoint order: mean position of each point](keypoints.png)
+
+| index | name |
+|---|---|
+{order}
+
+Mirror permutation `flip_idx = {flip}`; skeleton (0-based) `{skeleton}`.
+Visibility follows COCO: 2 visible, 1 occluded (position estimated), 0 not in the crop.
+
+## Coordinates
+
+{TEMPLATE.convention[0].upper() + TEMPLATE.convention[1:]}. A rotation by 90 degrees clockwise
+maps (x, y) to (H - y, x); resizing maps x to x * W2 / W; normalising is x / W. (Detectron2
+assumes COCO keypoints are pixel indices and adds 0.5 on load; these are not pixel indices.)
+
+{export.ROTATION_NOTE}
+
+## Files
+
+{fmt}
+
+Always: `manifest.json` (sha256 of every file, the config, tool and library versions),
+`inputs.csv` (every crop used, its split bucket and the sha256 of its image and annotation),
+`validation.json`, `dataset-metadata.json` (for `kaggle datasets create -p . -r zip`).
+
+## How it was built
+
+Splits are assigned per source frame with `sha256("{cfg.salt}:" + frame) % 100` before any
+augmentation, so all copies of a crop and all crops of one frame share a split, and adding crops
+never moves an old one. Augmented splits: {aug}; rotations {list(cfg.rotations)}; boundary-crop
+jitter {cfg.crop_jitter} x {cfg.crop_variants} variants; mirror {cfg.mirror}; JPEG quality
+{cfg.quality}; keypoints `{cfg.keypoints}`; dropped: {cfg.drop}. Rebuild with:
+
+```
+{cfg.command()}
+```
+
+The build is deterministic: the same store contents and command give byte-identical files.
+"""

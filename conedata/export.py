@@ -1,0 +1,353 @@
+"""Release writers: native CSV/JSONL, COCO keypoints, YOLO pose, legacy, npz, Kaggle files.
+
+Every writer streams: per-output records arrive in release order and go straight to open files
+(COCO's two arrays are staged as JSON lines and joined at the end, npz arrays as raw bytes), so
+memory does not grow with the number of crops. Nothing here reads the clock or the store URL:
+the same records give the same bytes.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import os
+import shutil
+import zipfile
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import numpy as np
+
+from conedata.schema import CONE_COLORS, FLIP_IDX, KEYPOINT_NAMES, SKELETON, STRIPE_IDX, TEMPLATE
+from conedata.split import SPLITS
+
+FORMATS = ("native", "coco", "yolo", "legacy", "npz")
+DECIMALS = 4  # 1/10000 px: far below labelling precision, and short, stable text
+ZIP_DATE = (1980, 1, 1, 0, 0, 0)
+ROTATION_NOTE = (
+    "Rotated copies keep point identity: index k of a copy rotated by 90/180/270 degrees "
+    "clockwise is the same physical point of the cone as index k of the original, wherever it "
+    "now appears in the picture. Mirrored copies (if any) are re-indexed by flip_idx, so index k "
+    "keeps its name (base_left stays the left base of the mirrored cone)."
+)
+
+
+def keypoint_layout(mode: str) -> tuple[tuple[int, ...], tuple[str, ...], list[int], list[list[int]]]:
+    """(indices kept, names, flip_idx, 0-based skeleton) for `all` or `stripe` points."""
+    keep = tuple(range(len(KEYPOINT_NAMES))) if mode == "all" else STRIPE_IDX
+    pos = {k: i for i, k in enumerate(keep)}
+    flip = [pos[FLIP_IDX[k]] for k in keep]
+    skeleton = [[pos[a], pos[b]] for a, b in SKELETON if a in pos and b in pos]
+    return keep, tuple(KEYPOINT_NAMES[k] for k in keep), flip, skeleton
+
+
+@dataclass(frozen=True, slots=True)
+class Output:
+    """One image of the release and its points (already in the output image's pixels)."""
+
+    id: str
+    file: str
+    split: str
+    crop: str
+    source: str
+    color: str
+    labeler: str
+    rotation: int
+    variant: int
+    mirrored: bool
+    width: int
+    height: int
+    keypoints: tuple[tuple[float, float], ...]
+    visibility: tuple[int, ...]
+
+
+def image_paths(formats: Sequence[str], split: str, file: str) -> list[str]:
+    """Where each format keeps this image (relative to the release root)."""
+    where = {
+        "native": f"native/{split}/images/{file}",
+        "coco": f"coco/images/{split}/{file}",
+        "yolo": f"yolo/images/{split}/{file}",
+        "legacy": f"legacy/cone_img/{file}",
+    }
+    return [where[f] for f in FORMATS if f in formats and f in where]
+
+
+def _r(v: float) -> float:
+    return round(float(v), DECIMALS) + 0.0  # + 0.0 turns -0.0 into 0.0
+
+
+def label_files(out: Output, formats: Sequence[str]) -> dict[str, bytes]:
+    """The per-image label files (YOLO txt, legacy JSON) of one output."""
+    files: dict[str, bytes] = {}
+    if "yolo" in formats:
+        cls = CONE_COLORS.index(out.color) if out.color in CONE_COLORS else CONE_COLORS.index("unknown_cone")
+        parts = [str(cls), "0.5", "0.5", "1", "1"]
+        for (x, y), v in zip(out.keypoints, out.visibility, strict=True):
+            if v:
+                parts += [f"{x / out.width:.6f}", f"{y / out.height:.6f}", str(v)]
+            else:
+                parts += ["0", "0", "0"]
+        files[f"yolo/labels/{out.split}/{out.id}.txt"] = (" ".join(parts) + "\n").encode()
+    if "legacy" in formats:
+        ann = {
+            "keypoints": [[_r(x), _r(y)] for x, y in out.keypoints],
+            "status": "labeled",
+            "visibility": list(out.visibility),
+            "width": out.width,
+            "height": out.height,
+            "color": out.color,
+            "source": out.source,
+            "crop": out.crop,
+            "rotation": out.rotation,
+            "split": out.split,
+        }
+        files[f"legacy/annotations/{out.file}.json"] = (json.dumps(ann) + "\n").encode()
+    return files
+
+
+def csv_columns(num_points: int) -> list[str]:
+    cols = ["id", "image", "split", "source", "color", "rotation", "width", "height"]
+    cols += [f"kp{k}_{a}" for k in range(num_points) for a in "xy"]
+    cols += [f"v{k}" for k in range(num_points)]
+    return cols + ["crop", "variant", "mirrored", "labeler"]
+
+
+def csv_schema(num_points: int, names: Sequence[str]) -> list[dict[str, str]]:
+    """Frictionless field list of labels.csv, for Kaggle's dataset-metadata.json."""
+    desc = {
+        "id": ("string", "output image id (crop stem + rotation/variant/mirror suffix)"),
+        "image": ("string", "image path relative to the split folder"),
+        "split": ("string", "train, val or test"),
+        "source": ("string", "camera frame the crop was cut from (the split group)"),
+        "color": ("string", "FSOCO cone class"),
+        "rotation": ("integer", "degrees clockwise the original crop was rotated"),
+        "width": ("integer", "image width in px"),
+        "height": ("integer", "image height in px"),
+        "crop": ("string", "original crop file name in the store"),
+        "variant": ("integer", "0 = original box, k > 0 = k-th random boundary crop"),
+        "mirrored": ("boolean", "left-right mirrored (points re-indexed by flip_idx)"),
+        "labeler": ("string", "who labelled the crop"),
+    }
+    fields = []
+    for col in csv_columns(num_points):
+        if col.startswith("kp"):
+            k, axis = int(col[2:].split("_")[0]), col[-1]
+            kind, text = "numeric", f"{names[k]} {axis} in px, continuous corner-origin coordinates"
+        elif col[0] == "v" and col[1:].isdigit():
+            kind, text = "integer", f"{names[int(col[1:])]} visibility: 2 visible, 1 occluded, 0 not in crop"
+        else:
+            kind, text = desc[col]
+        fields.append({"name": col, "description": text, "type": kind})
+    return fields
+
+
+class Writer:
+    """The aggregate files of a release, streamed split by split as outputs arrive."""
+
+    def __init__(self, root: Path, formats: Sequence[str], names: Sequence[str], size: int,
+                 license_name: str) -> None:
+        self.root, self.formats, self.names, self.size = root, tuple(formats), tuple(names), size
+        self.license = license_name
+        self.counts = {s: 0 for s in SPLITS}
+        self._files: dict[str, BinaryIO] = {}
+        self._csv: dict[str, Any] = {}
+        self._ann_id = 0
+
+    def _open(self, rel: str) -> BinaryIO:
+        f = self._files.get(rel)
+        if f is None:
+            path = self.root / rel
+            path.parent.mkdir(parents=True, exist_ok=True)
+            f = self._files[rel] = open(path, "wb")  # noqa: SIM115 - closed in finish()
+        return f
+
+    def add(self, out: Output, rgb: np.ndarray | None = None) -> None:
+        """Record one output (its image files are already written by the worker)."""
+        s = out.split
+        self.counts[s] += 1
+        self._ann_id += 1
+        pts = [[_r(x), _r(y)] for x, y in out.keypoints]
+        if "native" in self.formats:
+            if s not in self._csv:
+                text = io.TextIOWrapper(self._open(f"native/{s}/labels.csv"), newline="", encoding="utf-8")
+                self._csv[s] = (text, csv.writer(text, lineterminator="\n"))
+                self._csv[s][1].writerow(csv_columns(len(self.names)))
+            row = [out.id, f"images/{out.file}", s, out.source, out.color, out.rotation, out.width,
+                   out.height, *[c for p in pts for c in p], *out.visibility, out.crop, out.variant,
+                   str(out.mirrored).lower(), out.labeler]
+            self._csv[s][1].writerow(row)
+            line = {"id": out.id, "image": f"images/{out.file}", "split": s, "source": out.source,
+                    "crop": out.crop, "color": out.color, "labeler": out.labeler,
+                    "rotation": out.rotation, "variant": out.variant, "mirrored": out.mirrored,
+                    "width": out.width, "height": out.height, "keypoints": pts,
+                    "visibility": list(out.visibility)}
+            self._open(f"native/{s}/labels.jsonl").write((json.dumps(line) + "\n").encode())
+        if "coco" in self.formats:
+            image_id = self.counts[s]
+            img = {"id": image_id, "file_name": out.file, "width": out.width, "height": out.height}
+            flat: list[float] = []
+            for (x, y), v in zip(pts, out.visibility, strict=True):
+                flat += [x, y, v] if v else [0, 0, 0]
+            ann = {"id": image_id, "image_id": image_id, "category_id": 1, "keypoints": flat,
+                   "num_keypoints": sum(1 for v in out.visibility if v),
+                   "bbox": [0, 0, out.width, out.height], "area": out.width * out.height,
+                   "iscrowd": 0, "attributes": {"color": out.color, "source": out.source,
+                                                "rotation": out.rotation}}
+            self._open(f".stage/coco-{s}-images").write((json.dumps(img) + "\n").encode())
+            self._open(f".stage/coco-{s}-annotations").write((json.dumps(ann) + "\n").encode())
+        if "legacy" in self.formats:
+            self._open(f"legacy/splits/{s}.txt").write((out.file + "\n").encode())
+        if "npz" in self.formats and rgb is not None:
+            self._open(f".stage/npz-{s}-images").write(np.ascontiguousarray(rgb, np.uint8).tobytes())
+            self._open(f".stage/npz-{s}-keypoints").write(np.asarray(out.keypoints, "<f4").tobytes())
+            self._open(f".stage/npz-{s}-visibility").write(np.asarray(out.visibility, "u1").tobytes())
+            self._open(f".stage/npz-{s}-ids").write((out.id + "\n").encode())
+
+    def finish(self) -> None:
+        """Close the streams and assemble COCO JSON, npz and YOLO's data.yaml."""
+        for text, _ in self._csv.values():
+            text.flush()
+            text.detach()
+        for f in self._files.values():
+            f.close()
+        for s in SPLITS:
+            if "coco" in self.formats:
+                self._coco(s)
+            if "npz" in self.formats and self.size:
+                self._npz(s)
+            if "native" in self.formats and not self.counts[s]:
+                # An empty split still gets its (header-only) files, so loaders need no special case.
+                (self.root / f"native/{s}/images").mkdir(parents=True, exist_ok=True)
+                with open(self.root / f"native/{s}/labels.csv", "w", newline="") as f:
+                    csv.writer(f, lineterminator="\n").writerow(csv_columns(len(self.names)))
+                (self.root / f"native/{s}/labels.jsonl").write_bytes(b"")
+            if "legacy" in self.formats and not self.counts[s]:
+                (self.root / f"legacy/splits/{s}.txt").parent.mkdir(parents=True, exist_ok=True)
+                (self.root / f"legacy/splits/{s}.txt").write_bytes(b"")
+        if "yolo" in self.formats:
+            self._data_yaml()
+        shutil.rmtree(self.root / ".stage", ignore_errors=True)
+
+    def _coco(self, s: str) -> None:
+        _, _, _, skeleton = keypoint_layout("all" if len(self.names) == 6 else "stripe")
+        head = {"info": {"description": f"conedata cone keypoints, {s} split",
+                         "version": "1", "convention": TEMPLATE.convention},
+                "licenses": [{"id": 1, "name": self.license}]}
+        categories = [{"id": 1, "name": "cone", "supercategory": "cone",
+                       "keypoints": list(self.names),
+                       "skeleton": [[a + 1, b + 1] for a, b in skeleton]}]
+        path = self.root / f"coco/annotations/{s}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        (self.root / f"coco/images/{s}").mkdir(parents=True, exist_ok=True)
+        with open(path, "wb") as f:
+            f.write(json.dumps(head)[:-1].encode())
+            for part in ("images", "annotations"):
+                f.write(f', "{part}": ['.encode())
+                stage = self.root / f".stage/coco-{s}-{part}"
+                if stage.exists():
+                    with open(stage, "rb") as src:
+                        for i, line in enumerate(src):
+                            f.write((b",\n" if i else b"\n") + line.rstrip(b"\n"))
+                f.write(b"]")
+            f.write(b', "categories": ' + json.dumps(categories).encode() + b"}\n")
+
+    def _npz(self, s: str) -> None:
+        n, k, size = self.counts[s], len(self.names), self.size
+        stage = self.root / ".stage"
+        ids_path = stage / f"npz-{s}-ids"
+        ids = ids_path.read_text().split("\n")[:-1] if ids_path.exists() else []
+        arrays = [
+            ("images", (n, size, size, 3), np.dtype("u1"), stage / f"npz-{s}-images"),
+            ("keypoints", (n, k, 2), np.dtype("<f4"), stage / f"npz-{s}-keypoints"),
+            ("visibility", (n, k), np.dtype("u1"), stage / f"npz-{s}-visibility"),
+        ]
+        path = self.root / f"npz/{s}.npz"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED) as zf:
+            for name, shape, dtype, raw in arrays:
+                with zf.open(_zipinfo(f"{name}.npy", zipfile.ZIP_STORED), "w", force_zip64=True) as f:
+                    np.lib.format.write_array_header_1_0(
+                        f, {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False,
+                            "shape": shape})
+                    if raw.exists():
+                        with open(raw, "rb") as src:
+                            shutil.copyfileobj(src, f, 1 << 20)
+            ids_arr = np.array(ids, dtype=f"<U{max([len(i) for i in ids] + [1])}")
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, ids_arr, allow_pickle=False)
+            zf.writestr(_zipinfo("ids.npy", zipfile.ZIP_STORED), buf.getvalue())
+
+    def _data_yaml(self) -> None:
+        _, _, flip, _ = keypoint_layout("all" if len(self.names) == 6 else "stripe")
+        lines = [
+            "# Ultralytics YOLO pose dataset written by conedata; paths are relative to this file.",
+            "# One object per image: the crop is the cone's box (0.5 0.5 1 1).",
+            f"# Keypoints: {', '.join(f'{i} {n}' for i, n in enumerate(self.names))}",
+            "train: images/train",
+            "val: images/val",
+            "test: images/test",
+            f"kpt_shape: [{len(self.names)}, 3]",
+            f"flip_idx: [{', '.join(str(i) for i in flip)}]",
+            "names:",
+            *[f"  {i}: {c}" for i, c in enumerate(CONE_COLORS)],
+        ]
+        (self.root / "yolo").mkdir(parents=True, exist_ok=True)
+        (self.root / "yolo/data.yaml").write_text("\n".join(lines) + "\n")
+        for s in SPLITS:
+            (self.root / f"yolo/images/{s}").mkdir(parents=True, exist_ok=True)
+            (self.root / f"yolo/labels/{s}").mkdir(parents=True, exist_ok=True)
+
+
+def _zipinfo(name: str, compress: int) -> zipfile.ZipInfo:
+    info = zipfile.ZipInfo(name, ZIP_DATE)
+    info.compress_type = compress
+    info.external_attr = 0o644 << 16
+    info.create_system = 3
+    return info
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def kaggle_metadata(*, title: str, kaggle_id: str, license_name: str, subtitle: str,
+                    description: str, names: Sequence[str], splits: Iterable[str],
+                    native: bool) -> dict[str, Any]:
+    """dataset-metadata.json for `kaggle datasets create -p DIR -r zip`."""
+    resources = []
+    if native:
+        for s in splits:
+            resources.append({
+                "path": f"native/{s}/labels.csv",
+                "description": f"{s} split: one row per image, keypoints in px",
+                "schema": {"fields": csv_schema(len(names), names)},
+            })
+    return {
+        "title": title,
+        "subtitle": subtitle,
+        "description": description,
+        "id": kaggle_id,
+        "licenses": [{"name": license_name}],
+        "keywords": ["image", "computer vision", "automobiles and vehicles"],
+        "resources": resources,
+    }
+
+
+def write_zip(root: Path, target: Path, files: Sequence[str]) -> None:
+    """A deterministic zip: sorted names, fixed dates and modes; images stored, text deflated."""
+    tmp = target.with_name(target.name + ".partial")
+    with zipfile.ZipFile(tmp, "w") as zf:
+        for rel in sorted(files):
+            stored = rel.endswith((".jpg", ".png", ".npz"))
+            info = _zipinfo(rel, zipfile.ZIP_STORED if stored else zipfile.ZIP_DEFLATED)
+            with open(root / rel, "rb") as src, zf.open(info, "w", force_zip64=True) as dst:
+                shutil.copyfileobj(src, dst, 1 << 20)
+    os.replace(tmp, target)

@@ -1,0 +1,180 @@
+"""`conedata build`: deterministic, grouped, streaming, robust to broken input, on every store."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+from pipeline_data import broken_store, good_store, put_crop
+
+from cli import main
+from conedata import synth
+from conedata.build import BuildConfig, BuildError, build
+from conedata.storage import LocalStore
+
+FAST = BuildConfig(formats=("native", "coco", "yolo", "legacy", "npz"), size=48)
+
+
+def digests(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def rows(root: Path, split: str) -> list[dict[str, str]]:
+    with open(root / f"native/{split}/labels.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def all_rows(root: Path) -> list[dict[str, str]]:
+    return [r for s in ("train", "val", "test") for r in rows(root, s)]
+
+
+def test_broken_store_builds_the_good_crops_and_reports_every_bad_one(store, tmp_path) -> None:
+    crops, expected = broken_store(store)
+    summary = build(store, tmp_path / "rel", FAST, workers=2)
+    rel = tmp_path / "rel"
+    got = {r["crop"] for r in all_rows(rel)}
+    assert got == {c.name for c in crops}  # every good crop, nothing else
+    rep = json.loads((rel / "validation.json").read_text())
+    found = {(p["key"], p["reason"]) for p in rep["problems"]}
+    for key, reason in expected.items():
+        if reason == "unlabelled" or reason.startswith("rejected"):
+            assert (key, reason) in found
+            continue
+        assert (key, reason) in found, (key, reason)
+    assert sum(summary.dropped.values()) == sum(
+        1 for r in expected.values() if r not in ("unlabelled",) and not r.startswith("rejected"))
+    assert summary.excluded == {"rejected": 1, "unlabelled": 1}
+
+
+def test_two_builds_are_byte_identical_across_worker_counts(local_store, tmp_path) -> None:
+    broken_store(local_store)
+    cfg = BuildConfig(size=40, crop_jitter=0.15, crop_variants=2, mirror=True, archive="zip")
+    build(local_store, tmp_path / "a", cfg, workers=1)
+    build(local_store, tmp_path / "b", cfg, workers=2)
+    a, b = digests(tmp_path / "a"), digests(tmp_path / "b")
+    assert a == b and len(a) > 100
+    assert (tmp_path / "a.zip").read_bytes() == (tmp_path / "b.zip").read_bytes()
+
+
+@pytest.mark.parametrize("kind", ["moto", "seaweed"])
+def test_s3_release_is_byte_identical_to_the_local_one(kind, request, tmp_path) -> None:
+    s3 = request.getfixturevalue(f"{kind}_store")
+    local = LocalStore(tmp_path / "local")
+    broken_store(s3)
+    broken_store(local)
+    build(local, tmp_path / "from-local", FAST, workers=2)
+    build(s3, tmp_path / "from-s3", FAST, workers=2)
+    assert digests(tmp_path / "from-local") == digests(tmp_path / "from-s3")
+
+
+def test_groups_and_copies_never_straddle_splits(local_store, tmp_path) -> None:
+    good_store(local_store, 40)
+    cfg = BuildConfig(size=32, formats=("native",), augment_splits=("train", "val", "test"))
+    summary = build(local_store, tmp_path / "r", cfg)
+    split_of: dict[str, set[str]] = {}
+    for r in all_rows(tmp_path / "r"):
+        split_of.setdefault(r["source"], set()).add(r["split"])
+        split_of.setdefault(r["crop"], set()).add(r["split"])
+    assert all(len(s) == 1 for s in split_of.values())
+    assert sum(summary.outputs.values()) == 4 * sum(summary.crops.values())
+    man = json.loads((tmp_path / "r/manifest.json").read_text())
+    assert man["split"]["realised"] == summary.realised()
+    assert set(man["split"]["crops"]) == {"train", "val", "test"}
+
+
+def test_adding_ten_percent_moves_no_old_crop(local_store, tmp_path) -> None:
+    good_store(local_store, 30)
+    cfg = BuildConfig(size=32, formats=("native",))
+    build(local_store, tmp_path / "v1", cfg)
+    for crop in synth.generate(4, seed=7):
+        put_crop(local_store, crop.__class__(**{**crop.__dict__, "name": "new_" + crop.name,
+                                                 "source": "new_" + crop.source}))
+    build(local_store, tmp_path / "v2", cfg)
+
+    def splits(root: Path) -> dict[str, str]:
+        with open(root / "inputs.csv", newline="") as f:
+            return {r["crop"]: r["split"] for r in csv.DictReader(f)}
+
+    old, new = splits(tmp_path / "v1"), splits(tmp_path / "v2")
+    assert len(new) == len(old) + 4
+    assert all(new[c] == s for c, s in old.items())
+
+
+def test_drop_warnings_drops_implausible_geometry(local_store, tmp_path) -> None:
+    crops = good_store(local_store, 6)
+    c = crops[0]
+    put_crop(local_store, c, keypoints=[list(p) for p in reversed(c.keypoints)])
+    keep = build(local_store, tmp_path / "keep", BuildConfig(size=32, formats=("native",)))
+    drop = build(local_store, tmp_path / "drop",
+                 BuildConfig(size=32, formats=("native",), drop="warnings"))
+    assert sum(keep.crops.values()) == 6 and sum(drop.crops.values()) == 5
+    assert "geometry:left_right_swap" in keep.warnings
+    assert "geometry:left_right_swap" in drop.dropped
+    assert c.name not in {r["crop"] for r in all_rows(tmp_path / "drop")}
+
+
+def test_jitter_mirror_and_rotations_multiply_outputs(local_store, tmp_path) -> None:
+    good_store(local_store, 12)
+    cfg = BuildConfig(size=0, formats=("native",), crop_jitter=0.2, crop_variants=2, mirror=True,
+                      augment_splits=("train", "val", "test"))
+    summary = build(local_store, tmp_path / "r", cfg)
+    assert sum(summary.outputs.values()) == 12 * 3 * 2 * 4
+    for r in all_rows(tmp_path / "r"):
+        w, h = int(r["width"]), int(r["height"])
+        for k in range(6):
+            if r[f"v{k}"] != "0":
+                assert 0 <= float(r[f"kp{k}_x"]) <= w and 0 <= float(r[f"kp{k}_y"]) <= h
+
+
+def test_existing_release_is_not_overwritten_by_accident(local_store, tmp_path) -> None:
+    good_store(local_store, 3)
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r/keep.txt").write_text("mine")
+    with pytest.raises(BuildError, match="not empty"):
+        build(local_store, tmp_path / "r", FAST)
+    assert (tmp_path / "r/keep.txt").read_text() == "mine"
+    build(local_store, tmp_path / "r", FAST, overwrite=True)
+    assert not (tmp_path / "r/keep.txt").exists() and (tmp_path / "r/manifest.json").exists()
+    assert not (tmp_path / "r.partial").exists()
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--rotations", "45"], "rotations"),
+        (["--split", "50,50"], "split"),
+        (["--formats", "tfrecord"], "formats"),
+        (["--size", "0"], "npz needs"),
+        (["--keypoints", "stripe"], "legacy needs"),
+        (["--crop-variants", "2"], "crop-jitter"),
+        (["--kaggle-id", "noslash"], "OWNER/SLUG"),
+        (["--license", "WTFPL"], "license"),
+    ],
+)
+def test_cli_refuses_bad_settings_with_a_message(flags, message, tmp_path) -> None:
+    good_store(LocalStore(tmp_path / "s"), 2)
+    res = CliRunner().invoke(main, ["build", "--store", str(tmp_path / "s"), "--out",
+                                    str(tmp_path / "r"), *flags])
+    assert res.exit_code == 1 and message in res.output, res.output
+    assert "Traceback" not in res.output and not (tmp_path / "r").exists()
+
+
+def test_cli_build_with_a_config_file_and_flags(tmp_path) -> None:
+    good_store(LocalStore(tmp_path / "s"), 10)
+    conf = tmp_path / "release.toml"
+    conf.write_text('size = 24\nformats = "native,yolo"\nrotations = [0, 180]\nsalt = "x"\n')
+    res = CliRunner().invoke(main, ["build", "--store", str(tmp_path / "s"), "--out",
+                                    str(tmp_path / "r"), "--config", str(conf), "--size", "32",
+                                    "--workers", "2"])
+    assert res.exit_code == 0, res.output
+    assert "train" in res.output and "outputs" in res.output
+    man = json.loads((tmp_path / "r/manifest.json").read_text())
+    assert man["config"]["size"] == 32 and man["config"]["rotations"] == [0, 180]
+    assert man["config"]["formats"] == ["native", "yolo"] and man["split"]["salt"] == "x"
+    assert not (tmp_path / "r/coco").exists()
+    assert "--size 32" in man["command"] and "--salt x" in man["command"]
