@@ -439,7 +439,7 @@ def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
     (stage / "keypoints.png").write_bytes(mean.picture(names))
     (stage / "dataset-metadata.json").write_text(json.dumps(export.kaggle_metadata(
         title=cfg.title, kaggle_id=cfg.kaggle_id, license_name=cfg.license,
-        subtitle="Cone crops with six keypoints, train/val/test, for FS driverless",
+        subtitle=f"Cone crops with {len(names)} keypoints, train/val/test, for FS driverless",
         description=_readme(cfg, summary, names, short=True), names=names, splits=SPLITS,
         native="native" in cfg.formats), indent=2) + "\n")
     (stage / "README.md").write_text(_readme(cfg, summary, names))
@@ -604,7 +604,7 @@ Visibility follows COCO: 2 visible, 1 occluded (position estimated), 0 not in th
 
 ## Coordinates
 
-{TEMPLATE.convention[0].upper() + TEMPLATE.convention[1:]}. A rotation by 90 degrees clockwise
+Points are in pixels of their image, {TEMPLATE.convention}. A rotation by 90 degrees clockwise
 maps (x, y) to (H - y, x); resizing maps x to x * W2 / W; normalising is x / W. (Detectron2
 assumes COCO keypoints are pixel indices and adds 0.5 on load; these are not pixel indices.)
 
