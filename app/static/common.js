@@ -131,3 +131,13 @@ export function warnSets(warnings) {
 export function prettyName(s) {
   return String(s).replace(/_/g, " ");
 }
+
+// Pages other than /label need a name; /label asks for it (no-auth) or the login page does.
+export async function requireLabeler() {
+  const s = await getSession();
+  if (!s.labeler) {
+    location.href = s.auth ? `/login?next=${encodeURIComponent(location.pathname + location.search)}` : "/label";
+    return null;
+  }
+  return s;
+}

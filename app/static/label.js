@@ -609,7 +609,8 @@ function commit(body) {
   const crop = S.crop;
   enqueue(crop.image, body, elapsed());
   S.lastSaved = { ...crop, img: undefined, ready: undefined, etag: S.etags[crop.image] || crop.etag };
-  toast(body.status === "rejected" ? `Rejected ${crop.image.split("/").pop()} (${prettyName(body.reject_reason)})` : `Saved ${crop.image.split("/").pop()}`, "ok");
+  const what = body.status === "rejected" ? `Rejected ${crop.image.split("/").pop()} (${prettyName(body.reject_reason)})` : `Saved ${crop.image.split("/").pop()}`;
+  toast($("offline").hidden ? what : `${what}: queued until the server is back`, "ok");
   if (crop.mode === "edit" && new URLSearchParams(location.search).has("image")) {
     history.replaceState(null, "", location.pathname);
   }
@@ -819,6 +820,7 @@ async function start() {
     session = await askName();
   }
   S.me = session.labeler;
+  if (!$("who")) $("pending").before(el("span", { class: "who", id: "who", text: S.me }));
   const overlay = $("overlay");
   overlay.addEventListener("pointerdown", onPointerDown);
   overlay.addEventListener("pointermove", onPointerMove);

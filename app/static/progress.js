@@ -1,5 +1,5 @@
 // The progress page: totals, per-labeler counts, reject rate and median time per crop.
-import { api, el } from "./common.js";
+import { api, el, requireLabeler } from "./common.js";
 
 const $ = (id) => document.getElementById(id);
 
@@ -37,5 +37,8 @@ async function load() {
   $("updated").textContent = `Updated ${new Date().toLocaleTimeString()} · refreshes every 10 s`;
 }
 
-load();
-setInterval(load, 10000);
+requireLabeler().then((s) => {
+  if (!s) return;
+  load();
+  setInterval(load, 10000);
+});

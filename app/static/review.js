@@ -1,5 +1,5 @@
 // The review page: a grid of labelled crops with their points, filters, click to edit.
-import { api, el, svgEl, drawCone, pointsOf, prettyName, CONE_COLORS } from "./common.js";
+import { api, requireLabeler, el, svgEl, drawCone, pointsOf, prettyName, CONE_COLORS } from "./common.js";
 
 const $ = (id) => document.getElementById(id);
 const form = $("filters");
@@ -59,6 +59,7 @@ async function load(append = false) {
 }
 
 async function start() {
+  if (!(await requireLabeler())) return;
   tpl = (await api("GET", "/api/template")).body;
   const colors = form.elements.color;
   for (const c of tpl.cone_colors) colors.append(el("option", { value: c, text: prettyName(c) }));
