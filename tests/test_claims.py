@@ -1,0 +1,246 @@
+"""The claim queue: no crop is ever handed to two labelers, across threads and processes."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import pytest
+import requests
+
+from app.claims import Claim, ClaimQueue, claim_key
+from conedata.schema import annotation_key
+from conedata.storage import LocalStore, S3Store, Store, s3_client
+
+CONEDATA = str(Path(sys.executable).parent / "conedata")
+SECRET = "claims-test-secret-0123456789abcdef"
+
+
+def tiny_png() -> bytes:
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.new("RGB", (24, 32), (255, 200, 0)).save(buf, "PNG")
+    return buf.getvalue()
+
+
+def fill(store: Store, n: int) -> list[str]:
+    data = tiny_png()
+    names = [f"c{i:04d}.png" for i in range(n)]
+    with ThreadPoolExecutor(16) as pool:
+        list(pool.map(lambda nm: store.put(f"cone_img/{nm}", data), names))
+    return names
+
+
+@pytest.fixture(params=["local_store", "seaweed_store"])
+def race_store(request: pytest.FixtureRequest) -> Store:
+    return request.getfixturevalue(request.param)
+
+
+def drain(queues: list[ClaimQueue], threads: int) -> list[tuple[str, str]]:
+    """Every thread claims until nothing is left; return (name, labeler) for each claim."""
+    got: list[tuple[str, str]] = []
+    lock = threading.Lock()
+    start = threading.Barrier(threads)
+
+    def work(t: int) -> None:
+        q = queues[t % len(queues)]
+        me = f"labeler{t}"
+        held: set[str] = set()
+        start.wait()
+        while True:
+            c = q.next(me, exclude=held)
+            if c is None:
+                return
+            held.add(c.image)
+            with lock:
+                got.append((c.name, me))
+
+    with ThreadPoolExecutor(threads) as pool:
+        list(pool.map(work, range(threads)))
+    return got
+
+
+def test_threads_and_two_queues_never_share_a_crop(race_store: Store) -> None:
+    names = fill(race_store, 40)
+    # Two queues on one store behave like two server processes: they share nothing but it.
+    got = drain([ClaimQueue(race_store), ClaimQueue(race_store)], threads=12)
+    counts = Counter(n for n, _ in got)
+    assert counts.most_common(1)[0][1] == 1, counts.most_common(3)
+    assert set(counts) == set(names)
+    # What the store holds agrees: one claim file per crop, naming the labeler who got it.
+    owner = dict(got)
+    for n in names[:10]:
+        c = ClaimQueue(race_store).current(n)
+        assert c is not None and c.labeler == owner[n] and c.live()
+
+
+def test_expired_claim_is_taken_over_by_exactly_one(race_store: Store) -> None:
+    fill(race_store, 1)
+    old = Claim("c0000.png", "gone", time.time() - 100, time.time() - 10)
+    race_store.put(claim_key("c0000.png"), old.to_json())
+    got = drain([ClaimQueue(race_store), ClaimQueue(race_store)], threads=10)
+    assert len(got) == 1
+    assert ClaimQueue(race_store).current("c0000.png").labeler == got[0][1]
+
+
+def test_live_claims_of_others_and_annotated_crops_are_skipped(local_store: LocalStore) -> None:
+    fill(local_store, 4)
+    local_store.put(annotation_key("c0000.png"), b'{"status": "rejected"}')
+    other = ClaimQueue(local_store)
+    assert other.next("bob").name == "c0001.png"
+    q = ClaimQueue(local_store)
+    assert q.next("ann").name == "c0002.png"
+    assert q.next("ann", exclude={"cone_img/c0002.png"}).name == "c0003.png"
+    assert q.next("ann", exclude={"cone_img/c0002.png", "cone_img/c0003.png"}) is None
+    # An annotation saved through another process after our listing is still seen.
+    local_store.put(annotation_key("c0001.png"), b"{}")
+    other.release("c0001.png", other.current("c0001.png"))
+    assert q.next("cid", exclude=set()) is None
+
+
+def test_a_claim_is_rechecked_against_a_save_that_raced_it(local_store: LocalStore) -> None:
+    fill(local_store, 1)
+
+    class SavesBetween(LocalStore):
+        """Someone saves the crop between our annotation check and our claim."""
+
+        def put(self, key: str, data: bytes, **kw: Any) -> str:
+            etag = super().put(key, data, **kw)
+            if key.startswith("claims/") and not super().etag(annotation_key("c0000.png")):
+                super().put(annotation_key("c0000.png"), b"{}")
+            return etag
+
+    store = SavesBetween(local_store.root)
+    assert ClaimQueue(store).next("ann") is None
+    assert store.etag(claim_key("c0000.png")) is None  # our claim was withdrawn
+
+
+def test_claiming_reads_the_listing_page_by_page(local_store: LocalStore) -> None:
+    folder = local_store.root / "cone_img"
+    folder.mkdir(parents=True)
+    data = tiny_png()
+    for i in range(2500):
+        (folder / f"c{i:05d}.png").write_bytes(data)
+
+    class Counting(LocalStore):
+        listed = 0
+
+        def list(self, prefix: str = "", *, start_after: str | None = None) -> Iterator[str]:
+            for key in super().list(prefix, start_after=start_after):
+                Counting.listed += 1
+                yield key
+
+    q = ClaimQueue(Counting(local_store.root))
+    for _ in range(20):
+        assert q.next("ann", exclude=set()) is not None
+    # 20 claims read one page of names, not the whole store (and never once per request).
+    assert Counting.listed <= 1001
+
+
+# --- real server processes ---------------------------------------------------------------------
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def serve(store_url: str, endpoint: str | None = None, workers: int = 2) -> Iterator[str]:
+    """`conedata serve` (gunicorn) on a free port; yield its URL."""
+    port = _port()
+    cmd = [CONEDATA, "serve", "--store", store_url, "--no-auth", "--port", str(port),
+           "--workers", str(workers), "--threads", "8"]
+    if endpoint:
+        cmd += ["--endpoint-url", endpoint]
+    env = {**os.environ, "CONEDATA_SECRET_KEY": SECRET}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            if proc.poll() is not None:
+                raise RuntimeError(f"serve exited: {proc.stdout.read().decode()[-3000:]}")
+            try:
+                if requests.get(url + "/api/session", timeout=1).status_code == 200:
+                    break
+            except requests.ConnectionError:
+                pass
+            if time.monotonic() > deadline:
+                raise RuntimeError("serve did not start in 30 s")
+            time.sleep(0.1)
+        yield url
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def http_drain(urls: list[str], threads: int) -> list[tuple[str, str]]:
+    got: list[tuple[str, str]] = []
+    lock = threading.Lock()
+    start = threading.Barrier(threads)
+
+    def work(t: int) -> None:
+        s = requests.Session()
+        base = urls[0]
+        token = s.get(base + "/api/session", timeout=10).json()["csrf_token"]
+        r = s.post(base + "/api/session", json={"labeler": f"l{t}"},
+                   headers={"X-CSRF-Token": token}, timeout=10)
+        token = r.json()["csrf_token"]
+        held: list[str] = []
+        start.wait()
+        i = t
+        while True:
+            url = urls[i % len(urls)]  # every request may land on another process
+            i += 1
+            r = s.post(url + "/api/next", json={"exclude": held},
+                       headers={"X-CSRF-Token": token}, timeout=30)
+            if r.status_code == 204:
+                return
+            assert r.status_code == 200, r.text
+            held.append(r.json()["image"])
+            with lock:
+                got.append((r.json()["image"], f"l{t}"))
+
+    with ThreadPoolExecutor(threads) as pool:
+        list(pool.map(work, range(threads)))
+    return got
+
+
+@pytest.mark.parametrize("kind", ["local", "seaweedfs"])
+def test_two_servers_many_threads_never_share_a_crop(kind: str, tmp_path: Path,
+                                                     request: pytest.FixtureRequest) -> None:
+    if kind == "local":
+        store: Store = LocalStore(tmp_path / "store")
+        url, endpoint = str(tmp_path / "store"), None
+    else:
+        endpoint = request.getfixturevalue("seaweed_endpoint")
+        bucket = f"race-{os.getpid()}-{int(time.time() * 1000) % 10**8}"
+        s3_client(endpoint).create_bucket(Bucket=bucket)
+        store = S3Store(s3_client(endpoint), bucket, "ds")
+        url = f"s3://{bucket}/ds"
+    names = fill(store, 60)
+    with serve(url, endpoint) as a, serve(url, endpoint) as b:
+        got = http_drain([a, b], threads=16)
+    counts = Counter(img for img, _ in got)
+    assert counts.most_common(1)[0][1] == 1, counts.most_common(3)
+    assert set(counts) == {f"cone_img/{n}" for n in names}
