@@ -1,0 +1,108 @@
+"""`conedata serve` and the Dockerfile's `gunicorn 'app:create_app()'` as real processes."""
+
+from __future__ import annotations
+
+import os
+import socket
+import stat
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import requests
+
+from app.auth import add_user
+from conedata import synth
+from conedata.schema import annotation_key, image_key, parse_annotation
+from conedata.storage import LocalStore, S3Store, Store, s3_client
+
+BIN = Path(sys.executable).parent
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def running(cmd: list[str], port: int, env: dict[str, str]) -> Iterator[str]:
+    proc = subprocess.Popen(cmd, env={**os.environ, **env}, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, start_new_session=True,
+                            cwd=Path(__file__).resolve().parent.parent)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            if proc.poll() is not None:
+                raise AssertionError(proc.stdout.read().decode()[-3000:])
+            try:
+                requests.get(url + "/api/session", timeout=1)
+                break
+            except requests.ConnectionError:
+                assert time.monotonic() < deadline, "server did not start"
+                time.sleep(0.1)
+        yield url
+    finally:
+        proc.terminate()
+        try:
+            out, _ = proc.communicate(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out, _ = proc.communicate()
+        assert b"Traceback" not in out, out.decode()[-3000:]
+
+
+def round_trip(url: str, store: Store, crops: list[synth.SynthCrop], login: dict[str, str]) -> None:
+    s = requests.Session()
+    token = s.get(url + "/api/session").json()["csrf_token"]
+    r = s.post(url + "/api/session", json=login, headers={"X-CSRF-Token": token})
+    assert r.status_code == 200, r.text
+    token = r.json()["csrf_token"]
+    got = s.post(url + "/api/next", headers={"X-CSRF-Token": token}).json()
+    crop = next(c for c in crops if image_key(c.name) == got["image"])
+    assert s.get(url + got["url"]).content == crop.data
+    body = {"status": "labeled", "keypoints": crop.keypoints, "visibility": crop.visibility,
+            "color": crop.color}
+    r = s.put(f"{url}/api/annotations/{got['image']}", json=body,
+              headers={"X-CSRF-Token": token, "If-None-Match": "*"})
+    assert r.status_code == 201, r.text
+    ann = parse_annotation(store.get(annotation_key(crop.name))[0])
+    assert ann.labeler == login["labeler"] and ann.width == crop.width
+    assert s.get(url + "/label").status_code == 200
+
+
+def test_conedata_serve_with_users(tmp_path: Path) -> None:
+    store = LocalStore(tmp_path / "store")
+    crops = list(synth.generate(3, seed=2))
+    for c in crops:
+        store.put(image_key(c.name), c.data)
+    users = tmp_path / "users.json"
+    add_user(users, "lara", "labeler-pass", "labeler")
+    port = _port()
+    env = {"CONEDATA_SECRET_KEY": ""}
+    with running([str(BIN / "conedata"), "serve", "--store", str(store.root), "--users",
+                  str(users), "--port", str(port), "--workers", "2"], port, env) as url:
+        anon = requests.post(url + "/api/next")
+        assert anon.status_code == 403  # no CSRF token, no session
+        round_trip(url, store, crops, {"labeler": "lara", "password": "labeler-pass"})
+    secret = Path(str(users) + ".secret")
+    assert stat.S_IMODE(secret.stat().st_mode) == 0o600
+
+
+def test_dockerfile_command_reads_the_environment(tmp_path: Path, moto_endpoint: str) -> None:
+    s3_client(moto_endpoint).create_bucket(Bucket="dock")
+    store = S3Store(s3_client(moto_endpoint), "dock", "v1")
+    crops = list(synth.generate(2, seed=4))
+    for c in crops:
+        store.put(image_key(c.name), c.data)
+    port = _port()
+    env = {"CONEDATA_STORE": "s3://dock/v1", "CONEDATA_ENDPOINT_URL": moto_endpoint,
+           "CONEDATA_NO_AUTH": "1", "CONEDATA_SECRET_FILE": str(tmp_path / "key")}
+    cmd = [str(BIN / "gunicorn"), "--bind", f"127.0.0.1:{port}", "--workers", "2",
+           "--worker-class", "gthread", "--threads", "4", "app:create_app()"]
+    with running(cmd, port, env) as url:
+        round_trip(url, store, crops, {"labeler": "dock"})
