@@ -21,7 +21,7 @@ data: | $(STAMP)
 	$(BIN)/conedata demo --out data --count 300 --seed 0
 
 demo: $(STAMP) data
-	@echo "demo store ready in ./data"
+	$(BIN)/conedata serve --store data --no-auth --host 127.0.0.1 --port 5000
 
 test: $(STAMP) /usr/bin/chromium
 	$(BIN)/ruff check .
