@@ -51,15 +51,18 @@ def as_points(keypoints: Sequence[Sequence[float]] | np.ndarray) -> np.ndarray:
 def rotate_points(points: np.ndarray, angle: int, width: int, height: int) -> np.ndarray:
     """Points of a W x H image after rotating the image `angle` degrees clockwise."""
     x, y = points[:, 0], points[:, 1]
+    out = np.empty_like(points, dtype=np.float64)
     if angle == 0:
-        return points.copy()
-    if angle == 90:
-        return np.stack([height - y, x], axis=1)
-    if angle == 180:
-        return np.stack([width - x, height - y], axis=1)
-    if angle == 270:
-        return np.stack([y, width - x], axis=1)
-    raise ValueError(f"rotation must be one of {ROTATIONS}, got {angle}")
+        out[:] = points
+    elif angle == 90:
+        out[:, 0], out[:, 1] = height - y, x
+    elif angle == 180:
+        out[:, 0], out[:, 1] = width - x, height - y
+    elif angle == 270:
+        out[:, 0], out[:, 1] = y, width - x
+    else:
+        raise ValueError(f"rotation must be one of {ROTATIONS}, got {angle}")
+    return out
 
 
 def rotate(image: np.ndarray, points: np.ndarray, angle: int) -> tuple[np.ndarray, np.ndarray]:
@@ -183,14 +186,19 @@ def apply(
     size: int = 0,
     flip_idx: Sequence[int] = FLIP_IDX,
 ) -> tuple[np.ndarray, np.ndarray, list[int]]:
-    """One output of the release: crop, then mirror, then rotate, then resize to size x size
-    (size 0 keeps the native size)."""
+    """One output of the release: crop, resize to size x size (0 keeps the native size),
+    mirror, rotate.
+
+    Resizing to a square before the exact pixel permutations gives the same picture as
+    resizing last (the filters are separable and symmetric) but resizes once per crop, not
+    once per rotation.
+    """
     vis = [int(v) for v in visibility]
     if box is not None:
         image, points = crop(image, points, box)
+    if size:
+        image, points = resize(image, points, size, size)
     if mirrored:
         image, points, vis = mirror(image, points, vis, flip_idx)
     image, points = rotate(image, points, rotation)
-    if size:
-        image, points = resize(image, points, size, size)
     return image, points, vis

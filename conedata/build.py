@@ -18,7 +18,7 @@ import random
 import shutil
 import sys
 from collections import deque
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -31,7 +31,7 @@ from conedata import __version__, augment, export, filters
 from conedata.filters import Crop, Problem
 from conedata.schema import CONE_COLORS, KEYPOINT_COLORS, SCHEMA_VERSION, TEMPLATE
 from conedata.split import DEFAULT_SALT, SPLITS, bucket, group_of, parse_ratios, split_of_bucket
-from conedata.storage import LocalStore, S3Store, Store, s3_client
+from conedata.storage import LocalStore, S3Store, Store, check_key, s3_client
 
 CHUNK = 64  # crops per task: part of the release order, so never derived from --workers
 KAGGLE_LICENSES = ("CC0-1.0", "CC-BY-4.0", "CC-BY-SA-4.0", "CC-BY-NC-SA-4.0", "ODbL-1.0",
@@ -180,20 +180,29 @@ def _open_spec(spec: tuple[Any, ...]) -> Store:
 
 @dataclass
 class CropResult:
-    """What a worker hands back for one crop: a digest, problems, outputs and written files."""
+    """What a worker hands back for one annotation: status, problems, written files, records."""
 
     name: str
-    digest: str | None
-    errors: list[Problem] = field(default_factory=list)
-    warnings: list[Problem] = field(default_factory=list)
-    outputs: list[export.Output] = field(default_factory=list)
+    status: str | None = None
+    crop: Crop | None = None
+    split: str = ""
+    digest: str | None = None
+    problems: list[Problem] = field(default_factory=list)
     files: list[tuple[str, str, int]] = field(default_factory=list)  # (path, sha256, size)
-    arrays: list[np.ndarray] = field(default_factory=list)
+    records: list[list[tuple[str, bytes]]] = field(default_factory=list)  # per output
+    shape: list[tuple[float, float, int]] | None = None  # unrotated points / size, visibility
+
+
+@dataclass(frozen=True)
+class Item:
+    name: str
+    image_size: int | None  # None: no image in the store
+    collides_with: str | None
 
 
 @dataclass(frozen=True)
 class Task:
-    crops: list[tuple[Crop, str]]
+    items: list[Item]
     config: BuildConfig
     root: str
     threads: int
@@ -208,36 +217,66 @@ def _init_worker(spec: tuple[Any, ...]) -> None:
     cv2.setNumThreads(1)
 
 
-def _fetch(store: Store, key: str) -> bytes | Problem:
+def _fetch(store: Store, key: str) -> bytes | Exception:
     try:
+        if isinstance(store, LocalStore):
+            # The folder's own path rules, without LocalStore.get's MD5 ETag nobody needs here.
+            return (store.root / check_key(key)).read_bytes()
         return store.get(key)[0]
     except Exception as e:  # every store failure is this crop's problem, not the build's
-        return Problem("unreadable", key, f"{type(e).__name__}: {e}")
+        return e
+
+
+def _load(store: Store, item: Item, cfg: BuildConfig) -> tuple[CropResult, bytes | None]:
+    """Read and check the annotation, then (if it is usable) read the image: I/O only."""
+    res = CropResult(item.name)
+    images = {item.name} if item.image_size is not None else set()
+    collisions = {item.name: item.collides_with} if item.collides_with else {}
+    res.status, got = filters.read_crop(item.name, _fetch(store, f"annotations/{item.name}.json"),
+                                        images, collisions)
+    if isinstance(got, Problem):
+        res.problems.append(got)
+        return res, None
+    res.crop = got
+    res.split = split_of_bucket(bucket(group_of(got.name, got.source), cfg.salt), cfg.split)
+    if (item.image_size or 0) > filters.MAX_BYTES:
+        res.problems.append(Problem("image_too_large", got.image_key, f"{item.image_size} bytes"))
+        return res, None
+    data = _fetch(store, got.image_key)
+    if isinstance(data, Exception):
+        res.problems.append(Problem("unreadable", got.image_key, f"{type(data).__name__}: {data}"))
+        return res, None
+    return res, data
 
 
 def process_chunk(task: Task, store: Store | None = None) -> list[CropResult]:
-    """Fetch, check, transform, encode and write every output of a chunk of crops."""
+    """Read, check, transform, encode and write every output of a chunk of annotations."""
     store = store or _STORE
     assert store is not None
     cfg, root = task.config, Path(task.root)
     keep, _, _, _ = export.keypoint_layout(cfg.keypoints)
-    datas = filters.bounded_map(lambda c: _fetch(store, c[0].image_key), task.crops, task.threads)
+    if task.threads:
+        loaded: Iterable[tuple[CropResult, bytes | None]] = filters.bounded_map(
+            lambda it: _load(store, it, cfg), task.items, task.threads)
+    else:
+        loaded = (_load(store, it, cfg) for it in task.items)
     results = []
-    for (crop, split), data in zip(task.crops, datas, strict=True):
-        if isinstance(data, Problem):
-            results.append(CropResult(crop.name, None, errors=[data]))
-            continue
-        res = CropResult(crop.name, hashlib.sha256(data).hexdigest())
+    for res, data in loaded:
         results.append(res)
+        crop = res.crop
+        if data is None or crop is None:
+            continue
+        res.digest = hashlib.sha256(data).hexdigest()
         img = filters.decode(crop.image_key, data)
         if isinstance(img, Problem):
-            res.errors.append(img)
+            res.problems.append(img)
             continue
         h, w = img.shape[:2]
-        res.errors, res.warnings = filters.check_crop(crop, w, h)
-        if res.errors or (res.warnings and cfg.drop == "warnings"):
+        errors, warnings = filters.check_crop(crop, w, h)
+        res.problems += errors + warnings
+        if errors or (warnings and cfg.drop == "warnings"):
             continue
-        _render(crop, split, img, cfg, keep, root, res)
+        _render(crop, res.split, img, cfg, keep, root, res)
     return results
 
 
@@ -247,15 +286,19 @@ def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Seq
     pts = np.array(crop.keypoints, dtype=np.float64)
     stem = crop.name.rsplit(".", 1)[0]
     params = [cv2.IMWRITE_JPEG_QUALITY, cfg.quality]
-    boxes: dict[int, tuple[int, int, int, int] | None] = {0: None}
+    # Crop and resize once per variant, mirror once per variant; only rotations per output.
+    bases: dict[tuple[int, bool], tuple[np.ndarray, np.ndarray, list[int]]] = {}
     for variant, mirrored, rotation in cfg.views(split):
-        if variant not in boxes:
-            seed = hashlib.sha256(f"{cfg.salt}:{crop.name}:{variant}".encode()).digest()
-            rng = random.Random(int.from_bytes(seed[:8], "big"))
-            boxes[variant] = augment.jitter_box(pts, crop.visibility, w, h, cfg.crop_jitter, rng)
-        out_img, out_pts, vis = augment.apply(
-            img, pts, crop.visibility, rotation=rotation, mirrored=mirrored,
-            box=boxes[variant], size=cfg.size)
+        if (variant, mirrored) not in bases:
+            box = None
+            if variant:
+                seed = hashlib.sha256(f"{cfg.salt}:{crop.name}:{variant}".encode()).digest()
+                rng = random.Random(int.from_bytes(seed[:8], "big"))
+                box = augment.jitter_box(pts, crop.visibility, w, h, cfg.crop_jitter, rng)
+            bases[(variant, mirrored)] = augment.apply(
+                img, pts, crop.visibility, box=box, size=cfg.size, mirrored=mirrored)
+        base_img, base_pts, vis = bases[(variant, mirrored)]
+        out_img, out_pts = augment.rotate(base_img, base_pts, rotation)
         oid = f"{stem}_r{rotation:03d}" + (f"_c{variant}" if variant else "") + ("_m" if mirrored else "")
         ok, enc = cv2.imencode(".jpg", out_img, params)
         if not ok:
@@ -270,21 +313,27 @@ def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Seq
             keypoints=tuple((float(out_pts[k, 0]), float(out_pts[k, 1])) for k in keep),
             visibility=tuple(vis[k] for k in keep))
         paths = export.image_paths(cfg.formats, split, out.file)
+        base = str(root) + "/"
         for i, rel in enumerate(paths):
             if i == 0:
-                (root / rel).write_bytes(jpeg)
+                with open(base + rel, "wb") as f:
+                    f.write(jpeg)
             else:
                 try:
-                    os.link(root / paths[0], root / rel)  # same bytes, one copy on disk
+                    os.link(base + paths[0], base + rel)  # same bytes, one copy on disk
                 except OSError:
-                    (root / rel).write_bytes(jpeg)
+                    with open(base + rel, "wb") as f:
+                        f.write(jpeg)
             res.files.append((rel, digest, len(jpeg)))
         for rel, data in export.label_files(out, cfg.formats).items():
-            (root / rel).write_bytes(data)
+            with open(base + rel, "wb") as f:
+                f.write(data)
             res.files.append((rel, hashlib.sha256(data).hexdigest(), len(data)))
-        res.outputs.append(out)
-        if "npz" in cfg.formats:
-            res.arrays.append(cv2.cvtColor(out_img, cv2.COLOR_BGR2RGB))
+        if rotation == 0 and not variant and not mirrored:
+            res.shape = [(x / out.width, y / out.height, v)
+                         for (x, y), v in zip(out.keypoints, out.visibility, strict=True)]
+        rgb = cv2.cvtColor(out_img, cv2.COLOR_BGR2RGB) if "npz" in cfg.formats else None
+        res.records.append(export.records(out, cfg.formats, rgb))
 
 
 def _run(tasks: list[Task], store: Store, workers: int) -> Iterator[list[CropResult]]:
@@ -316,6 +365,7 @@ class Summary:
     dropped: dict[str, int] = field(default_factory=dict)
     excluded: dict[str, int] = field(default_factory=dict)  # rejected / unlabelled, by design
     warnings: dict[str, int] = field(default_factory=dict)
+    statuses: dict[str, int] = field(default_factory=dict)
     errors: int = 0
     zip: str | None = None
 
@@ -371,17 +421,11 @@ def build(store: Store, out: str | os.PathLike[str], cfg: BuildConfig, *, worker
 def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int, progress: bool,
            tqdm: Any) -> Summary:
     summary = Summary(out=str(out))
-    bar = tqdm(desc="annotations", unit="file", disable=not progress, leave=False)
-    scan = filters.scan(store, progress=bar.update)
-    bar.close()
-    problems = list(scan.problems)
-    crops = sorted(scan.crops, key=lambda c: c.name)
-    too_big = [c for c in crops if scan.images.get(c.name, 0) > filters.MAX_BYTES]
-    problems += [Problem("image_too_large", c.image_key, f"{scan.images[c.name]} bytes") for c in too_big]
-    crops = [c for c in crops if scan.images.get(c.name, 0) <= filters.MAX_BYTES]
-    # Split per group, before any augmentation: every copy of a crop inherits its split.
-    placed = [(c, split_of_bucket(bucket(group_of(c.name, c.source), cfg.salt), cfg.split))
-              for c in crops]
+    lst = filters.listing(store)
+    problems = list(lst.problems)
+    # Each worker reads the annotation, places the crop's group in its split (a pure function
+    # of salt and group, so before and independent of any augmentation) and renders it.
+    items = [Item(n, lst.images.get(n), lst.collisions.get(n)) for n in lst.annotated]
     _, names, _, _ = export.keypoint_layout(cfg.keypoints)
     for s in SPLITS:
         for rel in export.image_paths(cfg.formats, s, "x"):
@@ -390,42 +434,42 @@ def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
             (stage / f"yolo/labels/{s}").mkdir(parents=True, exist_ok=True)
     if "legacy" in cfg.formats:
         (stage / "legacy/annotations").mkdir(parents=True, exist_ok=True)
-    threads = 16 if isinstance(store, S3Store) else 2
-    tasks = [Task(placed[i:i + CHUNK], cfg, str(stage), threads) for i in range(0, len(placed), CHUNK)]
+    threads = 16 if isinstance(store, S3Store) else 0
+    tasks = [Task(items[i:i + CHUNK], cfg, str(stage), threads) for i in range(0, len(items), CHUNK)]
     writer = export.Writer(stage, cfg.formats, names, cfg.size, cfg.license)
     dups = filters.Duplicates()
     groups: dict[str, set[str]] = {s: set() for s in SPLITS}
     mean = _MeanShape(len(names))
-    split_of = {c.name: s for c, s in placed}
-    crop_of = {c.name: c for c in crops}
     stage_manifest = open(stage / ".manifest-files", "w")  # noqa: SIM115 - closed below
     inputs = open(stage / "inputs.csv", "w", newline="")  # noqa: SIM115 - closed below
     inputs.write("crop,group,bucket,split,image_sha256,annotation_sha256\n")
-    bar = tqdm(total=len(placed), desc="build", unit="crop", disable=not progress)
+    bar = tqdm(total=len(items), desc="build", unit="crop", disable=not progress)
     for results in _run(tasks, store, workers):
         for res in results:
             bar.update(1)
-            dup = dups.see(res.name, res.digest) if res.digest and not res.errors else None
+            if res.status:
+                summary.statuses[res.status] = summary.statuses.get(res.status, 0) + 1
+            failed = any(p.severity == "error" for p in res.problems)
+            dup = dups.see(res.name, res.digest) if res.digest and not failed else None
             if dup:
-                res.errors = [dup]
+                res.problems = [dup]
                 for rel, _, _ in res.files:
                     (stage / rel).unlink()
-                res.files, res.outputs, res.arrays = [], [], []
-            problems += res.errors + res.warnings
-            if res.errors or not res.outputs:
+                res.files, res.records = [], []
+            problems += res.problems
+            crop = res.crop
+            if not res.records or crop is None:
                 continue
-            crop, split = crop_of[res.name], split_of[res.name]
-            group = group_of(crop.name, crop.source)
+            split, group = res.split, group_of(crop.name, crop.source)
             summary.crops[split] += 1
             groups[split].add(group)
-            arrays: list[np.ndarray | None] = list(res.arrays) or [None] * len(res.outputs)
-            for o, arr in zip(res.outputs, arrays, strict=True):
-                writer.add(o, arr)
+            for recs in res.records:
+                writer.write(split, recs)
                 summary.outputs[split] += 1
-                if o.rotation == 0 and not o.variant and not o.mirrored:
-                    mean.add(o)
+            if res.shape:
+                mean.add(res.shape)
             for rel, digest, size in res.files:
-                stage_manifest.write(json.dumps([rel, digest, size]) + "\n")
+                stage_manifest.write(f'[{json.dumps(rel)}, "{digest}", {size}]\n')
             inputs.write(f"{_csv(crop.name)},{_csv(group)},{bucket(group, cfg.salt)},{split},"
                          f"{res.digest},{crop.annotation_sha256}\n")
     bar.close()
@@ -472,10 +516,10 @@ class _MeanShape:
     def __init__(self, k: int) -> None:
         self.sum, self.n = np.zeros((k, 2)), np.zeros(k)
 
-    def add(self, o: export.Output) -> None:
-        for i, ((x, y), v) in enumerate(zip(o.keypoints, o.visibility, strict=True)):
+    def add(self, shape: Sequence[tuple[float, float, int]]) -> None:
+        for i, (x, y, v) in enumerate(shape):
             if v:
-                self.sum[i] += (x / o.width, y / o.height)
+                self.sum[i] += (x, y)
                 self.n[i] += 1
 
     def picture(self, names: Sequence[str]) -> bytes:
@@ -514,9 +558,14 @@ def _manifest(stage: Path, cfg: BuildConfig, summary: Summary, names: Sequence[s
     with open(known) as f:
         for line in f:
             listed.add(json.loads(line)[0])
-    extra = sorted(str(p.relative_to(stage)) for p in stage.rglob("*")
-                   if p.is_file() and p.name != ".manifest-files"
-                   and str(p.relative_to(stage)) not in listed)
+    extra = []
+    for folder, _, files in os.walk(stage):
+        rel_dir = os.path.relpath(folder, stage)
+        for name in files:
+            rel = name if rel_dir == "." else f"{rel_dir}/{name}"
+            if rel not in listed and rel != ".manifest-files":
+                extra.append(rel)
+    extra.sort()
     head = {
         "name": cfg.title,
         "tool": f"conedata {__version__}",

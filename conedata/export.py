@@ -76,10 +76,6 @@ def image_paths(formats: Sequence[str], split: str, file: str) -> list[str]:
     return [where[f] for f in FORMATS if f in formats and f in where]
 
 
-def _r(v: float) -> float:
-    return round(float(v), DECIMALS) + 0.0  # + 0.0 turns -0.0 into 0.0
-
-
 def label_files(out: Output, formats: Sequence[str]) -> dict[str, bytes]:
     """The per-image label files (YOLO txt, legacy JSON) of one output."""
     files: dict[str, bytes] = {}
@@ -94,7 +90,7 @@ def label_files(out: Output, formats: Sequence[str]) -> dict[str, bytes]:
         files[f"yolo/labels/{out.split}/{out.id}.txt"] = (" ".join(parts) + "\n").encode()
     if "legacy" in formats:
         ann = {
-            "keypoints": [[_r(x), _r(y)] for x, y in out.keypoints],
+            "keypoints": [[float(_num(x)), float(_num(y))] for x, y in out.keypoints],
             "status": "labeled",
             "visibility": list(out.visibility),
             "width": out.width,
@@ -145,6 +141,70 @@ def csv_schema(num_points: int, names: Sequence[str]) -> list[dict[str, str]]:
     return fields
 
 
+def _csv_row(values: Sequence[Any]) -> str:
+    buf = io.StringIO()
+    csv.writer(buf, lineterminator="\n").writerow(values)
+    return buf.getvalue()
+
+
+def _cell(v: str) -> str:
+    return '"' + v.replace('"', '""') + '"' if any(c in v for c in ',"\n\r') else v
+
+
+def _num(v: float) -> str:
+    """A coordinate as text: at most DECIMALS places, no trailing zeros, never -0."""
+    text = f"{v + 0.0:.{DECIMALS}f}".rstrip("0").rstrip(".")
+    return "0" if text in ("-0", "") else text
+
+
+def records(out: Output, formats: Sequence[str], rgb: np.ndarray | None = None) -> list[tuple[str, bytes]]:
+    """The lines one output adds to the aggregate files, as (stream, bytes).
+
+    Pure, so worker processes build them and the main process only appends bytes. COCO lines
+    are staged without their ids: the writer numbers them in release order when assembling.
+    Numbers are written as text by hand: this runs once per output image and json/csv
+    machinery was a fifth of the per-crop cost [measured].
+    """
+    s = out.split
+    xy = [(_num(x), _num(y)) for x, y in out.keypoints]
+    vis = [str(v) for v in out.visibility]
+    recs: list[tuple[str, bytes]] = []
+    if "native" in formats:
+        row = [out.id, f"images/{out.file}", s, _cell(out.source), out.color, str(out.rotation),
+               str(out.width), str(out.height), *[c for p in xy for c in p], *vis,
+               _cell(out.crop), str(out.variant), "true" if out.mirrored else "false",
+               _cell(out.labeler)]
+        recs.append((f"native/{s}/labels.csv", (",".join(row) + "\n").encode()))
+        pts = ", ".join(f"[{x}, {y}]" for x, y in xy)
+        line = (f'{{"id": {json.dumps(out.id)}, "image": {json.dumps("images/" + out.file)}, '
+                f'"split": "{s}", "source": {json.dumps(out.source)}, '
+                f'"crop": {json.dumps(out.crop)}, "color": "{out.color}", '
+                f'"labeler": {json.dumps(out.labeler)}, "rotation": {out.rotation}, '
+                f'"variant": {out.variant}, "mirrored": {"true" if out.mirrored else "false"}, '
+                f'"width": {out.width}, "height": {out.height}, "keypoints": [{pts}], '
+                f'"visibility": [{", ".join(vis)}]}}\n')
+        recs.append((f"native/{s}/labels.jsonl", line.encode()))
+    if "coco" in formats:
+        img = f'{{"file_name": {json.dumps(out.file)}, "width": {out.width}, "height": {out.height}}}\n'
+        flat = ", ".join(f"{x}, {y}, {v}" if v != "0" else "0, 0, 0"
+                         for (x, y), v in zip(xy, vis, strict=True))
+        ann = (f'{{"category_id": 1, "keypoints": [{flat}], '
+               f'"num_keypoints": {sum(1 for v in out.visibility if v)}, '
+               f'"bbox": [0, 0, {out.width}, {out.height}], "area": {out.width * out.height}, '
+               f'"iscrowd": 0, "attributes": {{"color": "{out.color}", '
+               f'"source": {json.dumps(out.source)}, "rotation": {out.rotation}}}}}\n')
+        recs.append((f".stage/coco-{s}-images", img.encode()))
+        recs.append((f".stage/coco-{s}-annotations", ann.encode()))
+    if "legacy" in formats:
+        recs.append((f"legacy/splits/{s}.txt", (out.file + "\n").encode()))
+    if "npz" in formats and rgb is not None:
+        recs.append((f".stage/npz-{s}-images", np.ascontiguousarray(rgb, np.uint8).tobytes()))
+        recs.append((f".stage/npz-{s}-keypoints", np.asarray(out.keypoints, "<f4").tobytes()))
+        recs.append((f".stage/npz-{s}-visibility", np.asarray(out.visibility, "u1").tobytes()))
+        recs.append((f".stage/npz-{s}-ids", (out.id + "\n").encode()))
+    return recs
+
+
 class Writer:
     """The aggregate files of a release, streamed split by split as outputs arrive."""
 
@@ -154,8 +214,6 @@ class Writer:
         self.license = license_name
         self.counts = {s: 0 for s in SPLITS}
         self._files: dict[str, BinaryIO] = {}
-        self._csv: dict[str, Any] = {}
-        self._ann_id = 0
 
     def _open(self, rel: str) -> BinaryIO:
         f = self._files.get(rel)
@@ -163,55 +221,22 @@ class Writer:
             path = self.root / rel
             path.parent.mkdir(parents=True, exist_ok=True)
             f = self._files[rel] = open(path, "wb")  # noqa: SIM115 - closed in finish()
+            if rel.endswith("labels.csv"):
+                f.write(_csv_row(csv_columns(len(self.names))).encode())
         return f
 
     def add(self, out: Output, rgb: np.ndarray | None = None) -> None:
         """Record one output (its image files are already written by the worker)."""
-        s = out.split
-        self.counts[s] += 1
-        self._ann_id += 1
-        pts = [[_r(x), _r(y)] for x, y in out.keypoints]
-        if "native" in self.formats:
-            if s not in self._csv:
-                text = io.TextIOWrapper(self._open(f"native/{s}/labels.csv"), newline="", encoding="utf-8")
-                self._csv[s] = (text, csv.writer(text, lineterminator="\n"))
-                self._csv[s][1].writerow(csv_columns(len(self.names)))
-            row = [out.id, f"images/{out.file}", s, out.source, out.color, out.rotation, out.width,
-                   out.height, *[c for p in pts for c in p], *out.visibility, out.crop, out.variant,
-                   str(out.mirrored).lower(), out.labeler]
-            self._csv[s][1].writerow(row)
-            line = {"id": out.id, "image": f"images/{out.file}", "split": s, "source": out.source,
-                    "crop": out.crop, "color": out.color, "labeler": out.labeler,
-                    "rotation": out.rotation, "variant": out.variant, "mirrored": out.mirrored,
-                    "width": out.width, "height": out.height, "keypoints": pts,
-                    "visibility": list(out.visibility)}
-            self._open(f"native/{s}/labels.jsonl").write((json.dumps(line) + "\n").encode())
-        if "coco" in self.formats:
-            image_id = self.counts[s]
-            img = {"id": image_id, "file_name": out.file, "width": out.width, "height": out.height}
-            flat: list[float] = []
-            for (x, y), v in zip(pts, out.visibility, strict=True):
-                flat += [x, y, v] if v else [0, 0, 0]
-            ann = {"id": image_id, "image_id": image_id, "category_id": 1, "keypoints": flat,
-                   "num_keypoints": sum(1 for v in out.visibility if v),
-                   "bbox": [0, 0, out.width, out.height], "area": out.width * out.height,
-                   "iscrowd": 0, "attributes": {"color": out.color, "source": out.source,
-                                                "rotation": out.rotation}}
-            self._open(f".stage/coco-{s}-images").write((json.dumps(img) + "\n").encode())
-            self._open(f".stage/coco-{s}-annotations").write((json.dumps(ann) + "\n").encode())
-        if "legacy" in self.formats:
-            self._open(f"legacy/splits/{s}.txt").write((out.file + "\n").encode())
-        if "npz" in self.formats and rgb is not None:
-            self._open(f".stage/npz-{s}-images").write(np.ascontiguousarray(rgb, np.uint8).tobytes())
-            self._open(f".stage/npz-{s}-keypoints").write(np.asarray(out.keypoints, "<f4").tobytes())
-            self._open(f".stage/npz-{s}-visibility").write(np.asarray(out.visibility, "u1").tobytes())
-            self._open(f".stage/npz-{s}-ids").write((out.id + "\n").encode())
+        self.write(out.split, records(out, self.formats, rgb))
+
+    def write(self, split: str, recs: Iterable[tuple[str, bytes]]) -> None:
+        """Append one output's records."""
+        self.counts[split] += 1
+        for rel, data in recs:
+            self._open(rel).write(data)
 
     def finish(self) -> None:
         """Close the streams and assemble COCO JSON, npz and YOLO's data.yaml."""
-        for text, _ in self._csv.values():
-            text.flush()
-            text.detach()
         for f in self._files.values():
             f.close()
         for s in SPLITS:
@@ -251,7 +276,10 @@ class Writer:
                 if stage.exists():
                     with open(stage, "rb") as src:
                         for i, line in enumerate(src):
-                            f.write((b",\n" if i else b"\n") + line.rstrip(b"\n"))
+                            ids = b'{"id": %d, ' % (i + 1)
+                            if part == "annotations":
+                                ids += b'"image_id": %d, ' % (i + 1)
+                            f.write((b",\n" if i else b"\n") + ids + line[1:].rstrip(b"\n"))
                 f.write(b"]")
             f.write(b', "categories": ' + json.dumps(categories).encode() + b"}\n")
 

@@ -162,60 +162,88 @@ def parse(key: str, data: bytes) -> Annotation | Problem:
         return Problem(reason, key, "; ".join(format_errors(e)))
 
 
-def scan(store: Store, *, threads: int = THREADS, progress: Callable[[int], None] | None = None) -> Scan:
-    """List the store and read every annotation (concurrently); no image is read yet."""
-    out = Scan()
+@dataclass
+class Listing:
+    """What listing alone tells: images and their sizes, annotated names, name-level problems."""
+
+    images: dict[str, int] = field(default_factory=dict)  # name -> size in bytes
+    annotated: list[str] = field(default_factory=list)  # names with annotations/<name>.json
+    collisions: dict[str, str] = field(default_factory=dict)  # name -> the name it collides with
+    problems: list[Problem] = field(default_factory=list)
+
+
+def listing(store: Store) -> Listing:
+    """List cone_img/ and annotations/ (no object is read)."""
+    out = Listing()
     for entry in store.entries("cone_img/"):
         out.images[entry.key[len("cone_img/"):]] = entry.size
-    ann_keys = []
     for key in store.list("annotations/"):
         name = key[len("annotations/"):]
         if not name.endswith(".json") or "/" in name:
             out.problems.append(Problem("stray_file", key, "not named annotations/<image>.json"))
             continue
-        ann_keys.append(key)
-    out.annotations = len(ann_keys)
-    labelled = set()
+        out.annotated.append(name[:-len(".json")])
+    out.annotated.sort()
+    labelled = set(out.annotated)
     stems: dict[str, str] = {}
-    for key, data in zip(ann_keys, bounded_map(lambda k: _get(store, k), ann_keys, threads),
-                         strict=True):
+    for name in out.annotated:
+        if name in out.images:
+            stem = name.rsplit(".", 1)[0]
+            if stem in stems:
+                out.collisions[name] = stems[stem]
+            stems.setdefault(stem, name)
+    out.problems += [Problem("unlabelled", f"cone_img/{n}", "no annotation")
+                     for n in out.images if n not in labelled]
+    return out
+
+
+def read_crop(name: str, data: bytes | Exception, images: dict[str, int] | set[str],
+              collisions: dict[str, str]) -> tuple[str | None, Crop | Problem]:
+    """(status, crop or the problem that keeps it out) for annotations/<name>.json."""
+    key = f"annotations/{name}.json"
+    if isinstance(data, Exception):
+        return None, Problem("unreadable", key, str(data))
+    ann = parse(key, data)
+    if isinstance(ann, Problem):
+        return None, ann
+    if ann.status == "rejected":
+        return "rejected", Problem(f"rejected:{ann.reject_reason}", key, ann.reject_reason or "")
+    if name not in images:
+        return ann.status, Problem("missing_image", key, f"no cone_img/{name} in the store")
+    if name in collisions:
+        return ann.status, Problem("name_collision", key,
+                                   f"{name} and {collisions[name]} would share release names")
+    return ann.status, Crop(
+        name=name,
+        source=ann.source,
+        color=ann.color,
+        labeler=ann.labeler,
+        keypoints=tuple((float(x), float(y)) for x, y in ann.keypoints or ()),
+        visibility=tuple(int(v) for v in ann.visibility or ()),
+        width=ann.width,
+        height=ann.height,
+        annotation_sha256=hashlib.sha256(data).hexdigest(),
+    )
+
+
+def scan(store: Store, *, threads: int = THREADS, progress: Callable[[int], None] | None = None) -> Scan:
+    """List the store and read every annotation (concurrently); no image is read yet."""
+    lst = listing(store)
+    out = Scan(images=lst.images, problems=list(lst.problems), annotations=len(lst.annotated))
+    labelled = set(lst.annotated)
+    out.unlabelled = [n for n in lst.images if n not in labelled]
+    keys = [f"annotations/{n}.json" for n in lst.annotated]
+    for name, data in zip(lst.annotated, bounded_map(lambda k: _get(store, k), keys, threads),
+                          strict=True):
         if progress:
             progress(1)
-        name = key[len("annotations/"):-len(".json")]
-        labelled.add(name)
-        if isinstance(data, StoreError):
-            out.problems.append(Problem("unreadable", key, str(data)))
-            continue
-        ann = parse(key, data)
-        if isinstance(ann, Problem):
-            out.problems.append(ann)
-            continue
-        out.statuses[ann.status] += 1
-        if ann.status == "rejected":
-            out.problems.append(Problem(f"rejected:{ann.reject_reason}", key, ann.reject_reason or ""))
-            continue
-        if name not in out.images:
-            out.problems.append(Problem("missing_image", key, f"no cone_img/{name} in the store"))
-            continue
-        stem = name.rsplit(".", 1)[0]
-        if stem in stems:
-            out.problems.append(Problem(
-                "name_collision", key, f"{name} and {stems[stem]} would share release names"))
-            continue
-        stems[stem] = name
-        out.crops.append(Crop(
-            name=name,
-            source=ann.source,
-            color=ann.color,
-            labeler=ann.labeler,
-            keypoints=tuple((float(x), float(y)) for x, y in ann.keypoints or ()),
-            visibility=tuple(int(v) for v in ann.visibility or ()),
-            width=ann.width,
-            height=ann.height,
-            annotation_sha256=hashlib.sha256(data).hexdigest(),
-        ))
-    out.unlabelled = [n for n in out.images if n not in labelled]
-    out.problems += [Problem("unlabelled", f"cone_img/{n}", "no annotation") for n in out.unlabelled]
+        status, item = read_crop(name, data, lst.images, lst.collisions)
+        if status:
+            out.statuses[status] += 1
+        if isinstance(item, Problem):
+            out.problems.append(item)
+        else:
+            out.crops.append(item)
     return out
 
 
