@@ -137,6 +137,30 @@ def build(store_url: str, endpoint_url: str | None, out: str, config_file: str |
     click.echo(summary.table())
 
 
+@main.command("copy")
+@click.argument("src")
+@click.argument("dst")
+@endpoint_option
+@click.option("--dst-endpoint-url", default=None, help="S3 endpoint of DST if it differs.")
+@click.option("--prefix", default="", help="Copy only keys under this prefix.")
+@clear_errors
+def copy_cmd(src: str, dst: str, endpoint_url: str | None, dst_endpoint_url: str | None,
+             prefix: str) -> None:
+    """Copy store SRC to store DST (folder or s3://), skipping identical objects."""
+    from tqdm import tqdm
+
+    from conedata.copy import copy
+    from conedata.storage import open_store
+
+    source = open_store(src, endpoint_url)
+    target = open_store(dst, dst_endpoint_url or endpoint_url)
+    with tqdm(desc="copy", unit="obj") as bar:
+        result = copy(source, target, prefix=prefix, progress=bar.update)
+    click.echo(result.summary())
+    if result.failed:
+        raise SystemExit(1)
+
+
 # ---- end of dataset pipeline ----------------------------------------------------------------
 
 
