@@ -161,6 +161,29 @@ def copy_cmd(src: str, dst: str, endpoint_url: str | None, dst_endpoint_url: str
         raise SystemExit(1)
 
 
+@main.command("crop")
+@click.argument("frames", type=click.Path(exists=True, file_okay=False))
+@click.option("--labels", type=click.Choice(["yolo", "supervisely"]), required=True,
+              help="YOLO txt beside/under labels/, or FSOCO's Supervisely img/ + ann/.")
+@store_option
+@endpoint_option
+@click.option("--pad", type=click.FloatRange(0, 1), default=0.1, show_default=True,
+              help="Margin added on each side, as a fraction of the box.")
+@click.option("--classes", default=",".join(("blue_cone", "yellow_cone", "orange_cone",
+              "large_orange_cone", "unknown_cone")), show_default=True,
+              help="YOLO class ids in order, as FSOCO class names.")
+@clear_errors
+def crop_cmd(frames: str, labels: str, store_url: str, endpoint_url: str | None, pad: float,
+             classes: str) -> None:
+    """Cut cone crops out of camera FRAMES into the store."""
+    from conedata.crop import crop_frames
+    from conedata.storage import open_store
+
+    stats = crop_frames(frames, labels, open_store(store_url, endpoint_url), pad=pad,
+                        classes=classes.split(","), progress=True)
+    click.echo(stats.summary())
+
+
 # ---- end of dataset pipeline ----------------------------------------------------------------
 
 

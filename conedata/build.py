@@ -198,6 +198,7 @@ class Item:
     name: str
     image_size: int | None  # None: no image in the store
     collides_with: str | None
+    has_meta: bool = False  # crops/<name>.json from `conedata crop`
 
 
 @dataclass(frozen=True)
@@ -237,6 +238,8 @@ def _load(store: Store, item: Item, cfg: BuildConfig) -> tuple[CropResult, bytes
     if isinstance(got, Problem):
         res.problems.append(got)
         return res, None
+    if item.has_meta and (got.source is None or got.color is None):
+        got = _with_crop_meta(store, got)
     res.crop = got
     res.split = split_of_bucket(bucket(group_of(got.name, got.source), cfg.salt), cfg.split)
     if (item.image_size or 0) > filters.MAX_BYTES:
@@ -247,6 +250,18 @@ def _load(store: Store, item: Item, cfg: BuildConfig) -> tuple[CropResult, bytes
         res.problems.append(Problem("unreadable", got.image_key, f"{type(data).__name__}: {data}"))
         return res, None
     return res, data
+
+
+def _with_crop_meta(store: Store, crop: Crop) -> Crop:
+    """Fill a crop's missing source/colour from the record `conedata crop` left beside it."""
+    data = _fetch(store, f"crops/{crop.name}.json")
+    try:
+        meta = json.loads(data) if isinstance(data, bytes) else {}
+    except ValueError:
+        meta = {}
+    source = crop.source or (meta.get("source") if isinstance(meta.get("source"), str) else None)
+    color = crop.color or (meta.get("color") if meta.get("color") in CONE_COLORS else None)
+    return replace(crop, source=source, color=color)
 
 
 def process_chunk(task: Task, store: Store | None = None) -> list[CropResult]:
@@ -425,7 +440,8 @@ def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
     problems = list(lst.problems)
     # Each worker reads the annotation, places the crop's group in its split (a pure function
     # of salt and group, so before and independent of any augmentation) and renders it.
-    items = [Item(n, lst.images.get(n), lst.collisions.get(n)) for n in lst.annotated]
+    items = [Item(n, lst.images.get(n), lst.collisions.get(n), n in lst.crop_meta)
+             for n in lst.annotated]
     _, names, _, _ = export.keypoint_layout(cfg.keypoints)
     for s in SPLITS:
         for rel in export.image_paths(cfg.formats, s, "x"):

@@ -169,6 +169,7 @@ class Listing:
     images: dict[str, int] = field(default_factory=dict)  # name -> size in bytes
     annotated: list[str] = field(default_factory=list)  # names with annotations/<name>.json
     collisions: dict[str, str] = field(default_factory=dict)  # name -> the name it collides with
+    crop_meta: set[str] = field(default_factory=set)  # names with crops/<name>.json (conedata crop)
     problems: list[Problem] = field(default_factory=list)
 
 
@@ -184,6 +185,7 @@ def listing(store: Store) -> Listing:
             continue
         out.annotated.append(name[:-len(".json")])
     out.annotated.sort()
+    out.crop_meta = {k[len("crops/"):-len(".json")] for k in store.list("crops/") if k.endswith(".json")}
     labelled = set(out.annotated)
     stems: dict[str, str] = {}
     for name in out.annotated:
