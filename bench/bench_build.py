@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -74,8 +75,14 @@ def tree_rss(pid: int) -> int:
     return total
 
 
-def run(cmd: list[str], env: dict[str, str] | None = None) -> tuple[float, int]:
-    """Wall time and peak tree RSS of a command."""
+def child_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def run(cmd: list[str], env: dict[str, str] | None = None) -> tuple[float, int, float]:
+    """Wall time, peak tree RSS and CPU seconds of a command."""
+    cpu = child_cpu()
     t = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env)
     peak = [0]
@@ -92,7 +99,7 @@ def run(cmd: list[str], env: dict[str, str] | None = None) -> tuple[float, int]:
     th.join()
     if proc.returncode:
         raise SystemExit(f"{cmd} failed:\n{out.decode()}")
-    return wall, peak[0]
+    return wall, peak[0], child_cpu() - cpu
 
 
 def _floor_chunk(args: tuple[str, list[str], str]) -> int:
@@ -113,31 +120,35 @@ def _floor_chunk(args: tuple[str, list[str], str]) -> int:
     return n
 
 
-def floor(root: Path, out: Path) -> float:
-    """The bare decode/rotate/resize/encode/write loop on all cores."""
+def floor(root: Path, out: Path) -> tuple[float, float]:
+    """Wall and CPU seconds of the bare decode/rotate/resize/encode/write loop on all cores."""
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
+    cpu = child_cpu()
     t = time.perf_counter()
     names = sorted(os.listdir(root / "cone_img"))
     chunks = [(str(root), names[i:i + 64], str(out)) for i in range(0, len(names), 64)]
     with ProcessPoolExecutor(os.cpu_count()) as pool:
         sum(pool.map(_floor_chunk, chunks))
     wall = time.perf_counter() - t
+    cpu = child_cpu() - cpu
     shutil.rmtree(out, ignore_errors=True)
-    return wall
+    return wall, cpu
 
 
 def bench_local(count: int) -> None:
     root = cached_store(count)
     out = Path(f"/tmp/conedata-bench-out-{count}")
-    f = floor(root, Path(f"/tmp/conedata-bench-floor-{count}"))
+    f, fcpu = floor(root, Path(f"/tmp/conedata-bench-floor-{count}"))
     shutil.rmtree(out, ignore_errors=True)
-    wall, peak = run([CONEDATA, "build", "--store", str(root), "--out", str(out), *FLAGS])
+    wall, peak, cpu = run([CONEDATA, "build", "--store", str(root), "--out", str(out), *FLAGS])
     n = json.loads((out / "manifest.json").read_text())["split"]["outputs"]
-    print(f"folder store, {count} crops -> {sum(n.values())} images, {os.cpu_count()} cores")
-    print(f"  conedata build   {wall:6.1f} s   peak memory {peak / 2**20:5.0f} MB")
-    print(f"  floor            {f:6.1f} s")
-    print(f"  ratio            {wall / f:6.2f}   (target <= 1.3, build < 15 s, memory < 400 MB)")
+    print(f"folder store, {count} crops -> {sum(n.values())} images, {os.cpu_count()} cores, "
+          f"load average {os.getloadavg()[0]:.1f}")
+    print(f"  conedata build   {wall:6.1f} s wall {cpu:6.1f} s CPU   peak memory {peak / 2**20:5.0f} MB")
+    print(f"  floor            {f:6.1f} s wall {fcpu:6.1f} s CPU")
+    print(f"  ratio            {wall / f:6.2f} wall {cpu / fcpu:6.2f} CPU   "
+          "(target <= 1.3, build < 15 s, memory < 400 MB)")
     shutil.rmtree(out, ignore_errors=True)
 
 
@@ -158,13 +169,14 @@ def bench_s3(count: int) -> None:
                                                      Body=(root / k).read_bytes()), keys, 32))
         print(f"S3 store (SeaweedFS on loopback), {count} crops: upload {time.perf_counter() - t:.1f} s")
         out = Path(f"/tmp/conedata-bench-out-s3-{count}")
-        f = floor(root, Path(f"/tmp/conedata-bench-floor-{count}"))
+        f, fcpu = floor(root, Path(f"/tmp/conedata-bench-floor-{count}"))
         shutil.rmtree(out, ignore_errors=True)
-        wall, peak = run([CONEDATA, "build", "--store", "s3://bench/ds", "--endpoint-url", endpoint,
-                          "--out", str(out), *FLAGS], env=env)
-        print(f"  conedata build   {wall:6.1f} s   peak memory {peak / 2**20:5.0f} MB")
-        print(f"  floor (folder)   {f:6.1f} s")
-        print(f"  ratio            {wall / f:6.2f}")
+        wall, peak, cpu = run([CONEDATA, "build", "--store", "s3://bench/ds", "--endpoint-url",
+                               endpoint, "--out", str(out), *FLAGS], env=env)
+        print(f"  conedata build   {wall:6.1f} s wall {cpu:6.1f} s CPU   peak memory {peak / 2**20:5.0f} MB"
+              "  (CPU excludes the S3 server's)")
+        print(f"  floor (folder)   {f:6.1f} s wall {fcpu:6.1f} s CPU")
+        print(f"  ratio            {wall / f:6.2f} wall")
         shutil.rmtree(out, ignore_errors=True)
 
 

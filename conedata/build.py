@@ -188,8 +188,10 @@ class CropResult:
     split: str = ""
     digest: str | None = None
     problems: list[Problem] = field(default_factory=list)
-    files: list[tuple[str, str, int]] = field(default_factory=list)  # (path, sha256, size)
-    records: list[list[tuple[str, bytes]]] = field(default_factory=list)  # per output
+    files: list[str] = field(default_factory=list)  # written by the worker, release-relative
+    manifest: str = ""  # their manifest.json entries, pre-rendered
+    records: dict[str, bytes] = field(default_factory=dict)  # aggregate-file bytes by stream
+    outputs: int = 0
     shape: list[tuple[float, float, int]] | None = None  # unrotated points / size, visibility
 
 
@@ -339,16 +341,20 @@ def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Seq
                 except OSError:
                     with open(base + rel, "wb") as f:
                         f.write(jpeg)
-            res.files.append((rel, digest, len(jpeg)))
+            res.files.append(rel)
+            res.manifest += _entry(rel, digest, len(jpeg))
         for rel, data in export.label_files(out, cfg.formats).items():
             with open(base + rel, "wb") as f:
                 f.write(data)
-            res.files.append((rel, hashlib.sha256(data).hexdigest(), len(data)))
+            res.files.append(rel)
+            res.manifest += _entry(rel, hashlib.sha256(data).hexdigest(), len(data))
         if rotation == 0 and not variant and not mirrored:
             res.shape = [(x / out.width, y / out.height, v)
                          for (x, y), v in zip(out.keypoints, out.visibility, strict=True)]
         rgb = cv2.cvtColor(out_img, cv2.COLOR_BGR2RGB) if "npz" in cfg.formats else None
-        res.records.append(export.records(out, cfg.formats, rgb))
+        for stream, data in export.records(out, cfg.formats, rgb):
+            res.records[stream] = res.records.get(stream, b"") + data
+        res.outputs += 1
 
 
 def _run(tasks: list[Task], store: Store, workers: int) -> Iterator[list[CropResult]]:
@@ -469,9 +475,9 @@ def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
             dup = dups.see(res.name, res.digest) if res.digest and not failed else None
             if dup:
                 res.problems = [dup]
-                for rel, _, _ in res.files:
+                for rel in res.files:
                     (stage / rel).unlink()
-                res.files, res.records = [], []
+                res.files, res.records, res.manifest, res.outputs = [], {}, "", 0
             problems += res.problems
             crop = res.crop
             if not res.records or crop is None:
@@ -479,13 +485,11 @@ def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
             split, group = res.split, group_of(crop.name, crop.source)
             summary.crops[split] += 1
             groups[split].add(group)
-            for recs in res.records:
-                writer.write(split, recs)
-                summary.outputs[split] += 1
+            writer.write(split, res.records.items(), res.outputs)
+            summary.outputs[split] += res.outputs
             if res.shape:
                 mean.add(res.shape)
-            for rel, digest, size in res.files:
-                stage_manifest.write(f'[{json.dumps(rel)}, "{digest}", {size}]\n')
+            stage_manifest.write(res.manifest)
             inputs.write(f"{_csv(crop.name)},{_csv(group)},{bucket(group, cfg.salt)},{split},"
                          f"{res.digest},{crop.annotation_sha256}\n")
     bar.close()
@@ -568,18 +572,29 @@ def versions() -> dict[str, str]:
             "platform": sys.platform}
 
 
+def _entry(rel: str, digest: str, size: int) -> str:
+    """One line of manifest.json's "files" object, comma first (the assembler drops the first)."""
+    return f',\n    {json.dumps(rel)}: {{"sha256": "{digest}", "size": {size}}}'
+
+
+def _worker_dirs(formats: Sequence[str]) -> set[str]:
+    """Folders only workers write (their files are already in the staged manifest)."""
+    dirs = {"legacy/cone_img", "legacy/annotations"}
+    for s in SPLITS:
+        dirs |= {f"native/{s}/images", f"coco/images/{s}", f"yolo/images/{s}", f"yolo/labels/{s}"}
+    return dirs
+
+
 def _manifest(stage: Path, cfg: BuildConfig, summary: Summary, names: Sequence[str]) -> None:
-    known = stage / ".manifest-files"
-    listed: set[str] = set()
-    with open(known) as f:
-        for line in f:
-            listed.add(json.loads(line)[0])
+    staged = stage / ".manifest-files"
+    skip = _worker_dirs(cfg.formats)
     extra = []
-    for folder, _, files in os.walk(stage):
+    for folder, dirs, files in os.walk(stage):
         rel_dir = os.path.relpath(folder, stage)
+        dirs[:] = [d for d in dirs if os.path.normpath(os.path.join(rel_dir, d)) not in skip]
         for name in files:
             rel = name if rel_dir == "." else f"{rel_dir}/{name}"
-            if rel not in listed and rel != ".manifest-files":
+            if rel != ".manifest-files":
                 extra.append(rel)
     extra.sort()
     head = {
@@ -603,20 +618,15 @@ def _manifest(stage: Path, cfg: BuildConfig, summary: Summary, names: Sequence[s
     }
     with open(stage / "manifest.json", "w") as dst:
         dst.write(json.dumps(head, indent=2)[:-2] + ',\n  "files": {')
-        first = True
-        with open(known) as f:
-            entries = (json.loads(line) for line in f)
-            for rel, digest, size in entries:
-                dst.write(("\n" if first else ",\n") + f'    {json.dumps(rel)}: '
-                          f'{{"sha256": "{digest}", "size": {size}}}')
-                first = False
-        for rel in extra:
-            p = stage / rel
-            dst.write(("\n" if first else ",\n") + f'    {json.dumps(rel)}: '
-                      f'{{"sha256": "{export.sha256_file(p)}", "size": {p.stat().st_size}}}')
-            first = False
+        with open(staged) as src:
+            first = src.read(1)  # the comma of the first entry
+            if first:
+                shutil.copyfileobj(src, dst, 1 << 20)
+        for i, rel in enumerate(extra):
+            entry = _entry(rel, export.sha256_file(stage / rel), (stage / rel).stat().st_size)
+            dst.write(entry[1:] if i == 0 and not first else entry)
         dst.write("\n  }\n}\n")
-    known.unlink()
+    staged.unlink()
 
 
 def _readme(cfg: BuildConfig, summary: Summary, names: Sequence[str], short: bool = False) -> str:

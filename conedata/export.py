@@ -166,7 +166,10 @@ def records(out: Output, formats: Sequence[str], rgb: np.ndarray | None = None) 
     machinery was a fifth of the per-crop cost [measured].
     """
     s = out.split
-    xy = [(_num(x), _num(y)) for x, y in out.keypoints]
+    # + 0.0 turns -0.0 into 0.0; str() of a float is its shortest round-trip form.
+    rounded = np.round(np.asarray(out.keypoints, np.float64), DECIMALS) + 0.0
+    flat_xy = [str(v) for v in rounded.ravel().tolist()]
+    xy = list(zip(flat_xy[::2], flat_xy[1::2], strict=True))
     vis = [str(v) for v in out.visibility]
     recs: list[tuple[str, bytes]] = []
     if "native" in formats:
@@ -229,9 +232,9 @@ class Writer:
         """Record one output (its image files are already written by the worker)."""
         self.write(out.split, records(out, self.formats, rgb))
 
-    def write(self, split: str, recs: Iterable[tuple[str, bytes]]) -> None:
-        """Append one output's records."""
-        self.counts[split] += 1
+    def write(self, split: str, recs: Iterable[tuple[str, bytes]], outputs: int = 1) -> None:
+        """Append the records of `outputs` outputs of one split."""
+        self.counts[split] += outputs
         for rel, data in recs:
             self._open(rel).write(data)
 
