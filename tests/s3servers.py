@@ -84,6 +84,8 @@ def seaweedfs(timeout: float = 60) -> Iterator[str]:
         f"-master.port={ports['master']}", f"-volume.port={ports['volume']}",
         f"-filer.port={ports['filer']}", "-s3", f"-s3.port={ports['s3']}",
         "-master.volumeSizeLimitMB=64", "-volume.max=0", "-master.telemetry=false",
+        # Fixed default ports would clash when two servers run at once (tests + bench).
+        "-s3.port.iceberg=0", "-s3.port.lance=0",
     ]
     with open(log, "wb") as out:
         proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT,
