@@ -184,6 +184,23 @@ def crop_cmd(frames: str, labels: str, store_url: str, endpoint_url: str | None,
     click.echo(stats.summary())
 
 
+@main.command("report")
+@store_option
+@endpoint_option
+@click.option("--release", type=click.Path(exists=True, file_okay=False),
+              help="Report on a release folder instead of a store.")
+@click.option("--out", type=click.Path(dir_okay=False), default="report.html", show_default=True)
+@clear_errors
+def report_cmd(store_url: str, endpoint_url: str | None, release: str | None, out: str) -> None:
+    """Write a self-contained HTML report on a store or a release."""
+    from conedata import report
+    from conedata.storage import open_store
+
+    data = report.from_release(release) if release else report.from_store(
+        open_store(store_url, endpoint_url))
+    click.echo(f"wrote {report.write(data, out)}")
+
+
 # ---- end of dataset pipeline ----------------------------------------------------------------
 
 

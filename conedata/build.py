@@ -192,6 +192,7 @@ class CropResult:
     manifest: str = ""  # their manifest.json entries, pre-rendered
     records: dict[str, bytes] = field(default_factory=dict)  # aggregate-file bytes by stream
     outputs: int = 0
+    size: tuple[int, int] = (0, 0)  # the crop's width and height
     shape: list[tuple[float, float, int]] | None = None  # unrotated points / size, visibility
 
 
@@ -289,6 +290,7 @@ def process_chunk(task: Task, store: Store | None = None) -> list[CropResult]:
             res.problems.append(img)
             continue
         h, w = img.shape[:2]
+        res.size = (w, h)
         errors, warnings = filters.check_crop(crop, w, h)
         res.problems += errors + warnings
         if errors or (warnings and cfg.drop == "warnings"):
@@ -464,7 +466,7 @@ def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
     mean = _MeanShape(len(names))
     stage_manifest = open(stage / ".manifest-files", "w")  # noqa: SIM115 - closed below
     inputs = open(stage / "inputs.csv", "w", newline="")  # noqa: SIM115 - closed below
-    inputs.write("crop,group,bucket,split,image_sha256,annotation_sha256\n")
+    inputs.write("crop,group,bucket,split,width,height,image_sha256,annotation_sha256\n")
     bar = tqdm(total=len(items), desc="build", unit="crop", disable=not progress)
     for results in _run(tasks, store, workers):
         for res in results:
@@ -491,7 +493,7 @@ def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
                 mean.add(res.shape)
             stage_manifest.write(res.manifest)
             inputs.write(f"{_csv(crop.name)},{_csv(group)},{bucket(group, cfg.salt)},{split},"
-                         f"{res.digest},{crop.annotation_sha256}\n")
+                         f"{res.size[0]},{res.size[1]},{res.digest},{crop.annotation_sha256}\n")
     bar.close()
     inputs.close()
     writer.finish()

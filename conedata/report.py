@@ -1,0 +1,376 @@
+"""`conedata report`: one self-contained HTML page about a store or a release.
+
+Counts by split, status, reject reason, colour and labeler; the crop size histogram; the mean
+cone shape with each point's spread; a contact sheet of random crops per split with their points
+and skeleton; and a gallery of the worst geometry scores. Plots are matplotlib PNGs and crops are
+JPEGs, all embedded as base64, so the file can be mailed or attached to a pull request.
+"""
+
+from __future__ import annotations
+
+import base64
+import csv
+import html
+import io
+import json
+import random
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from conedata import filters, geometry
+from conedata.schema import CONE_COLORS, KEYPOINT_COLORS, KEYPOINT_NAMES, SKELETON
+from conedata.split import DEFAULT_SALT, SPLITS, assign, group_of
+from conedata.storage import Store
+
+SHEET = 16  # crops per split on the contact sheet
+WORST = 12
+TILE = 120
+CONE_RGB = {"blue_cone": "#2f6fd6", "yellow_cone": "#e8c31a", "orange_cone": "#f07f1a",
+            "large_orange_cone": "#c4500c", "unknown_cone": "#8a8a8a"}
+
+
+@dataclass
+class Entry:
+    """One crop (or release image) as the report sees it."""
+
+    name: str
+    split: str
+    status: str  # labeled, rejected, unlabelled
+    reason: str | None = None
+    color: str | None = None
+    labeler: str | None = None
+    width: int | None = None
+    height: int | None = None
+    points: list[tuple[float, float]] | None = None  # in the pixels of this image
+    visibility: list[int] | None = None
+    rotation: int = 0
+    load: Callable[[], bytes] | None = None
+    score: float | None = None
+    warnings: list[str] = field(default_factory=list)
+
+
+@dataclass
+class Data:
+    title: str
+    subtitle: str
+    entries: list[Entry]  # one per crop (unrotated)
+    images: list[Entry]  # what the contact sheet samples from (all outputs for a release)
+    sizes: list[tuple[int, int]]  # original crop sizes
+    notes: list[str] = field(default_factory=list)
+
+
+def from_store(store: Store, *, salt: str = DEFAULT_SALT, ratios: Sequence[int] = (70, 20, 10),
+               threads: int = filters.THREADS) -> Data:
+    """Read every annotation of a store (images only for the crops shown)."""
+    lst = filters.listing(store)
+    keys = [f"annotations/{n}.json" for n in lst.annotated]
+    entries = []
+
+    def loader(name: str) -> Callable[[], bytes]:
+        return lambda: store.get(f"cone_img/{name}")[0]
+
+    def read(key: str) -> bytes | Exception:
+        try:
+            return store.get(key)[0]
+        except Exception as e:  # shown as a problem, the report still renders
+            return e
+
+    datas = filters.bounded_map(read, keys, threads)
+    labelled = set()
+    for name, data in zip(lst.annotated, datas, strict=True):
+        labelled.add(name)
+        ann = filters.parse(f"annotations/{name}.json", data) if isinstance(data, bytes) else None
+        if ann is None or isinstance(ann, filters.Problem):
+            entries.append(Entry(name, "-", "invalid", reason=getattr(ann, "reason", "unreadable")))
+            continue
+        split = assign(group_of(name, ann.source), salt, ratios)
+        e = Entry(name, split, ann.status, reason=ann.reject_reason, color=ann.color,
+                  labeler=ann.labeler, width=ann.width, height=ann.height,
+                  load=loader(name) if name in lst.images else None)
+        if ann.status == "labeled" and ann.keypoints:
+            e.points, e.visibility = list(ann.keypoints), list(ann.visibility or [])
+        entries.append(e)
+    for name in lst.images:
+        if name not in labelled:
+            entries.append(Entry(name, assign(name, salt, ratios), "unlabelled", load=loader(name)))
+    sizes = [(e.width, e.height) for e in entries if e.width and e.height]
+    return Data(title=f"Store {store.url}", subtitle=f"{len(lst.images)} images, "
+                f"{len(lst.annotated)} annotations; splits as a build with salt {salt!r} would "
+                "assign them", entries=entries,
+                images=[e for e in entries if e.status == "labeled" and e.load], sizes=sizes,
+                notes=[f"{p.reason}: {p.key}" for p in lst.problems if p.reason == "stray_file"])
+
+
+def from_release(root: str | Path) -> Data:
+    """Read a release folder's native CSVs, inputs.csv, manifest and validation report."""
+    root = Path(root)
+    if not (root / "manifest.json").exists():
+        raise ValueError(f"{root} is not a release folder (no manifest.json)")
+    if not (root / "native").is_dir():
+        raise ValueError(f"{root} has no native format; rebuild with --formats native,...")
+    manifest = json.loads((root / "manifest.json").read_text())
+    k = len(manifest["keypoints"])
+    images, entries = [], []
+    for split in SPLITS:
+        with open(root / f"native/{split}/labels.csv", newline="") as f:
+            for r in csv.DictReader(f):
+                path = root / f"native/{split}" / r["image"]
+                e = Entry(r["id"], split, "labeled", color=r["color"], labeler=r["labeler"] or None,
+                          width=int(r["width"]), height=int(r["height"]),
+                          points=[(float(r[f"kp{i}_x"]), float(r[f"kp{i}_y"])) for i in range(k)],
+                          visibility=[int(r[f"v{i}"]) for i in range(k)],
+                          rotation=int(r["rotation"]), load=path.read_bytes)
+                images.append(e)
+                if r["rotation"] == "0" and r["variant"] == "0" and r["mirrored"] == "false":
+                    entries.append(e)
+    rep = json.loads((root / "validation.json").read_text())
+    for p in rep["problems"]:
+        if p["reason"].startswith("rejected:"):
+            entries.append(Entry(p["key"], "-", "rejected", reason=p["reason"].split(":", 1)[1]))
+        elif p["reason"] == "unlabelled":
+            entries.append(Entry(p["key"], "-", "unlabelled"))
+        elif p["severity"] == "error":
+            entries.append(Entry(p["key"], "-", "dropped", reason=p["reason"]))
+    sizes = []
+    with open(root / "inputs.csv", newline="") as f:
+        for r in csv.DictReader(f):
+            if r.get("width") and r.get("height"):
+                sizes.append((int(r["width"]), int(r["height"])))
+    cfg = manifest["config"]
+    return Data(title=f"Release {root.name}", subtitle=f"{manifest['tool']}: size {cfg['size']}, "
+                f"rotations {cfg['rotations']} on {', '.join(cfg['augment_splits'])}, split "
+                f"{cfg['split']} (salt {cfg['salt']!r})", entries=entries, images=images,
+                sizes=sizes)
+
+
+def _png(fig: Any) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return base64.b64encode(buf.getvalue()).decode()
+
+
+def _bars(ax: Any, counts: Counter[str], title: str, colors: dict[str, str] | None = None,
+          order: Sequence[str] | None = None) -> None:
+    keys = [k for k in (order or []) if k in counts] + sorted(k for k in counts if k not in (order or []))
+    vals = [counts[k] for k in keys]
+    ax.barh(keys[::-1], vals[::-1], color=[(colors or {}).get(k, "#5b7db1") for k in keys[::-1]])
+    for i, v in enumerate(vals[::-1]):
+        ax.text(v, i, f" {v}", va="center", fontsize=9)
+    ax.set_title(title, fontsize=11, loc="left")
+    ax.spines[["top", "right"]].set_visible(False)
+    ax.set_xlim(0, max(vals + [1]) * 1.18)
+    ax.tick_params(labelsize=9)
+
+
+def counts_plot(data: Data) -> str:
+    import matplotlib.pyplot as plt
+
+    crops = data.entries
+    labeled = [e for e in crops if e.status == "labeled"]
+    fig, axes = plt.subplots(2, 3, figsize=(13, 6.4))
+    _bars(axes[0, 0], Counter(e.split for e in labeled), "labelled crops by split",
+          {"train": "#4c72b0", "val": "#dd8452", "test": "#55a868"}, SPLITS)
+    _bars(axes[0, 1], Counter(e.status for e in crops), "crops by status",
+          {"labeled": "#55a868", "rejected": "#c44e52", "unlabelled": "#8c8c8c",
+           "dropped": "#8172b3", "invalid": "#8172b3"},
+          ("labeled", "rejected", "unlabelled", "dropped", "invalid"))
+    left_out = Counter(f"{e.reason or '?'}" + ("" if e.status == "rejected" else " (error)")
+                       for e in crops if e.status in ("rejected", "dropped", "invalid"))
+    _bars(axes[0, 2], Counter(dict(left_out.most_common(14))), "left out: rejected by reason, "
+          "or error", {k: "#8172b3" for k in left_out if k.endswith("(error)")})
+    _bars(axes[1, 0], Counter(e.color or "none" for e in labeled), "labelled crops by colour",
+          CONE_RGB, CONE_COLORS)
+    by_labeler = Counter(e.labeler for e in crops if e.labeler and e.status in ("labeled", "rejected"))
+    top = Counter(dict(by_labeler.most_common(12)))
+    _bars(axes[1, 1], top, "crops labelled or rejected, by labeler (top 12)")
+    ax = axes[1, 2]
+    if data.sizes:
+        sides = [max(w, h) for w, h in data.sizes]
+        ax.hist(sides, bins=30, color="#4c72b0")
+        ax.axvline(10, color="#c44e52", ls="--", lw=1, label="10 px: smaller crops are dropped")
+        ax.legend(fontsize=8, frameon=False)
+        ax.set_title("crop size (longer side, px)", fontsize=11, loc="left")
+        ax.spines[["top", "right"]].set_visible(False)
+    else:
+        ax.axis("off")
+    fig.tight_layout()
+    return _png(fig)
+
+
+def shape_plot(data: Data) -> str | None:
+    """Every unrotated labelled point normalised to its crop, the means, the skeleton."""
+    import matplotlib.pyplot as plt
+
+    pts = [(np.array(e.points) / [e.width, e.height], e.visibility) for e in data.entries
+           if e.points and e.width and e.height and e.rotation == 0]
+    if not pts:
+        return None
+    k = len(pts[0][0])
+    names = KEYPOINT_NAMES if k == 6 else KEYPOINT_NAMES[1:5]
+    colors = KEYPOINT_COLORS if k == 6 else KEYPOINT_COLORS[1:5]
+    fig, ax = plt.subplots(figsize=(5.2, 6))
+    means = []
+    for i in range(k):
+        p = np.array([q[i] for q, v in pts if v and v[i]])
+        if not len(p):
+            means.append((np.nan, np.nan))
+            continue
+        ax.scatter(p[:, 0], p[:, 1], s=4, alpha=0.15, color=colors[i], lw=0)
+        m, sd = p.mean(axis=0), p.std(axis=0)
+        means.append(tuple(m))
+        ax.add_patch(plt.matplotlib.patches.Ellipse(m, 2 * sd[0], 2 * sd[1], fill=False,
+                                                    color=colors[i], lw=1.5))
+        ax.scatter([m[0]], [m[1]], s=60, color=colors[i], edgecolor="black", zorder=3,
+                   label=f"{i} {names[i]}  (sd {sd[0]:.3f}, {sd[1]:.3f})")
+    idx = {kk: j for j, kk in enumerate(range(6) if k == 6 else (1, 2, 3, 4))}
+    for a, b in SKELETON:
+        if a in idx and b in idx:
+            (x0, y0), (x1, y1) = means[idx[a]], means[idx[b]]
+            ax.plot([x0, x1], [y0, y1], color="#444", lw=1.2, zorder=2)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(1, 0)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x / crop width")
+    ax.set_ylabel("y / crop height")
+    ax.set_title(f"mean cone shape over {len(pts)} crops (ellipses: 1 sd)", fontsize=11, loc="left")
+    ax.legend(fontsize=7, loc="lower center", bbox_to_anchor=(0.5, -0.42), ncol=1, frameon=False)
+    return _png(fig)
+
+
+def draw(e: Entry, tile: int = TILE) -> str | None:
+    """The crop scaled to a tile, with its points and skeleton, as a base64 JPEG."""
+    if e.load is None:
+        return None
+    try:
+        img = filters.decode(e.name, e.load())
+    except Exception:
+        return None
+    if isinstance(img, filters.Problem):
+        return None
+    h, w = img.shape[:2]
+    s = tile / max(w, h)
+    big = cv2.resize(img, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_LINEAR)
+    if e.points:
+        k = len(e.points)
+        colors = KEYPOINT_COLORS if k == 6 else KEYPOINT_COLORS[1:5]
+        pts = [(int(round(x * s * 4)), int(round(y * s * 4))) for x, y in e.points]  # 2 bits subpixel
+        idx = {kk: j for j, kk in enumerate(range(6) if k == 6 else (1, 2, 3, 4))}
+        for a, b in SKELETON:
+            if a in idx and b in idx:
+                cv2.line(big, pts[idx[a]], pts[idx[b]], (255, 255, 255), 1, cv2.LINE_AA, shift=2)
+        for (px, py), c, v in zip(pts, colors, e.visibility or [2] * k, strict=True):
+            if not v:
+                continue
+            bgr = tuple(int(c[j:j + 2], 16) for j in (5, 3, 1))
+            cv2.circle(big, (px, py), 12, (0, 0, 0), -1, cv2.LINE_AA, shift=2)
+            cv2.circle(big, (px, py), 9, bgr, -1 if v == 2 else 1, cv2.LINE_AA, shift=2)
+    canvas = np.full((tile, tile, 3), 40, np.uint8)
+    y0, x0 = (tile - big.shape[0]) // 2, (tile - big.shape[1]) // 2
+    canvas[y0:y0 + big.shape[0], x0:x0 + big.shape[1]] = big
+    return base64.b64encode(cv2.imencode(".jpg", canvas, [cv2.IMWRITE_JPEG_QUALITY, 90])[1]).decode()
+
+
+def _tile(e: Entry, caption: str) -> str:
+    img = draw(e)
+    if img is None:
+        return ""
+    return (f'<figure><img src="data:image/jpeg;base64,{img}" width="{TILE}" height="{TILE}" '
+            f'alt="{html.escape(e.name)}"><figcaption>{caption}</figcaption></figure>')
+
+
+def worst(data: Data, n: int = WORST) -> list[Entry]:
+    scored = []
+    for e in data.entries:
+        if e.points and e.width and e.height and e.rotation == 0 and len(e.points) == 6:
+            rep = geometry.report(e.points, e.visibility, e.width, e.height, e.color)
+            if rep["warnings"]:
+                e.score = rep["score"]
+                e.warnings = [w["code"] for w in rep["warnings"]]
+                scored.append(e)
+    scored.sort(key=lambda e: (e.score, e.name))
+    return scored[:n]
+
+
+CSS = """
+body{font:14px/1.45 system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:0;color:#222;background:#f6f7f9}
+header{background:#1f2a38;color:#fff;padding:18px 32px}header h1{margin:0;font-size:22px}
+header p{margin:4px 0 0;color:#c9d3df}main{padding:8px 32px 40px;max-width:1320px}
+section{background:#fff;border-radius:8px;padding:16px 20px;margin:18px 0;box-shadow:0 1px 3px #0001}
+h2{font-size:17px;margin:0 0 10px}.cards{display:flex;gap:12px;flex-wrap:wrap}
+.card{background:#fff;border-radius:8px;padding:12px 18px;box-shadow:0 1px 3px #0001;min-width:120px}
+.card b{display:block;font-size:24px}.card span{color:#667;font-size:12px}
+.sheet{display:flex;flex-wrap:wrap;gap:8px}figure{margin:0;width:120px}
+figure img{border-radius:4px;display:block;image-rendering:pixelated}
+figcaption{font-size:10.5px;color:#556;word-break:break-all;margin-top:2px}
+.legend span{display:inline-block;margin-right:14px;font-size:12px}.legend i{display:inline-block;
+width:10px;height:10px;border-radius:50%;margin-right:4px;vertical-align:-1px}
+.note{color:#667;font-size:12px}
+"""
+
+
+def render(data: Data, *, seed: int = 0) -> str:
+    """The HTML page."""
+    labeled = [e for e in data.entries if e.status == "labeled"]
+    status = Counter(e.status for e in data.entries)
+    cards = [("labelled crops", len(labeled)), ("rejected", status.get("rejected", 0)),
+             ("unlabelled", status.get("unlabelled", 0))]
+    cards += [(f"{s} crops", sum(1 for e in labeled if e.split == s)) for s in SPLITS]
+    if len(data.images) != len(labeled):
+        cards.append(("release images", len(data.images)))
+    if status.get("dropped") or status.get("invalid"):
+        cards.append(("dropped / invalid", status.get("dropped", 0) + status.get("invalid", 0)))
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(data.title)}"
+             f"</title><style>{CSS}</style></head><body><header><h1>{html.escape(data.title)}</h1>"
+             f"<p>{html.escape(data.subtitle)}</p></header><main>"]
+    parts.append('<div class="cards" style="margin-top:18px">' + "".join(
+        f'<div class="card"><b>{v}</b><span>{html.escape(k)}</span></div>' for k, v in cards) + "</div>")
+    parts.append(f'<section><h2>Counts</h2><img src="data:image/png;base64,{counts_plot(data)}" '
+                 'style="max-width:100%"></section>')
+    shape = shape_plot(data)
+    if shape:
+        parts.append(f'<section><h2>Mean cone shape</h2><img src="data:image/png;base64,{shape}" '
+                     'style="max-width:100%"><p class="note">Each dot is one labelled point, '
+                     'normalised to its crop; large orange cones are labelled on their lower '
+                     'stripe, so their stripe points sit lower.</p></section>')
+    rng = random.Random(seed)
+    for s in SPLITS:
+        pool = [e for e in data.images if e.split == s]
+        if not pool:
+            continue
+        sample = sorted(rng.sample(pool, min(SHEET, len(pool))), key=lambda e: e.name)
+        tiles = "".join(_tile(e, html.escape(f"{e.name} · {e.color or '?'}")) for e in sample)
+        parts.append(f"<section><h2>Random {s} crops ({len(sample)} of {len(pool)})</h2>"
+                     f"<div class='sheet'>{tiles}</div></section>")
+    bad = worst(data)
+    if bad:
+        tiles = "".join(_tile(e, html.escape(f"{e.score:.2f} · {', '.join(e.warnings)} · {e.name}"))
+                        for e in bad)
+        parts.append(f"<section><h2>Worst geometry scores</h2><p class='note'>Lowest "
+                     f"<code>conedata.geometry</code> scores among labelled crops (1 = plausible)."
+                     f"</p><div class='sheet'>{tiles}</div></section>")
+    else:
+        parts.append("<section><h2>Worst geometry scores</h2><p>No labelled crop has a geometry "
+                     "warning.</p></section>")
+    if data.notes:
+        parts.append("<section><h2>Notes</h2><ul>" + "".join(
+            f"<li>{html.escape(n)}</li>" for n in data.notes[:50]) + "</ul></section>")
+    parts.append("</main></body></html>\n")
+    return "".join(parts)
+
+
+def write(data: Data, out: str | Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    out = Path(out)
+    out.write_text(render(data))
+    return out
