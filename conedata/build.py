@@ -304,6 +304,7 @@ def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Seq
     h, w = img.shape[:2]
     pts = np.array(crop.keypoints, dtype=np.float64)
     stem = crop.name.rsplit(".", 1)[0]
+    keep_idx = list(keep)
     params = [cv2.IMWRITE_JPEG_QUALITY, cfg.quality]
     # Crop and resize once per variant, mirror once per variant; only rotations per output.
     bases: dict[tuple[int, bool], tuple[np.ndarray, np.ndarray, list[int]]] = {}
@@ -329,7 +330,7 @@ def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Seq
             source=group_of(crop.name, crop.source), color=crop.color or "unknown_cone",
             labeler=crop.labeler or "", rotation=rotation, variant=variant, mirrored=mirrored,
             width=out_img.shape[1], height=out_img.shape[0],
-            keypoints=tuple((float(out_pts[k, 0]), float(out_pts[k, 1])) for k in keep),
+            keypoints=tuple(map(tuple, out_pts[keep_idx].tolist())),
             visibility=tuple(vis[k] for k in keep))
         paths = export.image_paths(cfg.formats, split, out.file)
         base = str(root) + "/"

@@ -13,6 +13,7 @@ import hashlib
 import io
 import json
 import os
+import re
 import shutil
 import zipfile
 from collections.abc import Iterable, Sequence
@@ -147,8 +148,12 @@ def _csv_row(values: Sequence[Any]) -> str:
     return buf.getvalue()
 
 
+_NEEDS_QUOTES = re.compile(r'[,"\r\n]')
+
+
 def _cell(v: str) -> str:
-    return '"' + v.replace('"', '""') + '"' if any(c in v for c in ',"\n\r') else v
+    """A CSV field, quoted only when it must be (as the csv module's minimal quoting)."""
+    return '"' + v.replace('"', '""') + '"' if _NEEDS_QUOTES.search(v) else v
 
 
 def _num(v: float) -> str:
@@ -173,7 +178,7 @@ def records(out: Output, formats: Sequence[str], rgb: np.ndarray | None = None) 
     vis = [str(v) for v in out.visibility]
     recs: list[tuple[str, bytes]] = []
     if "native" in formats:
-        row = [out.id, f"images/{out.file}", s, _cell(out.source), out.color, str(out.rotation),
+        row = [_cell(out.id), _cell(f"images/{out.file}"), s, _cell(out.source), out.color, str(out.rotation),
                str(out.width), str(out.height), *[c for p in xy for c in p], *vis,
                _cell(out.crop), str(out.variant), "true" if out.mirrored else "false",
                _cell(out.labeler)]

@@ -236,3 +236,22 @@ def test_stripe_keypoints_variant(tmp_path) -> None:
     coco = json.loads((rel / "coco/annotations/train.json").read_text())
     assert coco["categories"][0]["keypoints"] == list(KEYPOINT_NAMES[1:5])
     assert np.load(rel / "npz/train.npz")["keypoints"].shape[1:] == (4, 2)
+
+
+def test_awkward_names_survive_every_text_format(tmp_path) -> None:
+    from conedata import synth
+    from pipeline_data import put_crop
+
+    store = LocalStore(tmp_path / "s")
+    crop = next(iter(synth.generate(1, seed=3)))
+    odd = crop.__class__(**{**crop.__dict__, "name": 'frame,1 "ü".jpg', "source": 'fr,"ame"'})
+    put_crop(store, odd, labeler='lab,"eler"')
+    build(store, tmp_path / "r", BuildConfig(size=32, rotations=(0,), split=(100, 0, 0)))
+    rows = csv_rows(tmp_path / "r", "train")
+    assert [(r["id"], r["source"], r["labeler"]) for r in rows] == [
+        ('frame,1 "ü"_r000', 'fr,"ame"', 'lab,"eler"')]
+    line = json.loads((tmp_path / "r/native/train/labels.jsonl").read_text())
+    assert line["crop"] == 'frame,1 "ü".jpg'
+    coco = json.loads((tmp_path / "r/coco/annotations/train.json").read_text())
+    assert coco["images"][0]["file_name"] == 'frame,1 "ü"_r000.jpg'
+    assert (tmp_path / "r/native/train" / rows[0]["image"]).is_file()
