@@ -239,8 +239,9 @@ def test_stripe_keypoints_variant(tmp_path) -> None:
 
 
 def test_awkward_names_survive_every_text_format(tmp_path) -> None:
-    from conedata import synth
     from pipeline_data import put_crop
+
+    from conedata import synth
 
     store = LocalStore(tmp_path / "s")
     crop = next(iter(synth.generate(1, seed=3)))
