@@ -18,7 +18,7 @@ DEFAULT_CLAIM_TTL = 600.0
 def _env_config() -> dict[str, Any]:
     """The configuration `gunicorn 'app:create_app()'` gets: environment variables only."""
     env = os.environ
-    config: dict[str, Any] = {"STORE": env.get("CONEDATA_STORE", "./data")}
+    config: dict[str, Any] = {"STORE": env.get("CONEDATA_STORE", "./data"), "SERVED": True}
     endpoint = env.get("CONEDATA_ENDPOINT_URL") or env.get("AWS_ENDPOINT_URL")
     if endpoint:
         config["ENDPOINT_URL"] = endpoint
@@ -53,6 +53,7 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
         SESSION_COOKIE_HTTPONLY=True,
         SESSION_COOKIE_SAMESITE="Lax",
         SESSION_COOKIE_NAME="conedata_session",
+        SESSION_REFRESH_EACH_REQUEST=False,  # no re-signed cookie on every API call
     )
     app.config.update(_env_config() if config is None else dict(config))
     app.json.sort_keys = False  # type: ignore[attr-defined]
@@ -73,9 +74,14 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
 
     from .claims import ClaimQueue
     from .index import AnnotationIndex
+    from .stats import StatsLog
 
-    app.extensions["claims"] = ClaimQueue(store, ttl=float(app.config["CLAIM_TTL"]))
+    served = bool(app.config.get("SERVED"))
+    app.extensions["claims"] = ClaimQueue(store, ttl=float(app.config["CLAIM_TTL"]),
+                                          background_release=served)
     app.extensions["index"] = AnnotationIndex(store)
+    # Tests build many short-lived apps; only served ones write their last timings at exit.
+    app.extensions["stats"] = StatsLog(store, flush_at_exit=served)
     app.extensions["users"] = auth.Users(app.config["USERS_FILE"])
 
     from . import api, errors, pages

@@ -21,7 +21,7 @@ from . import auth, geom
 from .claims import ClaimQueue, iso
 from .colors import guess_color
 from .errors import error_response, log
-from .index import AnnotationIndex, stats_key
+from .index import AnnotationIndex
 
 bp = Blueprint("api", __name__, url_prefix="/api")
 
@@ -354,10 +354,11 @@ def put_annotation(image: str) -> Any:
     except PreconditionFailed:
         return _conflict(name, f"{image_key(name)} changed while saving")
 
-    seconds = _seconds(claim if claim and claim.labeler == labeler else None)
-    _after_save(name, ann, etag, claim if claim and claim.labeler == labeler else None, seconds)
     report = geom.report(list(ann.keypoints), list(ann.visibility), width, height, ann.color) \
         if ann.status == "labeled" else {"warnings": [], "score": None, "swap": False}
+    seconds = _seconds(claim if claim and claim.labeler == labeler else None)
+    _after_save(name, ann, etag, claim if claim and claim.labeler == labeler else None, seconds,
+                report["warnings"])
     resp = jsonify({"annotation": ann.model_dump(mode="json"), "etag": etag,
                     "warnings": report["warnings"], "score": report["score"]})
     resp.status_code = 201 if cur_etag is None else 200
@@ -380,18 +381,14 @@ def _seconds(claim: Any) -> float | None:
     return None
 
 
-def _after_save(name: str, ann: Any, etag: str, claim: Any, seconds: float | None) -> None:
+def _after_save(name: str, ann: Any, etag: str, claim: Any, seconds: float | None,
+                warnings: list[dict[str, Any]]) -> None:
     """Release the claim and record the time; the save already stands if these fail."""
-    queue = _queue()
-    queue.saved(name)
-    _index().update(name, ann, etag, seconds)
+    _index().update(name, ann, etag, seconds, warnings)
+    if seconds is not None:
+        current_app.extensions["stats"].record(image_key(name), ann.labeler, seconds, ann.status)
     try:
-        if claim is not None:
-            queue.release(name, claim)
-        if seconds is not None:
-            record = {"image": image_key(name), "labeler": ann.labeler, "seconds": seconds,
-                      "status": ann.status, "saved_at": iso(time.time())}
-            _store().put(stats_key(name), json.dumps(record).encode())
+        _queue().saved(name, claim)
     except StoreError as e:
         log.warning("saved %s but could not release its claim or record stats: %s", name, e)
 
@@ -460,6 +457,7 @@ def list_annotations() -> Any:
 @bp.get("/progress")
 @auth.login_required
 def progress() -> Any:
+    current_app.extensions["stats"].flush()  # this process's latest timings count too
     total = _index().total_images()
     return jsonify(_index().progress(total))
 

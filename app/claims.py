@@ -14,6 +14,9 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
+import os
+import queue
 import threading
 import time
 from collections.abc import Iterator
@@ -22,7 +25,7 @@ from datetime import UTC, datetime
 from typing import Any
 
 from conedata.schema import annotation_key
-from conedata.storage import NotFound, PreconditionFailed, Store
+from conedata.storage import NotFound, PreconditionFailed, Store, StoreError
 
 IMG_PREFIX = "cone_img/"
 CLAIM_PREFIX = "claims/"
@@ -32,6 +35,7 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp", ".bmp")
 REFRESH_SECONDS = 15.0
 # A labeler's cached claims: how many to resume before handing out new ones.
 MAX_HELD = 8
+log = logging.getLogger("conedata.app")
 
 
 def claim_key(name: str) -> str:
@@ -79,9 +83,15 @@ class Claim:
 class ClaimQueue:
     """Claims crops for labelers; one per process, shared by its threads."""
 
-    def __init__(self, store: Store, ttl: float = 600.0) -> None:
+    def __init__(self, store: Store, ttl: float = 600.0, *, background_release: bool = False) -> None:
         self.store = store
         self.ttl = ttl
+        # Served apps delete the claims of saved crops in a housekeeping thread: a saved crop is
+        # never handed out again whether its claim file is gone yet or not, so the save need not
+        # wait for that delete.
+        self._background = background_release
+        self._releases: queue.SimpleQueue[tuple[str, str | None]] = queue.SimpleQueue()
+        self._cleaner_pid: int | None = None
         self._lock = threading.Lock()
         self._names: list[str] = []  # cone_img/ names read so far, sorted
         self._listing: Iterator[str] | None = None
@@ -276,9 +286,27 @@ class ClaimQueue:
             if skipped:
                 self._skipped.setdefault(claim.labeler, set()).add(name)
 
-    def saved(self, name: str) -> None:
-        """The crop now has an annotation: never hand it out again."""
+    def saved(self, name: str, claim: Claim | None = None) -> None:
+        """The crop now has an annotation: never hand it out again; drop `claim` (ours)."""
         self._mark_done(name)
+        if claim is None:
+            return
+        if not self._background:
+            self._delete_quietly(name, claim.etag)
+            return
+        with self._lock:
+            if self._cleaner_pid != os.getpid():  # first use in this (forked) process
+                self._cleaner_pid = os.getpid()
+                threading.Thread(target=self._clean, name="conedata-claims", daemon=True).start()
+        self._releases.put((name, claim.etag))
+
+    def _clean(self) -> None:
+        while True:
+            name, etag = self._releases.get()
+            try:
+                self._delete_quietly(name, etag)
+            except StoreError as e:
+                log.warning("could not delete the claim of saved crop %s: %s", name, e)
 
     def stats(self) -> dict[str, Any]:
         with self._lock:

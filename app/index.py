@@ -7,7 +7,6 @@ listed ETag changed). Saves made through this process update it at once.
 
 from __future__ import annotations
 
-import json
 import statistics
 import threading
 import time
@@ -19,14 +18,11 @@ from conedata.schema import Annotation, SchemaError, parse_annotation
 from conedata.storage import NotFound, Store
 
 from .geom import warnings_for
+from .stats import PREFIX as STATS_PREFIX
+from .stats import read_batch
 
 ANN_PREFIX = "annotations/"
-STATS_PREFIX = "stats/"
 MAX_AGE = 5.0
-
-
-def stats_key(name: str) -> str:
-    return f"{STATS_PREFIX}{name}.json"
 
 
 @dataclass
@@ -51,6 +47,7 @@ class AnnotationIndex:
         self._seconds: dict[str, tuple[str, float]] = {}  # name -> (labeler, seconds)
         self._stamp = 0.0
         self._total: tuple[int, float] | None = None
+        self._batches: set[str] = set()
 
     def _read(self, name: str, etag: str | None) -> Record:
         try:
@@ -63,13 +60,6 @@ class AnnotationIndex:
             return Record(name, etag, None, "; ".join(e.messages))
         return Record(name, etag, ann, None, warnings_for(ann))
 
-    def _read_seconds(self, name: str) -> tuple[str, float] | None:
-        try:
-            data, _ = self.store.get(stats_key(name))
-            d = json.loads(data)
-            return str(d["labeler"]), float(d["seconds"])
-        except (NotFound, ValueError, KeyError, TypeError):
-            return None
 
     def refresh(self, *, force: bool = False) -> None:
         with self._lock:
@@ -79,15 +69,16 @@ class AnnotationIndex:
                       if e.key.endswith(".json")}
             todo = [(n, t) for n, t in listed.items()
                     if n not in self._records or (t is not None and self._records[n].etag != t)]
-            stat_names = {e.key[len(STATS_PREFIX):-5] for e in self.store.entries(STATS_PREFIX)
-                          if e.key.endswith(".json")}
-            stat_todo = [n for n in stat_names if n not in self._seconds]
+            batches = [k for k in self.store.list(STATS_PREFIX)
+                       if k.endswith(".jsonl") and k not in self._batches]
             with ThreadPoolExecutor(16) as pool:
                 for rec in pool.map(lambda nt: self._read(*nt), todo):
                     self._records[rec.name] = rec
-                for n, got in zip(stat_todo, pool.map(self._read_seconds, stat_todo), strict=True):
-                    if got is not None:
-                        self._seconds[n] = got
+                for key, rows in zip(batches, pool.map(
+                        lambda k: list(read_batch(self.store, k)), batches), strict=True):
+                    self._batches.add(key)
+                    for name, who, seconds in rows:
+                        self._seconds[name] = (who, seconds)
             for gone in set(self._records) - set(listed):
                 del self._records[gone]
             self._stamp = time.monotonic()
@@ -100,10 +91,11 @@ class AnnotationIndex:
                 self._total = (n, time.monotonic())
             return self._total[0]
 
-    def update(self, name: str, ann: Annotation, etag: str, seconds: float | None) -> None:
+    def update(self, name: str, ann: Annotation, etag: str, seconds: float | None,
+               warnings: list[dict[str, Any]]) -> None:
         """Record a save made by this process."""
         with self._lock:
-            self._records[name] = Record(name, etag, ann, None, warnings_for(ann))
+            self._records[name] = Record(name, etag, ann, None, warnings)
             if seconds is not None and ann.labeler:
                 self._seconds[name] = (ann.labeler, seconds)
 

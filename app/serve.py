@@ -48,7 +48,8 @@ def app_config(
             raise ServeError(f"users file {users} does not exist; make it with "
                              f"`conedata users add NAME --users {users}`")
     config: dict[str, Any] = {"STORE": store, "ENDPOINT_URL": endpoint_url,
-                              "USERS_FILE": str(users) if users else None, "NO_AUTH": no_auth}
+                              "USERS_FILE": str(users) if users else None, "NO_AUTH": no_auth,
+                              "SERVED": True}
     from flask import Flask
 
     # Made once here, before the workers fork, so every worker signs cookies with one key.

@@ -10,6 +10,7 @@ import pytest
 from jinja2 import StrictUndefined
 
 from app import create_app
+from app.stats import read_batch
 from conedata import synth
 from conedata.schema import TEMPLATE, annotation_key, image_key, parse_annotation
 from conedata.storage import S3Store, Store, md5_etag, s3_client
@@ -256,7 +257,9 @@ def test_first_save_then_update(app: Any, api_store: Store, crops: list[synth.Sy
     assert r.json["warnings"] == [] and r.json["score"] == 1.0
     # The claim is released after the save, and the crop is never handed out again.
     assert api_store.etag(f"claims/{crop.name}.json") is None
-    assert api_store.etag(f"stats/{crop.name}.json") is not None
+    app.extensions["stats"].flush()
+    assert [name for k in api_store.list("stats/") for name, _, _ in read_batch(api_store, k)] \
+        == [crop.name]
 
     g = a.c.get(f"/api/annotations/{image}")
     assert g.status_code == 200 and g.headers["ETag"] == etag and g.json["revision"] == 1
@@ -282,8 +285,10 @@ def test_reject(app: Any, api_store: Store) -> None:
     assert r.status_code == 201, r.json
     ann = parse_annotation(api_store.get(annotation_key(image))[0])
     assert ann.status == "rejected" and ann.reject_reason == "blurry" and ann.keypoints is None
-    stats = json.loads(api_store.get(f"stats/{image.split('/')[-1]}.json")[0])
-    assert stats["seconds"] == 3.5 and stats["labeler"] == "ann"
+    app.extensions["stats"].flush()
+    app.extensions["stats"].flush()  # nothing new: no second object
+    (key,) = api_store.list("stats/")
+    assert list(read_batch(api_store, key)) == [(image.split("/")[-1], "ann", 3.5)]
 
 
 def _seven(crop: synth.SynthCrop) -> dict[str, Any]:

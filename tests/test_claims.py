@@ -177,9 +177,9 @@ def serve(store_url: str, endpoint: str | None = None, workers: int = 2) -> Iter
             if proc.poll() is not None:
                 raise RuntimeError(f"serve exited: {proc.stdout.read().decode()[-3000:]}")
             try:
-                if requests.get(url + "/api/session", timeout=1).status_code == 200:
+                if requests.get(url + "/api/session", timeout=5).status_code == 200:
                     break
-            except requests.ConnectionError:
+            except requests.RequestException:  # not up yet, or busy starting
                 pass
             if time.monotonic() > deadline:
                 raise RuntimeError("serve did not start in 30 s")

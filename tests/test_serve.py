@@ -40,9 +40,9 @@ def running(cmd: list[str], port: int, env: dict[str, str]) -> Iterator[str]:
             if proc.poll() is not None:
                 raise AssertionError(proc.stdout.read().decode()[-3000:])
             try:
-                requests.get(url + "/api/session", timeout=1)
+                requests.get(url + "/api/session", timeout=5)
                 break
-            except requests.ConnectionError:
+            except requests.RequestException:  # not up yet, or busy starting
                 assert time.monotonic() < deadline, "server did not start"
                 time.sleep(0.1)
         yield url
@@ -72,6 +72,11 @@ def round_trip(url: str, store: Store, crops: list[synth.SynthCrop], login: dict
     assert r.status_code == 201, r.text
     ann = parse_annotation(store.get(annotation_key(crop.name))[0])
     assert ann.labeler == login["labeler"] and ann.width == crop.width
+    # A served app drops the claim of a saved crop in its housekeeping thread.
+    deadline = time.monotonic() + 10
+    while store.etag(f"claims/{crop.name}.json") and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert store.etag(f"claims/{crop.name}.json") is None
     assert s.get(url + "/label").status_code == 200
 
 

@@ -1,0 +1,81 @@
+"""Time spent per crop, buffered per process and written in batches under `stats/`.
+
+A save already costs two durable writes (claim, annotation); a third per crop for a statistic
+would cost as much again. So each process collects records in memory and writes them every few
+seconds as one `stats/<host>-<pid>-<start>-<seq>.jsonl` object (never rewritten). A crash loses at
+most those seconds of timing figures, never an annotation.
+"""
+
+from __future__ import annotations
+
+import atexit
+import json
+import logging
+import os
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from typing import Any
+
+from conedata.storage import NotFound, Store, StoreError
+
+PREFIX = "stats/"
+FLUSH_SECONDS = 3.0
+log = logging.getLogger("conedata.app")
+
+
+class StatsLog:
+    """Buffered per-crop records: {"image", "labeler", "seconds", "status", "saved_at"}."""
+
+    def __init__(self, store: Store, flush_seconds: float = FLUSH_SECONDS, *,
+                 flush_at_exit: bool = False) -> None:
+        self.store = store
+        self.flush_seconds = flush_seconds
+        self._lock = threading.Lock()
+        self._buf: list[dict[str, Any]] = []
+        self._seq = 0
+        self._last = time.monotonic()
+        self._stem = f"{socket.gethostname()}-{os.getpid()}-{int(time.time())}"
+        if flush_at_exit:
+            atexit.register(self.flush)
+
+    def record(self, image: str, labeler: str, seconds: float, status: str) -> None:
+        """Buffer one record; every few seconds the request that comes by writes the batch."""
+        with self._lock:
+            self._buf.append({"image": image, "labeler": labeler, "seconds": seconds,
+                              "status": status, "saved_at": time.time()})
+            due = time.monotonic() - self._last > self.flush_seconds or len(self._buf) >= 500
+        if due:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write the buffered records as one object now."""
+        with self._lock:
+            self._last = time.monotonic()
+            batch, self._buf = self._buf, []
+            self._seq += 1
+            key = f"{PREFIX}{self._stem}-{self._seq:06d}.jsonl"
+        if not batch:
+            return
+        data = "".join(json.dumps(r) + "\n" for r in batch).encode()
+        try:
+            self.store.put(key, data, if_none_match=True)
+        except StoreError as e:
+            log.warning("could not write %d timing records: %s", len(batch), e)
+            with self._lock:
+                self._buf[:0] = batch  # try again next time
+
+
+def read_batch(store: Store, key: str) -> Iterator[tuple[str, str, float]]:
+    """(crop name, labeler, seconds) of one stats object; nothing if it is unreadable."""
+    try:
+        data, _ = store.get(key)
+    except NotFound:
+        return
+    for line in data.decode(errors="replace").splitlines():
+        try:
+            r = json.loads(line)
+            yield str(r["image"]).rsplit("/", 1)[-1], str(r["labeler"]), float(r["seconds"])
+        except (ValueError, KeyError, TypeError):
+            continue
