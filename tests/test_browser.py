@@ -382,3 +382,32 @@ def test_review_and_progress_pages(browser: Any, server: LiveServer, store: Loca
     assert page.locator("#labelers tbody tr").count() == 2
     page.screenshot(path=str(SHOTS / "progress.png"), full_page=True)
     assert not page.errors
+
+
+def test_colour_key_and_back_to_fix_the_last_crop(browser: Any, server: LiveServer,
+                                                  store: LocalStore,
+                                                  crops: list[synth.SynthCrop]) -> None:
+    page = open_page(browser, server)
+    image = wait_crop(page)
+    crop = crop_of(crops, image)
+    tpl = page.evaluate("() => window.__labeler.tpl.cone_colors")
+    before = page.evaluate("() => window.__labeler.color")
+    page.keyboard.press("c")
+    want = tpl[(tpl.index(before) + 1) % len(tpl)]
+    assert page.inner_text("#color") == want.replace("_", " ")
+    for x, y in crop.keypoints:
+        click_image(page, crop, x, y)
+    ann = wait_saved(store, image)
+    assert ann.color == want
+    wait_crop(page, other_than=image)
+    page.keyboard.press("b")  # back to the crop just saved
+    page.wait_for_function("(img) => window.__labeler.crop.image === img && "
+                           "window.__labeler.crop.mode === 'edit'", arg=image)
+    page.wait_for_function("() => window.__labeler.points.every(Boolean)")
+    page.keyboard.press("1")
+    page.keyboard.press("ArrowUp")
+    page.keyboard.press("Enter")
+    fixed = wait_saved(store, image, revision=2)
+    assert fixed.keypoints[0][1] == pytest.approx(ann.keypoints[0][1] - 0.25)
+    assert fixed.keypoints[1:] == ann.keypoints[1:]
+    assert not page.errors
