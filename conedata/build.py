@@ -547,7 +547,7 @@ class _MeanShape:
 
     def picture(self, names: Sequence[str]) -> bytes:
         size, pad = 360, 20
-        img = np.full((size, size + 200, 3), 255, np.uint8)
+        img = np.full((size, size + 215, 3), 255, np.uint8)
         mean = np.where(self.n[:, None] > 0, self.sum / np.maximum(self.n, 1)[:, None], 0.5)
         pts = [(int(pad + x * (size - 2 * pad)), int(pad + y * (size - 2 * pad))) for x, y in mean]
         cv2.rectangle(img, (pad, pad), (size - pad, size - pad), (200, 200, 200), 1)
@@ -561,8 +561,9 @@ class _MeanShape:
             cv2.circle(img, (x, y), 7, bgr, -1, cv2.LINE_AA)
             cv2.putText(img, str(i), (x + 9, y - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 2,
                         cv2.LINE_AA)
-            cv2.putText(img, f"{i} {name}", (size, 40 + 26 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
-                        bgr, 2, cv2.LINE_AA)
+            cv2.circle(img, (size + 6, 35 + 26 * i), 6, bgr, -1, cv2.LINE_AA)
+            cv2.putText(img, f"{i} {name}", (size + 18, 40 + 26 * i), cv2.FONT_HERSHEY_SIMPLEX,
+                        0.5, (40, 40, 40), 1, cv2.LINE_AA)
         return cv2.imencode(".png", img)[1].tobytes()
 
 

@@ -411,8 +411,11 @@ def report(store_url: str, problems: list[Problem], counts: dict[str, int]) -> d
     }
 
 
-def format_table(rep: dict[str, Any], width: int = 100) -> str:
+def format_table(rep: dict[str, Any], width: int | None = None) -> str:
     """The report as a plain-text table for the terminal."""
+    import shutil
+
+    width = width or max(100, shutil.get_terminal_size((120, 24)).columns)
     lines = [f"store {rep['store']}"]
     lines.append("  " + "  ".join(f"{k} {v}" for k, v in rep["counts"].items()))
     if not rep["reasons"]:

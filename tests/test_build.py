@@ -41,13 +41,10 @@ def test_broken_store_builds_the_good_crops_and_reports_every_bad_one(store, tmp
     assert got == {c.name for c in crops}  # every good crop, nothing else
     rep = json.loads((rel / "validation.json").read_text())
     found = {(p["key"], p["reason"]) for p in rep["problems"]}
-    for key, reason in expected.items():
-        if reason == "unlabelled" or reason.startswith("rejected"):
-            assert (key, reason) in found
-            continue
-        assert (key, reason) in found, (key, reason)
-    assert sum(summary.dropped.values()) == sum(
-        1 for r in expected.values() if r not in ("unlabelled",) and not r.startswith("rejected"))
+    missing = [(key, reason) for key, reason in expected.items() if (key, reason) not in found]
+    assert not missing  # every broken thing, under its reason
+    errors = [r for r in expected.values() if r != "unlabelled" and not r.startswith("rejected")]
+    assert summary.dropped == dict(sorted({r: errors.count(r) for r in errors}.items()))
     assert summary.excluded == {"rejected": 1, "unlabelled": 1}
 
 
