@@ -9,6 +9,7 @@ the same records give the same bytes.
 from __future__ import annotations
 
 import csv
+import functools
 import hashlib
 import io
 import json
@@ -162,6 +163,23 @@ def _num(v: float) -> str:
     return "0" if text in ("-0", "") else text
 
 
+@dataclass(frozen=True, slots=True)
+class _CropText:
+    csv_source: str
+    csv_crop: str
+    csv_labeler: str
+    json_middle: str
+
+
+@functools.lru_cache(maxsize=64)
+def _crop_text(source: str, crop: str, color: str, labeler: str) -> _CropText:
+    """The escaped text every output of one crop shares (computed once, not per rotation)."""
+    return _CropText(
+        _cell(source), _cell(crop), _cell(labeler),
+        f'"source": {json.dumps(source)}, "crop": {json.dumps(crop)}, "color": "{color}", '
+        f'"labeler": {json.dumps(labeler)}')
+
+
 def records(out: Output, formats: Sequence[str], rgb: np.ndarray | None = None) -> list[tuple[str, bytes]]:
     """The lines one output adds to the aggregate files, as (stream, bytes).
 
@@ -178,16 +196,15 @@ def records(out: Output, formats: Sequence[str], rgb: np.ndarray | None = None) 
     vis = [str(v) for v in out.visibility]
     recs: list[tuple[str, bytes]] = []
     if "native" in formats:
-        row = [_cell(out.id), _cell(f"images/{out.file}"), s, _cell(out.source), out.color, str(out.rotation),
-               str(out.width), str(out.height), *[c for p in xy for c in p], *vis,
-               _cell(out.crop), str(out.variant), "true" if out.mirrored else "false",
-               _cell(out.labeler)]
+        c = _crop_text(out.source, out.crop, out.color, out.labeler)
+        row = [_cell(out.id), _cell(f"images/{out.file}"), s, c.csv_source, out.color,
+               str(out.rotation), str(out.width), str(out.height), *[v for p in xy for v in p],
+               *vis, c.csv_crop, str(out.variant), "true" if out.mirrored else "false",
+               c.csv_labeler]
         recs.append((f"native/{s}/labels.csv", (",".join(row) + "\n").encode()))
         pts = ", ".join(f"[{x}, {y}]" for x, y in xy)
         line = (f'{{"id": {json.dumps(out.id)}, "image": {json.dumps("images/" + out.file)}, '
-                f'"split": "{s}", "source": {json.dumps(out.source)}, '
-                f'"crop": {json.dumps(out.crop)}, "color": "{out.color}", '
-                f'"labeler": {json.dumps(out.labeler)}, "rotation": {out.rotation}, '
+                f'"split": "{s}", {c.json_middle}, "rotation": {out.rotation}, '
                 f'"variant": {out.variant}, "mirrored": {"true" if out.mirrored else "false"}, '
                 f'"width": {out.width}, "height": {out.height}, "keypoints": [{pts}], '
                 f'"visibility": [{", ".join(vis)}]}}\n')
