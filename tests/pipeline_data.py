@@ -56,6 +56,11 @@ def _raw(store: Store, name: str, image: bytes | None, ann: dict[str, Any] | byt
 def broken_store(store: Store, good: int = 16) -> tuple[list[synth.SynthCrop], dict[str, str]]:
     """Good crops plus one of every broken thing; returns (good crops, {key: reason})."""
     crops = good_store(store, good)
+    # A name that needs quoting in CSV, JSON and URLs alike.
+    odd = next(iter(synth.generate(1, seed=98)))
+    odd = synth.SynthCrop(**{**odd.__dict__, "name": 'odd name, "q" ü+1.jpg'})
+    put_crop(store, odd)
+    crops.append(odd)
     spare = list(synth.generate(12, seed=99))
     c = spare[0]
     expected: dict[str, str] = {}

@@ -175,3 +175,20 @@ def test_cli_build_with_a_config_file_and_flags(tmp_path) -> None:
     assert man["config"]["formats"] == ["native", "yolo"] and man["split"]["salt"] == "x"
     assert not (tmp_path / "r/coco").exists()
     assert "--size 32" in man["command"] and "--salt x" in man["command"]
+
+
+def test_signed_gets_read_what_boto3_reads(seaweed_store) -> None:
+    from conedata.build import _fetch, _SignedGet
+    from conedata.storage import NotFound
+
+    assert _SignedGet.usable(seaweed_store)
+    for key in ["cone_img/plain.jpg", 'cone_img/odd name, "q" ü+1~(x).jpg']:
+        seaweed_store.put(key, b"bytes of " + key.encode())
+        assert _fetch(seaweed_store, key) == seaweed_store.get(key)[0]
+    assert isinstance(_fetch(seaweed_store, "cone_img/missing.jpg"), NotFound)
+
+
+def test_in_process_moto_keeps_boto3(moto_store) -> None:
+    from conedata.build import _SignedGet
+
+    assert not _SignedGet.usable(moto_store)
