@@ -57,9 +57,11 @@ def cached_store(count: int, seed: int = 0) -> Path:
     return root
 
 
-def tree_rss(pid: int) -> int:
-    """Sum of RSS in bytes of a process and all its descendants."""
-    total, todo = 0, [pid]
+def tree_rss(pid: int) -> tuple[int, int]:
+    """Sums of RSS and of PSS (shared pages split between sharers) in bytes over a process
+    and all its descendants. Forked workers share the parent's libraries, so RSS counts those
+    once per process; PSS is the memory the build really occupies."""
+    total, pss, todo = 0, 0, [pid]
     while todo:
         p = todo.pop()
         try:
@@ -67,12 +69,16 @@ def tree_rss(pid: int) -> int:
                 for line in f:
                     if line.startswith("VmRSS:"):
                         total += int(line.split()[1]) * 1024
+            with open(f"/proc/{p}/smaps_rollup") as f:
+                for line in f:
+                    if line.startswith("Pss:"):
+                        pss += int(line.split()[1]) * 1024
             for task in os.listdir(f"/proc/{p}/task"):
                 with open(f"/proc/{p}/task/{task}/children") as f:
                     todo += [int(c) for c in f.read().split()]
         except (FileNotFoundError, ProcessLookupError, ValueError):
             continue
-    return total
+    return total, pss
 
 
 def child_cpu() -> float:
@@ -80,17 +86,18 @@ def child_cpu() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def run(cmd: list[str], env: dict[str, str] | None = None) -> tuple[float, int, float]:
+def run(cmd: list[str], env: dict[str, str] | None = None) -> tuple[float, list[int], float]:
     """Wall time, peak tree RSS and CPU seconds of a command."""
     cpu = child_cpu()
     t = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env)
-    peak = [0]
+    peak = [0, 0]
 
     def sample() -> None:
         while proc.poll() is None:
-            peak[0] = max(peak[0], tree_rss(proc.pid))
-            time.sleep(0.02)
+            rss, pss = tree_rss(proc.pid)
+            peak[0], peak[1] = max(peak[0], rss), max(peak[1], pss)
+            time.sleep(0.05)
 
     th = threading.Thread(target=sample, daemon=True)
     th.start()
@@ -99,7 +106,7 @@ def run(cmd: list[str], env: dict[str, str] | None = None) -> tuple[float, int, 
     th.join()
     if proc.returncode:
         raise SystemExit(f"{cmd} failed:\n{out.decode()}")
-    return wall, peak[0], child_cpu() - cpu
+    return wall, peak, child_cpu() - cpu
 
 
 def _floor_chunk(args: tuple[str, list[str], str]) -> int:
@@ -145,7 +152,8 @@ def bench_local(count: int) -> None:
     n = json.loads((out / "manifest.json").read_text())["split"]["outputs"]
     print(f"folder store, {count} crops -> {sum(n.values())} images, {os.cpu_count()} cores, "
           f"load average {os.getloadavg()[0]:.1f}")
-    print(f"  conedata build   {wall:6.1f} s wall {cpu:6.1f} s CPU   peak memory {peak / 2**20:5.0f} MB")
+    print(f"  conedata build   {wall:6.1f} s wall {cpu:6.1f} s CPU   peak memory "
+          f"{peak[1] / 2**20:4.0f} MB PSS ({peak[0] / 2**20:.0f} MB summed RSS)")
     print(f"  floor            {f:6.1f} s wall {fcpu:6.1f} s CPU")
     print(f"  ratio            {wall / f:6.2f} wall {cpu / fcpu:6.2f} CPU   "
           "(target <= 1.3, build < 15 s, memory < 400 MB)")
@@ -173,8 +181,9 @@ def bench_s3(count: int) -> None:
         shutil.rmtree(out, ignore_errors=True)
         wall, peak, cpu = run([CONEDATA, "build", "--store", "s3://bench/ds", "--endpoint-url",
                                endpoint, "--out", str(out), *FLAGS], env=env)
-        print(f"  conedata build   {wall:6.1f} s wall {cpu:6.1f} s CPU   peak memory {peak / 2**20:5.0f} MB"
-              "  (CPU excludes the S3 server's)")
+        print(f"  conedata build   {wall:6.1f} s wall {cpu:6.1f} s CPU   peak memory "
+              f"{peak[1] / 2**20:4.0f} MB PSS ({peak[0] / 2**20:.0f} MB summed RSS; CPU excludes "
+              "the S3 server's)")
         print(f"  floor (folder)   {f:6.1f} s wall {fcpu:6.1f} s CPU")
         print(f"  ratio            {wall / f:6.2f} wall")
         shutil.rmtree(out, ignore_errors=True)
