@@ -699,6 +699,18 @@ def _manifest(stage: Path, cfg: BuildConfig, summary: Summary, names: Sequence[s
     staged.unlink()
 
 
+def _loading(cfg: BuildConfig) -> str:
+    if "npz" in cfg.formats:
+        return ('Load a split in one line:\n\n```python\nimport numpy as np\n'
+                'd = np.load("npz/train.npz")  # images (N, S, S, 3), keypoints (N, K, 2), '
+                'visibility, ids\n```\n\n')
+    if "native" in cfg.formats:
+        return ('Load a split:\n\n```python\nimport pandas as pd\n'
+                'df = pd.read_csv("native/train/labels.csv")  # image paths relative to '
+                'native/train/\n```\n\n')
+    return ""
+
+
 def _readme(cfg: BuildConfig, summary: Summary, names: Sequence[str], short: bool = False) -> str:
     r = summary.realised()
     rows = "\n".join(f"| {s} | {summary.crops[s]} | {summary.groups[s]} | {summary.outputs[s]} | "
@@ -733,8 +745,8 @@ def _readme(cfg: BuildConfig, summary: Summary, names: Sequence[str], short: boo
 
 {table}
 
-Crops left out: {sum(summary.dropped.values())} with errors, {sum(summary.excluded.values())}
-rejected or unlabelled (`validation.json` lists every one with its reason).
+Crops left out: {sum(summary.dropped.values())} with errors, {sum(summary.excluded.values())} rejected or
+unlabelled (`validation.json` lists every one with its reason).
 
 ## Keypoints
 
@@ -759,7 +771,7 @@ assumes COCO keypoints are pixel indices and adds 0.5 on load; these are not pix
 
 {fmt}
 
-Always: `manifest.json` (sha256 of every file, the config, tool and library versions),
+{_loading(cfg)}Always: `manifest.json` (sha256 of every file, the config, tool and library versions),
 `inputs.csv` (every crop used, its split bucket and the sha256 of its image and annotation),
 `validation.json`, `dataset-metadata.json` (for `kaggle datasets create -p . -r zip`).
 
