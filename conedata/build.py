@@ -23,7 +23,6 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
-from urllib.parse import quote
 
 import cv2
 import numpy as np
@@ -32,16 +31,7 @@ from conedata import __version__, augment, export, filters
 from conedata.filters import Crop, Problem
 from conedata.schema import CONE_COLORS, KEYPOINT_COLORS, SCHEMA_VERSION, TEMPLATE
 from conedata.split import DEFAULT_SALT, SPLITS, bucket, group_of, parse_ratios, split_of_bucket
-from conedata.storage import (
-    LocalStore,
-    NotFound,
-    S3Store,
-    Store,
-    StoreError,
-    StoreUnavailable,
-    check_key,
-    s3_client,
-)
+from conedata.storage import LocalStore, S3Store, Store, s3_client
 
 CHUNK = 64  # crops per task: part of the release order, so never derived from --workers
 KAGGLE_LICENSES = ("CC0-1.0", "CC-BY-4.0", "CC-BY-SA-4.0", "CC-BY-NC-SA-4.0", "ODbL-1.0",
@@ -231,78 +221,12 @@ def _init_worker(spec: tuple[Any, ...]) -> None:
     cv2.setNumThreads(1)
 
 
-class _SignedGet:
-    """Plain SigV4-signed GETs against an S3-compatible server (SeaweedFS, MinIO, moto's server).
-
-    The same request boto3 sends, at under half its client CPU per call (0.5 vs 1.3 ms
-    [measured] on SeaweedFS), which is what a build from S3 is bound by on a small machine.
-    AWS itself, and moto's in-process mock, keep going through boto3 (`S3Store.get`).
-    """
-
-    def __init__(self, store: S3Store) -> None:
-        import boto3
-        import urllib3
-        from botocore.auth import S3SigV4Auth
-
-        creds = boto3.Session().get_credentials()
-        if creds is None:
-            raise StoreError("no AWS credentials for the S3 store")
-        self.base = f"{store.endpoint.rstrip('/')}/{quote(store.bucket)}/"
-        self.prefix = store.prefix
-        self.signer = S3SigV4Auth(creds, "s3", store.client.meta.region_name or "us-east-1")
-        self.http = urllib3.PoolManager(
-            maxsize=32, timeout=urllib3.Timeout(connect=3, read=30),
-            retries=urllib3.Retry(total=3, backoff_factor=0.2, status_forcelist=(500, 502, 503, 504)))
-
-    @staticmethod
-    def usable(store: Store) -> bool:
-        return (isinstance(store, S3Store) and bool(store.endpoint)
-                and "amazonaws.com" not in store.endpoint)
-
-    def get(self, key: str) -> bytes:
-        import urllib3
-        from botocore.awsrequest import AWSRequest
-
-        url = self.base + quote(self.prefix + check_key(key), safe="/~")
-        req = AWSRequest(method="GET", url=url)
-        self.signer.add_auth(req)
-        try:
-            resp = self.http.request("GET", url, headers=dict(req.headers.items()))
-        except urllib3.exceptions.HTTPError as e:
-            raise StoreUnavailable(f"cannot reach S3 at {self.base}: {e}") from e
-        if resp.status == 200:
-            return resp.data
-        if resp.status == 404:
-            raise NotFound(key)
-        raise StoreError(f"S3 GET {key!r} answered HTTP {resp.status}")
-
-
-_READERS: dict[tuple[str, str, str], _SignedGet] = {}
-
-
-def _fetch(store: Store, key: str) -> bytes | Exception:
-    try:
-        if isinstance(store, LocalStore):
-            # The folder's own path rules, without LocalStore.get's MD5 ETag nobody needs here.
-            return (store.root / check_key(key)).read_bytes()
-        if _SignedGet.usable(store):
-            assert isinstance(store, S3Store)
-            where = (store.endpoint, store.bucket, store.prefix)
-            reader = _READERS.get(where)
-            if reader is None:
-                reader = _READERS[where] = _SignedGet(store)
-            return reader.get(key)
-        return store.get(key)[0]
-    except Exception as e:  # every store failure is this crop's problem, not the build's
-        return e
-
-
 def _load(store: Store, item: Item, cfg: BuildConfig) -> tuple[CropResult, bytes | None]:
     """Read and check the annotation, then (if it is usable) read the image: I/O only."""
     res = CropResult(item.name)
     images = {item.name} if item.image_size is not None else set()
     collisions = {item.name: item.collides_with} if item.collides_with else {}
-    res.status, got = filters.read_crop(item.name, _fetch(store, f"annotations/{item.name}.json"),
+    res.status, got = filters.read_crop(item.name, filters.fetch(store, f"annotations/{item.name}.json"),
                                         images, collisions)
     if isinstance(got, Problem):
         res.problems.append(got)
@@ -314,7 +238,7 @@ def _load(store: Store, item: Item, cfg: BuildConfig) -> tuple[CropResult, bytes
     if (item.image_size or 0) > filters.MAX_BYTES:
         res.problems.append(Problem("image_too_large", got.image_key, f"{item.image_size} bytes"))
         return res, None
-    data = _fetch(store, got.image_key)
+    data = filters.fetch(store, got.image_key)
     if isinstance(data, Exception):
         res.problems.append(Problem("unreadable", got.image_key, f"{type(data).__name__}: {data}"))
         return res, None
@@ -323,7 +247,7 @@ def _load(store: Store, item: Item, cfg: BuildConfig) -> tuple[CropResult, bytes
 
 def _with_crop_meta(store: Store, crop: Crop) -> Crop:
     """Fill a crop's missing source/colour from the record `conedata crop` left beside it."""
-    data = _fetch(store, f"crops/{crop.name}.json")
+    data = filters.fetch(store, f"crops/{crop.name}.json")
     try:
         meta = json.loads(data) if isinstance(data, bytes) else {}
     except ValueError:

@@ -178,7 +178,8 @@ def test_cli_build_with_a_config_file_and_flags(tmp_path) -> None:
 
 
 def test_signed_gets_read_what_boto3_reads(seaweed_store) -> None:
-    from conedata.build import _fetch, _SignedGet
+    from conedata.filters import SignedGet as _SignedGet
+    from conedata.filters import fetch as _fetch
     from conedata.storage import NotFound
 
     assert _SignedGet.usable(seaweed_store)
@@ -189,6 +190,6 @@ def test_signed_gets_read_what_boto3_reads(seaweed_store) -> None:
 
 
 def test_in_process_moto_keeps_boto3(moto_store) -> None:
-    from conedata.build import _SignedGet
+    from conedata.filters import SignedGet as _SignedGet
 
     assert not _SignedGet.usable(moto_store)
