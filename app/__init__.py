@@ -78,7 +78,7 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
 
     served = bool(app.config.get("SERVED"))
     app.extensions["claims"] = ClaimQueue(store, ttl=float(app.config["CLAIM_TTL"]),
-                                          background_release=served)
+                                          background_release=served, shuffle=served)
     app.extensions["index"] = AnnotationIndex(store)
     # Tests build many short-lived apps; only served ones write their last timings at exit.
     app.extensions["stats"] = StatsLog(store, flush_at_exit=served)

@@ -315,21 +315,21 @@ def put_annotation(image: str) -> Any:
     except NotFound:
         abort(404, f"no crop {image_key(name)}")
 
-    claim = _queue().current(name)
+    claim = _queue().held(name, labeler) or _queue().current(name)
     if claim is not None and claim.live() and claim.labeler != labeler:
         return error_response(409, f"{image_key(name)} is claimed by {claim.labeler} until "
                               f"{iso(claim.expires)}", claimed_by=claim.labeler,
                               claim_expires_at=iso(claim.expires))
-    try:
-        cur_bytes, cur_etag = store.get(annotation_key(name))
-    except NotFound:
-        cur_bytes, cur_etag = None, None
-    if creating and cur_etag is not None:
-        return _conflict(name, f"{image_key(name)} was saved by someone else meanwhile")
-    if if_match and if_match != cur_etag:
-        return _conflict(name, f"{image_key(name)} changed since you loaded it")
     previous = None
-    if cur_bytes is not None:
+    cur_etag = None
+    if not creating:
+        # A first save needs no read: the conditional create below fails if a file exists.
+        try:
+            cur_bytes, cur_etag = store.get(annotation_key(name))
+        except NotFound:
+            return _conflict(name, f"{image_key(name)} has no annotation to update")
+        if if_match != cur_etag:
+            return _conflict(name, f"{image_key(name)} changed since you loaded it")
         try:
             previous = parse_annotation(cur_bytes)
         except SchemaError:
@@ -350,8 +350,10 @@ def put_annotation(image: str) -> Any:
     ann = parse_annotation(fields)  # SchemaError -> 400 with the messages
     try:
         etag = store.put(annotation_key(name), ann.to_json(),
-                         if_match=cur_etag, if_none_match=cur_etag is None)
+                         if_match=cur_etag, if_none_match=creating)
     except PreconditionFailed:
+        if creating:
+            return _conflict(name, f"{image_key(name)} was saved by someone else meanwhile")
         return _conflict(name, f"{image_key(name)} changed while saving")
 
     report = geom.report(list(ann.keypoints), list(ann.visibility), width, height, ann.color) \
@@ -361,7 +363,7 @@ def put_annotation(image: str) -> Any:
                 report["warnings"])
     resp = jsonify({"annotation": ann.model_dump(mode="json"), "etag": etag,
                     "warnings": report["warnings"], "score": report["score"]})
-    resp.status_code = 201 if cur_etag is None else 200
+    resp.status_code = 201 if creating else 200
     resp.headers["ETag"] = _etag_header(etag)
     return resp
 

@@ -17,6 +17,7 @@ import json
 import logging
 import os
 import queue
+import random
 import threading
 import time
 from collections.abc import Iterator
@@ -83,9 +84,14 @@ class Claim:
 class ClaimQueue:
     """Claims crops for labelers; one per process, shared by its threads."""
 
-    def __init__(self, store: Store, ttl: float = 600.0, *, background_release: bool = False) -> None:
+    def __init__(self, store: Store, ttl: float = 600.0, *, background_release: bool = False,
+                 shuffle: bool = False) -> None:
         self.store = store
         self.ttl = ttl
+        # Served processes visit each page of names in their own random order, so two of them
+        # rarely race for the same crop (a lost race costs two requests); tests keep the order.
+        self._rng = random.Random() if shuffle else None
+        self._last_listed: str | None = None
         # Served apps delete the claims of saved crops in a housekeeping thread: a saved crop is
         # never handed out again whether its claim file is gone yet or not, so the save need not
         # wait for that delete.
@@ -113,21 +119,25 @@ class ClaimQueue:
         if self._complete:
             return False
         if self._listing is None:
-            last = IMG_PREFIX + self._names[-1] if self._names else None
+            last = IMG_PREFIX + self._last_listed if self._last_listed else None
             self._listing = self.store.list(IMG_PREFIX, start_after=last)
-        got = 0
+        page: list[str] = []
         for key in self._listing:
             name = key[len(IMG_PREFIX):]
+            self._last_listed = name
             if "/" in name or not name.lower().endswith(IMAGE_SUFFIXES):
                 continue
-            self._names.append(name)
-            got += 1
-            if got >= n:
-                return True
-        self._listing = None
-        self._complete = True
-        self._last_refresh = time.monotonic()
-        return got > 0
+            page.append(name)
+            if len(page) >= n:
+                break
+        else:
+            self._listing = None
+            self._complete = True
+            self._last_refresh = time.monotonic()
+        if self._rng is not None:
+            self._rng.shuffle(page)
+        self._names += page
+        return bool(page)
 
     def _refresh(self) -> None:
         """After a complete pass, look for crops added after the last known name."""
@@ -206,10 +216,9 @@ class ClaimQueue:
                 return claim
 
     def _try_claim(self, name: str, labeler: str) -> Claim | None:
+        # No look for an annotation first: the listing merged in _known_done covers those saved
+        # before it, and the check after claiming covers the rest (one round trip fewer).
         store = self.store
-        if store.etag(annotation_key(name)) is not None:
-            self._mark_done(name)
-            return None
         now = time.time()
         claim = Claim(name, labeler, now, now + self.ttl)
         try:
@@ -249,6 +258,15 @@ class ClaimQueue:
             self.store.delete(claim_key(name), if_match=etag)
 
     # --- reading, renewing, releasing ----------------------------------------------------------
+
+    def held(self, name: str, labeler: str) -> Claim | None:
+        """`labeler`'s claim on `name` if this process made it and it is still live.
+
+        Nobody can take over a live claim, so this needs no request to the store.
+        """
+        with self._lock:
+            claim = self._mine.get(labeler, {}).get(name)
+        return claim if claim is not None and claim.live() else None
 
     def current(self, name: str) -> Claim | None:
         """The claim stored for `name` (live or not), None if there is none."""

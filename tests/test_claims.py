@@ -44,7 +44,8 @@ def fill(store: Store, n: int) -> list[str]:
     return names
 
 
-@pytest.fixture(params=["local_store", "seaweed_store"])
+@pytest.fixture(params=["local_store",
+                        pytest.param("seaweed_store", marks=pytest.mark.s3real)])
 def race_store(request: pytest.FixtureRequest) -> Store:
     return request.getfixturevalue(request.param)
 
@@ -226,7 +227,7 @@ def http_drain(urls: list[str], threads: int) -> list[tuple[str, str]]:
     return got
 
 
-@pytest.mark.parametrize("kind", ["local", "seaweedfs"])
+@pytest.mark.parametrize("kind", ["local", pytest.param("seaweedfs", marks=pytest.mark.s3real)])
 def test_two_servers_many_threads_never_share_a_crop(kind: str, tmp_path: Path,
                                                      request: pytest.FixtureRequest) -> None:
     if kind == "local":
