@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Mapping
 from typing import Any
 
@@ -79,6 +80,9 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
     served = bool(app.config.get("SERVED"))
     app.extensions["claims"] = ClaimQueue(store, ttl=float(app.config["CLAIM_TTL"]),
                                           background_release=served, shuffle=served)
+    if served:
+        threading.Thread(target=app.extensions["claims"].warm, name="conedata-warm",
+                         daemon=True).start()
     app.extensions["index"] = AnnotationIndex(store)
     # Tests build many short-lived apps; only served ones write their last timings at exit.
     app.extensions["stats"] = StatsLog(store, flush_at_exit=served)

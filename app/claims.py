@@ -139,6 +139,15 @@ class ClaimQueue:
         self._names += page
         return bool(page)
 
+    def warm(self) -> None:
+        """Read the first page of names now, so the first labeler does not wait for it."""
+        try:
+            with self._lock:
+                if not self._names:
+                    self._more_names()
+        except StoreError as e:
+            log.warning("could not list the crops yet: %s", e)
+
     def _refresh(self) -> None:
         """After a complete pass, look for crops added after the last known name."""
         if self._complete and time.monotonic() - self._last_refresh > REFRESH_SECONDS:

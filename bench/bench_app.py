@@ -2,10 +2,13 @@
 
 Each labeler loops claim (POST /api/next) -> image (GET /api/images/...) -> save (PUT
 /api/annotations/...) for a fixed time, on a store of 100,000 crops: a local folder, then the real
-SeaweedFS S3 server. Prints requests/s and p50/p95/p99 per route, then checks the store: every
-acknowledged save is there, no crop was handed to or labelled by two labelers, every JSON is valid.
+SeaweedFS S3 server. Each store gets a stress run (no pause at all: the server's capacity) and a
+paced run (each labeler looks at a crop for --think seconds, still far faster than a person).
+Prints requests/s and p50/p95/p99 per route, then checks the store: every acknowledged save is
+there, no crop was handed to or labelled by two labelers, every JSON is valid.
 
     python bench/bench_app.py [--labelers 20] [--seconds 20] [--crops 100000] [--stores local,s3]
+                              [--think 0.5] [--workers 2] [--threads 8]
 """
 
 from __future__ import annotations
@@ -234,13 +237,13 @@ def pct(xs: list[float], q: float) -> float:
     return xs[min(int(q * len(xs)), len(xs) - 1)] * 1000
 
 
-def report(kind: str, results: list[dict[str, Any]], wall: float) -> float:
+def report(kind: str, results: list[dict[str, Any]], wall: float, label: str) -> float:
     by_route: dict[str, list[float]] = defaultdict(list)
     for r in results:
         for route, ts in r["times"].items():
             by_route[route] += ts
     total = sum(len(v) for v in by_route.values())
-    print(f"\n[{kind}] {len(results)} labelers, {wall:.1f} s, {total} requests, "
+    print(f"\n[{kind}] {label}: {len(results)} labelers, {wall:.1f} s, {total} requests, "
           f"{total / wall:.0f} req/s")
     print(f"  {'route':<24}{'n':>7}{'req/s':>8}{'p50 ms':>9}{'p95 ms':>9}{'p99 ms':>9}")
     worst = 0.0
@@ -298,6 +301,17 @@ def verify(store: Store, results: list[dict[str, Any]]) -> bool:
     return ok
 
 
+def phases(kind: str, url: str, args: argparse.Namespace) -> list[dict[str, Any]]:
+    """A stress run (no pause between requests), then a paced one (labelers look at a crop)."""
+    out = []
+    for think in dict.fromkeys([0.0, args.think]):
+        label = "stress, no think time" if not think else f"paced, {think:g} s per crop"
+        results, wall = run_labelers(url, args.labelers, args.seconds, think)
+        report(kind, results, wall, label)
+        out += results
+    return out
+
+
 def bench(kind: str, args: argparse.Namespace) -> bool:
     tmp = Path(tempfile.mkdtemp(prefix="bench-app-"))
     try:
@@ -306,8 +320,7 @@ def bench(kind: str, args: argparse.Namespace) -> bool:
             store: Store = seed_local(tmp / "store", args.crops)
             with server(str(tmp / "store"), None, args.workers, args.threads) as url:
                 print(f"\n[{kind}] seeded {args.crops} crops in {time.monotonic() - t0:.1f} s")
-                results, wall = run_labelers(url, args.labelers, args.seconds, args.think)
-            report(kind, results, wall)
+                results = phases(kind, url, args)
             return verify(store, results)
         from s3servers import seaweedfs
 
@@ -316,8 +329,7 @@ def bench(kind: str, args: argparse.Namespace) -> bool:
             print(f"\n[{kind}] seeded {args.crops} crops on SeaweedFS in "
                   f"{time.monotonic() - t0:.1f} s")
             with server(url_s3, endpoint, args.workers, args.threads) as url:
-                results, wall = run_labelers(url, args.labelers, args.seconds, args.think)
-            report(kind, results, wall)
+                results = phases(kind, url, args)
             return verify(store, results)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -329,8 +341,9 @@ def main() -> int:
     p.add_argument("--seconds", type=float, default=20)
     p.add_argument("--crops", type=int, default=100_000)
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--threads", type=int, default=4, help="threads per gunicorn worker")
-    p.add_argument("--think", type=float, default=0.0, help="seconds a labeler looks at a crop")
+    p.add_argument("--threads", type=int, default=8, help="threads per gunicorn worker")
+    p.add_argument("--think", type=float, default=0.5,
+                   help="seconds a labeler looks at a crop in the paced run (0: stress only)")
     p.add_argument("--stores", default="local,s3")
     args = p.parse_args()
     from s3servers import CREDENTIALS
