@@ -14,7 +14,14 @@ from typing import Any
 from flask import Blueprint, Response, abort, current_app, jsonify, request, session
 from PIL import Image, UnidentifiedImageError
 
-from conedata.schema import TEMPLATE, SchemaError, annotation_key, image_key, parse_annotation
+from conedata.schema import (
+    CONE_COLORS,
+    TEMPLATE,
+    SchemaError,
+    annotation_key,
+    image_key,
+    parse_annotation,
+)
 from conedata.storage import NotFound, PreconditionFailed, StoreError, check_key
 
 from . import auth, geom
@@ -192,7 +199,9 @@ def next_crop() -> Any:
             return Response(status=204)
         try:
             width, height = _images().size(_store(), claim.name)
-            color = guess_color(_images().get(_store(), claim.name)[0])
+            meta = _crop_meta(claim.name)
+            color = meta.get("color") if meta.get("color") in CONE_COLORS else None
+            color = color or guess_color(_images().get(_store(), claim.name)[0])
         except NotFound:
             queue.release(claim.name, claim)  # listed, then deleted: try another
             continue
@@ -205,6 +214,18 @@ def next_crop() -> Any:
             "claim_expires_at": iso(claim.expires),
         })
     return Response(status=204)
+
+
+def _crop_meta(name: str) -> dict[str, Any]:
+    """The record `conedata crop` left in `crops/<name>.json` (frame, colour), {} if none."""
+    if not _queue().has_meta(name):
+        return {}
+    try:
+        data, _ = _store().get(f"crops/{name}.json")
+        meta = json.loads(data)
+    except (NotFound, ValueError):
+        return {}
+    return meta if isinstance(meta, dict) else {}
 
 
 @bp.delete("/claims/<path:image>")
@@ -341,8 +362,11 @@ def put_annotation(image: str) -> Any:
 
     fields = {k: v for k, v in body.items() if k not in SERVER_FIELDS}
     fields.setdefault("schema_version", 1)
-    if previous is not None and previous.source and "source" not in fields:
-        fields["source"] = previous.source
+    if "source" not in fields:
+        if previous is not None and previous.source:
+            fields["source"] = previous.source
+        elif isinstance(src := _crop_meta(name).get("source"), str):
+            fields["source"] = src[:500]
     now = datetime.now(UTC)
     fields.update(image=image_key(name), width=width, height=height, labeler=labeler,
                   updated_at=now.strftime("%Y-%m-%dT%H:%M:%S.%fZ"),

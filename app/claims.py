@@ -31,6 +31,9 @@ from conedata.storage import NotFound, PreconditionFailed, Store, StoreError
 IMG_PREFIX = "cone_img/"
 CLAIM_PREFIX = "claims/"
 ANN_PREFIX = "annotations/"
+META_PREFIX = "crops/"
+META_REFRESH_SECONDS = 300.0
+_END = "\U0010ffff"  # after every key: the listing is exhausted
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp", ".bmp")
 # Look for crops added behind the cursor this often (a cheap listing after the last name).
 REFRESH_SECONDS = 15.0
@@ -106,6 +109,11 @@ class ClaimQueue:
         self._ann_iter: Iterator[str] | None = None
         self._ann_last = ""  # last annotations/ key merged into _done
         self._done: set[str] = set()
+        self._meta_iter: Iterator[str] | None = None
+        self._meta_last = ""
+        self._meta: set[str] = set()  # names with crops/<name>.json (conedata crop)
+        self._meta_real_last = ""
+        self._meta_recheck = 0.0
         self._held: dict[str, float] = {}  # name -> expiry of someone else's live claim
         self._inflight: set[str] = set()
         self._mine: dict[str, dict[str, Claim]] = {}  # labeler -> name -> claim
@@ -163,12 +171,33 @@ class ClaimQueue:
             key = next(self._ann_iter, None)
             if key is None:
                 self._ann_iter = None
-                self._ann_last = "\U0010ffff"  # listing exhausted; HEAD checks cover the rest
+                self._ann_last = _END  # listing exhausted; the check after claiming covers the rest
                 break
             self._ann_last = key
             if key.endswith(".json"):
                 self._done.add(key[len(ANN_PREFIX):-5])
         return name in self._done
+
+    def has_meta(self, name: str) -> bool:
+        """Whether `crops/<name>.json` exists, from a lazily merged listing of `crops/`."""
+        target = f"{META_PREFIX}{name}.json"
+        with self._lock:
+            if self._meta_last == _END and time.monotonic() > self._meta_recheck:
+                self._meta_last = self._meta_real_last  # look for records made since
+            while self._meta_last < target:
+                if self._meta_iter is None:
+                    self._meta_iter = self.store.list(META_PREFIX,
+                                                      start_after=self._meta_last or None)
+                key = next(self._meta_iter, None)
+                if key is None:
+                    self._meta_iter = None
+                    self._meta_last = _END
+                    self._meta_recheck = time.monotonic() + META_REFRESH_SECONDS
+                    break
+                self._meta_last = self._meta_real_last = key
+                if key.endswith(".json"):
+                    self._meta.add(key[len(META_PREFIX):-5])
+            return name in self._meta
 
     def _candidates(self, labeler: str, exclude: set[str] | frozenset[str]) -> Iterator[str]:
         """Names worth trying, starting after the last one handed out, one full lap."""

@@ -461,3 +461,20 @@ def test_store_down_gives_503() -> None:
         assert r.json["error"] == "Service Unavailable"
         assert "unavailable" in r.json["message"] and "Traceback" not in r.get_data(as_text=True)
         assert r.headers["Retry-After"] == "5"
+
+
+def test_crop_metadata_prefills_colour_and_source(api_store: Store,
+                                                  crops: list[synth.SynthCrop]) -> None:
+    # `conedata crop` leaves crops/<name>.json with the frame and the colour beside each crop.
+    for c in crops:
+        api_store.put(f"crops/{c.name}.json",
+                      json.dumps({"source": f"frame_{c.name}", "color": "large_orange_cone"}).encode())
+    a = Labeler(make_app(api_store), "ann")
+    got = a.next().json
+    assert got["color"] == "large_orange_cone"
+    crop = by_image(crops, got["image"])
+    r = a.put(got["image"], good_body(crop), **{"If-None-Match": "*"})
+    assert r.status_code == 201 and r.json["annotation"]["source"] == f"frame_{crop.name}"
+    body = {**good_body(crop), "source": "mine"}
+    r = a.put(got["image"], body, **{"If-Match": r.headers["ETag"]})
+    assert r.json["annotation"]["source"] == "mine"  # what the labeler sends wins
