@@ -350,22 +350,32 @@ def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Seq
         res.outputs += 1
 
 
-def _run(tasks: list[Task], store: Store, workers: int) -> Iterator[list[CropResult]]:
-    """The chunks' results in task order, with at most 2 x workers chunks in flight."""
+def _pool(store: Store, workers: int) -> ProcessPoolExecutor | None:
+    """Worker processes, forked now while this process is still small: children of a parent
+    that already holds the store listing copy it page by page as reference counts change."""
     if workers <= 1:
+        return None
+    ctx = multiprocessing.get_context("fork")
+    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+                               initargs=(store_spec(store),))
+    pool.submit(int).result()  # fork start method: every worker is started on the first task
+    return pool
+
+
+def _run(tasks: Iterable[Task], store: Store, pool: ProcessPoolExecutor | None,
+         workers: int) -> Iterator[list[CropResult]]:
+    """The chunks' results in task order, with at most 2 x workers chunks in flight."""
+    if pool is None:
         for task in tasks:
             yield process_chunk(task, store)
         return
-    ctx = multiprocessing.get_context("fork")
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                             initargs=(store_spec(store),)) as pool:
-        pending: deque[Future[list[CropResult]]] = deque()
-        for task in tasks:
-            pending.append(pool.submit(process_chunk, task))
-            if len(pending) >= 2 * workers:
-                yield pending.popleft().result()
-        while pending:
+    pending: deque[Future[list[CropResult]]] = deque()
+    for task in tasks:
+        pending.append(pool.submit(process_chunk, task))
+        if len(pending) >= 2 * workers:
             yield pending.popleft().result()
+    while pending:
+        yield pending.popleft().result()
 
 
 @dataclass
@@ -416,14 +426,18 @@ def build(store: Store, out: str | os.PathLike[str], cfg: BuildConfig, *, worker
     stage = out.with_name(out.name + ".partial")
     shutil.rmtree(stage, ignore_errors=True)
     stage.mkdir(parents=True)
+    pool = _pool(store, workers)
     try:
-        summary = _build(store, out, stage, cfg, workers, progress, tqdm)
+        summary = _build(store, out, stage, cfg, workers, pool, progress, tqdm)
         if out.exists():
             shutil.rmtree(out)
         os.replace(stage, out)
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)
         raise
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     if cfg.archive == "zip":
         files = [str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()]
         target = out.with_name(out.name + ".zip")
@@ -432,8 +446,8 @@ def build(store: Store, out: str | os.PathLike[str], cfg: BuildConfig, *, worker
     return summary
 
 
-def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int, progress: bool,
-           tqdm: Any) -> Summary:
+def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
+           pool: ProcessPoolExecutor | None, progress: bool, tqdm: Any) -> Summary:
     summary = Summary(out=str(out))
     lst = filters.listing(store)
     problems = list(lst.problems)
@@ -441,6 +455,7 @@ def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
     # of salt and group, so before and independent of any augmentation) and renders it.
     items = [Item(n, lst.images.get(n), lst.collisions.get(n), n in lst.crop_meta)
              for n in lst.annotated]
+    del lst  # the items hold what the workers need; the listing would double the memory
     _, names, _, _ = export.keypoint_layout(cfg.keypoints)
     for s in SPLITS:
         for rel in export.image_paths(cfg.formats, s, "x"):
@@ -450,7 +465,7 @@ def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
     if "legacy" in cfg.formats:
         (stage / "legacy/annotations").mkdir(parents=True, exist_ok=True)
     threads = 16 if isinstance(store, S3Store) else 0
-    tasks = [Task(items[i:i + CHUNK], cfg, str(stage), threads) for i in range(0, len(items), CHUNK)]
+    tasks = (Task(items[i:i + CHUNK], cfg, str(stage), threads) for i in range(0, len(items), CHUNK))
     writer = export.Writer(stage, cfg.formats, names, cfg.size, cfg.license)
     dups = filters.Duplicates()
     groups: dict[str, set[str]] = {s: set() for s in SPLITS}
@@ -459,13 +474,14 @@ def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
     inputs = open(stage / "inputs.csv", "w", newline="")  # noqa: SIM115 - closed below
     inputs.write("crop,group,bucket,split,width,height,image_sha256,annotation_sha256\n")
     bar = tqdm(total=len(items), desc="build", unit="crop", disable=not progress)
-    for results in _run(tasks, store, workers):
+    for results in _run(tasks, store, pool, workers):
         for res in results:
             bar.update(1)
             if res.status:
                 summary.statuses[res.status] = summary.statuses.get(res.status, 0) + 1
             failed = any(p.severity == "error" for p in res.problems)
-            dup = dups.see(res.name, res.digest) if res.digest and not failed else None
+            # 128 bits of the digest tell images apart as well as 256, in half the memory.
+            dup = dups.see(res.name, bytes.fromhex(res.digest[:32])) if res.digest and not failed else None
             if dup:
                 res.problems = [dup]
                 for rel in res.files:

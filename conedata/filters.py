@@ -395,9 +395,9 @@ class Duplicates:
     """Remembers image digests in the order crops are seen; the first name keeps the bytes."""
 
     def __init__(self) -> None:
-        self.first: dict[str, str] = {}
+        self.first: dict[str | bytes, str] = {}
 
-    def see(self, name: str, digest: str) -> Problem | None:
+    def see(self, name: str, digest: str | bytes) -> Problem | None:
         kept = self.first.setdefault(digest, name)
         if kept == name:
             return None
