@@ -196,7 +196,7 @@ class CropResult:
     shape: list[tuple[float, float, int]] | None = None  # unrotated points / size, visibility
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Item:
     name: str
     image_size: int | None  # None: no image in the store
@@ -474,9 +474,11 @@ def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
     inputs = open(stage / "inputs.csv", "w", newline="")  # noqa: SIM115 - closed below
     inputs.write("crop,group,bucket,split,width,height,image_sha256,annotation_sha256\n")
     bar = tqdm(total=len(items), desc="build", unit="crop", disable=not progress)
+    in_order = iter(items)
     for results in _run(tasks, store, pool, workers):
         for res in results:
             bar.update(1)
+            res.name = next(in_order).name  # the listing's string, not a second copy per crop
             if res.status:
                 summary.statuses[res.status] = summary.statuses.get(res.status, 0) + 1
             failed = any(p.severity == "error" for p in res.problems)
