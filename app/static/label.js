@@ -111,6 +111,7 @@ async function flush() {
         if (e.status === 401) {
           toast("Your session ended: log in again; your saves are kept.", "error");
           saveOutbox();
+          setTimeout(sessionEnded, 1500);
           return;
         }
         if (e.status === 412) {
@@ -140,6 +141,13 @@ async function flush() {
   } finally {
     S.flushing = false;
   }
+}
+
+// Logged out (expired session, user removed, server restarted with another key): the outbox
+// stays in localStorage and is sent after the next login.
+function sessionEnded() {
+  if (document.body.dataset.noAuth === "1") { location.reload(); return; }
+  location.href = `/login?next=${encodeURIComponent(location.pathname + location.search)}`;
 }
 
 function setOffline(off) {
@@ -216,6 +224,7 @@ async function fill() {
     }
   } catch (e) {
     if (e instanceof TypeError || (e.status >= 500)) setOffline(true);
+    if (e.status === 401) sessionEnded();
   } finally {
     S.filling = false;
     updateInfo();
