@@ -193,8 +193,10 @@ def next_crop() -> Any:
         abort(400, "exclude must be a list of image keys")
     labeler, _ = auth.current_user()
     queue = _queue()
+    images, store = _images(), _store()
     for _ in range(5):
-        claim = queue.next(labeler, exclude=set(exclude[:100]))
+        claim = queue.next(labeler, exclude=set(exclude[:100]),
+                           prefetch=lambda name: images.size(store, name))
         if claim is None:
             return Response(status=204)
         try:

@@ -20,7 +20,8 @@ import queue
 import random
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
@@ -39,6 +40,8 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp", ".bmp")
 REFRESH_SECONDS = 15.0
 # A labeler's cached claims: how many to resume before handing out new ones.
 MAX_HELD = 8
+# Served processes split each page of names into blocks of this many and shuffle the blocks.
+BLOCK = 32
 log = logging.getLogger("conedata.app")
 
 
@@ -101,6 +104,8 @@ class ClaimQueue:
         self._background = background_release
         self._releases: queue.SimpleQueue[tuple[str, str | None]] = queue.SimpleQueue()
         self._cleaner_pid: int | None = None
+        self._pool: ThreadPoolExecutor | None = None
+        self._pool_pid: int | None = None
         self._lock = threading.Lock()
         self._names: list[str] = []  # cone_img/ names read so far, sorted
         self._listing: Iterator[str] | None = None
@@ -122,7 +127,7 @@ class ClaimQueue:
 
     # --- the cached listing ---------------------------------------------------------------
 
-    def _more_names(self, n: int = 1000) -> bool:
+    def _more_names(self, n: int = 32 * BLOCK) -> bool:
         """Read up to `n` more crop names behind the cursor; False when the listing is done."""
         if self._complete:
             return False
@@ -143,7 +148,11 @@ class ClaimQueue:
             self._complete = True
             self._last_refresh = time.monotonic()
         if self._rng is not None:
-            self._rng.shuffle(page)
+            # Visit the page's blocks in this process's own order, each block in name order:
+            # two processes then mostly work in different blocks.
+            blocks = [page[i:i + BLOCK] for i in range(0, len(page), BLOCK)]
+            self._rng.shuffle(blocks)
+            page = [name for block in blocks for name in block]
         self._names += page
         return bool(page)
 
@@ -222,11 +231,13 @@ class ClaimQueue:
 
     # --- claiming -----------------------------------------------------------------------------
 
-    def next(self, labeler: str, *, exclude: set[str] | frozenset[str] = frozenset()) -> Claim | None:
+    def next(self, labeler: str, *, exclude: set[str] | frozenset[str] = frozenset(),
+             prefetch: Callable[[str], Any] | None = None) -> Claim | None:
         """Claim the next unlabelled crop for `labeler`; None when nothing is left.
 
         A claim the labeler already holds (and has not got in `exclude`) is handed back first,
-        so a reloaded page resumes where it was.
+        so a reloaded page resumes where it was. `prefetch(name)` (reading the image, say) runs
+        alongside the last check of a fresh claim, to save the caller a round trip.
         """
         now = time.time()
         with self._lock:
@@ -240,11 +251,18 @@ class ClaimQueue:
                 if name is None:
                     return None
                 self._inflight.add(name)
+                at = self._pos - 1
             try:
-                claim = self._try_claim(name, labeler)
+                claim = self._try_claim(name, labeler, prefetch)
             finally:
                 with self._lock:
                     self._inflight.discard(name)
+            if claim is None and self._rng is not None:
+                # Taken or saved by someone else: another process is likely working through
+                # this block. Leave it to them (the next lap comes back to it).
+                with self._lock:
+                    if self._pos > at:
+                        self._pos = max(self._pos, (at // BLOCK + 1) * BLOCK)
             if claim is not None:
                 with self._lock:
                     mine = self._mine.setdefault(labeler, {})
@@ -253,7 +271,8 @@ class ClaimQueue:
                         mine.pop(next(iter(mine)))
                 return claim
 
-    def _try_claim(self, name: str, labeler: str) -> Claim | None:
+    def _try_claim(self, name: str, labeler: str,
+                   prefetch: Callable[[str], Any] | None = None) -> Claim | None:
         # No look for an annotation first: the listing merged in _known_done covers those saved
         # before it, and the check after claiming covers the rest (one round trip fewer).
         store = self.store
@@ -278,11 +297,23 @@ class ClaimQueue:
             except PreconditionFailed:
                 return None  # someone else took it over first
         # A save by someone whose claim we replaced may have landed in between.
-        if store.etag(annotation_key(name)) is not None:
+        pending = self._executor().submit(prefetch, name) if prefetch else None
+        saved_meanwhile = store.etag(annotation_key(name)) is not None
+        if pending is not None:
+            with contextlib.suppress(Exception):  # the caller reads it again and reports it
+                pending.result()
+        if saved_meanwhile:
             self._mark_done(name)
             self._delete_quietly(name, etag)
             return None
         return Claim(name, labeler, claim.claimed_at, claim.expires, etag)
+
+    def _executor(self) -> ThreadPoolExecutor:
+        with self._lock:
+            if self._pool is None or self._pool_pid != os.getpid():
+                self._pool = ThreadPoolExecutor(8, thread_name_prefix="conedata-prefetch")
+                self._pool_pid = os.getpid()
+            return self._pool
 
     def _mark_done(self, name: str) -> None:
         with self._lock:

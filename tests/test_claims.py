@@ -148,7 +148,7 @@ def test_claiming_reads_the_listing_page_by_page(local_store: LocalStore) -> Non
     for _ in range(20):
         assert q.next("ann", exclude=set()) is not None
     # 20 claims read one page of names, not the whole store (and never once per request).
-    assert Counting.listed <= 1001
+    assert Counting.listed <= 1025
 
 
 # --- real server processes ---------------------------------------------------------------------
