@@ -189,10 +189,9 @@ def records(out: Output, formats: Sequence[str], rgb: np.ndarray | None = None) 
     machinery was a fifth of the per-crop cost [measured].
     """
     s = out.split
-    # + 0.0 turns -0.0 into 0.0; str() of a float is its shortest round-trip form.
-    rounded = np.round(np.asarray(out.keypoints, np.float64), DECIMALS) + 0.0
-    flat_xy = [str(v) for v in rounded.ravel().tolist()]
-    xy = list(zip(flat_xy[::2], flat_xy[1::2], strict=True))
+    # + 0.0 turns -0.0 into 0.0; repr() of a float is its shortest round-trip form. Plain
+    # Python on 12 numbers: numpy's call overhead was a third of this function [measured].
+    xy = [(repr(round(x, DECIMALS) + 0.0), repr(round(y, DECIMALS) + 0.0)) for x, y in out.keypoints]
     vis = [str(v) for v in out.visibility]
     recs: list[tuple[str, bytes]] = []
     if "native" in formats:
