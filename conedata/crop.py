@@ -18,17 +18,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from conedata.schema import CONE_COLORS, image_key
+from conedata.schema import CONE_COLORS, CropInfo, crop_info_key, image_key
 from conedata.storage import Store
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")
 # FSOCO's class titles; YOLO exports number them in this order unless told otherwise.
 FSOCO_CLASSES = CONE_COLORS
-
-
-def meta_key(name: str) -> str:
-    """`crops/<name>.json`: where a crop's frame, box and colour are kept."""
-    return f"crops/{name}.json"
 
 
 @dataclass(frozen=True)
@@ -181,9 +176,9 @@ def crop_frames(root: str | Path, labels: str, store: Store, *, pad: float = 0.1
                 stats.problems.append(f"{frame}: cannot encode crop {i}")
                 continue
             store.put(image_key(name), enc.tobytes())
-            meta = {"source": frame.stem, "color": box.color, "frame": frame.name,
-                    "box": [x0, y0, x1, y1], "frame_size": [width, height],
-                    "truncated": box.truncated or clipped}
-            store.put(meta_key(name), (json.dumps(meta) + "\n").encode())
+            info = CropInfo(source=frame.stem, color=box.color, frame=frame.name,
+                            box=(x0, y0, x1, y1), frame_size=(width, height),
+                            truncated=box.truncated or bool(clipped))
+            store.put(crop_info_key(name), info.to_json())
             stats.crops += 1
     return stats

@@ -276,6 +276,38 @@ def image_key(image_name: str) -> str:
     return f"cone_img/{image_name.rsplit('/', 1)[-1]}"
 
 
+def crop_info_key(image_name: str) -> str:
+    """`crops/<image file name>.json`: what `conedata crop` knows of a crop before labelling."""
+    return f"crops/{image_name.rsplit('/', 1)[-1]}.json"
+
+
+class CropInfo(BaseModel):
+    """Where a crop came from: its frame, box and the detector's colour class."""
+
+    model_config = ConfigDict(extra="ignore", frozen=True)
+
+    source: str | None = Field(default=None, max_length=500)
+    color: ConeColor | None = None
+    frame: str | None = None
+    box: tuple[int, int, int, int] | None = None
+    frame_size: tuple[int, int] | None = None
+    truncated: bool = False
+
+    def to_json(self) -> bytes:
+        """The bytes stored in `crops/<image>.json`."""
+        return self.model_dump_json(exclude_none=True).encode() + b"\n"
+
+
+def parse_crop_info(data: bytes | None) -> CropInfo | None:
+    """The crop's record, or None when it is missing or unreadable (it only pre-fills fields)."""
+    if not data:
+        return None
+    try:
+        return CropInfo.model_validate_json(data)
+    except ValidationError:
+        return None
+
+
 class Template(BaseModel):
     """The keypoint template served to the UI and written into releases."""
 
