@@ -16,7 +16,6 @@ from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
-from urllib.parse import quote
 
 import cv2
 import numpy as np
@@ -24,15 +23,7 @@ from pydantic import ValidationError
 
 from conedata import geometry
 from conedata.schema import Annotation, bounds_problems, format_errors
-from conedata.storage import (
-    LocalStore,
-    NotFound,
-    S3Store,
-    Store,
-    StoreError,
-    StoreUnavailable,
-    check_key,
-)
+from conedata.storage import Store
 
 MIN_SIDE = 10  # Ultralytics and RektNet both drop crops under 10 px (toolkit-anchors.md §0)
 MAX_SIDE = 4096  # crops are 20-300 px; a bigger "crop" is a frame or a decompression bomb
@@ -148,74 +139,11 @@ def bounded_map(
             yield pending.popleft().result()
 
 
-class SignedGet:
-    """Plain SigV4-signed GETs against an S3-compatible server (SeaweedFS, MinIO, moto's server).
-
-    The same request boto3 sends, at under half its client CPU per call (0.5 vs 1.3 ms
-    [measured] on SeaweedFS), which is what a build from S3 is bound by on a small machine.
-    AWS itself, and moto's in-process mock, keep going through boto3 (`S3Store.get`).
-    """
-
-    def __init__(self, store: S3Store) -> None:
-        import boto3
-        import urllib3
-        from botocore.auth import S3SigV4Auth
-
-        creds = boto3.Session().get_credentials()
-        if creds is None:
-            raise StoreError("no AWS credentials for the S3 store")
-        self.base = f"{store.endpoint.rstrip('/')}/{quote(store.bucket)}/"
-        self.prefix = store.prefix
-        self.signer = S3SigV4Auth(creds, "s3", store.client.meta.region_name or "us-east-1")
-        self.http = urllib3.PoolManager(
-            maxsize=32, timeout=urllib3.Timeout(connect=3, read=30),
-            retries=urllib3.Retry(total=3, backoff_factor=0.2, status_forcelist=(500, 502, 503, 504)))
-
-    @staticmethod
-    def usable(store: Store) -> bool:
-        return (isinstance(store, S3Store) and bool(store.endpoint)
-                and "amazonaws.com" not in store.endpoint)
-
-    def get(self, key: str) -> bytes:
-        import urllib3
-        from botocore.awsrequest import AWSRequest
-
-        url = self.base + quote(self.prefix + check_key(key), safe="/~")
-        req = AWSRequest(method="GET", url=url)
-        self.signer.add_auth(req)
-        try:
-            resp = self.http.request("GET", url, headers=dict(req.headers.items()))
-        except urllib3.exceptions.HTTPError as e:
-            raise StoreUnavailable(f"cannot reach S3 at {self.base}: {e}") from e
-        if resp.status == 200:
-            return resp.data
-        if resp.status == 404:
-            raise NotFound(key)
-        raise StoreError(f"S3 GET {key!r} answered HTTP {resp.status}")
-
-
-_READERS: dict[tuple[str, str, str], SignedGet] = {}
-
-
 def fetch(store: Store, key: str) -> bytes | Exception:
     """The object's bytes, or the exception that says why not (never raised: one unreadable
     object is that crop's problem, not the run's)."""
     try:
-        if isinstance(store, LocalStore):
-            # The folder's own path rules (LocalStore._path refuses escapes, symlinks included),
-            # without LocalStore.get's MD5 ETag, which nobody reading a release needs.
-            try:
-                return store._path(key).read_bytes()
-            except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
-                return NotFound(key)
-        if SignedGet.usable(store):
-            assert isinstance(store, S3Store)
-            where = (store.endpoint, store.bucket, store.prefix)
-            reader = _READERS.get(where)
-            if reader is None:
-                reader = _READERS[where] = SignedGet(store)
-            return reader.get(key)
-        return store.get(key)[0]
+        return store.read(key)
     except Exception as e:  # every store failure is this crop's problem, not the build's
         return e
 

@@ -178,18 +178,19 @@ def test_cli_build_with_a_config_file_and_flags(tmp_path) -> None:
 
 
 def test_signed_gets_read_what_boto3_reads(seaweed_store) -> None:
-    from conedata.filters import SignedGet as _SignedGet
     from conedata.filters import fetch as _fetch
     from conedata.storage import NotFound
 
-    assert _SignedGet.usable(seaweed_store)
     for key in ["cone_img/plain.jpg", 'cone_img/odd name, "q" ü+1~(x).jpg']:
         seaweed_store.put(key, b"bytes of " + key.encode())
         assert _fetch(seaweed_store, key) == seaweed_store.get(key)[0]
+    assert seaweed_store._reader is not None  # the signed path, not boto3
     assert isinstance(_fetch(seaweed_store, "cone_img/missing.jpg"), NotFound)
 
 
 def test_in_process_moto_keeps_boto3(moto_store) -> None:
-    from conedata.filters import SignedGet as _SignedGet
+    from conedata.filters import fetch as _fetch
 
-    assert not _SignedGet.usable(moto_store)
+    moto_store.put("cone_img/a.jpg", b"a")
+    assert _fetch(moto_store, "cone_img/a.jpg") == b"a"
+    assert moto_store._reader is None

@@ -53,6 +53,29 @@ def test_get_missing_is_not_found(store: Store) -> None:
         store.get("annotations/nothing.json")
 
 
+def test_read_roundtrip(store: Store) -> None:
+    for key in ["cone_img/a.jpg", 'cone_img/odd name, "q" \u00fc+1~(x).jpg', "annotations/a.jpg.json"]:
+        store.put(key, b"\xff\xd8bytes of " + key.encode())
+        assert store.read(key) == store.get(key)[0] == b"\xff\xd8bytes of " + key.encode()
+    store.put("cone_img/empty.jpg", b"")
+    assert store.read("cone_img/empty.jpg") == b""
+
+
+def test_read_missing_is_not_found(store: Store) -> None:
+    with pytest.raises(NotFound):
+        store.read("annotations/nothing.json")
+    store.put("cone_img/dir/x.jpg", b"x")
+    with pytest.raises(NotFound):
+        store.read("cone_img/dir")  # a folder locally, a missing key on S3
+
+
+def test_read_concurrently(store: Store) -> None:
+    keys = [f"cone_img/{i:03d}.jpg" for i in range(100)]
+    with ThreadPoolExecutor(16) as pool:
+        list(pool.map(lambda k: store.put(k, k.encode() * 50), keys))
+        assert list(pool.map(store.read, keys)) == [k.encode() * 50 for k in keys]
+
+
 def test_if_none_match_creates_once(store: Store) -> None:
     store.put("claims/a.jpg.json", b"first", if_none_match=True)
     with pytest.raises(PreconditionFailed):
@@ -128,6 +151,8 @@ def test_bad_keys_refused(store: Store, key: str) -> None:
         store.put(key, b"x")
     with pytest.raises(InvalidKey):
         store.get(key)
+    with pytest.raises(InvalidKey):
+        store.read(key)
     with pytest.raises(InvalidKey):
         store.delete(key)
     assert list(store.list()) == []
@@ -229,7 +254,8 @@ def test_dead_endpoint_is_unavailable_not_a_hang() -> None:
     endpoint = f"http://127.0.0.1:{_dead_port()}"
     store = open_store("s3://cones/x", endpoint_url=endpoint)
     t = time.monotonic()
-    for op in (lambda: store.get("a"), lambda: store.put("a", b"x"), lambda: list(store.list())):
+    for op in (lambda: store.get("a"), lambda: store.read("a"), lambda: store.put("a", b"x"),
+               lambda: list(store.list())):
         with pytest.raises(StoreUnavailable, match=endpoint.replace(".", r"\.")):
             op()
     assert time.monotonic() - t < 60
@@ -243,7 +269,26 @@ def test_missing_bucket_is_a_clear_error() -> None:
         with pytest.raises(StoreError, match="no-such-bucket-here"):
             store.get("a")
         with pytest.raises(StoreError, match="no-such-bucket-here"):
+            store.read("a")
+        with pytest.raises(StoreError, match="no-such-bucket-here"):
             list(store.list())
+
+
+def test_read_on_a_missing_bucket_of_a_real_server(seaweed_endpoint: str) -> None:
+    store = open_store("s3://no-such-bucket-here/x", seaweed_endpoint)
+    with pytest.raises(StoreError, match="no-such-bucket-here"):
+        store.read("a")
+
+
+def test_local_read_refuses_symlink_escape(tmp_path: Path) -> None:
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "x.jpg").write_bytes(b"secret")
+    root = tmp_path / "store"
+    root.mkdir()
+    (root / "cone_img").symlink_to(outside)
+    with pytest.raises(InvalidKey):
+        LocalStore(root).read("cone_img/x.jpg")
 
 
 def test_pool_sized_for_concurrency() -> None:
