@@ -15,12 +15,14 @@ from flask import Blueprint, Response, abort, current_app, jsonify, request, ses
 from PIL import Image, UnidentifiedImageError
 
 from conedata.schema import (
-    CONE_COLORS,
     TEMPLATE,
+    CropInfo,
     SchemaError,
     annotation_key,
+    crop_info_key,
     image_key,
     parse_annotation,
+    parse_crop_info,
 )
 from conedata.storage import NotFound, PreconditionFailed, StoreError, check_key
 
@@ -201,9 +203,7 @@ def next_crop() -> Any:
             return Response(status=204)
         try:
             width, height = _images().size(_store(), claim.name)
-            meta = _crop_meta(claim.name)
-            color = meta.get("color") if meta.get("color") in CONE_COLORS else None
-            color = color or guess_color(_images().get(_store(), claim.name)[0])
+            color = _crop_info(claim.name).color or guess_color(_images().get(_store(), claim.name)[0])
         except NotFound:
             queue.release(claim.name, claim)  # listed, then deleted: try another
             continue
@@ -218,16 +218,15 @@ def next_crop() -> Any:
     return Response(status=204)
 
 
-def _crop_meta(name: str) -> dict[str, Any]:
-    """The record `conedata crop` left in `crops/<name>.json` (frame, colour), {} if none."""
+def _crop_info(name: str) -> CropInfo:
+    """The record `conedata crop` left in `crops/<name>.json` (frame, colour); empty if none."""
     if not _queue().has_meta(name):
-        return {}
+        return CropInfo()
     try:
-        data, _ = _store().get(f"crops/{name}.json")
-        meta = json.loads(data)
-    except (NotFound, ValueError):
-        return {}
-    return meta if isinstance(meta, dict) else {}
+        data, _ = _store().get(crop_info_key(name))
+    except NotFound:
+        return CropInfo()
+    return parse_crop_info(data) or CropInfo()
 
 
 @bp.delete("/claims/<path:image>")
@@ -367,8 +366,8 @@ def put_annotation(image: str) -> Any:
     if "source" not in fields:
         if previous is not None and previous.source:
             fields["source"] = previous.source
-        elif isinstance(src := _crop_meta(name).get("source"), str):
-            fields["source"] = src[:500]
+        elif src := _crop_info(name).source:
+            fields["source"] = src
     now = datetime.now(UTC)
     fields.update(image=image_key(name), width=width, height=height, labeler=labeler,
                   updated_at=now.strftime("%Y-%m-%dT%H:%M:%S.%fZ"),
