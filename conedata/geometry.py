@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -83,6 +84,18 @@ def check(
     Points with visibility 0 are ignored. Checks that need the crop size (outside_crop,
     stripe_height, the relative points_too_close distance) run only when it is given.
     """
+    if _surely_plausible(keypoints, visibility, width, height, color):
+        return []
+    return _check(keypoints, visibility, width, height, color)
+
+
+def _check(
+    keypoints: Sequence[Sequence[float]] | np.ndarray,
+    visibility: Sequence[int] | None,
+    width: int | None,
+    height: int | None,
+    color: str | None,
+) -> list[GeometryWarning]:
     pts, seen = _as_arrays(keypoints, visibility)
     out: list[GeometryWarning] = []
     if width is not None and height is not None:
@@ -98,6 +111,85 @@ def check(
         # A cut-off cone's crop is not the cone's box, so template heights do not apply.
         out += _stripe_height(pts, height, color)
     return out
+
+
+# Where the fast path below uses math.hypot and the checks np.hypot (which may differ in the
+# last bit), a distance this close to its limit is left to the checks.
+_MARGIN = 1e-9
+
+
+def _surely_plausible(
+    keypoints: Any, visibility: Any, width: int | None, height: int | None, color: str | None
+) -> bool:
+    """True only if `check` would find nothing: the same tests on plain floats, for the common
+    case of a good label (the numpy checks cost ~10x more on six points [measured]). Anything
+    unusual (arrays, wrong shapes, NaN, a value near a limit) answers False and is left to them.
+    """
+    if isinstance(keypoints, np.ndarray) or len(keypoints) != NUM_KEYPOINTS:
+        return False
+    try:
+        xs = [float(p[0]) for p in keypoints]
+        ys = [float(p[1]) for p in keypoints]
+        if any(len(p) != 2 for p in keypoints):
+            return False
+        if visibility is None:
+            seen = [True] * NUM_KEYPOINTS
+        else:
+            if isinstance(visibility, np.ndarray) or len(visibility) != NUM_KEYPOINTS:
+                return False
+            seen = [int(v) != NOT_IN_CROP for v in visibility]
+            if any(not isinstance(v, int | np.integer) for v in visibility):
+                return False
+    except (TypeError, ValueError, IndexError):
+        return False
+    sized = width is not None and height is not None
+    if sized:
+        tol = BOUNDS_TOLERANCE
+        hi_x, hi_y = width + tol, height + tol  # type: ignore[operator]
+        for x, y, s in zip(xs, ys, seen, strict=True):
+            if s and not (-tol <= x <= hi_x and -tol <= y <= hi_y):
+                return False
+    for i in LEFT_SIDE:  # left_right_swap
+        j = FLIP_IDX[i]
+        if seen[i] and seen[j] and not xs[i] < xs[j]:
+            return False
+    for side in (LEFT_SIDE, RIGHT_SIDE):  # vertical_order, side_not_straight
+        ids = [i for i in side if seen[i]]
+        for lower, upper in zip(ids, ids[1:], strict=False):
+            if not ys[upper] < ys[lower]:
+                return False
+        if len(ids) == 3:
+            a, mid, b = side
+            dx, dy = xs[b] - xs[a], ys[b] - ys[a]
+            length = math.hypot(dx, dy)
+            if length == 0.0:
+                return False
+            off = abs(dx * (ys[mid] - ys[a]) - dy * (xs[mid] - xs[a])) / length
+            if not off < max(SIDE_STRAIGHT_MIN_PX, SIDE_STRAIGHT_TOLERANCE * length) * (1 - _MARGIN):
+                return False
+    for k in range(2):  # not_widening
+        l0, r0, l1, r1 = LEFT_SIDE[k], RIGHT_SIDE[k], LEFT_SIDE[k + 1], RIGHT_SIDE[k + 1]
+        if seen[l0] and seen[r0] and seen[l1] and seen[r1] and not (
+            xs[r1] - xs[l1] < xs[r0] - xs[l0]
+        ):
+            return False
+    limit = TOO_CLOSE_MIN_PX  # points_too_close
+    if sized:
+        limit = max(limit, TOO_CLOSE_FRACTION * min(width, height))  # type: ignore[type-var]
+    limit *= 1 + _MARGIN
+    ids = [i for i in range(NUM_KEYPOINTS) if seen[i]]
+    for n, i in enumerate(ids):
+        for j in ids[n + 1 :]:
+            if not math.hypot(xs[i] - xs[j], ys[i] - ys[j]) >= limit:
+                return False
+    if height is not None and all(seen):  # stripe_height
+        ref = LARGE_CONE_HEIGHTS if color == "large_orange_cone" else SMALL_CONE_HEIGHTS
+        h = float(height)
+        for side in (LEFT_SIDE, RIGHT_SIDE):
+            for k, i in enumerate(side):
+                if not abs((h - ys[i]) / h - ref[k]) <= STRIPE_HEIGHT_TOLERANCE:
+                    return False
+    return True
 
 
 def score(

@@ -182,3 +182,35 @@ def test_geometry_does_not_import_flask() -> None:
     }
     modules = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
     assert not any("flask" in str(m) for m in names | modules)
+
+
+_coord = st.floats(-5, 90) | st.just(math.nan)
+_near = st.sampled_from([0.0, 1e-12, -1e-12, 1e-6, 0.5, 1.0, 1.5])
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    base=st.sampled_from([0, 1, 2, 3]),
+    jitter=st.lists(st.tuples(_coord, _coord) | st.tuples(_near, _near), min_size=6, max_size=6),
+    scale=st.sampled_from([0.0, 0.01, 0.3, 1.0, 5.0]),
+    visibility=st.lists(st.sampled_from([0, 1, 2]), min_size=6, max_size=6) | st.none(),
+    size=st.sampled_from([None, (20, 30), (48, 64), (80, 80)]),
+    color=st.sampled_from([None, "blue_cone", "large_orange_cone"]),
+)
+def test_fast_path_never_hides_a_warning(whole: list[synth.SynthCrop], base: int, jitter: list,
+                                         scale: float, visibility: list[int] | None,
+                                         size: tuple[int, int] | None, color: str | None) -> None:
+    """The plain-float fast path answers "plausible" only where the numpy checks find nothing."""
+    crop = whole[base]
+    pts = [(x + scale * dx, y + scale * dy) for (x, y), (dx, dy) in
+           zip(crop.keypoints, jitter, strict=True)]
+    w, h = size or (None, None)
+    if geometry._surely_plausible(pts, visibility, w, h, color):
+        assert geometry._check(pts, visibility, w, h, color) == []
+
+
+def test_fast_path_takes_good_labels(truth: list[synth.SynthCrop]) -> None:
+    """Good labels (the common case) do not fall through to the numpy checks."""
+    taken = sum(geometry._surely_plausible(c.keypoints, c.visibility, c.width, c.height, c.color)
+                for c in truth)
+    assert taken == len(truth)
