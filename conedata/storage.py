@@ -85,9 +85,19 @@ class Store(Protocol):
         ...
 
     def put(
-        self, key: str, data: bytes, *, if_match: str | None = None, if_none_match: bool = False
+        self,
+        key: str,
+        data: bytes,
+        *,
+        if_match: str | None = None,
+        if_none_match: bool = False,
+        durable: bool = True,
     ) -> str:
-        """Write and return the new ETag; PreconditionFailed if a condition does not hold."""
+        """Write and return the new ETag; PreconditionFailed if a condition does not hold.
+
+        `durable=False` lets a store skip flushing to disk for data that may be lost in a
+        crash (claims: a lost claim costs a retry; the save it guards is conditional itself).
+        """
         ...
 
     def delete(self, key: str, *, if_match: str | None = None) -> None:
@@ -252,7 +262,13 @@ class LocalStore:
             return None
 
     def put(
-        self, key: str, data: bytes, *, if_match: str | None = None, if_none_match: bool = False
+        self,
+        key: str,
+        data: bytes,
+        *,
+        if_match: str | None = None,
+        if_none_match: bool = False,
+        durable: bool = True,
     ) -> str:
         path = self._path(key)
         if_match = _norm_etag(if_match)
@@ -264,10 +280,10 @@ class LocalStore:
                     raise PreconditionFailed(f"{key} already exists")
                 if if_match is not None and current != if_match:
                     raise PreconditionFailed(f"{key} changed (ETag {current}, expected {if_match})")
-            self._write_atomic(path, data)
+            self._write_atomic(path, data, durable)
         return md5_etag(data)
 
-    def _write_atomic(self, path: Path, data: bytes) -> None:
+    def _write_atomic(self, path: Path, data: bytes, durable: bool = True) -> None:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             self._tmp.mkdir(parents=True, exist_ok=True)
@@ -276,7 +292,8 @@ class LocalStore:
                 with os.fdopen(fd, "wb") as f:
                     f.write(data)
                     f.flush()
-                    os.fsync(f.fileno())
+                    if durable:
+                        os.fsync(f.fileno())
                 os.chmod(tmp, 0o644)
                 os.replace(tmp, path)
             except BaseException:
@@ -405,7 +422,13 @@ class S3Store:
         return _norm_etag(resp["ETag"])
 
     def put(
-        self, key: str, data: bytes, *, if_match: str | None = None, if_none_match: bool = False
+        self,
+        key: str,
+        data: bytes,
+        *,
+        if_match: str | None = None,
+        if_none_match: bool = False,
+        durable: bool = True,  # S3 acknowledges a PUT only once it is stored
     ) -> str:
         kwargs: dict[str, Any] = {"Key": self._key(key), "Body": data}
         if if_none_match:
@@ -420,16 +443,20 @@ class S3Store:
         return _norm_etag(resp.get("ETag")) or md5_etag(data)
 
     def delete(self, key: str, *, if_match: str | None = None) -> None:
-        # S3 DELETE answers 204 for a missing key; look first so both stores agree.
-        current = self.etag(key)
-        if current is None:
-            raise NotFound(key)
-        kwargs: dict[str, Any] = {"Key": self._key(key)}
-        if if_match is not None:
-            if current != _norm_etag(if_match):
-                raise PreconditionFailed(f"{key} changed (ETag {current}, expected {if_match})")
-            kwargs["IfMatch"] = f'"{_norm_etag(if_match)}"'
-        self._call(key, self.client.delete_object, **kwargs)
+        if if_match is None:
+            # S3 DELETE answers 204 for a missing key; look first so both stores agree.
+            if self.etag(key) is None:
+                raise NotFound(key)
+            self._call(key, self.client.delete_object, Key=self._key(key))
+            return
+        try:
+            self._call(key, self.client.delete_object, Key=self._key(key),
+                       IfMatch=f'"{_norm_etag(if_match)}"')
+        except PreconditionFailed:
+            # Some servers answer a missing key with 412 too; tell the two apart as locally.
+            if self.etag(key) is None:
+                raise NotFound(key) from None
+            raise
 
 
 class _SignedGet:
