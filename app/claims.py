@@ -279,7 +279,8 @@ class ClaimQueue:
         now = time.time()
         claim = Claim(name, labeler, now, now + self.ttl)
         try:
-            etag = store.put(claim_key(name), claim.to_json(), if_none_match=True)
+            etag = store.put(claim_key(name), claim.to_json(), if_none_match=True,
+                              durable=False)
         except PreconditionFailed:
             try:
                 data, old_etag = store.get(claim_key(name))
@@ -293,7 +294,8 @@ class ClaimQueue:
             if old.live(now):
                 claim = Claim(name, labeler, old.claimed_at, now + self.ttl)
             try:
-                etag = store.put(claim_key(name), claim.to_json(), if_match=old_etag)
+                etag = store.put(claim_key(name), claim.to_json(), if_match=old_etag,
+                                 durable=False)
             except PreconditionFailed:
                 return None  # someone else took it over first
         # A save by someone whose claim we replaced may have landed in between.
@@ -355,9 +357,11 @@ class ClaimQueue:
                       now + self.ttl)
         try:
             if old is None:
-                etag = self.store.put(claim_key(name), claim.to_json(), if_none_match=True)
+                etag = self.store.put(claim_key(name), claim.to_json(), if_none_match=True,
+                                      durable=False)
             else:
-                etag = self.store.put(claim_key(name), claim.to_json(), if_match=old.etag)
+                etag = self.store.put(claim_key(name), claim.to_json(), if_match=old.etag,
+                                      durable=False)
         except PreconditionFailed:
             return None
         claim = Claim(name, labeler, claim.claimed_at, claim.expires, etag)

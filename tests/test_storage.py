@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import multiprocessing
+import os
 import socket
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -323,3 +324,24 @@ def test_prefix_keeps_stores_apart(seaweed_endpoint: str) -> None:
     b.put("k", b"2")
     assert list(a.list()) == ["k"] and a.get("k")[0] == b"1"
     assert list(b.list()) == ["k"] and b.get("k")[0] == b"2"
+
+
+@pytest.mark.parametrize("durable", [True, False])
+def test_local_durable_flag_decides_fsync(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, durable: bool
+) -> None:
+    """Claims skip the disk flush (a lost claim costs a retry); annotations never do."""
+    synced: list[int] = []
+    real = os.fsync
+    monkeypatch.setattr("conedata.storage.os.fsync", lambda fd: (synced.append(fd), real(fd)))
+    store = LocalStore(tmp_path)
+    store.put("claims/a.json", b"claim", if_none_match=True, durable=durable)
+    assert store.get("claims/a.json")[0] == b"claim"
+    assert bool(synced) is durable
+    with pytest.raises(PreconditionFailed):
+        store.put("claims/a.json", b"other", if_none_match=True, durable=durable)
+
+
+def test_s3_accepts_durable_flag(store: Store) -> None:
+    etag = store.put("claims/b.json", b"c", if_none_match=True, durable=False)
+    assert store.etag("claims/b.json") == etag
