@@ -41,6 +41,7 @@ import requests  # noqa: E402
 from conedata import synth  # noqa: E402
 from conedata.schema import SchemaError, parse_annotation  # noqa: E402
 from conedata.storage import LocalStore, S3Store, Store, s3_client  # noqa: E402
+from s3servers import stop  # noqa: E402
 
 CONEDATA = str(Path(sys.executable).parent / "conedata")
 SECRET = "bench-secret-0123456789abcdef0123"
@@ -105,11 +106,7 @@ def server(store_url: str, endpoint: str | None, workers: int, threads: int = 4)
                 time.sleep(0.2)
         yield url
     finally:
-        proc.terminate()
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop(proc)
         log.seek(0)
         tail = log.read().decode()
         if "Traceback" in tail:

@@ -70,6 +70,16 @@ def _creds() -> dict[str, str]:
             "region_name": "us-east-1"}
 
 
+def stop(proc: subprocess.Popen[bytes], timeout: float = 15) -> None:
+    """Stop a server process: politely, then for sure."""
+    proc.terminate()
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
 @contextmanager
 def seaweedfs(timeout: float = 60) -> Iterator[str]:
     """Run `weed server -s3` on free loopback ports; yield its S3 endpoint URL."""
@@ -95,12 +105,7 @@ def seaweedfs(timeout: float = 60) -> Iterator[str]:
         _wait_s3(endpoint, timeout, proc, log)
         yield endpoint
     finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop(proc)
         shutil.rmtree(root, ignore_errors=True)
 
 

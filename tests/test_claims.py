@@ -21,6 +21,7 @@ import requests
 from app.claims import Claim, ClaimQueue, claim_key
 from conedata.schema import annotation_key
 from conedata.storage import LocalStore, S3Store, Store, s3_client
+from s3servers import stop
 
 CONEDATA = str(Path(sys.executable).parent / "conedata")
 SECRET = "claims-test-secret-0123456789abcdef"
@@ -187,12 +188,7 @@ def serve(store_url: str, endpoint: str | None = None, workers: int = 2) -> Iter
             time.sleep(0.1)
         yield url
     finally:
-        proc.terminate()
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop(proc)
 
 
 def http_drain(urls: list[str], threads: int) -> list[tuple[str, str]]:
