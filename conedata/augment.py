@@ -65,6 +65,31 @@ def rotate_points(points: np.ndarray, angle: int, width: int, height: int) -> np
     return out
 
 
+def rotate_xy(
+    points: Sequence[tuple[float, float]], angle: int, width: int, height: int
+) -> tuple[tuple[float, float], ...]:
+    """`rotate_points` on plain floats (the same formulas, the same IEEE results): for the
+    build's per-output loop, where numpy's call overhead on six points cost more than the maths."""
+    if angle == 0:
+        return tuple((x, y) for x, y in points)
+    if angle == 90:
+        return tuple((height - y, x) for x, y in points)
+    if angle == 180:
+        return tuple((width - x, height - y) for x, y in points)
+    if angle == 270:
+        return tuple((y, width - x) for x, y in points)
+    raise ValueError(f"rotation must be one of {ROTATIONS}, got {angle}")
+
+
+def rotate_image(image: np.ndarray, angle: int) -> np.ndarray:
+    """The image rotated by 0/90/180/270 degrees clockwise (0 returns it unchanged)."""
+    if angle == 0:
+        return image
+    if angle not in _CV2_ROTATE:
+        raise ValueError(f"rotation must be one of {ROTATIONS}, got {angle}")
+    return cv2.rotate(image, _CV2_ROTATE[angle])
+
+
 def rotate(image: np.ndarray, points: np.ndarray, angle: int) -> tuple[np.ndarray, np.ndarray]:
     """Rotate image and points by 0/90/180/270 degrees clockwise."""
     height, width = image.shape[:2]

@@ -298,6 +298,9 @@ def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Seq
     params = [cv2.IMWRITE_JPEG_QUALITY, cfg.quality]
     # Crop and resize once per variant, mirror once per variant; only rotations per output.
     bases: dict[tuple[int, bool], tuple[np.ndarray, np.ndarray, list[int]]] = {}
+    kept: dict[tuple[int, bool], list[tuple[float, float]]] = {}
+    source, color = group_of(crop.name, crop.source), crop.color or "unknown_cone"
+    labeler, base = crop.labeler or "", str(root) + "/"
     for variant, mirrored, rotation in cfg.views(split):
         if (variant, mirrored) not in bases:
             box = None
@@ -308,7 +311,12 @@ def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Seq
             bases[(variant, mirrored)] = augment.apply(
                 img, pts, crop.visibility, box=box, size=cfg.size, mirrored=mirrored)
         base_img, base_pts, vis = bases[(variant, mirrored)]
-        out_img, out_pts = augment.rotate(base_img, base_pts, rotation)
+        if (variant, mirrored) not in kept:
+            kept[(variant, mirrored)] = [tuple(p) for p in base_pts[keep_idx].tolist()]
+        bh, bw = base_img.shape[:2]
+        # Points in plain floats, image by cv2: numpy on six points cost more than the maths.
+        out_img = augment.rotate_image(base_img, rotation)
+        out_pts = augment.rotate_xy(kept[(variant, mirrored)], rotation, bw, bh)
         oid = f"{stem}_r{rotation:03d}" + (f"_c{variant}" if variant else "") + ("_m" if mirrored else "")
         ok, enc = cv2.imencode(".jpg", out_img, params)
         if not ok:
@@ -316,29 +324,23 @@ def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Seq
         jpeg = enc.tobytes()
         digest = hashlib.sha256(jpeg).hexdigest()
         out = export.Output(
-            id=oid, file=f"{oid}.jpg", split=split, crop=crop.name,
-            source=group_of(crop.name, crop.source), color=crop.color or "unknown_cone",
-            labeler=crop.labeler or "", rotation=rotation, variant=variant, mirrored=mirrored,
+            id=oid, file=f"{oid}.jpg", split=split, crop=crop.name, source=source, color=color,
+            labeler=labeler, rotation=rotation, variant=variant, mirrored=mirrored,
             width=out_img.shape[1], height=out_img.shape[0],
-            keypoints=tuple(map(tuple, out_pts[keep_idx].tolist())),
-            visibility=tuple(vis[k] for k in keep))
+            keypoints=out_pts, visibility=tuple(vis[k] for k in keep))
         paths = export.image_paths(cfg.formats, split, out.file)
-        base = str(root) + "/"
         for i, rel in enumerate(paths):
             if i == 0:
-                with open(base + rel, "wb") as f:
-                    f.write(jpeg)
+                _write(base + rel, jpeg)
             else:
                 try:
                     os.link(base + paths[0], base + rel)  # same bytes, one copy on disk
                 except OSError:
-                    with open(base + rel, "wb") as f:
-                        f.write(jpeg)
+                    _write(base + rel, jpeg)
             res.files.append(rel)
             res.manifest += _entry(rel, digest, len(jpeg))
         for rel, data in export.label_files(out, cfg.formats).items():
-            with open(base + rel, "wb") as f:
-                f.write(data)
+            _write(base + rel, data)
             res.files.append(rel)
             res.manifest += _entry(rel, hashlib.sha256(data).hexdigest(), len(data))
         if rotation == 0 and not variant and not mirrored:
@@ -348,6 +350,17 @@ def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Seq
         for stream, data in export.records(out, cfg.formats, rgb):
             res.records[stream] = res.records.get(stream, b"") + data
         res.outputs += 1
+
+
+def _write(path: str, data: bytes) -> None:
+    """Write a new file (the release's thousands of small images: no buffered file object)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o666)
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
+    finally:
+        os.close(fd)
 
 
 def _pool(store: Store, workers: int) -> ProcessPoolExecutor | None:
@@ -586,7 +599,7 @@ def versions() -> dict[str, str]:
 
 def _entry(rel: str, digest: str, size: int) -> str:
     """One line of manifest.json's "files" object, comma first (the assembler drops the first)."""
-    return f',\n    {json.dumps(rel)}: {{"sha256": "{digest}", "size": {size}}}'
+    return f',\n    {export.json_str(rel)}: {{"sha256": "{digest}", "size": {size}}}'
 
 
 def _worker_dirs(formats: Sequence[str]) -> set[str]:

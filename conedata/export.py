@@ -157,6 +157,14 @@ def _cell(v: str) -> str:
     return '"' + v.replace('"', '""') + '"' if _NEEDS_QUOTES.search(v) else v
 
 
+_JSON_PLAIN = re.compile(r'[ !#-\[\]-~]*')
+
+
+def json_str(v: str) -> str:
+    """`json.dumps(v)` for a str, without its call overhead when nothing needs escaping."""
+    return f'"{v}"' if _JSON_PLAIN.fullmatch(v) else json.dumps(v)
+
+
 def _num(v: float) -> str:
     """A coordinate as text: at most DECIMALS places, no trailing zeros, never -0."""
     text = f"{v + 0.0:.{DECIMALS}f}".rstrip("0").rstrip(".")
@@ -202,7 +210,7 @@ def records(out: Output, formats: Sequence[str], rgb: np.ndarray | None = None) 
                c.csv_labeler]
         recs.append((f"native/{s}/labels.csv", (",".join(row) + "\n").encode()))
         pts = ", ".join(f"[{x}, {y}]" for x, y in xy)
-        line = (f'{{"id": {json.dumps(out.id)}, "image": {json.dumps("images/" + out.file)}, '
+        line = (f'{{"id": {json_str(out.id)}, "image": {json_str("images/" + out.file)}, '
                 f'"split": "{s}", {c.json_middle}, "rotation": {out.rotation}, '
                 f'"variant": {out.variant}, "mirrored": {"true" if out.mirrored else "false"}, '
                 f'"width": {out.width}, "height": {out.height}, "keypoints": [{pts}], '

@@ -246,3 +246,11 @@ def test_full_pipeline_marker(case, angle, mirrored) -> None:
     assert pts[0].tolist() == [c + 0.5, r + 0.5]
     big, bpts = augment.resize(out, pts, out.shape[1] * 3, out.shape[0] * 3)
     assert big[int(bpts[0, 1]), int(bpts[0, 0])].max() == 255
+
+
+@settings(max_examples=200, deadline=None)
+@given(pts=st.lists(st.tuples(st.floats(-50, 400), st.floats(-50, 400)), min_size=1, max_size=8),
+       angle=st.sampled_from([0, 90, 180, 270]), w=st.integers(1, 300), h=st.integers(1, 300))
+def test_rotate_xy_matches_rotate_points_exactly(pts, angle, w, h) -> None:
+    ref = augment.rotate_points(np.array(pts, dtype=np.float64), angle, w, h).tolist()
+    assert [list(p) for p in augment.rotate_xy(pts, angle, w, h)] == ref

@@ -14,7 +14,7 @@ import pytest
 from PIL import Image
 from pipeline_data import good_store
 
-from conedata import augment
+from conedata import augment, export
 from conedata.build import BuildConfig, build
 from conedata.schema import KEYPOINT_NAMES, SKELETON
 from conedata.storage import LocalStore
@@ -256,3 +256,9 @@ def test_awkward_names_survive_every_text_format(tmp_path) -> None:
     coco = json.loads((tmp_path / "r/coco/annotations/train.json").read_text())
     assert coco["images"][0]["file_name"] == 'frame,1 "ü"_r000.jpg'
     assert (tmp_path / "r/native/train" / rows[0]["image"]).is_file()
+
+
+@pytest.mark.parametrize("text", ["plain_r090.jpg", 'q"uote', "back\\slash", "tab\there", "ü.jpg",
+                                  "del\x7f", "", " ~!#[]{}", "\u2028", "x\ny"])
+def test_json_str_is_json_dumps(text: str) -> None:
+    assert export.json_str(text) == json.dumps(text)
