@@ -186,6 +186,7 @@ class CropResult:
     status: str | None = None
     crop: Crop | None = None
     split: str = ""
+    bucket: int = 0  # the group's split bucket (inputs.csv)
     digest: str | None = None
     problems: list[Problem] = field(default_factory=list)
     files: list[str] = field(default_factory=list)  # written by the worker, release-relative
@@ -234,7 +235,8 @@ def _load(store: Store, item: Item, cfg: BuildConfig) -> tuple[CropResult, bytes
     if item.has_meta and (got.source is None or got.color is None):
         got = _with_crop_meta(store, got)
     res.crop = got
-    res.split = split_of_bucket(bucket(group_of(got.name, got.source), cfg.salt), cfg.split)
+    res.bucket = bucket(group_of(got.name, got.source), cfg.salt)
+    res.split = split_of_bucket(res.bucket, cfg.split)
     if (item.image_size or 0) > filters.MAX_BYTES:
         res.problems.append(Problem("image_too_large", got.image_key, f"{item.image_size} bytes"))
         return res, None
@@ -301,6 +303,9 @@ def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Seq
     kept: dict[tuple[int, bool], list[tuple[float, float]]] = {}
     source, color = group_of(crop.name, crop.source), crop.color or "unknown_cone"
     labeler, base = crop.labeler or "", str(root) + "/"
+    folders = export.image_paths(cfg.formats, split, "")  # each ends where the file name goes
+    visibility: dict[tuple[int, bool], tuple[int, ...]] = {}
+    texts: dict[float, str] = {}  # number texts shared by the rotations of this crop
     for variant, mirrored, rotation in cfg.views(split):
         if (variant, mirrored) not in bases:
             box = None
@@ -312,7 +317,9 @@ def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Seq
                 img, pts, crop.visibility, box=box, size=cfg.size, mirrored=mirrored)
         base_img, base_pts, vis = bases[(variant, mirrored)]
         if (variant, mirrored) not in kept:
-            kept[(variant, mirrored)] = [tuple(p) for p in base_pts[keep_idx].tolist()]
+            listed = base_pts.tolist()
+            kept[(variant, mirrored)] = [(listed[k][0], listed[k][1]) for k in keep_idx]
+            visibility[(variant, mirrored)] = tuple(vis[k] for k in keep)
         bh, bw = base_img.shape[:2]
         # Points in plain floats, image by cv2: numpy on six points cost more than the maths.
         out_img = augment.rotate_image(base_img, rotation)
@@ -327,8 +334,8 @@ def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Seq
             id=oid, file=f"{oid}.jpg", split=split, crop=crop.name, source=source, color=color,
             labeler=labeler, rotation=rotation, variant=variant, mirrored=mirrored,
             width=out_img.shape[1], height=out_img.shape[0],
-            keypoints=out_pts, visibility=tuple(vis[k] for k in keep))
-        paths = export.image_paths(cfg.formats, split, out.file)
+            keypoints=out_pts, visibility=visibility[(variant, mirrored)])
+        paths = [p + out.file for p in folders]
         for i, rel in enumerate(paths):
             if i == 0:
                 _write(base + rel, jpeg)
@@ -347,7 +354,7 @@ def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Seq
             res.shape = [(x / out.width, y / out.height, v)
                          for (x, y), v in zip(out.keypoints, out.visibility, strict=True)]
         rgb = cv2.cvtColor(out_img, cv2.COLOR_BGR2RGB) if "npz" in cfg.formats else None
-        for stream, data in export.records(out, cfg.formats, rgb):
+        for stream, data in export.records(out, cfg.formats, rgb, texts):
             res.records[stream] = res.records.get(stream, b"") + data
         res.outputs += 1
 
@@ -489,8 +496,8 @@ def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
     bar = tqdm(total=len(items), desc="build", unit="crop", disable=not progress)
     in_order = iter(items)
     for results in _run(tasks, store, pool, workers):
+        bar.update(len(results))
         for res in results:
-            bar.update(1)
             res.name = next(in_order).name  # the listing's string, not a second copy per crop
             if res.status:
                 summary.statuses[res.status] = summary.statuses.get(res.status, 0) + 1
@@ -514,7 +521,7 @@ def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
             if res.shape:
                 mean.add(res.shape)
             stage_manifest.write(res.manifest)
-            inputs.write(f"{_csv(crop.name)},{_csv(group)},{bucket(group, cfg.salt)},{split},"
+            inputs.write(f"{_csv(crop.name)},{_csv(group)},{res.bucket},{split},"
                          f"{res.size[0]},{res.size[1]},{res.digest},{crop.annotation_sha256}\n")
     bar.close()
     inputs.close()
@@ -558,13 +565,25 @@ class _MeanShape:
     """Mean normalised point positions of the unrotated outputs (for the datacard picture)."""
 
     def __init__(self, k: int) -> None:
-        self.sum, self.n = np.zeros((k, 2)), np.zeros(k)
+        # Plain floats, summed in the same order as numpy would: the same IEEE sums, at a
+        # tenth of the cost of twelve numpy scalar updates per crop [measured].
+        self.sx, self.sy, self.count = [0.0] * k, [0.0] * k, [0] * k
 
     def add(self, shape: Sequence[tuple[float, float, int]]) -> None:
+        sx, sy, count = self.sx, self.sy, self.count
         for i, (x, y, v) in enumerate(shape):
             if v:
-                self.sum[i] += (x, y)
-                self.n[i] += 1
+                sx[i] += x
+                sy[i] += y
+                count[i] += 1
+
+    @property
+    def sum(self) -> np.ndarray:
+        return np.array([self.sx, self.sy], dtype=np.float64).T
+
+    @property
+    def n(self) -> np.ndarray:
+        return np.array(self.count, dtype=np.float64)
 
     def picture(self, names: Sequence[str]) -> bytes:
         size, pad = 360, 20

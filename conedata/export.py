@@ -188,18 +188,31 @@ def _crop_text(source: str, crop: str, color: str, labeler: str) -> _CropText:
         f'"labeler": {json.dumps(labeler)}')
 
 
-def records(out: Output, formats: Sequence[str], rgb: np.ndarray | None = None) -> list[tuple[str, bytes]]:
+def records(out: Output, formats: Sequence[str], rgb: np.ndarray | None = None,
+            texts: dict[float, str] | None = None) -> list[tuple[str, bytes]]:
     """The lines one output adds to the aggregate files, as (stream, bytes).
 
     Pure, so worker processes build them and the main process only appends bytes. COCO lines
     are staged without their ids: the writer numbers them in release order when assembling.
     Numbers are written as text by hand: this runs once per output image and json/csv
-    machinery was a fifth of the per-crop cost [measured].
+    machinery was a fifth of the per-crop cost [measured]. `texts` may carry the number texts
+    between the outputs of one crop (its rotations share coordinates: x, y, W - x, H - y).
     """
     s = out.split
     # + 0.0 turns -0.0 into 0.0; repr() of a float is its shortest round-trip form. Plain
     # Python on 12 numbers: numpy's call overhead was a third of this function [measured].
-    xy = [(repr(round(x, DECIMALS) + 0.0), repr(round(y, DECIMALS) + 0.0)) for x, y in out.keypoints]
+    # (A memo keyed by value is exact: only 0.0 and -0.0 compare equal, and both give "0.0".)
+    if texts is None:
+        texts = {}
+    xy = []
+    for x, y in out.keypoints:
+        tx = texts.get(x)
+        if tx is None:
+            tx = texts[x] = repr(round(x, DECIMALS) + 0.0)
+        ty = texts.get(y)
+        if ty is None:
+            ty = texts[y] = repr(round(y, DECIMALS) + 0.0)
+        xy.append((tx, ty))
     vis = [str(v) for v in out.visibility]
     recs: list[tuple[str, bytes]] = []
     if "native" in formats:
