@@ -225,5 +225,8 @@ def apply(
         image, points = resize(image, points, size, size)
     if mirrored:
         image, points, vis = mirror(image, points, vis, flip_idx)
-    image, points = rotate(image, points, rotation)
+    if rotation:
+        image, points = rotate(image, points, rotation)
+    elif box is None and not size and not mirrored:
+        points = np.array(points, dtype=np.float64)  # always a new array, as the steps make
     return image, points, vis

@@ -328,7 +328,7 @@ def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Seq
         ok, enc = cv2.imencode(".jpg", out_img, params)
         if not ok:
             raise RuntimeError(f"JPEG encoding failed for {oid}")
-        jpeg = enc.tobytes()
+        jpeg = memoryview(enc).cast("B")  # hashed and written without a copy
         digest = hashlib.sha256(jpeg).hexdigest()
         out = export.Output(
             id=oid, file=f"{oid}.jpg", split=split, crop=crop.name, source=source, color=color,
@@ -359,7 +359,7 @@ def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Seq
         res.outputs += 1
 
 
-def _write(path: str, data: bytes) -> None:
+def _write(path: str, data: bytes | memoryview) -> None:
     """Write a new file (the release's thousands of small images: no buffered file object)."""
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o666)
     try:

@@ -176,13 +176,13 @@ class LocalStore:
             os.close(fd)  # closing the descriptor releases the flock
 
     def list(self, prefix: str = "", *, start_after: str | None = None) -> Iterator[str]:
-        for entry in self._walk(_check_prefix(prefix), start_after):
+        for entry in self._walk(_check_prefix(prefix), start_after, sizes=False):
             yield entry.key
 
     def entries(self, prefix: str = "") -> Iterator[Entry]:
         yield from self._walk(_check_prefix(prefix), None)
 
-    def _walk(self, prefix: str, start_after: str | None) -> Iterator[Entry]:
+    def _walk(self, prefix: str, start_after: str | None, *, sizes: bool = True) -> Iterator[Entry]:
         # Walk only the folders the prefix can reach, in sorted order so listing matches S3's.
         base, _, _ = prefix.rpartition("/")
         start = self.root / base if base else self.root
@@ -207,7 +207,7 @@ class LocalStore:
                     ):
                         yield from walk(Path(d.path), sub)
                 elif key.startswith(prefix) and (start_after is None or key > start_after):
-                    yield Entry(key, d.stat().st_size)
+                    yield Entry(key, d.stat().st_size if sizes else 0)  # list() needs no stat
 
         yield from walk(start, base + "/" if base else "")
 
