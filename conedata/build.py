@@ -269,7 +269,7 @@ def process_chunk(task: Task, store: Store | None = None) -> list[CropResult]:
         loaded: Iterable[tuple[CropResult, bytes | None]] = filters.bounded_map(
             lambda it: _load(store, it, cfg), task.items, task.threads)
     else:
-        loaded = (_load(store, it, cfg) for it in task.items)
+        loaded = [_load(store, it, cfg) for it in task.items]  # parse a chunk in one go
     results = []
     for res, data in loaded:
         results.append(res)
