@@ -79,7 +79,8 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
 
     served = bool(app.config.get("SERVED"))
     app.extensions["claims"] = ClaimQueue(store, ttl=float(app.config["CLAIM_TTL"]),
-                                          background_release=served, shuffle=served)
+                                          background_release=served, shuffle=served,
+                                          ahead=served)
     if served:
         threading.Thread(target=app.extensions["claims"].warm, name="conedata-warm",
                          daemon=True).start()

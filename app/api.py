@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import math
@@ -24,7 +25,7 @@ from conedata.schema import (
     parse_annotation,
     parse_crop_info,
 )
-from conedata.storage import NotFound, PreconditionFailed, StoreError, check_key
+from conedata.storage import NotFound, PreconditionFailed, StoreError, check_key, md5_etag
 
 from . import auth, geom
 from .claims import ClaimQueue, iso
@@ -82,6 +83,7 @@ class _ImageCache:
         self._lock = threading.Lock()
         self._bytes: OrderedDict[str, tuple[bytes, str]] = OrderedDict()
         self._sizes: dict[str, tuple[int, int]] = {}
+        self._colors: dict[str, str | None] = {}
         self._max = size
 
     def get(self, store: Any, name: str) -> tuple[bytes, str]:
@@ -91,7 +93,10 @@ class _ImageCache:
             if hit is not None:
                 self._bytes.move_to_end(key)
                 return hit
-        data, etag = store.get(key)
+        # The bytes only, by the store's cheapest path (on SeaweedFS a plain signed GET at less
+        # than half boto3's CPU); the ETag is the MD5 S3 would give, the same in every process.
+        data = store.read(key)
+        etag = md5_etag(data)
         with self._lock:
             self._bytes[key] = (data, etag)
             if len(self._bytes) > self._max:
@@ -114,6 +119,25 @@ class _ImageCache:
                 self._sizes.clear()
             self._sizes[name] = got
         return got
+
+
+    def color(self, store: Any, name: str) -> str | None:
+        """`guess_color` of the crop's pixels, worked out once per process."""
+        with self._lock:
+            if name in self._colors:
+                return self._colors[name]
+        got = guess_color(self.get(store, name)[0])
+        with self._lock:
+            if len(self._colors) > 500_000:
+                self._colors.clear()
+            self._colors[name] = got
+        return got
+
+    def warm(self, store: Any, name: str) -> None:
+        """Read what `POST /api/next` answers with (size, colour), so it is ready in memory."""
+        self.size(store, name)
+        if not _has_meta(name):
+            self.color(store, name)
 
 
 def _images() -> _ImageCache:
@@ -196,14 +220,14 @@ def next_crop() -> Any:
     labeler, _ = auth.current_user()
     queue = _queue()
     images, store = _images(), _store()
+    warm = functools.partial(_warm, current_app._get_current_object(), images, store)  # type: ignore[attr-defined]
     for _ in range(5):
-        claim = queue.next(labeler, exclude=set(exclude[:100]),
-                           prefetch=lambda name: images.size(store, name))
+        claim = queue.next(labeler, exclude=set(exclude[:100]), prefetch=warm)
         if claim is None:
             return Response(status=204)
         try:
-            width, height = _images().size(_store(), claim.name)
-            color = _crop_info(claim.name).color or guess_color(_images().get(_store(), claim.name)[0])
+            width, height = images.size(store, claim.name)
+            color = _crop_info(claim.name).color or images.color(store, claim.name)
         except NotFound:
             queue.release(claim.name, claim)  # listed, then deleted: try another
             continue
@@ -216,6 +240,16 @@ def next_crop() -> Any:
             "claim_expires_at": iso(claim.expires),
         })
     return Response(status=204)
+
+
+def _warm(app: Any, images: _ImageCache, store: Any, name: str) -> None:
+    """The prefetch of a claim (also run in the claim-ahead thread, hence the app context)."""
+    with app.app_context():
+        images.warm(store, name)
+
+
+def _has_meta(name: str) -> bool:
+    return _queue().has_meta(name)
 
 
 def _crop_info(name: str) -> CropInfo:

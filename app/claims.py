@@ -21,7 +21,7 @@ import random
 import threading
 import time
 from collections.abc import Callable, Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
@@ -91,9 +91,16 @@ class ClaimQueue:
     """Claims crops for labelers; one per process, shared by its threads."""
 
     def __init__(self, store: Store, ttl: float = 600.0, *, background_release: bool = False,
-                 shuffle: bool = False) -> None:
+                 shuffle: bool = False, ahead: bool = False) -> None:
         self.store = store
         self.ttl = ttl
+        # Served apps claim each labeler's next crop in the background as soon as one is handed
+        # out, so `next` usually answers from memory. The spare is a real claim in the store
+        # (exclusive, with the same expiry), only made earlier.
+        self._ahead = ahead
+        self._ahead_pool: ThreadPoolExecutor | None = None
+        self._ahead_pid: int | None = None
+        self._filling: dict[str, Future[None]] = {}
         # Served processes visit each page of names in their own random order, so two of them
         # rarely race for the same crop (a lost race costs two requests); tests keep the order.
         self._rng = random.Random() if shuffle else None
@@ -119,7 +126,7 @@ class ClaimQueue:
         self._meta: set[str] = set()  # names with crops/<name>.json (conedata crop)
         self._meta_real_last = ""
         self._meta_recheck = 0.0
-        self._held: dict[str, float] = {}  # name -> expiry of someone else's live claim
+        self._held: dict[str, tuple[float, str]] = {}  # name -> (expiry, holder) of a live claim
         self._inflight: set[str] = set()
         self._mine: dict[str, dict[str, Claim]] = {}  # labeler -> name -> claim
         self._skipped: dict[str, set[str]] = {}
@@ -225,7 +232,9 @@ class ClaimQueue:
             seen += 1
             if name in self._inflight or name in skipped or IMG_PREFIX + name in exclude:
                 continue
-            if self._held.get(name, 0) > now or self._known_done(name):
+            held = self._held.get(name)
+            if (held is not None and held[0] > now and held[1] != labeler) \
+                    or self._known_done(name):
                 continue
             yield name
 
@@ -239,12 +248,64 @@ class ClaimQueue:
         so a reloaded page resumes where it was. `prefetch(name)` (reading the image, say) runs
         alongside the last check of a fresh claim, to save the caller a round trip.
         """
+        claim = self._resume(labeler, exclude)
+        if claim is None and self._ahead:
+            with self._lock:
+                filling = self._filling.get(labeler)
+            if filling is not None:
+                # The spare is on its way: waiting for it costs less than racing it.
+                with contextlib.suppress(Exception):
+                    filling.result(timeout=10)
+                claim = self._resume(labeler, exclude)
+        if claim is None:
+            with self._lock:
+                self._refresh()
+            claim = self._claim_new(labeler, exclude, prefetch)
+        if claim is not None and self._ahead:
+            self._fill_later(labeler, exclude | {claim.image}, prefetch)
+        return claim
+
+    def _resume(self, labeler: str, exclude: set[str] | frozenset[str]) -> Claim | None:
         now = time.time()
         with self._lock:
             for claim in list(self._mine.get(labeler, {}).values()):
                 if claim.image not in exclude and claim.expires > now + 30:
                     return claim
-            self._refresh()
+        return None
+
+    def _fill_later(self, labeler: str, exclude: set[str] | frozenset[str],
+                    prefetch: Callable[[str], Any] | None) -> None:
+        """Claim a spare crop for `labeler` in the background unless one is held or coming."""
+        now = time.time()
+        with self._lock:
+            if labeler in self._filling:
+                return
+            mine = self._mine.get(labeler, {})
+            if any(c.image not in exclude and c.expires > now + 30 for c in mine.values()):
+                return
+            if self._ahead_pool is None or self._ahead_pid != os.getpid():
+                self._ahead_pool = ThreadPoolExecutor(4, thread_name_prefix="conedata-ahead")
+                self._ahead_pid = os.getpid()
+                self._filling = {}
+            taken = frozenset(exclude) | {c.image for c in mine.values()}
+            fut = self._ahead_pool.submit(self._fill, labeler, taken, prefetch)
+            self._filling[labeler] = fut
+
+    def _fill(self, labeler: str, exclude: frozenset[str],
+              prefetch: Callable[[str], Any] | None) -> None:
+        try:
+            claim = self._claim_new(labeler, exclude, None)
+            if claim is not None and prefetch is not None:
+                with contextlib.suppress(Exception):  # next() reads it again and reports it
+                    prefetch(claim.name)
+        except Exception as e:  # a spare is only a head start; next() claims one itself
+            log.warning("could not claim ahead for %s: %s", labeler, e)
+        finally:
+            with self._lock:
+                self._filling.pop(labeler, None)
+
+    def _claim_new(self, labeler: str, exclude: set[str] | frozenset[str],
+                   prefetch: Callable[[str], Any] | None) -> Claim | None:
         while True:
             with self._lock:
                 name = next(self._candidates(labeler, exclude), None)
@@ -289,7 +350,7 @@ class ClaimQueue:
             old = Claim.parse(name, data, old_etag)
             if old.live(now) and old.labeler != labeler:
                 with self._lock:
-                    self._held[name] = old.expires
+                    self._held[name] = (old.expires, old.labeler)
                 return None
             if old.live(now):
                 claim = Claim(name, labeler, old.claimed_at, now + self.ttl)
