@@ -284,7 +284,7 @@ class ClaimQueue:
             if any(c.image not in exclude and c.expires > now + 30 for c in mine.values()):
                 return
             if self._ahead_pool is None or self._ahead_pid != os.getpid():
-                self._ahead_pool = ThreadPoolExecutor(4, thread_name_prefix="conedata-ahead")
+                self._ahead_pool = ThreadPoolExecutor(16, thread_name_prefix="conedata-ahead")
                 self._ahead_pid = os.getpid()
                 self._filling = {}
             taken = frozenset(exclude) | {c.image for c in mine.values()}
@@ -294,10 +294,7 @@ class ClaimQueue:
     def _fill(self, labeler: str, exclude: frozenset[str],
               prefetch: Callable[[str], Any] | None) -> None:
         try:
-            claim = self._claim_new(labeler, exclude, None)
-            if claim is not None and prefetch is not None:
-                with contextlib.suppress(Exception):  # next() reads it again and reports it
-                    prefetch(claim.name)
+            self._claim_new(labeler, exclude, prefetch)
         except Exception as e:  # a spare is only a head start; next() claims one itself
             log.warning("could not claim ahead for %s: %s", labeler, e)
         finally:

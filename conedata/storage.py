@@ -413,8 +413,13 @@ class S3Store:
 
     def read(self, key: str) -> bytes:
         """The bytes only: a plain signed GET off AWS, where boto3's client CPU is the limit."""
+        fast = self._fast()
+        return self.get(key)[0] if fast is None else fast.get(key)
+
+    def _fast(self) -> _SignedGet | None:
+        """The plain signed-request client off AWS (one per process); None on AWS and moto."""
         if not self.endpoint or "amazonaws.com" in self.endpoint:
-            return self.get(key)[0]
+            return None
         reader = self._reader
         if reader is None or self._reader_pid != os.getpid():
             with self._reader_lock:
@@ -422,9 +427,16 @@ class S3Store:
                     self._reader = _SignedGet(self)
                     self._reader_pid = os.getpid()
                 reader = self._reader
-        return reader.get(key)
+        return reader
 
     def etag(self, key: str) -> str | None:
+        fast = self._fast()
+        if fast is not None:
+            status, headers, _ = fast.send("HEAD", key)
+            if status == 404:
+                return None
+            fast.check(key, status, b"")
+            return _norm_etag(headers.get("etag"))
         try:
             resp = self._call(key, self.client.head_object, Key=self._key(key))
         except NotFound:
@@ -440,6 +452,18 @@ class S3Store:
         if_none_match: bool = False,
         durable: bool = True,  # S3 acknowledges a PUT only once it is stored
     ) -> str:
+        fast = self._fast()
+        if fast is not None:
+            cond: dict[str, str] = {}
+            if if_none_match:
+                cond["If-None-Match"] = "*"
+            if if_match is not None:
+                cond["If-Match"] = f'"{_norm_etag(if_match)}"'
+            status, headers, body = fast.send("PUT", key, cond, data)
+            if status == 404 and if_match is not None:
+                raise PreconditionFailed(f"{key} does not exist (expected ETag {if_match})")
+            fast.check(key, status, body)
+            return _norm_etag(headers.get("etag")) or md5_etag(data)
         kwargs: dict[str, Any] = {"Key": self._key(key), "Body": data}
         if if_none_match:
             kwargs["IfNoneMatch"] = "*"
@@ -460,8 +484,14 @@ class S3Store:
             self._call(key, self.client.delete_object, Key=self._key(key))
             return
         try:
-            self._call(key, self.client.delete_object, Key=self._key(key),
-                       IfMatch=f'"{_norm_etag(if_match)}"')
+            fast = self._fast()
+            if fast is None:
+                self._call(key, self.client.delete_object, Key=self._key(key),
+                           IfMatch=f'"{_norm_etag(if_match)}"')
+            else:
+                status, _, body = fast.send("DELETE", key,
+                                            {"If-Match": f'"{_norm_etag(if_match)}"'})
+                fast.check(key, status, body)
         except PreconditionFailed:
             # Some servers answer a missing key with 412 too; tell the two apart as locally.
             if self.etag(key) is None:
@@ -496,34 +526,49 @@ class _SignedGet:
             retries=urllib3.Retry(total=3, backoff_factor=0.2,
                                   status_forcelist=(500, 502, 503, 504)))
 
-    def get(self, key: str) -> bytes:
+    def send(self, method: str, key: str, headers: dict[str, str] | None = None,
+             body: bytes = b"") -> tuple[int, Any, bytes]:
+        """One signed request; (status, response headers, body)."""
         import urllib3
         from botocore.awsrequest import AWSRequest
 
         store = self.store
         url = self.base + quote(store._key(key), safe="/~")
-        req = AWSRequest(method="GET", url=url)
+        req = AWSRequest(method=method, url=url, data=body, headers=headers or {})
         self.signer.add_auth(req)
         try:
-            resp = self.http.request("GET", url, headers=dict(req.headers.items()))
+            resp = self.http.request(method, url, body=body or None,
+                                     headers=dict(req.headers.items()))
         except urllib3.exceptions.HTTPError as e:
             raise StoreUnavailable(
                 f"cannot reach S3 at {store.endpoint} for {store.url}: {e}") from e
-        if resp.status == 200:
-            return resp.data
-        found = re.search(rb"<Code>([^<]*)</Code>", resp.data or b"")
+        return resp.status, resp.headers, resp.data
+
+    def get(self, key: str) -> bytes:
+        status, _, data = self.send("GET", key)
+        self.check(key, status, data)
+        return data
+
+    def check(self, key: str, status: int, data: bytes) -> None:
+        """Nothing for a 2xx answer; the store error the S3 error answer means otherwise."""
+        if 200 <= status < 300:
+            return
+        store = self.store
+        found = re.search(rb"<Code>([^<]*)</Code>", data or b"")
         code = found.group(1).decode(errors="replace") if found else ""
-        if resp.status == 404 and code in ("", "NoSuchKey", "NotFound"):
+        if status == 404 and code in ("", "NoSuchKey", "NotFound"):
             raise NotFound(key)
         if code == "NoSuchBucket":
             raise StoreError(f"bucket {store.bucket!r} does not exist at {store.endpoint}")
-        if resp.status in (401, 403):
+        if code in ("PreconditionFailed", "ConditionalRequestConflict") or status in (409, 412):
+            raise PreconditionFailed(f"{key}: {code or status}")
+        if status in (401, 403):
             raise StoreError(f"access to {store.url} at {store.endpoint} denied: "
-                             f"{code or resp.status}")
-        if resp.status >= 500 or code in ("SlowDown", "ServiceUnavailable", "InternalError"):
-            raise StoreUnavailable(f"S3 at {store.endpoint} failed ({code or resp.status}) "
+                             f"{code or status}")
+        if status >= 500 or code in ("SlowDown", "ServiceUnavailable", "InternalError"):
+            raise StoreUnavailable(f"S3 at {store.endpoint} failed ({code or status}) "
                                    f"for {store.url}")
-        raise StoreError(f"S3 error {code or resp.status} for {key!r} in {store.url}")
+        raise StoreError(f"S3 error {code or status} for {key!r} in {store.url}")
 
 
 def s3_client(endpoint_url: str | None = None, *, pool_size: int = S3_POOL_SIZE) -> Any:
