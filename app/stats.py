@@ -37,6 +37,9 @@ class StatsLog:
         self._seq = 0
         self._last = time.monotonic()
         self._stem = f"{socket.gethostname()}-{os.getpid()}-{int(time.time())}"
+        # Served processes write batches from a short-lived thread, not in the save request
+        # that happens to come by (a PUT round trip on S3 added to that save).
+        self._background = flush_at_exit
         if flush_at_exit:
             atexit.register(self.flush)
 
@@ -46,7 +49,11 @@ class StatsLog:
             self._buf.append({"image": image, "labeler": labeler, "seconds": seconds,
                               "status": status, "saved_at": time.time()})
             due = time.monotonic() - self._last > self.flush_seconds or len(self._buf) >= 500
-        if due:
+            if due:
+                self._last = time.monotonic()  # one flush per period, however many saves see it
+        if due and self._background:
+            threading.Thread(target=self.flush, name="conedata-stats", daemon=True).start()
+        elif due:
             self.flush()
 
     def flush(self) -> None:
