@@ -42,6 +42,10 @@ REFRESH_SECONDS = 15.0
 MAX_HELD = 8
 # Served processes split each page of names into blocks of this many and shuffle the blocks.
 BLOCK = 32
+# No claiming ahead once fewer crops than this may be left: a spare held in one process while
+# the labeler's next request lands in another would otherwise leave one of the last crops
+# unclaimable until it expires, and hand that labeler a 204 with work still waiting.
+AHEAD_MIN_LEFT = 1000
 log = logging.getLogger("conedata.app")
 
 
@@ -279,6 +283,8 @@ class ClaimQueue:
         now = time.time()
         with self._lock:
             if labeler in self._filling:
+                return
+            if self._complete and len(self._names) - len(self._done) < AHEAD_MIN_LEFT:
                 return
             mine = self._mine.get(labeler, {})
             if any(c.image not in exclude and c.expires > now + 30 for c in mine.values()):
