@@ -244,7 +244,8 @@ class LocalStore:
             where = (self.root / folder).resolve() if folder else self.root
             if not where.is_relative_to(self.root):
                 raise InvalidKey(f"key resolves outside the store: {key!r}")
-            self._safe_dirs.add(folder)
+            if where.is_dir():  # a folder not there yet is checked again next time
+                self._safe_dirs.add(folder)
         try:
             try:
                 fd = os.open(f"{self.url}/{key}", os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)

@@ -292,6 +292,19 @@ def test_local_read_refuses_symlink_escape(tmp_path: Path) -> None:
         LocalStore(root).read("cone_img/x.jpg")
 
 
+def test_local_read_refuses_a_folder_that_appears_as_an_escape(tmp_path: Path) -> None:
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "x.jpg").write_bytes(b"secret")
+    store = LocalStore(tmp_path / "store")
+    store.put("annotations/a.json", b"a")
+    with pytest.raises(NotFound):
+        store.read("cone_img/x.jpg")  # no folder yet
+    (tmp_path / "store/cone_img").symlink_to(outside)
+    with pytest.raises(InvalidKey):
+        store.read("cone_img/x.jpg")
+
+
 def test_pool_sized_for_concurrency() -> None:
     assert s3_client("http://127.0.0.1:9").meta.config.max_pool_connections >= 32
 
