@@ -29,7 +29,15 @@ import numpy as np
 
 from conedata import __version__, augment, export, filters
 from conedata.filters import Crop, Problem
-from conedata.schema import CONE_COLORS, KEYPOINT_COLORS, SCHEMA_VERSION, TEMPLATE
+from conedata.schema import (
+    CONE_COLORS,
+    KEYPOINT_COLORS,
+    SCHEMA_VERSION,
+    TEMPLATE,
+    CropInfo,
+    crop_info_key,
+    parse_crop_info,
+)
 from conedata.split import DEFAULT_SALT, SPLITS, bucket, group_of, parse_ratios, split_of_bucket
 from conedata.storage import LocalStore, S3Store, Store, s3_client
 
@@ -249,14 +257,9 @@ def _load(store: Store, item: Item, cfg: BuildConfig) -> tuple[CropResult, bytes
 
 def _with_crop_meta(store: Store, crop: Crop) -> Crop:
     """Fill a crop's missing source/colour from the record `conedata crop` left beside it."""
-    data = filters.fetch(store, f"crops/{crop.name}.json")
-    try:
-        meta = json.loads(data) if isinstance(data, bytes) else {}
-    except ValueError:
-        meta = {}
-    source = crop.source or (meta.get("source") if isinstance(meta.get("source"), str) else None)
-    color = crop.color or (meta.get("color") if meta.get("color") in CONE_COLORS else None)
-    return replace(crop, source=source, color=color)
+    data = filters.fetch(store, crop_info_key(crop.name))
+    info = parse_crop_info(data if isinstance(data, bytes) else None) or CropInfo()
+    return replace(crop, source=crop.source or info.source, color=crop.color or info.color)
 
 
 def process_chunk(task: Task, store: Store | None = None) -> list[CropResult]:
