@@ -196,9 +196,13 @@ class LocalStore:
                 with os.scandir(folder) as it:
                     order = []
                     for d in it:
+                        # One answer per entry: a symlinked folder is neither walked nor
+                        # sorted as a folder.
                         if d.is_dir(follow_symlinks=False):
                             dirs.add(d.name)
-                        order.append(d.name + "/" if d.is_dir() else d.name)
+                            order.append(d.name + "/")
+                        else:
+                            order.append(d.name)
                 order.sort()
             except FileNotFoundError:
                 return
