@@ -363,18 +363,25 @@ class S3Store:
         if isinstance(e, ClientError):
             code = str(e.response.get("Error", {}).get("Code", ""))
             status = e.response.get("ResponseMetadata", {}).get("HTTPStatusCode", 0)
-            if code in ("NoSuchKey", "404", "NotFound"):
-                return NotFound(key)
-            if code in ("PreconditionFailed", "ConditionalRequestConflict") or status in (409, 412):
-                return PreconditionFailed(f"{key}: {code or status}")
-            if code == "NoSuchBucket":
-                return StoreError(f"bucket {self.bucket!r} does not exist at {self.endpoint}")
-            if code in ("AccessDenied", "InvalidAccessKeyId", "SignatureDoesNotMatch"):
-                return StoreError(f"access to {self.url} at {self.endpoint} denied: {code}")
-            if status >= 500 or code in ("SlowDown", "ServiceUnavailable", "InternalError"):
-                return StoreUnavailable(f"S3 at {self.endpoint} failed ({code}) for {self.url}")
-            return StoreError(f"S3 error {code} for {key!r} in {self.url}: {e}")
+            return self._answer_error(key, code, status, f": {e}")
         return StoreUnavailable(f"cannot reach S3 at {self.endpoint} for {self.url}: {e}")
+
+    def _answer_error(self, key: str, code: str, status: int, detail: str = "") -> StoreError:
+        """The store error an S3 error answer means, for boto3's and the signed client's alike."""
+        if code in ("NoSuchKey", "404", "NotFound") or (status == 404 and not code):
+            return NotFound(key)
+        if code == "NoSuchBucket":
+            return StoreError(f"bucket {self.bucket!r} does not exist at {self.endpoint}")
+        if code in ("PreconditionFailed", "ConditionalRequestConflict") or status in (409, 412):
+            return PreconditionFailed(f"{key}: {code or status}")
+        if code in ("AccessDenied", "InvalidAccessKeyId", "SignatureDoesNotMatch") or status in (
+            401,
+            403,
+        ):
+            return StoreError(f"access to {self.url} at {self.endpoint} denied: {code or status}")
+        if status >= 500 or code in ("SlowDown", "ServiceUnavailable", "InternalError"):
+            return StoreUnavailable(f"S3 at {self.endpoint} failed ({code or status}) for {self.url}")
+        return StoreError(f"S3 error {code or status} for {key!r} in {self.url}{detail}")
 
     def _call(self, key: str, fn: Any, **kwargs: Any) -> Any:
         from botocore.exceptions import BotoCoreError, ClientError
@@ -558,22 +565,9 @@ class _SignedGet:
         """Nothing for a 2xx answer; the store error the S3 error answer means otherwise."""
         if 200 <= status < 300:
             return
-        store = self.store
         found = re.search(rb"<Code>([^<]*)</Code>", data or b"")
         code = found.group(1).decode(errors="replace") if found else ""
-        if status == 404 and code in ("", "NoSuchKey", "NotFound"):
-            raise NotFound(key)
-        if code == "NoSuchBucket":
-            raise StoreError(f"bucket {store.bucket!r} does not exist at {store.endpoint}")
-        if code in ("PreconditionFailed", "ConditionalRequestConflict") or status in (409, 412):
-            raise PreconditionFailed(f"{key}: {code or status}")
-        if status in (401, 403):
-            raise StoreError(f"access to {store.url} at {store.endpoint} denied: "
-                             f"{code or status}")
-        if status >= 500 or code in ("SlowDown", "ServiceUnavailable", "InternalError"):
-            raise StoreUnavailable(f"S3 at {store.endpoint} failed ({code or status}) "
-                                   f"for {store.url}")
-        raise StoreError(f"S3 error {code or status} for {key!r} in {store.url}")
+        raise self.store._answer_error(key, code, status)
 
 
 def s3_client(endpoint_url: str | None = None, *, pool_size: int = S3_POOL_SIZE) -> Any:
