@@ -3,19 +3,33 @@
 Review and progress need every annotation; reading them all per request would not scale, so this
 cache lists `annotations/` at most every few seconds and reads only files it has not seen (or whose
 listed ETag changed). Saves made through this process update it at once.
+
+A process starting cold would still read every annotation once (100,000 GETs on S3: minutes
+before its first review page). So processes share a snapshot, `index/annotations.jsonl.gz`: per
+annotation its ETag, parsed fields and geometry warnings, plus the timing records of the `stats/`
+batches read so far. A cold process loads it (one GET), lists as always and reads only files whose
+listed ETag differs from the snapshot's or that it does not hold. The listing stays the truth: a
+stale snapshot costs reads, never a wrong answer; a broken one is ignored with a warning.
 """
 
 from __future__ import annotations
 
+import gzip
+import json
+import logging
 import statistics
 import threading
 import time
+import zlib
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
+from pydantic import ValidationError
+
+from conedata import __version__
 from conedata.schema import Annotation, SchemaError, parse_annotation
-from conedata.storage import NotFound, Store
+from conedata.storage import InvalidKey, NotFound, Store, StoreError, check_key, md5_etag
 
 from .geom import warnings_for
 from .stats import PREFIX as STATS_PREFIX
@@ -23,6 +37,19 @@ from .stats import read_batch
 
 ANN_PREFIX = "annotations/"
 MAX_AGE = 5.0
+# Derived data, not part of the dataset: copy skips it; validate and build never list it.
+SNAPSHOT_PREFIX = "index/"
+SNAPSHOT_KEY = f"{SNAPSHOT_PREFIX}annotations.jsonl.gz"
+SNAPSHOT_FORMAT = "conedata-annotation-index"
+# Bump when a line's meaning changes: a process ignores a snapshot of any other version.
+SNAPSHOT_VERSION = 1
+# A refresh that had to read this many files (or this many changes seen since the last snapshot:
+# reads plus this process's saves) writes a new snapshot, so the next cold process need not.
+SNAPSHOT_AFTER = 1000
+# Several workers each see every change; at most one snapshot per worker per this many seconds
+# keeps a busy day from turning into a stream of multi-megabyte PUTs.
+SNAPSHOT_MIN_INTERVAL = 300.0
+log = logging.getLogger("conedata.app")
 
 
 @dataclass
@@ -36,18 +63,115 @@ class Record:
     warnings: list[dict[str, Any]] = field(default_factory=list)
 
 
+@dataclass
+class Snapshot:
+    """A loaded snapshot: annotation lines by name (validated when used), and the timings."""
+
+    lines: dict[str, dict[str, Any]]
+    batches: set[str]
+    seconds: list[tuple[str, str, float]]
+
+    def record(self, name: str, etag: str | None) -> Record | None:
+        """The snapshot's record of `name` if it is of exactly that ETag, else None."""
+        line = self.lines.get(name)
+        if line is None or etag is None or line["etag"] != etag:
+            return None
+        try:
+            ann = None if line["ann"] is None else Annotation.model_validate(line["ann"])
+        except ValidationError:
+            return None  # fields a newer schema would reject: read the file instead
+        return Record(name, etag, ann, line["error"], line["warnings"])
+
+
+class BadSnapshot(ValueError):
+    """A snapshot this version cannot trust (corrupt, truncated, another format version)."""
+
+
+def parse_snapshot(data: bytes) -> Snapshot:
+    """Check and decode snapshot bytes; BadSnapshot says why they cannot be used."""
+    try:
+        text = gzip.decompress(data)
+    except (OSError, EOFError, zlib.error) as e:  # not gzip, truncated, bad CRC
+        raise BadSnapshot(f"not a whole gzip file: {e}") from None
+    try:
+        rows = [json.loads(line) for line in text.splitlines()]
+    except (ValueError, UnicodeDecodeError) as e:
+        raise BadSnapshot(f"not JSON lines: {e}") from None
+    if len(rows) < 2 or not all(isinstance(r, dict) for r in rows):
+        raise BadSnapshot("no header and tail of JSON objects")
+    head, body, tail = rows[0], rows[1:-1], rows[-1]
+    if head.get("format") != SNAPSHOT_FORMAT or head.get("version") != SNAPSHOT_VERSION:
+        raise BadSnapshot(f"format {head.get('format')!r} version {head.get('version')!r}, "
+                          f"this version reads {SNAPSHOT_FORMAT!r} version {SNAPSHOT_VERSION}")
+    if head.get("tool") != __version__:
+        # Warnings are computed by the geometry rules of the version that wrote them.
+        raise BadSnapshot(f"written by conedata {head.get('tool')!r}, this is {__version__}")
+    if head.get("annotations") != len(body):
+        raise BadSnapshot(f"{len(body)} annotation lines, header says {head.get('annotations')}")
+    lines: dict[str, dict[str, Any]] = {}
+    for line in body:
+        name, etag = line.get("name"), line.get("etag")
+        if not isinstance(name, str) or not isinstance(etag, str) or not etag:
+            raise BadSnapshot(f"a line without name and ETag: {str(line)[:100]}")
+        try:
+            check_key(f"{ANN_PREFIX}{name}.json")
+        except InvalidKey as e:
+            raise BadSnapshot(f"names an impossible annotation: {e}") from None
+        ann, error, warnings = line.get("ann"), line.get("error"), line.get("warnings")
+        if not (isinstance(ann, dict) or (ann is None and isinstance(error, str))) or \
+                not (error is None or isinstance(error, str)) or not isinstance(warnings, list) \
+                or not all(isinstance(w, dict) for w in warnings):
+            raise BadSnapshot(f"a malformed line for {name!r}")
+        lines[name] = line
+    batches, seconds = tail.get("batches"), tail.get("seconds")
+    if not isinstance(batches, list) or not all(isinstance(b, str) for b in batches) or \
+            not isinstance(seconds, list):
+        raise BadSnapshot("no timing tail")
+    try:
+        rows_s = [(str(n), str(w), float(v)) for n, w, v in seconds]
+    except (TypeError, ValueError) as e:
+        raise BadSnapshot(f"malformed timings: {e}") from None
+    return Snapshot(lines, set(batches), rows_s)
+
+
+def snapshot_bytes(records: list[Record], batches: list[str],
+                   seconds: list[tuple[str, str, float]]) -> bytes:
+    """The snapshot of these records and timings: gzip JSON lines, header first, timings last."""
+    out = [json.dumps({"format": SNAPSHOT_FORMAT, "version": SNAPSHOT_VERSION,
+                       "tool": __version__, "written_at": time.time(),
+                       "annotations": len(records)})]
+    for r in records:
+        out.append(json.dumps({
+            "name": r.name, "etag": r.etag,
+            "ann": r.annotation.model_dump(mode="json") if r.annotation is not None else None,
+            "error": r.error, "warnings": r.warnings,
+        }, separators=(",", ":")))
+    out.append(json.dumps({"batches": batches, "seconds": seconds}, separators=(",", ":")))
+    # Level 5: within a few percent of 9's size at a fraction of its CPU, in a served process.
+    return gzip.compress("\n".join(out).encode() + b"\n", compresslevel=5, mtime=0)
+
+
 class AnnotationIndex:
     """Annotations and time-per-crop records by crop name."""
 
-    def __init__(self, store: Store, max_age: float = MAX_AGE) -> None:
+    def __init__(self, store: Store, max_age: float = MAX_AGE, *,
+                 snapshot_after: int = SNAPSHOT_AFTER,
+                 snapshot_interval: float = SNAPSHOT_MIN_INTERVAL) -> None:
         self.store = store
         self.max_age = max_age
+        self.snapshot_after = snapshot_after
+        self.snapshot_interval = snapshot_interval
         self._lock = threading.Lock()
         self._records: dict[str, Record] = {}
         self._seconds: dict[str, tuple[str, float]] = {}  # name -> (labeler, seconds)
         self._stamp = 0.0
         self._total: tuple[int, float] | None = None
         self._batches: set[str] = set()
+        self._loaded = False  # the snapshot is read by the first refresh only
+        self._etags_listed = False  # whether the listing reports ETags (S3 does, a folder not)
+        self._changes = 0  # files read and saves made since the last snapshot was started
+        self._written_at: float | None = None  # monotonic time of the last snapshot started
+        self._writer: threading.Thread | None = None
 
     def _read(self, name: str, etag: str | None) -> Record:
         try:
@@ -60,6 +184,20 @@ class AnnotationIndex:
             return Record(name, etag, None, "; ".join(e.messages))
         return Record(name, etag, ann, None, warnings_for(ann))
 
+    def _load_snapshot(self) -> Snapshot | None:
+        """The shared snapshot, or None (missing, unreadable or untrusted: logged, never raised)."""
+        try:
+            data, _ = self.store.get(SNAPSHOT_KEY)
+        except NotFound:
+            return None
+        except StoreError as e:
+            log.warning("could not read the index snapshot %s: %s", SNAPSHOT_KEY, e)
+            return None
+        try:
+            return parse_snapshot(data)
+        except BadSnapshot as e:
+            log.warning("ignoring the index snapshot %s: %s", SNAPSHOT_KEY, e)
+            return None
 
     def refresh(self, *, force: bool = False) -> None:
         with self._lock:
@@ -67,10 +205,31 @@ class AnnotationIndex:
                 return
             listed = {e.key[len(ANN_PREFIX):-5]: e.etag for e in self.store.entries(ANN_PREFIX)
                       if e.key.endswith(".json")}
-            todo = [(n, t) for n, t in listed.items()
-                    if n not in self._records or (t is not None and self._records[n].etag != t)]
             batches = [k for k in self.store.list(STATS_PREFIX)
                        if k.endswith(".jsonl") and k not in self._batches]
+            # Without ETags in the listing (a folder) a snapshot's record could only be checked
+            # by reading the file, which is all a cold start costs there anyway.
+            self._etags_listed = all(t is not None for t in listed.values())
+            snap = None
+            if not self._loaded and self._etags_listed:
+                snap = self._load_snapshot()
+            self._loaded = True
+            todo = []
+            for n, t in listed.items():
+                have = self._records.get(n)
+                if have is not None and (t is None or have.etag == t):
+                    continue
+                rec = snap.record(n, t) if snap is not None else None
+                if rec is not None:
+                    self._records[n] = rec
+                else:
+                    todo.append((n, t))
+            if snap is not None and snap.batches <= set(batches):
+                # Timings come merged, so only a snapshot whose batches all still exist is used.
+                for name, who, seconds in snap.seconds:
+                    self._seconds[name] = (who, seconds)
+                self._batches |= snap.batches
+                batches = [k for k in batches if k not in snap.batches]
             with ThreadPoolExecutor(16) as pool:
                 for rec in pool.map(lambda nt: self._read(*nt), todo):
                     self._records[rec.name] = rec
@@ -82,6 +241,48 @@ class AnnotationIndex:
             for gone in set(self._records) - set(listed):
                 del self._records[gone]
             self._stamp = time.monotonic()
+            self._changes += len(todo) + len(batches)
+            self._maybe_snapshot()
+
+    def _maybe_snapshot(self) -> None:
+        """Start writing a snapshot in the background if enough changed (lock held)."""
+        now = time.monotonic()
+        if not self._etags_listed or self._changes < self.snapshot_after or (
+                self._writer is not None and self._writer.is_alive()) or (
+                self._written_at is not None and now - self._written_at < self.snapshot_interval):
+            return
+        self._written_at = now
+        # Never in the request that came by: serialising 100,000 records takes a second or two.
+        self._writer = threading.Thread(target=self.write_snapshot, name="conedata-index",
+                                        daemon=True)
+        self._writer.start()
+
+    def write_snapshot(self) -> bool:
+        """Write the snapshot of what this index holds now; False (and a warning) if it failed."""
+        with self._lock:
+            records = sorted((r for r in self._records.values() if r.etag), key=lambda r: r.name)
+            batches = sorted(self._batches)
+            seconds = [(n, w, s) for n, (w, s) in self._seconds.items()]
+            changes, self._changes = self._changes, 0
+        data = snapshot_bytes(records, batches, seconds)
+        try:
+            # A PUT replaces the whole object on both stores, so writers racing leave one whole
+            # snapshot; whichever is older only costs the next cold process a few more reads.
+            self.store.put(SNAPSHOT_KEY, data, durable=False)
+        except StoreError as e:
+            log.warning("could not write the index snapshot %s: %s", SNAPSHOT_KEY, e)
+            with self._lock:
+                self._changes += changes  # still due: tried again after the interval
+            return False
+        log.info("wrote the index snapshot %s: %d annotations, %d bytes (md5 %s)",
+                 SNAPSHOT_KEY, len(records), len(data), md5_etag(data))
+        return True
+
+    def wait_snapshot(self, timeout: float | None = None) -> None:
+        """Wait for a snapshot being written in the background (tests, benchmarks, shutdown)."""
+        writer = self._writer
+        if writer is not None:
+            writer.join(timeout)
 
     def total_images(self) -> int:
         """How many crops `cone_img/` holds (listed at most every 30 s)."""
@@ -96,6 +297,7 @@ class AnnotationIndex:
         """Record a save made by this process."""
         with self._lock:
             self._records[name] = Record(name, etag, ann, None, warnings)
+            self._changes += 1
             if seconds is not None and ann.labeler:
                 self._seconds[name] = (ann.labeler, seconds)
 

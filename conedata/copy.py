@@ -14,7 +14,9 @@ from dataclasses import dataclass, field
 from conedata.filters import bounded_map
 from conedata.storage import Entry, LocalStore, Store, StoreError
 
-SKIP_PREFIXES = ("claims/",)  # short-lived labelling claims are not part of the dataset
+# Short-lived labelling claims and the app's index snapshot (a cache the app rebuilds from the
+# annotations) are not part of the dataset.
+SKIP_PREFIXES = ("claims/", "index/")
 THREADS = 32
 
 
@@ -69,7 +71,7 @@ def identical(src: Store, dst: Store, entry: Entry, have: Entry | None) -> bool:
 
 def copy(src: Store, dst: Store, *, prefix: str = "", threads: int = THREADS,
          progress: Callable[[int], None] | None = None) -> CopyResult:
-    """Copy every object under `prefix` from src to dst (claims excluded)."""
+    """Copy every object under `prefix` from src to dst (claims and the index snapshot excluded)."""
     existing = {e.key: e for e in dst.entries(prefix)}
     entries = [e for e in src.entries(prefix) if not e.key.startswith(SKIP_PREFIXES)]
     result = CopyResult()
