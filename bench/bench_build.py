@@ -110,6 +110,8 @@ def run(cmd: list[str], env: dict[str, str] | None = None) -> tuple[float, list[
 
 
 def _floor_chunk(args: tuple[str, list[str], str]) -> int:
+    """The least work that gives the build's images: decode, one resize with the build's filter
+    (area for a 2x+ shrink, else bilinear: augment.resize), the exact rotations, encode, write."""
     root, names, out = args
     cv2.setNumThreads(1)
     params = [cv2.IMWRITE_JPEG_QUALITY, 95]
@@ -117,12 +119,14 @@ def _floor_chunk(args: tuple[str, list[str], str]) -> int:
     for name in names:
         data = (Path(root) / "cone_img" / name).read_bytes()
         img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        h, w = img.shape[:2]
+        shrink = w >= 160 and h >= 160
+        small = cv2.resize(img, (80, 80), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
         stem = name.rsplit(".", 1)[0]
         for angle, code in ((0, None), (90, cv2.ROTATE_90_CLOCKWISE), (180, cv2.ROTATE_180),
                             (270, cv2.ROTATE_90_COUNTERCLOCKWISE)):
-            r = img if code is None else cv2.rotate(img, code)
-            small = cv2.resize(r, (80, 80), interpolation=cv2.INTER_LINEAR)
-            (Path(out) / f"{stem}_r{angle:03d}.jpg").write_bytes(cv2.imencode(".jpg", small, params)[1])
+            r = small if code is None else cv2.rotate(small, code)
+            (Path(out) / f"{stem}_r{angle:03d}.jpg").write_bytes(cv2.imencode(".jpg", r, params)[1])
             n += 1
     return n
 

@@ -203,6 +203,10 @@ class CropResult:
     outputs: int = 0
     size: tuple[int, int] = (0, 0)  # the crop's width and height
     shape: list[tuple[float, float, int]] | None = None  # unrotated points / size, visibility
+    # Between the image pass and the text pass of a chunk only (never sent back):
+    outs: list[export.Output] = field(default_factory=list)
+    rgbs: list[np.ndarray | None] = field(default_factory=list)
+    entries: list[tuple[str, str, int]] = field(default_factory=list)  # file, sha256, size
 
 
 @dataclass(frozen=True, slots=True)
@@ -291,6 +295,14 @@ def process_chunk(task: Task, store: Store | None = None) -> list[CropResult]:
         if errors or (warnings and cfg.drop == "warnings"):
             continue
         _render(crop, res.split, img, cfg, keep, root, res)
+    # The text of the whole chunk in a second pass: interleaved with the codecs, the same
+    # Python ran at two thirds of the speed [measured] (the images push it out of the caches).
+    for res in results:
+        if res.outs:
+            res.records = export.crop_records(res.outs, cfg.formats, res.rgbs)
+            res.manifest = "".join([_entry(*e) for e in res.entries])
+            res.outputs = len(res.outs)
+            res.outs, res.rgbs, res.entries = [], [], []
     return results
 
 
@@ -299,67 +311,63 @@ def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Seq
     h, w = img.shape[:2]
     pts = np.array(crop.keypoints, dtype=np.float64)
     stem = crop.name.rsplit(".", 1)[0]
-    keep_idx = list(keep)
     params = [cv2.IMWRITE_JPEG_QUALITY, cfg.quality]
     # Crop and resize once per variant, mirror once per variant; only rotations per output.
-    bases: dict[tuple[int, bool], tuple[np.ndarray, np.ndarray, list[int]]] = {}
-    kept: dict[tuple[int, bool], list[tuple[float, float]]] = {}
+    bases: dict[tuple[int, bool], tuple[np.ndarray, list[tuple[float, float]], tuple[int, ...]]] = {}
     source, color = group_of(crop.name, crop.source), crop.color or "unknown_cone"
     labeler, base = crop.labeler or "", str(root) + "/"
     folders = export.image_paths(cfg.formats, split, "")  # each ends where the file name goes
-    visibility: dict[tuple[int, bool], tuple[int, ...]] = {}
-    texts: dict[float, str] = {}  # number texts shared by the rotations of this crop
+    npz = "npz" in cfg.formats
     for variant, mirrored, rotation in cfg.views(split):
-        if (variant, mirrored) not in bases:
+        got = bases.get((variant, mirrored))
+        if got is None:
             box = None
             if variant:
                 seed = hashlib.sha256(f"{cfg.salt}:{crop.name}:{variant}".encode()).digest()
                 rng = random.Random(int.from_bytes(seed[:8], "big"))
                 box = augment.jitter_box(pts, crop.visibility, w, h, cfg.crop_jitter, rng)
-            bases[(variant, mirrored)] = augment.apply(
+            b_img, b_pts, vis = augment.apply(
                 img, pts, crop.visibility, box=box, size=cfg.size, mirrored=mirrored)
-        base_img, base_pts, vis = bases[(variant, mirrored)]
-        if (variant, mirrored) not in kept:
-            listed = base_pts.tolist()
-            kept[(variant, mirrored)] = [(listed[k][0], listed[k][1]) for k in keep_idx]
-            visibility[(variant, mirrored)] = tuple(vis[k] for k in keep)
+            listed = b_pts.tolist()
+            got = bases[(variant, mirrored)] = (
+                b_img, [(listed[k][0], listed[k][1]) for k in keep], tuple(vis[k] for k in keep))
+        base_img, kept, visibility = got
         bh, bw = base_img.shape[:2]
         # Points in plain floats, image by cv2: numpy on six points cost more than the maths.
         out_img = augment.rotate_image(base_img, rotation)
-        out_pts = augment.rotate_xy(kept[(variant, mirrored)], rotation, bw, bh)
         oid = f"{stem}_r{rotation:03d}" + (f"_c{variant}" if variant else "") + ("_m" if mirrored else "")
         ok, enc = cv2.imencode(".jpg", out_img, params)
         if not ok:
             raise RuntimeError(f"JPEG encoding failed for {oid}")
         jpeg = memoryview(enc).cast("B")  # hashed and written without a copy
-        digest = hashlib.sha256(jpeg).hexdigest()
+        digest, size = hashlib.sha256(jpeg).hexdigest(), len(jpeg)
         out = export.Output(
             id=oid, file=f"{oid}.jpg", split=split, crop=crop.name, source=source, color=color,
             labeler=labeler, rotation=rotation, variant=variant, mirrored=mirrored,
             width=out_img.shape[1], height=out_img.shape[0],
-            keypoints=out_pts, visibility=visibility[(variant, mirrored)])
-        paths = [p + out.file for p in folders]
-        for i, rel in enumerate(paths):
-            if i == 0:
+            keypoints=augment.rotate_xy(kept, rotation, bw, bh), visibility=visibility)
+        first = ""
+        for folder in folders:
+            rel = folder + out.file
+            if not first:
                 _write(base + rel, jpeg)
+                first = rel
             else:
                 try:
-                    os.link(base + paths[0], base + rel)  # same bytes, one copy on disk
+                    os.link(base + first, base + rel)  # same bytes, one copy on disk
                 except OSError:
                     _write(base + rel, jpeg)
             res.files.append(rel)
-            res.manifest += _entry(rel, digest, len(jpeg))
+            res.entries.append((rel, digest, size))
         for rel, data in export.label_files(out, cfg.formats).items():
             _write(base + rel, data)
             res.files.append(rel)
-            res.manifest += _entry(rel, hashlib.sha256(data).hexdigest(), len(data))
+            res.entries.append((rel, hashlib.sha256(data).hexdigest(), len(data)))
         if rotation == 0 and not variant and not mirrored:
             res.shape = [(x / out.width, y / out.height, v)
                          for (x, y), v in zip(out.keypoints, out.visibility, strict=True)]
-        rgb = cv2.cvtColor(out_img, cv2.COLOR_BGR2RGB) if "npz" in cfg.formats else None
-        for stream, data in export.records(out, cfg.formats, rgb, texts):
-            res.records[stream] = res.records.get(stream, b"") + data
-        res.outputs += 1
+        res.outs.append(out)
+        res.rgbs.append(cv2.cvtColor(out_img, cv2.COLOR_BGR2RGB) if npz else None)
 
 
 def _write(path: str, data: bytes | memoryview) -> None:

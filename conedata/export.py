@@ -47,7 +47,7 @@ def keypoint_layout(mode: str) -> tuple[tuple[int, ...], tuple[str, ...], list[i
     return keep, tuple(KEYPOINT_NAMES[k] for k in keep), flip, skeleton
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Output:
     """One image of the release and its points (already in the output image's pixels)."""
 
@@ -165,10 +165,22 @@ def json_str(v: str) -> str:
     return f'"{v}"' if _JSON_PLAIN.fullmatch(v) else json.dumps(v)
 
 
+_FIXED = f"%.{DECIMALS}f"
+
+
+def _number_texts(values: Iterable[float]) -> dict[float, str]:
+    """`_num` of each distinct value: the rotations of a crop share their values (x, y, W - x,
+    H - y), and % formatting costs half of repr(round(v)) [measured]."""
+    texts = {}
+    for v in dict.fromkeys(values):
+        t = (_FIXED % v).rstrip("0").rstrip(".")
+        texts[v] = "0" if t in ("-0", "") else t
+    return texts
+
+
 def _num(v: float) -> str:
     """A coordinate as text: at most DECIMALS places, no trailing zeros, never -0."""
-    text = f"{v + 0.0:.{DECIMALS}f}".rstrip("0").rstrip(".")
-    return "0" if text in ("-0", "") else text
+    return _number_texts((v,))[v]
 
 
 @dataclass(frozen=True, slots=True)
@@ -188,65 +200,63 @@ def _crop_text(source: str, crop: str, color: str, labeler: str) -> _CropText:
         f'"labeler": {json.dumps(labeler)}')
 
 
-def records(out: Output, formats: Sequence[str], rgb: np.ndarray | None = None,
-            texts: dict[float, str] | None = None) -> list[tuple[str, bytes]]:
-    """The lines one output adds to the aggregate files, as (stream, bytes).
+def crop_records(outs: Sequence[Output], formats: Sequence[str],
+                 rgbs: Sequence[np.ndarray | None] | None = None) -> dict[str, bytes]:
+    """The lines the outputs of one crop add to the aggregate files: stream -> bytes.
 
     Pure, so worker processes build them and the main process only appends bytes. COCO lines
     are staged without their ids: the writer numbers them in release order when assembling.
-    Numbers are written as text by hand: this runs once per output image and json/csv
-    machinery was a fifth of the per-crop cost [measured]. `texts` may carry the number texts
-    between the outputs of one crop (its rotations share coordinates: x, y, W - x, H - y).
+    Text is written by hand, numbers once per crop: this runs for every output image and
+    json/csv machinery was a fifth of the per-crop cost [measured].
     """
-    s = out.split
-    # + 0.0 turns -0.0 into 0.0; repr() of a float is its shortest round-trip form. Plain
-    # Python on 12 numbers: numpy's call overhead was a third of this function [measured].
-    # (A memo keyed by value is exact: only 0.0 and -0.0 compare equal, and both give "0.0".)
-    if texts is None:
-        texts = {}
-    xy = []
-    for x, y in out.keypoints:
-        tx = texts.get(x)
-        if tx is None:
-            tx = texts[x] = repr(round(x, DECIMALS) + 0.0)
-        ty = texts.get(y)
-        if ty is None:
-            ty = texts[y] = repr(round(y, DECIMALS) + 0.0)
-        xy.append((tx, ty))
-    vis = [str(v) for v in out.visibility]
-    recs: list[tuple[str, bytes]] = []
-    if "native" in formats:
-        c = _crop_text(out.source, out.crop, out.color, out.labeler)
-        row = [_cell(out.id), _cell(f"images/{out.file}"), s, c.csv_source, out.color,
-               str(out.rotation), str(out.width), str(out.height), *[v for p in xy for v in p],
-               *vis, c.csv_crop, str(out.variant), "true" if out.mirrored else "false",
-               c.csv_labeler]
-        recs.append((f"native/{s}/labels.csv", (",".join(row) + "\n").encode()))
-        pts = ", ".join(f"[{x}, {y}]" for x, y in xy)
-        line = (f'{{"id": {json_str(out.id)}, "image": {json_str("images/" + out.file)}, '
+    texts = _number_texts([v for out in outs for p in out.keypoints for v in p])
+    lines: dict[str, list[str]] = {}
+    binary: dict[str, list[bytes]] = {}
+    native, coco, legacy = "native" in formats, "coco" in formats, "legacy" in formats
+    npz = "npz" in formats and rgbs is not None
+    for i, out in enumerate(outs):
+        s = out.split
+        xy = [(texts[x], texts[y]) for x, y in out.keypoints]
+        vis = [str(v) for v in out.visibility]
+        mirrored = "true" if out.mirrored else "false"
+        if native:
+            c = _crop_text(out.source, out.crop, out.color, out.labeler)
+            nums = ",".join([t for p in xy for t in p])
+            lines.setdefault(f"native/{s}/labels.csv", []).append(
+                f"{_cell(out.id)},{_cell('images/' + out.file)},{s},{c.csv_source},{out.color},"
+                f"{out.rotation},{out.width},{out.height},{nums},{','.join(vis)},{c.csv_crop},"
+                f"{out.variant},{mirrored},{c.csv_labeler}\n")
+            pts = ", ".join([f"[{x}, {y}]" for x, y in xy])
+            lines.setdefault(f"native/{s}/labels.jsonl", []).append(
+                f'{{"id": {json_str(out.id)}, "image": {json_str("images/" + out.file)}, '
                 f'"split": "{s}", {c.json_middle}, "rotation": {out.rotation}, '
-                f'"variant": {out.variant}, "mirrored": {"true" if out.mirrored else "false"}, '
+                f'"variant": {out.variant}, "mirrored": {mirrored}, '
                 f'"width": {out.width}, "height": {out.height}, "keypoints": [{pts}], '
                 f'"visibility": [{", ".join(vis)}]}}\n')
-        recs.append((f"native/{s}/labels.jsonl", line.encode()))
-    if "coco" in formats:
-        img = f'{{"file_name": {json.dumps(out.file)}, "width": {out.width}, "height": {out.height}}}\n'
-        flat = ", ".join(f"{x}, {y}, {v}" if v != "0" else "0, 0, 0"
-                         for (x, y), v in zip(xy, vis, strict=True))
-        ann = (f'{{"category_id": 1, "keypoints": [{flat}], '
-               f'"num_keypoints": {sum(1 for v in out.visibility if v)}, '
-               f'"bbox": [0, 0, {out.width}, {out.height}], "area": {out.width * out.height}, '
-               f'"iscrowd": 0, "attributes": {{"color": "{out.color}", '
-               f'"source": {json.dumps(out.source)}, "rotation": {out.rotation}}}}}\n')
-        recs.append((f".stage/coco-{s}-images", img.encode()))
-        recs.append((f".stage/coco-{s}-annotations", ann.encode()))
-    if "legacy" in formats:
-        recs.append((f"legacy/splits/{s}.txt", (out.file + "\n").encode()))
-    if "npz" in formats and rgb is not None:
-        recs.append((f".stage/npz-{s}-images", np.ascontiguousarray(rgb, np.uint8).tobytes()))
-        recs.append((f".stage/npz-{s}-keypoints", np.asarray(out.keypoints, "<f4").tobytes()))
-        recs.append((f".stage/npz-{s}-visibility", np.asarray(out.visibility, "u1").tobytes()))
-        recs.append((f".stage/npz-{s}-ids", (out.id + "\n").encode()))
+        if coco:
+            flat = ", ".join([f"{x}, {y}, {v}" if v != "0" else "0, 0, 0"
+                              for (x, y), v in zip(xy, vis, strict=True)])
+            lines.setdefault(f".stage/coco-{s}-images", []).append(
+                f'{{"file_name": {json.dumps(out.file)}, "width": {out.width}, '
+                f'"height": {out.height}}}\n')
+            lines.setdefault(f".stage/coco-{s}-annotations", []).append(
+                f'{{"category_id": 1, "keypoints": [{flat}], '
+                f'"num_keypoints": {sum(1 for v in out.visibility if v)}, '
+                f'"bbox": [0, 0, {out.width}, {out.height}], "area": {out.width * out.height}, '
+                f'"iscrowd": 0, "attributes": {{"color": "{out.color}", '
+                f'"source": {json.dumps(out.source)}, "rotation": {out.rotation}}}}}\n')
+        if legacy:
+            lines.setdefault(f"legacy/splits/{s}.txt", []).append(out.file + "\n")
+        rgb = rgbs[i] if npz and rgbs is not None else None
+        if rgb is not None:
+            for name, data in (
+                    ("images", np.ascontiguousarray(rgb, np.uint8).tobytes()),
+                    ("keypoints", np.asarray(out.keypoints, "<f4").tobytes()),
+                    ("visibility", np.asarray(out.visibility, "u1").tobytes()),
+                    ("ids", (out.id + "\n").encode())):
+                binary.setdefault(f".stage/npz-{s}-{name}", []).append(data)
+    recs = {k: "".join(v).encode() for k, v in lines.items()}
+    recs.update((k, b"".join(v)) for k, v in binary.items())
     return recs
 
 
@@ -269,10 +279,6 @@ class Writer:
             if rel.endswith("labels.csv"):
                 f.write(_csv_row(csv_columns(len(self.names))).encode())
         return f
-
-    def add(self, out: Output, rgb: np.ndarray | None = None) -> None:
-        """Record one output (its image files are already written by the worker)."""
-        self.write(out.split, records(out, self.formats, rgb))
 
     def write(self, split: str, recs: Iterable[tuple[str, bytes]], outputs: int = 1) -> None:
         """Append the records of `outputs` outputs of one split."""
