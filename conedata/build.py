@@ -22,7 +22,7 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
@@ -200,6 +200,8 @@ class CropResult:
     files: list[str] = field(default_factory=list)  # written by the worker, release-relative
     manifest: str = ""  # their manifest.json entries, pre-rendered
     records: dict[str, bytes] = field(default_factory=dict)  # aggregate-file bytes by stream
+    group: str = ""  # the split group (source frame)
+    inputs: str = ""  # its inputs.csv line, pre-rendered
     outputs: int = 0
     size: tuple[int, int] = (0, 0)  # the crop's width and height
     shape: list[tuple[float, float, int]] | None = None  # unrotated points / size, visibility
@@ -209,8 +211,7 @@ class CropResult:
     entries: list[tuple[str, str, int]] = field(default_factory=list)  # file, sha256, size
 
 
-@dataclass(frozen=True, slots=True)
-class Item:
+class Item(NamedTuple):  # a tuple: pickled to a worker for every crop
     name: str
     image_size: int | None  # None: no image in the store
     collides_with: str | None
@@ -298,11 +299,16 @@ def process_chunk(task: Task, store: Store | None = None) -> list[CropResult]:
     # The text of the whole chunk in a second pass: interleaved with the codecs, the same
     # Python ran at two thirds of the speed [measured] (the images push it out of the caches).
     for res in results:
-        if res.outs:
+        crop = res.crop
+        if res.outs and crop is not None:
             res.records = export.crop_records(res.outs, cfg.formats, res.rgbs)
             res.manifest = "".join([_entry(*e) for e in res.entries])
             res.outputs = len(res.outs)
+            res.group = group_of(crop.name, crop.source)
+            res.inputs = (f"{_csv(crop.name)},{_csv(res.group)},{res.bucket},{res.split},"
+                          f"{res.size[0]},{res.size[1]},{res.digest},{crop.annotation_sha256}\n")
             res.outs, res.rgbs, res.entries = [], [], []
+        res.crop = None  # the main process needs only the text above: less to pickle
     return results
 
 
@@ -521,10 +527,9 @@ def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
                     (stage / rel).unlink()
                 res.files, res.records, res.manifest, res.outputs = [], {}, "", 0
             problems += res.problems
-            crop = res.crop
-            if not res.records or crop is None:
+            if not res.records:
                 continue
-            split, group = res.split, group_of(crop.name, crop.source)
+            split, group = res.split, res.group
             summary.crops[split] += 1
             groups[split].add(group)
             writer.write(split, res.records.items(), res.outputs)
@@ -532,8 +537,7 @@ def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
             if res.shape:
                 mean.add(res.shape)
             stage_manifest.write(res.manifest)
-            inputs.write(f"{_csv(crop.name)},{_csv(group)},{res.bucket},{split},"
-                         f"{res.size[0]},{res.size[1]},{res.digest},{crop.annotation_sha256}\n")
+            inputs.write(res.inputs)
     bar.close()
     inputs.close()
     writer.finish()
