@@ -11,9 +11,9 @@ import contextlib
 import errno
 import fcntl
 import hashlib
+import itertools
 import os
 import re
-import tempfile
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -142,31 +142,57 @@ def _norm_etag(etag: str | None) -> str | None:
 
 
 class LocalStore:
-    """A folder; conditional writes hold an exclusive flock on a per-key lock file."""
+    """A folder; conditional writes hold an exclusive flock on a lock file of the key."""
 
     def __init__(self, root: str | os.PathLike[str]) -> None:
         self.root = Path(root).resolve()
         self.url = str(self.root)
         self._locks = self.root / ".locks"
         self._tmp = self.root / ".tmp"
-        self._safe_dirs: set[str] = set()  # folders read() has resolved inside the root
+        self._safe_dirs: set[str] = set()  # folders resolved inside the root (see _folder)
+        self._seq = itertools.count()  # temp file names, with the pid and thread
 
     def __repr__(self) -> str:
         return f"LocalStore({self.url!r})"
 
-    def _path(self, key: str) -> Path:
+    def _folder(self, key: str) -> str:
+        """Check the key and that its folder resolves inside the root (once per folder).
+
+        Resolving every path (one lstat per component, in Python) was most of a local save's
+        CPU and a tenth of a build's [measured], so each folder is resolved once and the last
+        component is never followed: reads open it with O_NOFOLLOW (a symlink takes the full
+        check), and writes and deletes replace or remove a symlink itself, never its target.
+        (A folder swapped for a symlink during a run is the race every path check has.)
+        """
+        check_key(key)
+        folder, _, _ = key.rpartition("/")
+        if folder not in self._safe_dirs:
+            where = (self.root / folder).resolve() if folder else self.root
+            if not where.is_relative_to(self.root):
+                raise InvalidKey(f"key resolves outside the store: {key!r}")
+            if where.is_dir():  # a folder not there yet is checked again next time
+                self._safe_dirs.add(folder)
+        return folder
+
+    def _resolved(self, key: str) -> Path:
+        """The full check: the path with every symlink resolved stays inside the root."""
         path = self.root / check_key(key)
-        # Symlinks inside the root could still point out of it.
         if not path.resolve().is_relative_to(self.root):
             raise InvalidKey(f"key resolves outside the store: {key!r}")
         return path
 
     @contextlib.contextmanager
     def _locked(self, key: str) -> Iterator[None]:
-        self._locks.mkdir(parents=True, exist_ok=True)
-        name = hashlib.sha1(key.encode()).hexdigest()
+        # Keys share 4096 lock files: a new lock file (an inode) for every key ever written
+        # cost more than the write it guarded [measured]; two keys on one file wait briefly.
+        path = f"{self._locks}/{hashlib.sha1(key.encode()).hexdigest()[:3]}"
+        flags = os.O_RDWR | os.O_CREAT | os.O_CLOEXEC
         try:
-            fd = os.open(self._locks / name, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fd = os.open(path, flags, 0o644)
+            except FileNotFoundError:
+                self._locks.mkdir(parents=True, exist_ok=True)
+                fd = os.open(path, flags, 0o644)
         except OSError as e:
             raise StoreUnavailable(f"cannot lock {key!r} in {self.url}: {e}") from e
         try:
@@ -226,37 +252,19 @@ class LocalStore:
         yield from walk(start, base + "/" if base else "")
 
     def get(self, key: str) -> tuple[bytes, str]:
-        path = self._path(key)
-        try:
-            data = path.read_bytes()
-        except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
-            raise NotFound(key) from None
-        except OSError as e:
-            raise StoreUnavailable(f"cannot read {key!r} in {self.url}: {e}") from e
+        data = self.read(key)
         return data, md5_etag(data)
 
     def read(self, key: str) -> bytes:
-        # The same rules as get, without the MD5 ETag nobody reading a release needs, and at a
-        # fifth of _path's cost: a build reads two files per crop and resolving every path
-        # (one lstat per component) was a tenth of its CPU [measured]. Each folder is resolved
-        # once; the file itself is opened without following a symlink, and only a symlink
-        # (ELOOP) takes the full check. (A folder swapped for a symlink during a run is the
-        # race every path check has; `put` and `get` keep resolving per call.)
-        check_key(key)
-        folder, _, _ = key.rpartition("/")
-        if folder not in self._safe_dirs:
-            where = (self.root / folder).resolve() if folder else self.root
-            if not where.is_relative_to(self.root):
-                raise InvalidKey(f"key resolves outside the store: {key!r}")
-            if where.is_dir():  # a folder not there yet is checked again next time
-                self._safe_dirs.add(folder)
+        # get without the MD5 ETag, which nobody reading a release needs.
+        self._folder(key)
         try:
             try:
                 fd = os.open(f"{self.url}/{key}", os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
             except OSError as e:
                 if e.errno != errno.ELOOP:
                     raise
-                fd = os.open(self._path(key), os.O_RDONLY | os.O_CLOEXEC)
+                fd = os.open(self._resolved(key), os.O_RDONLY | os.O_CLOEXEC)
             try:
                 size = os.fstat(fd).st_size
                 data = os.read(fd, size + 1)
@@ -285,7 +293,7 @@ class LocalStore:
         if_none_match: bool = False,
         durable: bool = True,
     ) -> str:
-        path = self._path(key)
+        folder = self._folder(key)
         if_match = _norm_etag(if_match)
         conditional = if_match is not None or if_none_match
         with self._locked(key) if conditional else contextlib.nullcontext():
@@ -295,22 +303,32 @@ class LocalStore:
                     raise PreconditionFailed(f"{key} already exists")
                 if if_match is not None and current != if_match:
                     raise PreconditionFailed(f"{key} changed (ETag {current}, expected {if_match})")
-            self._write_atomic(path, data, durable)
+            self._write_atomic(key, folder, data, durable)
         return md5_etag(data)
 
-    def _write_atomic(self, path: Path, data: bytes, durable: bool = True) -> None:
+    def _write_atomic(self, key: str, folder: str, data: bytes, durable: bool = True) -> None:
+        path = f"{self.url}/{key}"
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            self._tmp.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=self._tmp)
+            if folder not in self._safe_dirs:
+                os.makedirs(f"{self.url}/{folder}", exist_ok=True)
+            tmp = f"{self._tmp}/{os.getpid()}-{threading.get_ident()}-{next(self._seq)}"
+            flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC
             try:
-                with os.fdopen(fd, "wb") as f:
-                    f.write(data)
-                    f.flush()
+                fd = os.open(tmp, flags, 0o644)
+            except FileNotFoundError:
+                self._tmp.mkdir(parents=True, exist_ok=True)
+                fd = os.open(tmp, flags, 0o644)
+            try:
+                try:
+                    os.fchmod(fd, 0o644)  # readable by the whole team, whatever the umask
+                    view = memoryview(data)
+                    while view:
+                        view = view[os.write(fd, view):]
                     if durable:
-                        os.fsync(f.fileno())
-                os.chmod(tmp, 0o644)
-                os.replace(tmp, path)
+                        os.fsync(fd)
+                finally:
+                    os.close(fd)
+                os.replace(tmp, path)  # a symlink at `path` is replaced, never followed
             except BaseException:
                 with contextlib.suppress(FileNotFoundError):
                     os.unlink(tmp)
@@ -319,7 +337,8 @@ class LocalStore:
             raise StoreUnavailable(f"cannot write {path} in {self.url}: {e}") from e
 
     def delete(self, key: str, *, if_match: str | None = None) -> None:
-        path = self._path(key)
+        self._folder(key)
+        path = f"{self.url}/{key}"
         if_match = _norm_etag(if_match)
         with self._locked(key):
             if if_match is not None:
@@ -329,8 +348,8 @@ class LocalStore:
                 if current != if_match:
                     raise PreconditionFailed(f"{key} changed (ETag {current}, expected {if_match})")
             try:
-                path.unlink()
-            except FileNotFoundError:
+                os.unlink(path)  # a symlink itself, never its target
+            except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
                 raise NotFound(key) from None
             except OSError as e:
                 raise StoreUnavailable(f"cannot delete {key!r} in {self.url}: {e}") from e

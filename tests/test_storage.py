@@ -358,3 +358,33 @@ def test_local_durable_flag_decides_fsync(
 def test_s3_accepts_durable_flag(store: Store) -> None:
     etag = store.put("claims/b.json", b"c", if_none_match=True, durable=False)
     assert store.etag("claims/b.json") == etag
+
+
+def test_local_symlink_as_the_last_component_is_never_followed(tmp_path: Path) -> None:
+    outside = tmp_path / "outside.json"
+    outside.write_bytes(b"secret")
+    store = LocalStore(tmp_path / "store")
+    store.put("annotations/a.json", b"a")
+    link = tmp_path / "store/annotations/x.json"
+    link.symlink_to(outside)
+    with pytest.raises(InvalidKey):
+        store.read("annotations/x.json")
+    with pytest.raises(InvalidKey):
+        store.get("annotations/x.json")
+    store.put("annotations/x.json", b"new")  # replaces the link, not its target
+    assert outside.read_bytes() == b"secret"
+    assert not link.is_symlink() and store.get("annotations/x.json")[0] == b"new"
+    link.unlink()
+    link.symlink_to(outside)
+    store.delete("annotations/x.json")  # removes the link only
+    assert outside.read_bytes() == b"secret" and not link.exists()
+
+
+def test_local_conditional_writes_share_a_bounded_set_of_lock_files(tmp_path: Path) -> None:
+    store = LocalStore(tmp_path)
+    for i in range(5000):
+        store.put(f"claims/c{i}.json", b"x", if_none_match=True, durable=False)
+    locks = list((tmp_path / ".locks").iterdir())
+    assert 0 < len(locks) <= 4096
+    with pytest.raises(PreconditionFailed):
+        store.put("claims/c7.json", b"y", if_none_match=True)
