@@ -105,6 +105,9 @@ class Store(Protocol):
         ...
 
 
+_CONTROL = re.compile(r"[\x00-\x1f]")
+
+
 def check_key(key: str) -> str:
     """Return `key` if it is a safe relative key, else raise InvalidKey."""
     if not isinstance(key, str) or not key:
@@ -120,7 +123,7 @@ def check_key(key: str) -> str:
         raise InvalidKey(f"key has an empty, '.' or '..' segment: {key!r}")
     if parts[0].startswith("."):
         raise InvalidKey(f"key starts with a reserved '.' folder: {key!r}")
-    if any(ord(c) < 32 for c in key):
+    if _CONTROL.search(key):
         raise InvalidKey(f"key contains control characters: {key!r}")
     return key
 
