@@ -20,6 +20,7 @@ import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import Any
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
@@ -86,20 +87,22 @@ def child_cpu() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def run(cmd: list[str], env: dict[str, str] | None = None) -> tuple[float, list[int], float]:
-    """Wall time, peak tree RSS and CPU seconds of a command."""
+def run(cmd: list[str], env: dict[str, str] | None = None, *,
+        sample: bool = True) -> tuple[float, list[int], float]:
+    """Wall time, peak tree RSS/PSS (if sampled) and CPU seconds of a command. Sampling reads
+    /proc/*/smaps_rollup, which stalls the build a little, so timed runs go unsampled."""
     cpu = child_cpu()
     t = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env)
     peak = [0, 0]
 
-    def sample() -> None:
-        while proc.poll() is None:
+    def sampler() -> None:
+        while sample and proc.poll() is None:
             rss, pss = tree_rss(proc.pid)
             peak[0], peak[1] = max(peak[0], rss), max(peak[1], pss)
             time.sleep(0.05)
 
-    th = threading.Thread(target=sample, daemon=True)
+    th = threading.Thread(target=sampler, daemon=True)
     th.start()
     out = proc.communicate()[0]
     wall = time.perf_counter() - t
@@ -131,36 +134,97 @@ def _floor_chunk(args: tuple[str, list[str], str]) -> int:
     return n
 
 
-def floor(root: Path, out: Path) -> tuple[float, float]:
+def _literal_chunk(args: tuple[str, list[str], str]) -> int:
+    """The floor in the issue's words: decode, then per output rotate, resize, encode, write
+    (four resizes of the full crop, bilinear)."""
+    root, names, out = args
+    cv2.setNumThreads(1)
+    params = [cv2.IMWRITE_JPEG_QUALITY, 95]
+    n = 0
+    for name in names:
+        data = (Path(root) / "cone_img" / name).read_bytes()
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        stem = name.rsplit(".", 1)[0]
+        for angle, code in ((0, None), (90, cv2.ROTATE_90_CLOCKWISE), (180, cv2.ROTATE_180),
+                            (270, cv2.ROTATE_90_COUNTERCLOCKWISE)):
+            r = img if code is None else cv2.rotate(img, code)
+            small = cv2.resize(r, (80, 80), interpolation=cv2.INTER_LINEAR)
+            (Path(out) / f"{stem}_r{angle:03d}.jpg").write_bytes(cv2.imencode(".jpg", small, params)[1])
+            n += 1
+    return n
+
+
+def floor(root: Path, out: Path, chunk: Any = None) -> tuple[float, float]:
     """Wall and CPU seconds of the bare decode/rotate/resize/encode/write loop on all cores."""
-    shutil.rmtree(out, ignore_errors=True)
-    out.mkdir(parents=True)
+    out.mkdir(parents=True, exist_ok=True)
     cpu = child_cpu()
     t = time.perf_counter()
     names = sorted(os.listdir(root / "cone_img"))
     chunks = [(str(root), names[i:i + 64], str(out)) for i in range(0, len(names), 64)]
     with ProcessPoolExecutor(os.cpu_count()) as pool:
-        sum(pool.map(_floor_chunk, chunks))
+        sum(pool.map(chunk or _floor_chunk, chunks))
     wall = time.perf_counter() - t
     cpu = child_cpu() - cpu
     shutil.rmtree(out, ignore_errors=True)
     return wall, cpu
 
 
-def bench_local(count: int) -> None:
+def _same_images(release: Path, floor_out: Path, root: Path, sample: int = 200) -> str:
+    """Whether the floor wrote the build's very bytes, on a sample of outputs."""
+    by_name = {p.name: p for p in release.glob("native/*/images/*.jpg")}
+    names = sorted(by_name)[:: max(1, len(by_name) // sample)]
+    floor_out.mkdir(parents=True, exist_ok=True)
+    stems = sorted({n.rsplit("_r", 1)[0] for n in names})
+    crops = {n.rsplit(".", 1)[0]: n for n in os.listdir(root / "cone_img")}
+    _floor_chunk((str(root), [crops[s] for s in stems], str(floor_out)))
+    equal = sum((floor_out / n).read_bytes() == by_name[n].read_bytes() for n in names)
+    shutil.rmtree(floor_out, ignore_errors=True)
+    return f"{equal}/{len(names)} sampled images byte-identical to the build's"
+
+
+def settle(*trees: Path) -> None:
+    """Delete earlier outputs and let the disk finish with them before the next timed run:
+    removing 100,000 files leaves journal and discard work behind (this disk is mounted with
+    `discard`), which slowed whichever run came next."""
+    for tree in trees:
+        shutil.rmtree(tree, ignore_errors=True)
+    os.sync()
+    time.sleep(2)
+
+
+def bench_local(count: int, repeats: int = 2) -> None:
+    """Build and both floors, alternating, `repeats` times each; the best of each is printed
+    (the machine is shared: the best run is the one least disturbed)."""
     root = cached_store(count)
     out = Path(f"/tmp/conedata-bench-out-{count}")
-    f, fcpu = floor(root, Path(f"/tmp/conedata-bench-floor-{count}"))
-    shutil.rmtree(out, ignore_errors=True)
-    wall, peak, cpu = run([CONEDATA, "build", "--store", str(root), "--out", str(out), *FLAGS])
+    floor_out = Path(f"/tmp/conedata-bench-floor-{count}")
+    builds, floors, literals = [], [], []
+    for _ in range(repeats):
+        settle(out, floor_out)
+        floors.append(floor(root, floor_out))
+        settle(floor_out)
+        literals.append(floor(root, floor_out, _literal_chunk))
+        settle(floor_out)
+        builds.append(run([CONEDATA, "build", "--store", str(root), "--out", str(out), *FLAGS],
+                          sample=False))
+    wall, _, cpu = min(builds)
+    settle(out)
+    _, peak, _ = run([CONEDATA, "build", "--store", str(root), "--out", str(out), *FLAGS])
+    (f, fcpu), (lit, lcpu) = min(floors), min(literals)
+    same = _same_images(out, floor_out, root)
     n = json.loads((out / "manifest.json").read_text())["split"]["outputs"]
     print(f"folder store, {count} crops -> {sum(n.values())} images, {os.cpu_count()} cores, "
-          f"load average {os.getloadavg()[0]:.1f}")
-    print(f"  conedata build   {wall:6.1f} s wall {cpu:6.1f} s CPU   peak memory "
-          f"{peak[1] / 2**20:4.0f} MB PSS ({peak[0] / 2**20:.0f} MB summed RSS)")
-    print(f"  floor            {f:6.1f} s wall {fcpu:6.1f} s CPU")
+          f"load average {os.getloadavg()[0]:.1f}, best of {repeats}")
+    print(f"  conedata build   {wall:6.1f} s wall {cpu:6.1f} s CPU   all runs "
+          + ", ".join(f"{b[0]:.1f}" for b in builds))
+    print(f"  peak memory      {peak[1] / 2**20:6.0f} MB PSS ({peak[0] / 2**20:.0f} MB summed RSS, "
+          "one more run, sampled every 50 ms)")
+    print(f"  floor            {f:6.1f} s wall {fcpu:6.1f} s CPU   (one resize, then rotations: "
+          f"{same})   all runs " + ", ".join(f"{x[0]:.1f}" for x in floors))
     print(f"  ratio            {wall / f:6.2f} wall {cpu / fcpu:6.2f} CPU   "
           "(target <= 1.3, build < 15 s, memory < 400 MB)")
+    print(f"  literal floor    {lit:6.1f} s wall {lcpu:6.1f} s CPU   (rotate, then resize each: "
+          f"ratio {wall / lit:.2f} wall {cpu / lcpu:.2f} CPU)")
     shutil.rmtree(out, ignore_errors=True)
 
 

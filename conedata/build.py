@@ -296,8 +296,8 @@ def process_chunk(task: Task, store: Store | None = None) -> list[CropResult]:
         if errors or (warnings and cfg.drop == "warnings"):
             continue
         _render(crop, res.split, img, cfg, keep, root, res)
-    # The text of the whole chunk in a second pass: interleaved with the codecs, the same
-    # Python ran at two thirds of the speed [measured] (the images push it out of the caches).
+    # The text of the whole chunk in a second pass, after its images: the codecs' pixel
+    # buffers push the interpreter's own data out of the CPU caches between crops.
     for res in results:
         crop = res.crop
         if res.outs and crop is not None:
