@@ -237,6 +237,7 @@ class LocalStore:
                 return
             except OSError as e:
                 raise StoreUnavailable(f"cannot list {folder} in {self.url}: {e}") from e
+            here = folder + "/"  # os.path.join per file was a tenth of a 100,000-file listing
             for item in order:
                 name = item[:-1] if item.endswith("/") else item
                 if not rel and name.startswith("."):
@@ -247,9 +248,9 @@ class LocalStore:
                     if (sub.startswith(prefix) or prefix.startswith(sub)) and not (
                         start_after and sub < start_after[: len(sub)]
                     ):
-                        yield from walk(os.path.join(folder, name), sub)
+                        yield from walk(here + name, sub)
                 elif key.startswith(prefix) and (start_after is None or key > start_after):
-                    size = os.stat(os.path.join(folder, name)).st_size if sizes else 0
+                    size = os.stat(here + name).st_size if sizes else 0
                     yield Entry(key, size)
 
         yield from walk(start, base + "/" if base else "")
