@@ -103,21 +103,34 @@ def resize_points(points: np.ndarray, width: int, height: int, new_w: int, new_h
     return points * np.array([new_w / width, new_h / height])
 
 
-def resize(
-    image: np.ndarray, points: np.ndarray, new_w: int, new_h: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Resize (aspect not kept, as the paper's 80 x 80 input); area filter when shrinking."""
+def resize_xy(
+    points: Sequence[tuple[float, float]], width: int, height: int, new_w: int, new_h: int
+) -> list[tuple[float, float]]:
+    """`resize_points` on plain floats (the same formula, the same IEEE results)."""
+    sx, sy = new_w / width, new_h / height
+    return [(x * sx, y * sy) for x, y in points]
+
+
+def resize_image(image: np.ndarray, new_w: int, new_h: int) -> np.ndarray:
+    """The image scaled to new_w x new_h (aspect not kept); area filter for a 2x+ shrink."""
     height, width = image.shape[:2]
-    pts = resize_points(points, width, height, new_w, new_h)
     if (width, height) == (new_w, new_h):
-        return image, pts
+        return image
     # Both filters are half-pixel aligned (pixel centres map to pixel centres), which is what
     # makes x * W2 / W exact for the continuous convention. OpenCV's area filter moves a blob's
     # centroid by up to 0.37 px when the scale is below 2 on an axis or enlarges one axis
     # [measured]; bilinear stays within 0.02 px, so area is used only for a 2x+ shrink.
     shrink = width >= 2 * new_w and height >= 2 * new_h
     interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
-    return cv2.resize(image, (new_w, new_h), interpolation=interp), pts
+    return cv2.resize(image, (new_w, new_h), interpolation=interp)
+
+
+def resize(
+    image: np.ndarray, points: np.ndarray, new_w: int, new_h: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Resize image and points (aspect not kept, as the paper's 80 x 80 input)."""
+    height, width = image.shape[:2]
+    return resize_image(image, new_w, new_h), resize_points(points, width, height, new_w, new_h)
 
 
 def mirror_points(
@@ -230,3 +243,27 @@ def apply(
     elif box is None and not size and not mirrored:
         points = np.array(points, dtype=np.float64)  # always a new array, as the steps make
     return image, points, vis
+
+
+def apply_xy(
+    image: np.ndarray,
+    points: Sequence[tuple[float, float]],
+    visibility: Sequence[int],
+    *,
+    box: tuple[int, int, int, int] | None = None,
+    size: int = 0,
+    mirrored: bool = False,
+) -> tuple[np.ndarray, list[tuple[float, float]], list[int]]:
+    """`apply` without rotation, with points as plain floats: the build's per-crop step. The
+    common case (no boundary crop, no mirror) skips numpy, whose overhead on six points cost
+    more than the maths [measured]; the result is the same either way."""
+    if box is None and not mirrored:
+        height, width = image.shape[:2]
+        if not size:
+            return image, [(float(x), float(y)) for x, y in points], [int(v) for v in visibility]
+        return (resize_image(image, size, size), resize_xy(points, width, height, size, size),
+                [int(v) for v in visibility])
+    img, pts, vis = apply(image, as_points(points), visibility, box=box, size=size,
+                          mirrored=mirrored)
+    return img, [(x, y) for x, y in pts.tolist()], vis
+

@@ -315,7 +315,6 @@ def process_chunk(task: Task, store: Store | None = None) -> list[CropResult]:
 def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Sequence[int],
             root: Path, res: CropResult) -> None:
     h, w = img.shape[:2]
-    pts = np.array(crop.keypoints, dtype=np.float64)
     stem = crop.name.rsplit(".", 1)[0]
     params = [cv2.IMWRITE_JPEG_QUALITY, cfg.quality]
     # Crop and resize once per variant, mirror once per variant; only rotations per output.
@@ -331,12 +330,12 @@ def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Seq
             if variant:
                 seed = hashlib.sha256(f"{cfg.salt}:{crop.name}:{variant}".encode()).digest()
                 rng = random.Random(int.from_bytes(seed[:8], "big"))
-                box = augment.jitter_box(pts, crop.visibility, w, h, cfg.crop_jitter, rng)
-            b_img, b_pts, vis = augment.apply(
-                img, pts, crop.visibility, box=box, size=cfg.size, mirrored=mirrored)
-            listed = b_pts.tolist()
+                box = augment.jitter_box(augment.as_points(crop.keypoints), crop.visibility, w, h,
+                                         cfg.crop_jitter, rng)
+            b_img, b_pts, vis = augment.apply_xy(
+                img, crop.keypoints, crop.visibility, box=box, size=cfg.size, mirrored=mirrored)
             got = bases[(variant, mirrored)] = (
-                b_img, [(listed[k][0], listed[k][1]) for k in keep], tuple(vis[k] for k in keep))
+                b_img, [b_pts[k] for k in keep], tuple(vis[k] for k in keep))
         base_img, kept, visibility = got
         bh, bw = base_img.shape[:2]
         # Points in plain floats, image by cv2: numpy on six points cost more than the maths.

@@ -254,3 +254,24 @@ def test_full_pipeline_marker(case, angle, mirrored) -> None:
 def test_rotate_xy_matches_rotate_points_exactly(pts, angle, w, h) -> None:
     ref = augment.rotate_points(np.array(pts, dtype=np.float64), angle, w, h).tolist()
     assert [list(p) for p in augment.rotate_xy(pts, angle, w, h)] == ref
+
+
+@given(
+    st.integers(10, 200), st.integers(10, 200),
+    st.lists(st.tuples(st.floats(0, 1), st.floats(0, 1)), min_size=6, max_size=6),
+    st.sampled_from([0, 40, 80]), st.booleans(), st.booleans(), st.integers(0, 2**32 - 1),
+)
+@settings(max_examples=150, deadline=None)
+def test_apply_xy_is_apply_on_plain_floats(w, h, rel, size, mirrored, jitter, seed) -> None:
+    img = np.random.default_rng(seed).integers(0, 256, (h, w, 3), dtype=np.uint8)
+    pts = [(x * w, y * h) for x, y in rel]
+    vis = [2, 1, 2, 0, 2, 2]
+    box = augment.jitter_box(augment.as_points(pts), vis, w, h, 0.2, random.Random(seed)) \
+        if jitter else None
+    want_img, want_pts, want_vis = augment.apply(img, augment.as_points(pts), vis, box=box,
+                                                 size=size, mirrored=mirrored)
+    got_img, got_pts, got_vis = augment.apply_xy(img, pts, vis, box=box, size=size,
+                                                 mirrored=mirrored)
+    assert got_pts == [tuple(p) for p in want_pts.tolist()]  # bit for bit
+    assert got_vis == want_vis
+    np.testing.assert_array_equal(got_img, want_img)
