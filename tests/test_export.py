@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 from PIL import Image
 from pipeline_data import good_store
 
@@ -262,3 +264,13 @@ def test_awkward_names_survive_every_text_format(tmp_path) -> None:
                                   "del\x7f", "", " ~!#[]{}", "\u2028", "x\ny"])
 def test_json_str_is_json_dumps(text: str) -> None:
     assert export.json_str(text) == json.dumps(text)
+
+
+@given(st.lists(st.floats(-1e4, 1e4, allow_nan=False), min_size=1, max_size=30))
+def test_number_texts_are_four_places_without_trailing_zeros(values: list[float]) -> None:
+    texts = export._number_texts(values + [-0.0, -0.00001, 20.0])
+    for v, t in texts.items():
+        assert float(t) == round(v, 4) + 0.0  # the value, correctly rounded to 1/10000 px
+        assert not t.startswith("-0") or float(t) != 0  # never "-0"
+        assert "." not in t or not t.endswith(("0", "."))  # no trailing zeros
+    assert texts[20.0] == "20" and texts[-0.00001] == "0"
