@@ -19,6 +19,7 @@ import json
 import multiprocessing as mp
 import os
 import random
+import resource
 import shutil
 import socket
 import statistics
@@ -104,7 +105,7 @@ def server(store_url: str, endpoint: str | None, workers: int, threads: int = 4)
                     log.seek(0)
                     raise RuntimeError(log.read().decode()[-3000:]) from None
                 time.sleep(0.2)
-        yield url
+        yield url, proc.pid
     finally:
         stop(proc)
         log.seek(0)
@@ -298,15 +299,60 @@ def verify(store: Store, results: list[dict[str, Any]]) -> bool:
     return ok
 
 
-def phases(kind: str, url: str, args: argparse.Namespace) -> list[dict[str, Any]]:
-    """A stress run (no pause between requests), then a paced one (labelers look at a crop)."""
+def tree_cpu(pids: list[int]) -> float:
+    """CPU seconds (user + system) of these processes and all their descendants."""
+    total, todo, tick = 0.0, list(pids), os.sysconf("SC_CLK_TCK")
+    while todo:
+        pid = todo.pop()
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / tick
+            for task in os.listdir(f"/proc/{pid}/task"):
+                todo += [int(c) for c in Path(f"/proc/{pid}/task/{task}/children").read_text().split()]
+        except (FileNotFoundError, ProcessLookupError, ValueError):
+            continue
+    return total
+
+
+def s3_server_pids(endpoint: str | None) -> list[int]:
+    """The `weed` process serving `endpoint` (found by its S3 port), if any."""
+    if not endpoint:
+        return []
+    flag = f"-s3.port={endpoint.rsplit(':', 1)[1]}".encode()
+    pids = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                if flag in Path(f"/proc/{entry}/cmdline").read_bytes().split(b"\0"):
+                    pids.append(int(entry))
+            except OSError:
+                continue
+    return pids
+
+
+def phases(kind: str, url: str, server_pid: int, endpoint: str | None,
+           args: argparse.Namespace) -> list[dict[str, Any]]:
+    """A stress run (no pause between requests), then a paced one (labelers look at a crop).
+    Each prints where the machine's CPU went, per crop saved."""
     out = []
+    s3 = s3_server_pids(endpoint)
     for think in dict.fromkeys([0.0, args.think]):
         label = "stress, no think time" if not think else f"paced, {think:g} s per crop"
+        before = tree_cpu([server_pid]), tree_cpu(s3), child_cpu()
         results, wall = run_labelers(url, args.labelers, args.seconds, think)
+        used = tree_cpu([server_pid]) - before[0], tree_cpu(s3) - before[1], child_cpu() - before[2]
         report(kind, results, wall, label)
+        crops = max(sum(len(r["saved"]) for r in results), 1)
+        print(f"  CPU per crop saved: server {used[0] / crops * 1e3:.2f} ms, S3 server "
+              f"{used[1] / crops * 1e3:.2f} ms, load generator {used[2] / crops * 1e3:.2f} ms; "
+              f"{sum(used) / wall:.2f} of {os.cpu_count()} cores busy")
         out += results
     return out
+
+
+def child_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)  # the labeler processes, once joined
+    return r.ru_utime + r.ru_stime
 
 
 def bench(kind: str, args: argparse.Namespace) -> bool:
@@ -315,9 +361,9 @@ def bench(kind: str, args: argparse.Namespace) -> bool:
         t0 = time.monotonic()
         if kind == "local":
             store: Store = seed_local(tmp / "store", args.crops)
-            with server(str(tmp / "store"), None, args.workers, args.threads) as url:
+            with server(str(tmp / "store"), None, args.workers, args.threads) as (url, pid):
                 print(f"\n[{kind}] seeded {args.crops} crops in {time.monotonic() - t0:.1f} s")
-                results = phases(kind, url, args)
+                results = phases(kind, url, pid, None, args)
             return verify(store, results)
         from s3servers import seaweedfs
 
@@ -325,8 +371,8 @@ def bench(kind: str, args: argparse.Namespace) -> bool:
             store, url_s3 = seed_s3(endpoint, args.crops)
             print(f"\n[{kind}] seeded {args.crops} crops on SeaweedFS in "
                   f"{time.monotonic() - t0:.1f} s")
-            with server(url_s3, endpoint, args.workers, args.threads) as url:
-                results = phases(kind, url, args)
+            with server(url_s3, endpoint, args.workers, args.threads) as (url, pid):
+                results = phases(kind, url, pid, endpoint, args)
             return verify(store, results)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
