@@ -1,10 +1,13 @@
 """Benchmark `conedata build` against the codec floor, on a folder and on a real S3 server.
 
-    python bench/bench_build.py [--count 25000] [--big 100000] [--no-s3]
+    python bench/bench_build.py [--count 25000] [--big 100000 | --big 0] [--no-s3]
 
-The floor is a bare loop on all cores that only reads, decodes, rotates, resizes, encodes and
-writes the same outputs. Peak memory is the largest sum of RSS over the build's process tree,
-sampled every 20 ms. Synthetic stores are cached in /tmp between runs.
+Two floors, each a bare loop on all cores: the strict one does the least work that gives the
+build's very images (decode, one resize with the build's filter, the exact rotations, encode,
+write; checked byte-identical on a sample), the literal one the issue's wording (rotate the full
+crop, then resize each output). Build and floors alternate twice on a settled disk and the best
+of each is printed. Peak memory is the largest sum of PSS over the build's process tree, sampled
+every 50 ms in one extra run. Synthetic stores are cached in /tmp between runs.
 """
 
 from __future__ import annotations
@@ -260,7 +263,8 @@ def bench_s3(count: int) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--count", type=int, default=25000)
-    ap.add_argument("--big", type=int, default=0, help="also run the folder bench at this count")
+    ap.add_argument("--big", type=int, default=100_000,
+                    help="also run the folder bench at this count (0: skip)")
     ap.add_argument("--no-s3", action="store_true")
     args = ap.parse_args()
     bench_local(args.count)
