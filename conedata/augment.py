@@ -111,6 +111,13 @@ def resize_xy(
     return [(x * sx, y * sy) for x, y in points]
 
 
+def normalize_xy(
+    points: Sequence[tuple[float, float]], width: int, height: int
+) -> list[tuple[float, float]]:
+    """Points as fractions of the image, x / W and y / H (YOLO's labels, the mean shape)."""
+    return [(x / width, y / height) for x, y in points]
+
+
 def resize_image(image: np.ndarray, new_w: int, new_h: int) -> np.ndarray:
     """The image scaled to new_w x new_h (aspect not kept); area filter for a 2x+ shrink."""
     height, width = image.shape[:2]

@@ -369,8 +369,9 @@ def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Seq
             res.files.append(rel)
             res.entries.append((rel, hashlib.sha256(data).hexdigest(), len(data)))
         if rotation == 0 and not variant and not mirrored:
-            res.shape = [(x / out.width, y / out.height, v)
-                         for (x, y), v in zip(out.keypoints, out.visibility, strict=True)]
+            res.shape = [(x, y, v) for (x, y), v in zip(
+                augment.normalize_xy(out.keypoints, out.width, out.height), out.visibility,
+                strict=True)]
         res.outs.append(out)
         res.rgbs.append(cv2.cvtColor(out_img, cv2.COLOR_BGR2RGB) if npz else None)
 

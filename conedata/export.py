@@ -24,6 +24,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
+from conedata import augment
 from conedata.schema import CONE_COLORS, FLIP_IDX, KEYPOINT_NAMES, SKELETON, STRIPE_IDX, TEMPLATE
 from conedata.split import SPLITS
 
@@ -84,9 +85,10 @@ def label_files(out: Output, formats: Sequence[str]) -> dict[str, bytes]:
     if "yolo" in formats:
         cls = CONE_COLORS.index(out.color) if out.color in CONE_COLORS else CONE_COLORS.index("unknown_cone")
         parts = [str(cls), "0.5", "0.5", "1", "1"]
-        for (x, y), v in zip(out.keypoints, out.visibility, strict=True):
+        unit = augment.normalize_xy(out.keypoints, out.width, out.height)
+        for (x, y), v in zip(unit, out.visibility, strict=True):
             if v:
-                parts += [f"{x / out.width:.6f}", f"{y / out.height:.6f}", str(v)]
+                parts += [f"{x:.6f}", f"{y:.6f}", str(v)]
             else:
                 parts += ["0", "0", "0"]
         files[f"yolo/labels/{out.split}/{out.id}.txt"] = (" ".join(parts) + "\n").encode()
