@@ -332,7 +332,13 @@ class LocalStore:
                         os.fsync(fd)
                 finally:
                     os.close(fd)
-                os.replace(tmp, path)  # a symlink at `path` is replaced, never followed
+                try:
+                    os.replace(tmp, path)  # a symlink at `path` is replaced, never followed
+                except FileNotFoundError:  # the folder was removed since we last saw it
+                    self._safe_dirs.discard(folder)
+                    self._folder(key)
+                    os.makedirs(f"{self.url}/{folder}", exist_ok=True)
+                    os.replace(tmp, path)
             except BaseException:
                 with contextlib.suppress(FileNotFoundError):
                     os.unlink(tmp)

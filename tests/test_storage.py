@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import shutil
 import socket
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -388,3 +389,11 @@ def test_local_conditional_writes_share_a_bounded_set_of_lock_files(tmp_path: Pa
     assert 0 < len(locks) <= 4096
     with pytest.raises(PreconditionFailed):
         store.put("claims/c7.json", b"y", if_none_match=True)
+
+
+def test_local_put_after_its_folder_was_removed(tmp_path: Path) -> None:
+    store = LocalStore(tmp_path)
+    store.put("annotations/a.json", b"a")
+    shutil.rmtree(tmp_path / "annotations")
+    store.put("annotations/b.json", b"b", if_none_match=True)
+    assert store.get("annotations/b.json")[0] == b"b"
