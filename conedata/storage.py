@@ -11,10 +11,12 @@ import contextlib
 import errno
 import fcntl
 import hashlib
+import http.client
 import itertools
 import os
 import re
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -445,6 +447,11 @@ class S3Store:
     def get(self, key: str) -> tuple[bytes, str]:
         from botocore.exceptions import BotoCoreError
 
+        fast = self._fast()
+        if fast is not None:
+            status, headers, data = fast.send("GET", key)
+            fast.check(key, status, data)
+            return data, _norm_etag(headers.get("etag")) or md5_etag(data)
         resp = self._call(key, self.client.get_object, Key=self._key(key))
         try:
             data = resp["Body"].read()
@@ -541,49 +548,83 @@ class S3Store:
 
 
 class _SignedGet:
-    """Plain SigV4-signed GETs against an S3-compatible server (SeaweedFS, MinIO, moto's server).
+    """Plain SigV4-signed requests against an S3-compatible server (SeaweedFS, MinIO, moto's
+    server), over one keep-alive http.client connection per thread.
 
-    The same request boto3 sends, at under half its client CPU per call (0.5 vs 1.3 ms
-    [measured] on SeaweedFS), which is what a build from S3 is bound by on a small machine.
-    AWS itself, and moto's in-process mock, keep going through boto3 (`S3Store.get`).
+    The same requests boto3 sends, at a quarter of its client CPU per call: boto3 1.3 ms,
+    botocore's signer over urllib3 0.58 ms, the signer over http.client 0.35 ms [measured on
+    SeaweedFS], which is what the app and a build from S3 are bound by on a small machine. AWS
+    itself, and moto's in-process mock, keep going through boto3.
     """
+
+    RETRIES = 3  # as boto3's default: connection errors and 500/502/503/504
 
     def __init__(self, store: S3Store) -> None:
         import boto3
-        import urllib3
         from botocore.auth import S3SigV4Auth
 
         creds = boto3.Session().get_credentials()
         if creds is None:
             raise StoreError(f"no AWS credentials for {store.url} at {store.endpoint}")
         self.store = store
-        self.base = f"{store.endpoint.rstrip('/')}/{quote(store.bucket)}/"
+        endpoint = urlparse(store.endpoint)
+        self.origin = f"{endpoint.scheme}://{endpoint.netloc}"
+        self.path = f"{endpoint.path.rstrip('/')}/{quote(store.bucket)}/"
         self.signer = S3SigV4Auth(creds, "s3", store.client.meta.region_name or "us-east-1")
         config = store.client.meta.config
-        self.http = urllib3.PoolManager(
-            maxsize=config.max_pool_connections or S3_POOL_SIZE,
-            timeout=urllib3.Timeout(connect=config.connect_timeout or 3,
-                                    read=config.read_timeout or 30),
-            retries=urllib3.Retry(total=3, backoff_factor=0.2,
-                                  status_forcelist=(500, 502, 503, 504)))
+        self.timeouts = (config.connect_timeout or 3, config.read_timeout or 30)
+        self.tls = endpoint.scheme == "https"
+        self.host, self.port = endpoint.hostname or "", endpoint.port
+        self._local = threading.local()
+
+    def _connection(self) -> http.client.HTTPConnection:
+        conn = getattr(self._local, "conn", None)
+        if conn is None or self._local.pid != os.getpid():  # never a socket from before a fork
+            kind = http.client.HTTPSConnection if self.tls else http.client.HTTPConnection
+            conn = kind(self.host, self.port, timeout=self.timeouts[0])
+            conn.connect()
+            assert conn.sock is not None
+            conn.sock.settimeout(self.timeouts[1])
+            self._local.conn, self._local.pid = conn, os.getpid()
+        return conn
+
+    def _drop(self) -> None:
+        conn = getattr(self._local, "conn", None)
+        if conn is not None:
+            conn.close()
+        self._local.conn = None
 
     def send(self, method: str, key: str, headers: dict[str, str] | None = None,
              body: bytes = b"") -> tuple[int, Any, bytes]:
         """One signed request; (status, response headers, body)."""
-        import urllib3
         from botocore.awsrequest import AWSRequest
 
         store = self.store
-        url = self.base + quote(store._key(key), safe="/~")
-        req = AWSRequest(method=method, url=url, data=body, headers=headers or {})
+        path = self.path + quote(store._key(key), safe="/~")
+        req = AWSRequest(method=method, url=self.origin + path, data=body, headers=headers or {})
         self.signer.add_auth(req)
-        try:
-            resp = self.http.request(method, url, body=body or None,
-                                     headers=dict(req.headers.items()))
-        except urllib3.exceptions.HTTPError as e:
-            raise StoreUnavailable(
-                f"cannot reach S3 at {store.endpoint} for {store.url}: {e}") from e
-        return resp.status, resp.headers, resp.data
+        signed = dict(req.headers.items())
+        for attempt in range(self.RETRIES + 1):
+            try:
+                conn = self._connection()
+                conn.request(method, path, body=body if method in ("PUT", "POST") else None,
+                             headers=signed)
+                resp = conn.getresponse()
+                data = resp.read()
+            except (OSError, http.client.HTTPException) as e:
+                self._drop()  # a keep-alive connection the server closed, or a dead server
+                if attempt == self.RETRIES:
+                    raise StoreUnavailable(
+                        f"cannot reach S3 at {store.endpoint} for {store.url}: {e}") from e
+                time.sleep(0.2 * attempt)  # the first retry at once: usually a stale connection
+                continue
+            if resp.will_close:
+                self._drop()
+            if resp.status in (500, 502, 503, 504) and attempt < self.RETRIES:
+                time.sleep(0.2 * (attempt + 1))
+                continue
+            return resp.status, resp.msg, data
+        raise AssertionError("unreachable")
 
     def get(self, key: str) -> bytes:
         status, _, data = self.send("GET", key)
