@@ -146,6 +146,10 @@ def _norm_etag(etag: str | None) -> str | None:
     return etag.strip().strip('"') if etag else etag
 
 
+class _NoHardLinks(Exception):
+    """The folder's file system has no hard links: creates take the lock instead."""
+
+
 class LocalStore:
     """A folder; conditional writes hold an exclusive flock on a lock file of the key."""
 
@@ -301,6 +305,13 @@ class LocalStore:
     ) -> str:
         folder = self._folder(key)
         if_match = _norm_etag(if_match)
+        if if_none_match and if_match is None:
+            # A create needs no lock: link(2) of the finished temp file fails if the key exists.
+            # Half the system calls of the locked path, each of which hands the GIL to another
+            # request thread of a busy server.
+            with contextlib.suppress(_NoHardLinks):
+                self._write_atomic(key, folder, data, durable, create=True)
+                return md5_etag(data)
         conditional = if_match is not None or if_none_match
         with self._locked(key) if conditional else contextlib.nullcontext():
             if conditional:
@@ -312,8 +323,11 @@ class LocalStore:
             self._write_atomic(key, folder, data, durable)
         return md5_etag(data)
 
-    def _write_atomic(self, key: str, folder: str, data: bytes, durable: bool = True) -> None:
+    def _write_atomic(self, key: str, folder: str, data: bytes, durable: bool = True, *,
+                      create: bool = False) -> None:
+        """Write a temp file, then move it into place (`create`: link it, only if absent)."""
         path = f"{self.url}/{key}"
+        place = self._link if create else os.replace
         try:
             if folder not in self._safe_dirs:
                 os.makedirs(f"{self.url}/{folder}", exist_ok=True)
@@ -335,18 +349,31 @@ class LocalStore:
                 finally:
                     os.close(fd)
                 try:
-                    os.replace(tmp, path)  # a symlink at `path` is replaced, never followed
+                    place(tmp, path)  # a symlink at `path` is replaced, never followed
                 except FileNotFoundError:  # the folder was removed since we last saw it
                     self._safe_dirs.discard(folder)
                     self._folder(key)
                     os.makedirs(f"{self.url}/{folder}", exist_ok=True)
-                    os.replace(tmp, path)
+                    place(tmp, path)
+                if create:
+                    with contextlib.suppress(OSError):
+                        os.unlink(tmp)
             except BaseException:
                 with contextlib.suppress(FileNotFoundError):
                     os.unlink(tmp)
                 raise
         except OSError as e:
             raise StoreUnavailable(f"cannot write {path} in {self.url}: {e}") from e
+
+    def _link(self, tmp: str, path: str) -> None:
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            raise PreconditionFailed(f"{path[len(self.url) + 1:]} already exists") from None
+        except OSError as e:
+            if e.errno in (errno.EPERM, errno.EOPNOTSUPP, errno.ENOTSUP, errno.EXDEV, errno.EMLINK):
+                raise _NoHardLinks(str(e)) from e
+            raise
 
     def delete(self, key: str, *, if_match: str | None = None) -> None:
         self._folder(key)

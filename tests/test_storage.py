@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import multiprocessing
 import os
 import shutil
@@ -384,7 +385,8 @@ def test_local_symlink_as_the_last_component_is_never_followed(tmp_path: Path) -
 def test_local_conditional_writes_share_a_bounded_set_of_lock_files(tmp_path: Path) -> None:
     store = LocalStore(tmp_path)
     for i in range(5000):
-        store.put(f"claims/c{i}.json", b"x", if_none_match=True, durable=False)
+        etag = store.put(f"claims/c{i}.json", b"x", if_none_match=True, durable=False)
+        store.put(f"claims/c{i}.json", b"y", if_match=etag, durable=False)  # takes the lock
     locks = list((tmp_path / ".locks").iterdir())
     assert 0 < len(locks) <= 4096
     with pytest.raises(PreconditionFailed):
@@ -397,3 +399,18 @@ def test_local_put_after_its_folder_was_removed(tmp_path: Path) -> None:
     shutil.rmtree(tmp_path / "annotations")
     store.put("annotations/b.json", b"b", if_none_match=True)
     assert store.get("annotations/b.json")[0] == b"b"
+
+
+def test_local_create_falls_back_to_the_lock_without_hard_links(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    store = LocalStore(tmp_path)
+
+    def no_links(src: str, dst: str) -> None:
+        raise OSError(errno.EPERM, "Operation not permitted")
+
+    monkeypatch.setattr(os, "link", no_links)
+    store.put("claims/a.json", b"a", if_none_match=True)
+    with pytest.raises(PreconditionFailed):
+        store.put("claims/a.json", b"b", if_none_match=True)
+    assert store.get("claims/a.json")[0] == b"a"
+    assert not list((tmp_path / ".tmp").iterdir())  # no temp file left behind
