@@ -20,6 +20,7 @@ them and every point with visibility > 0 lies inside [0, W] x [0, H].
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
@@ -488,16 +489,18 @@ def write_demo_store(
     counts = {"images": 0, "labeled": 0, "rejected": 0, "unlabeled": 0}
     # A fixed time, not the clock: the same seed must give the same bytes.
     now = DEMO_TIME
-    crops = generate(count, seed, workers=workers)
-    for i, crop in enumerate(
-        tqdm(crops, total=count, disable=not progress, desc="synth", unit="crop")
-    ):
-        store.put(image_key(crop.name), crop.data)
-        counts["images"] += 1
-        rng = np.random.default_rng([seed, 3, i])
-        kind = _demo_kind(rng.random())
-        ann = demo_annotation(crop, kind, rng, now)
-        if ann is not None:
-            store.put(annotation_key(crop.name), ann.to_json())
-        counts[kind] += 1
+    # Closed here even when a put fails, so the worker pool stops now, not whenever the
+    # abandoned generator is collected.
+    with contextlib.closing(generate(count, seed, workers=workers)) as crops:
+        for i, crop in enumerate(
+            tqdm(crops, total=count, disable=not progress, desc="synth", unit="crop")
+        ):
+            store.put(image_key(crop.name), crop.data)
+            counts["images"] += 1
+            rng = np.random.default_rng([seed, 3, i])
+            kind = _demo_kind(rng.random())
+            ann = demo_annotation(crop, kind, rng, now)
+            if ann is not None:
+                store.put(annotation_key(crop.name), ann.to_json())
+            counts[kind] += 1
     return counts
