@@ -23,7 +23,6 @@ import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Any
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
@@ -115,57 +114,46 @@ def run(cmd: list[str], env: dict[str, str] | None = None, *,
     return wall, peak, child_cpu() - cpu
 
 
-def _floor_chunk(args: tuple[str, list[str], str]) -> int:
+ROTATE = ((0, None), (90, cv2.ROTATE_90_CLOCKWISE), (180, cv2.ROTATE_180),
+          (270, cv2.ROTATE_90_COUNTERCLOCKWISE))
+
+
+def _floor_chunk(args: tuple[str, list[str], str, bool]) -> int:
     """The least work that gives the build's images: decode, one resize with the build's filter
-    (area for a 2x+ shrink, else bilinear: augment.resize), the exact rotations, encode, write."""
-    root, names, out = args
+    (area for a 2x+ shrink, else bilinear: augment.resize), the exact rotations, encode, write.
+    `literal`: the floor in the issue's words instead, each output rotated from the full crop
+    and then resized (four bilinear resizes of the full crop)."""
+    root, names, out, literal = args
     cv2.setNumThreads(1)
     params = [cv2.IMWRITE_JPEG_QUALITY, 95]
     n = 0
     for name in names:
         data = (Path(root) / "cone_img" / name).read_bytes()
         img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-        h, w = img.shape[:2]
-        shrink = w >= 160 and h >= 160
-        small = cv2.resize(img, (80, 80), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+        if not literal:
+            h, w = img.shape[:2]
+            shrink = w >= 160 and h >= 160
+            img = cv2.resize(img, (80, 80),
+                             interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
         stem = name.rsplit(".", 1)[0]
-        for angle, code in ((0, None), (90, cv2.ROTATE_90_CLOCKWISE), (180, cv2.ROTATE_180),
-                            (270, cv2.ROTATE_90_COUNTERCLOCKWISE)):
-            r = small if code is None else cv2.rotate(small, code)
+        for angle, code in ROTATE:
+            r = img if code is None else cv2.rotate(img, code)
+            if literal:
+                r = cv2.resize(r, (80, 80), interpolation=cv2.INTER_LINEAR)
             (Path(out) / f"{stem}_r{angle:03d}.jpg").write_bytes(cv2.imencode(".jpg", r, params)[1])
             n += 1
     return n
 
 
-def _literal_chunk(args: tuple[str, list[str], str]) -> int:
-    """The floor in the issue's words: decode, then per output rotate, resize, encode, write
-    (four resizes of the full crop, bilinear)."""
-    root, names, out = args
-    cv2.setNumThreads(1)
-    params = [cv2.IMWRITE_JPEG_QUALITY, 95]
-    n = 0
-    for name in names:
-        data = (Path(root) / "cone_img" / name).read_bytes()
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-        stem = name.rsplit(".", 1)[0]
-        for angle, code in ((0, None), (90, cv2.ROTATE_90_CLOCKWISE), (180, cv2.ROTATE_180),
-                            (270, cv2.ROTATE_90_COUNTERCLOCKWISE)):
-            r = img if code is None else cv2.rotate(img, code)
-            small = cv2.resize(r, (80, 80), interpolation=cv2.INTER_LINEAR)
-            (Path(out) / f"{stem}_r{angle:03d}.jpg").write_bytes(cv2.imencode(".jpg", small, params)[1])
-            n += 1
-    return n
-
-
-def floor(root: Path, out: Path, chunk: Any = None) -> tuple[float, float]:
+def floor(root: Path, out: Path, literal: bool = False) -> tuple[float, float]:
     """Wall and CPU seconds of the bare decode/rotate/resize/encode/write loop on all cores."""
     out.mkdir(parents=True, exist_ok=True)
     cpu = child_cpu()
     t = time.perf_counter()
     names = sorted(os.listdir(root / "cone_img"))
-    chunks = [(str(root), names[i:i + 64], str(out)) for i in range(0, len(names), 64)]
+    chunks = [(str(root), names[i:i + 64], str(out), literal) for i in range(0, len(names), 64)]
     with ProcessPoolExecutor(os.cpu_count()) as pool:
-        sum(pool.map(chunk or _floor_chunk, chunks))
+        sum(pool.map(_floor_chunk, chunks))
     wall = time.perf_counter() - t
     cpu = child_cpu() - cpu
     shutil.rmtree(out, ignore_errors=True)
@@ -179,7 +167,7 @@ def _same_images(release: Path, floor_out: Path, root: Path, sample: int = 200) 
     floor_out.mkdir(parents=True, exist_ok=True)
     stems = sorted({n.rsplit("_r", 1)[0] for n in names})
     crops = {n.rsplit(".", 1)[0]: n for n in os.listdir(root / "cone_img")}
-    _floor_chunk((str(root), [crops[s] for s in stems], str(floor_out)))
+    _floor_chunk((str(root), [crops[s] for s in stems], str(floor_out), False))
     equal = sum((floor_out / n).read_bytes() == by_name[n].read_bytes() for n in names)
     shutil.rmtree(floor_out, ignore_errors=True)
     return f"{equal}/{len(names)} sampled images byte-identical to the build's"
@@ -206,7 +194,7 @@ def bench_local(count: int, repeats: int = 2) -> None:
         settle(out, floor_out)
         floors.append(floor(root, floor_out))
         settle(floor_out)
-        literals.append(floor(root, floor_out, _literal_chunk))
+        literals.append(floor(root, floor_out, literal=True))
         settle(floor_out)
         builds.append(run([CONEDATA, "build", "--store", str(root), "--out", str(out), *FLAGS],
                           sample=False))
