@@ -39,7 +39,7 @@ from conedata.schema import (
     parse_crop_info,
 )
 from conedata.split import DEFAULT_SALT, SPLITS, bucket, group_of, parse_ratios, split_of_bucket
-from conedata.storage import LocalStore, S3Store, Store, s3_client
+from conedata.storage import LocalStore, S3Store, Store, s3_client, write_all
 
 CHUNK = 64  # crops per task: part of the release order, so never derived from --workers
 KAGGLE_LICENSES = ("CC0-1.0", "CC-BY-4.0", "CC-BY-SA-4.0", "CC-BY-NC-SA-4.0", "ODbL-1.0",
@@ -380,9 +380,7 @@ def _write(path: str, data: bytes | memoryview) -> None:
     """Write a new file (the release's thousands of small images: no buffered file object)."""
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o666)
     try:
-        view = memoryview(data)
-        while view:
-            view = view[os.write(fd, view):]
+        write_all(fd, data)
     finally:
         os.close(fd)
 

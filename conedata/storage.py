@@ -146,6 +146,22 @@ def _norm_etag(etag: str | None) -> str | None:
     return etag.strip().strip('"') if etag else etag
 
 
+def write_all(fd: int, data: bytes | memoryview) -> None:
+    """Write every byte to a file descriptor (os.write may write fewer)."""
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view):]
+
+
+def _open_in(folder: Path, path: str, flags: int) -> int:
+    """os.open a file of `folder` (mode 0o644), making the folder if it is missing."""
+    try:
+        return os.open(path, flags, 0o644)
+    except FileNotFoundError:
+        folder.mkdir(parents=True, exist_ok=True)
+        return os.open(path, flags, 0o644)
+
+
 class _NoHardLinks(Exception):
     """The folder's file system has no hard links: creates take the lock instead."""
 
@@ -195,13 +211,8 @@ class LocalStore:
         # Keys share 4096 lock files: a new lock file (an inode) for every key ever written
         # cost more than the write it guarded [measured]; two keys on one file wait briefly.
         path = f"{self._locks}/{hashlib.sha1(key.encode()).hexdigest()[:3]}"
-        flags = os.O_RDWR | os.O_CREAT | os.O_CLOEXEC
         try:
-            try:
-                fd = os.open(path, flags, 0o644)
-            except FileNotFoundError:
-                self._locks.mkdir(parents=True, exist_ok=True)
-                fd = os.open(path, flags, 0o644)
+            fd = _open_in(self._locks, path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC)
         except OSError as e:
             raise StoreUnavailable(f"cannot lock {key!r} in {self.url}: {e}") from e
         try:
@@ -332,18 +343,11 @@ class LocalStore:
             if folder not in self._safe_dirs:
                 os.makedirs(f"{self.url}/{folder}", exist_ok=True)
             tmp = f"{self._tmp}/{os.getpid()}-{threading.get_ident()}-{next(self._seq)}"
-            flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC
-            try:
-                fd = os.open(tmp, flags, 0o644)
-            except FileNotFoundError:
-                self._tmp.mkdir(parents=True, exist_ok=True)
-                fd = os.open(tmp, flags, 0o644)
+            fd = _open_in(self._tmp, tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC)
             try:
                 try:
                     os.fchmod(fd, 0o644)  # readable by the whole team, whatever the umask
-                    view = memoryview(data)
-                    while view:
-                        view = view[os.write(fd, view):]
+                    write_all(fd, data)
                     if durable:
                         os.fsync(fd)
                 finally:
@@ -405,9 +409,9 @@ class S3Store:
         self.prefix = _check_prefix(prefix)
         self.url = url or f"s3://{bucket}/{prefix}"
         self.endpoint = client.meta.endpoint_url
-        self._reader: _SignedGet | None = None
-        self._reader_pid = 0
-        self._reader_lock = threading.Lock()
+        self._signed: _SignedClient | None = None
+        self._signed_pid = 0
+        self._signed_lock = threading.Lock()
 
     def __repr__(self) -> str:
         return f"S3Store({self.url!r}, endpoint={self.endpoint!r})"
@@ -487,22 +491,20 @@ class S3Store:
         return data, _norm_etag(resp["ETag"]) or md5_etag(data)
 
     def read(self, key: str) -> bytes:
-        """The bytes only: a plain signed GET off AWS, where boto3's client CPU is the limit."""
-        fast = self._fast()
-        return self.get(key)[0] if fast is None else fast.get(key)
+        return self.get(key)[0]  # off AWS already the plain signed GET
 
-    def _fast(self) -> _SignedGet | None:
+    def _fast(self) -> _SignedClient | None:
         """The plain signed-request client off AWS (one per process); None on AWS and moto."""
         if not self.endpoint or "amazonaws.com" in self.endpoint:
             return None
-        reader = self._reader
-        if reader is None or self._reader_pid != os.getpid():
-            with self._reader_lock:
-                if self._reader is None or self._reader_pid != os.getpid():
-                    self._reader = _SignedGet(self)
-                    self._reader_pid = os.getpid()
-                reader = self._reader
-        return reader
+        signed = self._signed
+        if signed is None or self._signed_pid != os.getpid():
+            with self._signed_lock:
+                if self._signed is None or self._signed_pid != os.getpid():
+                    self._signed = _SignedClient(self)
+                    self._signed_pid = os.getpid()
+                signed = self._signed
+        return signed
 
     def etag(self, key: str) -> str | None:
         fast = self._fast()
@@ -574,7 +576,7 @@ class S3Store:
             raise
 
 
-class _SignedGet:
+class _SignedClient:
     """Plain SigV4-signed requests against an S3-compatible server (SeaweedFS, MinIO, moto's
     server), over one keep-alive http.client connection per thread.
 
@@ -652,11 +654,6 @@ class _SignedGet:
                 continue
             return resp.status, resp.msg, data
         raise AssertionError("unreachable")
-
-    def get(self, key: str) -> bytes:
-        status, _, data = self.send("GET", key)
-        self.check(key, status, data)
-        return data
 
     def check(self, key: str, status: int, data: bytes) -> None:
         """Nothing for a 2xx answer; the store error the S3 error answer means otherwise."""

@@ -184,7 +184,7 @@ def test_signed_gets_read_what_boto3_reads(seaweed_store) -> None:
     for key in ["cone_img/plain.jpg", 'cone_img/odd name, "q" ü+1~(x).jpg']:
         seaweed_store.put(key, b"bytes of " + key.encode())
         assert _fetch(seaweed_store, key) == seaweed_store.get(key)[0]
-    assert seaweed_store._reader is not None  # the signed path, not boto3
+    assert seaweed_store._signed is not None  # the signed path, not boto3
     assert isinstance(_fetch(seaweed_store, "cone_img/missing.jpg"), NotFound)
 
 
@@ -193,4 +193,4 @@ def test_in_process_moto_keeps_boto3(moto_store) -> None:
 
     moto_store.put("cone_img/a.jpg", b"a")
     assert _fetch(moto_store, "cone_img/a.jpg") == b"a"
-    assert moto_store._reader is None
+    assert moto_store._signed is None
