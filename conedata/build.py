@@ -248,7 +248,8 @@ def _load(store: Store, item: Item, cfg: BuildConfig) -> tuple[CropResult, bytes
     if item.has_meta and (got.source is None or got.color is None):
         got = _with_crop_meta(store, got)
     res.crop = got
-    res.bucket = bucket(group_of(got.name, got.source), cfg.salt)
+    res.group = group_of(got.name, got.source)
+    res.bucket = bucket(res.group, cfg.salt)
     res.split = split_of_bucket(res.bucket, cfg.split)
     if (item.image_size or 0) > filters.MAX_BYTES:
         res.problems.append(Problem("image_too_large", got.image_key, f"{item.image_size} bytes"))
@@ -304,7 +305,6 @@ def process_chunk(task: Task, store: Store | None = None) -> list[CropResult]:
             res.records = export.crop_records(res.outs, cfg.formats, res.rgbs)
             res.manifest = "".join([_entry(*e) for e in res.entries])
             res.outputs = len(res.outs)
-            res.group = group_of(crop.name, crop.source)
             res.inputs = (f"{_csv(crop.name)},{_csv(res.group)},{res.bucket},{res.split},"
                           f"{res.size[0]},{res.size[1]},{res.digest},{crop.annotation_sha256}\n")
             res.outs, res.rgbs, res.entries = [], [], []
@@ -319,7 +319,7 @@ def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Seq
     params = [cv2.IMWRITE_JPEG_QUALITY, cfg.quality]
     # Crop and resize once per variant, mirror once per variant; only rotations per output.
     bases: dict[tuple[int, bool], tuple[np.ndarray, list[tuple[float, float]], tuple[int, ...]]] = {}
-    source, color = group_of(crop.name, crop.source), crop.color or "unknown_cone"
+    source, color = res.group, crop.color or "unknown_cone"
     labeler, base = crop.labeler or "", str(root) + "/"
     folders = export.image_paths(cfg.formats, split, "")  # each ends where the file name goes
     npz = "npz" in cfg.formats
