@@ -254,7 +254,7 @@ def _has_meta(name: str) -> bool:
 
 def _crop_info(name: str) -> CropInfo:
     """The record `conedata crop` left in `crops/<name>.json` (frame, colour); empty if none."""
-    if not _queue().has_meta(name):
+    if not _has_meta(name):
         return CropInfo()
     try:
         data, _ = _store().get(crop_info_key(name))
@@ -451,7 +451,7 @@ def _after_save(name: str, ann: Any, etag: str, claim: Any, seconds: float | Non
     try:
         _queue().saved(name, claim)
     except StoreError as e:
-        log.warning("saved %s but could not release its claim or record stats: %s", name, e)
+        log.warning("saved %s but could not release its claim: %s", name, e)
 
 
 def _flag(value: str | None) -> bool | None:

@@ -239,14 +239,14 @@ def crop_records(outs: Sequence[Output], formats: Sequence[str],
             flat = ", ".join([f"{x}, {y}, {v}" if v != "0" else "0, 0, 0"
                               for (x, y), v in zip(xy, vis, strict=True)])
             lines.setdefault(f".stage/coco-{s}-images", []).append(
-                f'{{"file_name": {json.dumps(out.file)}, "width": {out.width}, '
+                f'{{"file_name": {json_str(out.file)}, "width": {out.width}, '
                 f'"height": {out.height}}}\n')
             lines.setdefault(f".stage/coco-{s}-annotations", []).append(
                 f'{{"category_id": 1, "keypoints": [{flat}], '
                 f'"num_keypoints": {sum(1 for v in out.visibility if v)}, '
                 f'"bbox": [0, 0, {out.width}, {out.height}], "area": {out.width * out.height}, '
                 f'"iscrowd": 0, "attributes": {{"color": "{out.color}", '
-                f'"source": {json.dumps(out.source)}, "rotation": {out.rotation}}}}}\n')
+                f'"source": {json_str(out.source)}, "rotation": {out.rotation}}}}}\n')
         if legacy:
             lines.setdefault(f"legacy/splits/{s}.txt", []).append(out.file + "\n")
         rgb = rgbs[i] if npz and rgbs is not None else None
