@@ -41,6 +41,8 @@ from conedata.schema import (
 from conedata.split import DEFAULT_SALT, SPLITS, bucket, group_of, parse_ratios, split_of_bucket
 from conedata.storage import LocalStore, S3Store, Store, s3_client, write_all
 
+MANIFEST_STAGE = ".manifest-files"  # manifest.json entries of the workers' files, staged
+INPUTS = "inputs.csv"
 CHUNK = 64  # crops per task: part of the release order, so never derived from --workers
 KAGGLE_LICENSES = ("CC0-1.0", "CC-BY-4.0", "CC-BY-SA-4.0", "CC-BY-NC-SA-4.0", "ODbL-1.0",
                    "apache-2.0", "GPL-3.0", "copyright-authors", "other", "unknown")
@@ -188,7 +190,7 @@ def _open_spec(spec: tuple[Any, ...]) -> Store:
 
 @dataclass
 class CropResult:
-    """What a worker hands back for one annotation: status, problems, written files, records."""
+    """One annotation inside a worker, between its reading, its images and its text."""
 
     name: str
     status: str | None = None
@@ -198,17 +200,46 @@ class CropResult:
     digest: str | None = None
     problems: list[Problem] = field(default_factory=list)
     files: list[str] = field(default_factory=list)  # written by the worker, release-relative
-    manifest: str = ""  # their manifest.json entries, pre-rendered
-    records: dict[str, bytes] = field(default_factory=dict)  # aggregate-file bytes by stream
     group: str = ""  # the split group (source frame)
-    inputs: str = ""  # its inputs.csv line, pre-rendered
-    outputs: int = 0
     size: tuple[int, int] = (0, 0)  # the crop's width and height
     shape: list[tuple[float, float, int]] | None = None  # unrotated points / size, visibility
-    # Between the image pass and the text pass of a chunk only (never sent back):
     outs: list[export.Output] = field(default_factory=list)
     rgbs: list[np.ndarray | None] = field(default_factory=list)
     entries: list[tuple[str, str, int]] = field(default_factory=list)  # file, sha256, size
+
+
+class Done(NamedTuple):  # a tuple: one per crop through the result pipe
+    """What the main process needs of one crop (its text travels in its chunk's streams)."""
+
+    status: str | None
+    problems: list[Problem]
+    digest: bytes | None  # the first 128 bits of the image's sha256: enough to tell images apart
+    split: str
+    group: str
+    outputs: int
+    shape: list[tuple[float, float, int]] | None
+    files: tuple[str, ...]  # to remove again if the image turns out to be a duplicate
+
+
+@dataclass
+class ChunkOut:
+    """A chunk's crops in order and, per output stream, the bytes they add and each one's share."""
+
+    crops: list[Done]
+    streams: dict[str, bytes]  # release-relative file -> bytes to append
+    spans: dict[str, list[int]]  # the same file -> bytes of each crop, in crop order
+
+    def without(self, drop: set[int]) -> dict[str, bytes]:
+        """The streams with the bytes of the crops at positions `drop` cut out."""
+        out = {}
+        for rel, data in self.streams.items():
+            parts, at = [], 0
+            for i, n in enumerate(self.spans[rel]):
+                if i not in drop:
+                    parts.append(data[at:at + n])
+                at += n
+            out[rel] = b"".join(parts)
+        return out
 
 
 class Item(NamedTuple):  # a tuple: pickled to a worker for every crop
@@ -268,7 +299,7 @@ def _with_crop_meta(store: Store, crop: Crop) -> Crop:
     return replace(crop, source=crop.source or info.source, color=crop.color or info.color)
 
 
-def process_chunk(task: Task, store: Store | None = None) -> list[CropResult]:
+def process_chunk(task: Task, store: Store | None = None) -> ChunkOut:
     """Read, check, transform, encode and write every output of a chunk of annotations."""
     store = store or _STORE
     assert store is not None
@@ -299,17 +330,23 @@ def process_chunk(task: Task, store: Store | None = None) -> list[CropResult]:
         _render(crop, res.split, img, cfg, keep, root, res)
     # The text of the whole chunk in a second pass, after its images: the codecs' pixel
     # buffers push the interpreter's own data out of the CPU caches between crops.
-    for res in results:
+    crops, parts = [], {}  # parts: stream -> one bytes per crop (b"" for a crop without)
+    for i, res in enumerate(results):
         crop = res.crop
+        recs: dict[str, bytes] = {}
         if res.outs and crop is not None:
-            res.records = export.crop_records(res.outs, cfg.formats, res.rgbs)
-            res.manifest = "".join([_entry(*e) for e in res.entries])
-            res.outputs = len(res.outs)
-            res.inputs = (f"{_csv(crop.name)},{_csv(res.group)},{res.bucket},{res.split},"
-                          f"{res.size[0]},{res.size[1]},{res.digest},{crop.annotation_sha256}\n")
-            res.outs, res.rgbs, res.entries = [], [], []
-        res.crop = None  # the main process needs only the text above: less to pickle
-    return results
+            recs = export.crop_records(res.outs, cfg.formats, res.rgbs)
+            recs[MANIFEST_STAGE] = "".join([_entry(*e) for e in res.entries]).encode()
+            recs[INPUTS] = (f"{_csv(crop.name)},{_csv(res.group)},{res.bucket},{res.split},"
+                            f"{res.size[0]},{res.size[1]},{res.digest},"
+                            f"{crop.annotation_sha256}\n").encode()
+        for rel, data in recs.items():
+            parts.setdefault(rel, [b""] * len(results))[i] = data
+        crops.append(Done(res.status, res.problems,
+                          bytes.fromhex(res.digest[:32]) if res.digest else None,
+                          res.split, res.group, len(res.outs), res.shape, tuple(res.files)))
+    return ChunkOut(crops, {rel: b"".join(v) for rel, v in parts.items()},
+                    {rel: [len(d) for d in v] for rel, v in parts.items()})
 
 
 def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Sequence[int],
@@ -398,13 +435,13 @@ def _pool(store: Store, workers: int) -> ProcessPoolExecutor | None:
 
 
 def _run(tasks: Iterable[Task], store: Store, pool: ProcessPoolExecutor | None,
-         workers: int) -> Iterator[list[CropResult]]:
+         workers: int) -> Iterator[ChunkOut]:
     """The chunks' results in task order, with at most 2 x workers chunks in flight."""
     if pool is None:
         for task in tasks:
             yield process_chunk(task, store)
         return
-    pending: deque[Future[list[CropResult]]] = deque()
+    pending: deque[Future[ChunkOut]] = deque()
     for task in tasks:
         pending.append(pool.submit(process_chunk, task))
         if len(pending) >= 2 * workers:
@@ -505,39 +542,37 @@ def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
     dups = filters.Duplicates()
     groups: dict[str, set[str]] = {s: set() for s in SPLITS}
     mean = _MeanShape(len(names))
-    stage_manifest = open(stage / ".manifest-files", "w")  # noqa: SIM115 - closed below
-    inputs = open(stage / "inputs.csv", "w", newline="")  # noqa: SIM115 - closed below
-    inputs.write("crop,group,bucket,split,width,height,image_sha256,annotation_sha256\n")
+    writer.stream(MANIFEST_STAGE)
+    writer.stream(INPUTS).write(
+        b"crop,group,bucket,split,width,height,image_sha256,annotation_sha256\n")
     bar = tqdm(total=len(items), desc="build", unit="crop", disable=not progress)
     in_order = iter(items)
-    for results in _run(tasks, store, pool, workers):
-        bar.update(len(results))
-        for res in results:
-            res.name = next(in_order).name  # the listing's string, not a second copy per crop
-            if res.status:
-                summary.statuses[res.status] = summary.statuses.get(res.status, 0) + 1
-            failed = any(p.severity == "error" for p in res.problems)
-            # 128 bits of the digest tell images apart as well as 256, in half the memory.
-            dup = dups.see(res.name, bytes.fromhex(res.digest[:32])) if res.digest and not failed else None
+    for chunk in _run(tasks, store, pool, workers):
+        bar.update(len(chunk.crops))
+        drop = set()
+        for i, done in enumerate(chunk.crops):
+            name = next(in_order).name
+            if done.status:
+                summary.statuses[done.status] = summary.statuses.get(done.status, 0) + 1
+            dup = dups.see(name, done.digest) if done.digest and not any(
+                p.severity == "error" for p in done.problems) else None
             if dup:
-                res.problems = [dup]
-                for rel in res.files:
+                drop.add(i)
+                for rel in done.files:
                     (stage / rel).unlink()
-                res.files, res.records, res.manifest, res.outputs = [], {}, "", 0
-            problems += res.problems
-            if not res.records:
+                problems.append(dup)
                 continue
-            split, group = res.split, res.group
-            summary.crops[split] += 1
-            groups[split].add(group)
-            writer.write(split, res.records.items(), res.outputs)
-            summary.outputs[split] += res.outputs
-            if res.shape:
-                mean.add(res.shape)
-            stage_manifest.write(res.manifest)
-            inputs.write(res.inputs)
+            problems += done.problems
+            if not done.outputs:
+                continue
+            summary.crops[done.split] += 1
+            groups[done.split].add(done.group)
+            writer.counts[done.split] += done.outputs
+            summary.outputs[done.split] += done.outputs
+            if done.shape:
+                mean.add(done.shape)
+        writer.write(chunk.without(drop) if drop else chunk.streams)
     bar.close()
-    inputs.close()
     writer.finish()
     summary.groups = {s: len(g) for s, g in groups.items()}
     _tally(summary, problems, cfg)
@@ -551,7 +586,6 @@ def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
         description=_readme(cfg, summary, names, short=True), names=names, splits=SPLITS,
         native="native" in cfg.formats), indent=2) + "\n")
     (stage / "README.md").write_text(_readme(cfg, summary, names))
-    stage_manifest.close()
     _manifest(stage, cfg, summary, names)
     return summary
 
@@ -643,7 +677,7 @@ def _worker_dirs(formats: Sequence[str]) -> set[str]:
 
 
 def _manifest(stage: Path, cfg: BuildConfig, summary: Summary, names: Sequence[str]) -> None:
-    staged = stage / ".manifest-files"
+    staged = stage / MANIFEST_STAGE
     skip = _worker_dirs(cfg.formats)
     extra = []
     for folder, dirs, files in os.walk(stage):
@@ -651,7 +685,7 @@ def _manifest(stage: Path, cfg: BuildConfig, summary: Summary, names: Sequence[s
         dirs[:] = [d for d in dirs if os.path.normpath(os.path.join(rel_dir, d)) not in skip]
         for name in files:
             rel = name if rel_dir == "." else f"{rel_dir}/{name}"
-            if rel != ".manifest-files":
+            if rel != MANIFEST_STAGE:
                 extra.append(rel)
     extra.sort()
     head = {
@@ -670,8 +704,8 @@ def _manifest(stage: Path, cfg: BuildConfig, summary: Summary, names: Sequence[s
                   "salt": cfg.salt, "ratios": list(cfg.split), "realised": summary.realised(),
                   "crops": summary.crops, "groups": summary.groups, "outputs": summary.outputs},
         "dropped": summary.dropped,
-        "inputs": {"file": "inputs.csv", "crops": sum(summary.crops.values()),
-                   "sha256": export.sha256_file(stage / "inputs.csv")},
+        "inputs": {"file": INPUTS, "crops": sum(summary.crops.values()),
+                   "sha256": export.sha256_file(stage / INPUTS)},
     }
     with open(stage / "manifest.json", "w") as dst:
         dst.write(json.dumps(head, indent=2)[:-2] + ',\n  "files": {')

@@ -272,7 +272,8 @@ class Writer:
         self.counts = {s: 0 for s in SPLITS}
         self._files: dict[str, BinaryIO] = {}
 
-    def _open(self, rel: str) -> BinaryIO:
+    def stream(self, rel: str) -> BinaryIO:
+        """The open file `rel` (opened, with its header, on first use)."""
         f = self._files.get(rel)
         if f is None:
             path = self.root / rel
@@ -282,11 +283,11 @@ class Writer:
                 f.write(_csv_row(csv_columns(len(self.names))).encode())
         return f
 
-    def write(self, split: str, recs: Iterable[tuple[str, bytes]], outputs: int = 1) -> None:
-        """Append the records of `outputs` outputs of one split."""
-        self.counts[split] += outputs
-        for rel, data in recs:
-            self._open(rel).write(data)
+    def write(self, streams: dict[str, bytes]) -> None:
+        """Append bytes to files: a chunk's records, in release order. (The caller counts the
+        outputs of each split in `counts`.)"""
+        for rel, data in streams.items():
+            self.stream(rel).write(data)
 
     def finish(self) -> None:
         """Close the streams and assemble COCO JSON, npz and YOLO's data.yaml."""

@@ -145,6 +145,12 @@ class Annotation(BaseModel):
                 "keypoints_count",
                 f"keypoints must hold exactly {NUM_KEYPOINTS} points, got {len(value)}",
             )
+        # The common case in a few C-level passes (this runs for every annotation read); any
+        # doubt falls through to the loop below, which names the first bad value.
+        if all(type(p) is list and len(p) == 2 for p in value):
+            flat = [v for p in value for v in p]
+            if all(type(v) is float or type(v) is int for v in flat) and all(map(math.isfinite, flat)):
+                return value
         for i, point in enumerate(value):
             if not isinstance(point, list | tuple) or len(point) != 2:
                 raise _fail("keypoint_shape", f"{_point_label(i)} must be an [x, y] pair")

@@ -13,7 +13,8 @@ from pipeline_data import broken_store, good_store, put_crop
 
 from cli import main
 from conedata import synth
-from conedata.build import BuildConfig, BuildError, build
+from conedata.build import CHUNK, BuildConfig, BuildError, build
+from conedata.schema import Annotation, annotation_key, image_key
 from conedata.storage import LocalStore
 
 FAST = BuildConfig(formats=("native", "coco", "yolo", "legacy", "npz"), size=48)
@@ -46,6 +47,39 @@ def test_broken_store_builds_the_good_crops_and_reports_every_bad_one(store, tmp
     errors = [r for r in expected.values() if r != "unlabelled" and not r.startswith("rejected")]
     assert summary.dropped == dict(sorted({r: errors.count(r) for r in errors}.items()))
     assert summary.excluded == {"rejected": 1, "unlabelled": 1}
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_duplicates_leave_no_trace_in_any_file_within_or_across_chunks(local_store, tmp_path,
+                                                                       workers) -> None:
+    crops = good_store(local_store, CHUNK + 10)
+    first, later = crops[0], crops[CHUNK + 5]
+    # aa_dup sorts first, into the first chunk beside its original, and so keeps the bytes;
+    # the zz_ copies sort into the last chunk.
+    for name, crop in (("aa_dup.jpg", first), ("zz_dup.jpg", first), ("zz_dup2.jpg", later)):
+        local_store.put(image_key(name), crop.data)
+        local_store.put(annotation_key(name), Annotation.model_validate(
+            {**json.loads(local_store.read(annotation_key(crop.name))), "image": image_key(name)}
+        ).to_json())
+    cfg = BuildConfig(size=32, formats=("native", "coco", "yolo", "legacy"))
+    summary = build(local_store, tmp_path / "r", cfg, workers=workers)
+    rel = tmp_path / "r"
+    assert summary.dropped == {"duplicate_image": 3}
+    kept = {c.name for c in crops} - {first.name} | {"aa_dup.jpg"}
+    assert {r["crop"] for r in all_rows(rel)} == kept
+    jsonl = [json.loads(line) for s in ("train", "val", "test")
+             for line in (rel / f"native/{s}/labels.jsonl").read_text().splitlines()]
+    assert {r["crop"] for r in jsonl} == kept and len(jsonl) == len(all_rows(rel))
+    with open(rel / "inputs.csv", newline="") as f:
+        assert sorted(r["crop"] for r in csv.DictReader(f)) == sorted(kept)
+    listed = set(json.loads((rel / "manifest.json").read_text())["files"])
+    on_disk = {str(p.relative_to(rel)) for p in rel.rglob("*") if p.is_file()} - {"manifest.json"}
+    assert listed == on_disk
+    gone = (first.name.rsplit(".", 1)[0], "zz_dup")
+    assert not [p for p in on_disk if any(g in p for g in gone)]
+    coco = sum(len(json.loads((rel / f"coco/annotations/{s}.json").read_text())["annotations"])
+               for s in ("train", "val", "test"))
+    assert coco == len(jsonl)
 
 
 def test_two_builds_are_byte_identical_across_worker_counts(local_store, tmp_path) -> None:
