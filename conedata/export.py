@@ -172,11 +172,12 @@ _FIXED = f"%.{DECIMALS}f"
 
 def _number_texts(values: Iterable[float]) -> dict[float, str]:
     """`_num` of each distinct value: the rotations of a crop share their values (x, y, W - x,
-    H - y), and % formatting costs half of repr(round(v)) [measured]."""
-    texts = {}
-    for v in dict.fromkeys(values):
-        t = (_FIXED % v).rstrip("0").rstrip(".")
-        texts[v] = "0" if t in ("-0", "") else t
+    H - y). One % formats them all, which costs a third less than one % per value [measured]."""
+    uniq = list(dict.fromkeys(values))
+    texts = dict(zip(uniq, [t.rstrip("0").rstrip(".")
+                            for t in ((_FIXED + " ") * len(uniq) % tuple(uniq)).split()], strict=True))
+    if "-0" in texts.values() or "" in texts.values():  # -0.00001 gives "-0", 0.0 gives ""
+        texts = {v: "0" if t in ("-0", "") else t for v, t in texts.items()}
     return texts
 
 

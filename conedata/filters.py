@@ -150,6 +150,10 @@ def fetch(store: Store, key: str) -> bytes | Exception:
 
 def parse(key: str, data: bytes) -> Annotation | Problem:
     """The annotation, or the problem that names why it is not one."""
+    try:  # pydantic's own JSON parser is a quarter cheaper; a refusal is retold below
+        return Annotation.model_validate_json(data)
+    except ValidationError:
+        pass
     try:
         raw = json.loads(data)
     except (ValueError, UnicodeDecodeError) as e:
