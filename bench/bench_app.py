@@ -14,7 +14,6 @@ there, no crop was handed to or labelled by two labelers, every JSON is valid.
 from __future__ import annotations
 
 import argparse
-import http.client
 import json
 import multiprocessing as mp
 import os
@@ -122,37 +121,79 @@ def points(w: int, h: int, rng: random.Random) -> list[list[float]]:
 
 
 class Client:
-    """A lean keep-alive HTTP client (http.client): the benchmark's own CPU is not the server's."""
+    """A lean keep-alive HTTP/1.1 client on a bare socket. The labelers run on the server's two
+    cores, so what they spend is taken from the server: http.client parses every response's
+    headers through the email package, three times the CPU of this [measured]."""
 
     def __init__(self, url: str) -> None:
-        host, port = url.removeprefix("http://").split(":")
-        self.conn = http.client.HTTPConnection(host, int(port), timeout=60)
+        self.host, port = url.removeprefix("http://").split(":")
+        self.port = int(port)
+        self.sock: socket.socket | None = None
+        self.buf = b""
         self.cookie = ""
         self.token = ""
 
+    def _connect(self) -> socket.socket:
+        sock = socket.create_connection((self.host, self.port), timeout=60)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.sock, self.buf = sock, b""
+        return sock
+
+    def _read_response(self, sock: socket.socket, method: str) -> tuple[int, bytes, dict[str, str]]:
+        while b"\r\n\r\n" not in self.buf:
+            more = sock.recv(65536)
+            if not more:
+                raise ConnectionError("the server closed the connection")
+            self.buf += more
+        head, _, rest = self.buf.partition(b"\r\n\r\n")
+        lines = head.decode("latin-1").split("\r\n")
+        status = int(lines[0].split(" ", 2)[1])
+        headers = {}
+        for line in lines[1:]:
+            k, _, v = line.partition(":")
+            headers[k.strip().lower()] = v.strip()
+        if "chunked" in headers.get("transfer-encoding", ""):
+            raise ConnectionError("chunked responses are not expected from this server")
+        length = 0 if method == "HEAD" or status in (204, 304) else int(headers.get("content-length", 0))
+        while len(rest) < length:
+            more = sock.recv(max(65536, length - len(rest)))
+            if not more:
+                raise ConnectionError("the server closed the connection mid-body")
+            rest += more
+        body, self.buf = rest[:length], rest[length:]
+        if headers.get("connection", "").lower() == "close":
+            sock.close()
+            self.sock = None
+        return status, body, headers
+
     def request(self, method: str, path: str, body: Any = None,
                 headers: dict[str, str] | None = None) -> tuple[int, bytes, dict[str, str]]:
-        h = {"X-CSRF-Token": self.token, **(headers or {})}
+        h = {"Host": f"{self.host}:{self.port}", "X-CSRF-Token": self.token, **(headers or {})}
         if self.cookie:
             h["Cookie"] = self.cookie
-        data = None
+        data = b""
         if body is not None:
             data = json.dumps(body).encode()
             h["Content-Type"] = "application/json"
+        if data or method in ("POST", "PUT"):
+            h["Content-Length"] = str(len(data))
+        msg = (f"{method} {path} HTTP/1.1\r\n" + "".join(f"{k}: {v}\r\n" for k, v in h.items())
+               + "\r\n").encode() + data
         for attempt in range(2):
+            sock = self.sock or self._connect()
             try:
-                self.conn.request(method, path, body=data, headers=h)
-                resp = self.conn.getresponse()
-                payload = resp.read()
+                sock.sendall(msg)
+                status, payload, got = self._read_response(sock, method)
                 break
-            except (http.client.HTTPException, ConnectionError):
-                self.conn.close()  # a keep-alive connection the server closed: reconnect once
+            except (ConnectionError, OSError):
+                sock.close()  # a keep-alive connection the server closed: reconnect once
+                self.sock = None
                 if attempt:
                     raise
-        cookie = resp.getheader("Set-Cookie")
+        cookie = got.get("set-cookie")
         if cookie:
             self.cookie = cookie.split(";", 1)[0]
-        return resp.status, payload, {k.lower(): v for k, v in resp.getheaders()}
+        return status, payload, got
 
 
 def labeler(args: tuple[str, int, float, float]) -> dict[str, Any]:
