@@ -19,7 +19,7 @@ import shutil
 import sys
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -258,6 +258,16 @@ class Task:
 
 
 _STORE: Store | None = None
+_IO_THREADS: dict[int, ThreadPoolExecutor] = {}  # by process: a forked child starts its own
+
+
+def _io_pool(threads: int) -> ThreadPoolExecutor:
+    """This process's reader threads, kept across chunks: a pool per chunk meant new threads
+    and so a new S3 connection per thread for every 64 crops [measured: 6,000 per 25k]."""
+    pool = _IO_THREADS.get(os.getpid())
+    if pool is None:
+        pool = _IO_THREADS[os.getpid()] = ThreadPoolExecutor(threads, thread_name_prefix="build-io")
+    return pool
 
 
 def _init_worker(spec: tuple[Any, ...]) -> None:
@@ -307,7 +317,8 @@ def process_chunk(task: Task, store: Store | None = None) -> ChunkOut:
     keep, _, _, _ = export.keypoint_layout(cfg.keypoints)
     if task.threads:
         loaded: Iterable[tuple[CropResult, bytes | None]] = filters.bounded_map(
-            lambda it: _load(store, it, cfg), task.items, task.threads)
+            lambda it: _load(store, it, cfg), task.items, task.threads,
+            pool=_io_pool(task.threads))
     else:
         loaded = [_load(store, it, cfg) for it in task.items]  # parse a chunk in one go
     results = []

@@ -125,18 +125,23 @@ R = TypeVar("R")
 
 
 def bounded_map(
-    fn: Callable[[T], R], items: Iterable[T], threads: int = THREADS, window: int = 0
+    fn: Callable[[T], R], items: Iterable[T], threads: int = THREADS, window: int = 0,
+    pool: ThreadPoolExecutor | None = None,
 ) -> Iterator[R]:
-    """`map(fn, items)` on a thread pool, in order, with at most `window` results held."""
+    """`map(fn, items)` on a thread pool, in order, with at most `window` results held. A
+    `pool` passed in is used and left running (its threads keep their store connections)."""
     window = window or threads * 4
-    with ThreadPoolExecutor(threads) as pool:
-        pending: deque[Future[R]] = deque()
-        for item in items:
-            pending.append(pool.submit(fn, item))
-            if len(pending) >= window:
-                yield pending.popleft().result()
-        while pending:
+    if pool is None:
+        with ThreadPoolExecutor(threads) as own:
+            yield from bounded_map(fn, items, threads, window, own)
+        return
+    pending: deque[Future[R]] = deque()
+    for item in items:
+        pending.append(pool.submit(fn, item))
+        if len(pending) >= window:
             yield pending.popleft().result()
+    while pending:
+        yield pending.popleft().result()
 
 
 def fetch(store: Store, key: str) -> bytes | Exception:

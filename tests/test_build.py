@@ -222,6 +222,21 @@ def test_signed_gets_read_what_boto3_reads(seaweed_store) -> None:
     assert isinstance(_fetch(seaweed_store, "cone_img/missing.jpg"), NotFound)
 
 
+def test_reader_threads_keep_their_s3_connections_across_chunks(seaweed_store, tmp_path,
+                                                                 monkeypatch) -> None:
+    import http.client
+
+    good_store(seaweed_store, 2 * CHUNK + 1)  # three chunks
+    connects = []
+    real = http.client.HTTPConnection.connect
+    monkeypatch.setattr(http.client.HTTPConnection, "connect",
+                        lambda self: (connects.append(1), real(self))[1])
+    summary = build(seaweed_store, tmp_path / "r", BuildConfig(size=32, formats=("native",)),
+                    workers=1)
+    assert sum(summary.crops.values()) == 2 * CHUNK + 1
+    assert 0 < len(connects) <= 16  # one per reader thread, not one per thread per chunk
+
+
 def test_in_process_moto_keeps_boto3(moto_store) -> None:
     from conedata.filters import fetch as _fetch
 
