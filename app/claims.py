@@ -39,6 +39,7 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp", ".bmp")
 # Look for crops added behind the cursor this often (a cheap listing after the last name).
 REFRESH_SECONDS = 15.0
 # A labeler's cached claims: how many to resume before handing out new ones.
+CLEAN_PAUSE = 0.2  # seconds the claim cleaner lets deletions gather into one request
 MAX_HELD = 8
 # Served processes split each page of names into blocks of this many and shuffle the blocks.
 BLOCK = 32
@@ -113,7 +114,7 @@ class ClaimQueue:
         # never handed out again whether its claim file is gone yet or not, so the save need not
         # wait for that delete.
         self._background = background_release
-        self._releases: queue.SimpleQueue[tuple[str, str | None]] = queue.SimpleQueue()
+        self._releases: queue.SimpleQueue[str] = queue.SimpleQueue()
         self._cleaner_pid: int | None = None
         self._pool: ThreadPoolExecutor | None = None
         self._pool_pid: int | None = None
@@ -453,15 +454,23 @@ class ClaimQueue:
             if self._cleaner_pid != os.getpid():  # first use in this (forked) process
                 self._cleaner_pid = os.getpid()
                 threading.Thread(target=self._clean, name="conedata-claims", daemon=True).start()
-        self._releases.put((name, claim.etag))
+        self._releases.put(name)
 
     def _clean(self) -> None:
+        # Whatever queued up meanwhile goes in one request (S3 DeleteObjects): a busy server
+        # made one DELETE per saved crop. A saved crop's claim is dropped whoever holds it now:
+        # nobody can save it again, and a claimer that took it over checks for the annotation.
         while True:
-            name, etag = self._releases.get()
+            names = [self._releases.get()]
+            time.sleep(CLEAN_PAUSE)
+            with contextlib.suppress(queue.Empty):
+                while len(names) < 1000:
+                    names.append(self._releases.get_nowait())
             try:
-                self._delete_quietly(name, etag)
+                self.store.delete_many([claim_key(n) for n in names])
             except StoreError as e:
-                log.warning("could not delete the claim of saved crop %s: %s", name, e)
+                log.warning("could not delete the claims of %d saved crops (%s, ...): %s",
+                            len(names), names[0], e)
 
     def stats(self) -> dict[str, Any]:
         with self._lock:

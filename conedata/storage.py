@@ -17,7 +17,7 @@ import os
 import re
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -104,6 +104,11 @@ class Store(Protocol):
 
     def delete(self, key: str, *, if_match: str | None = None) -> None:
         """Remove the object; NotFound if missing, PreconditionFailed on a stale ETag."""
+        ...
+
+    def delete_many(self, keys: Sequence[str]) -> None:
+        """Remove every one of `keys` that exists, without conditions, in as few requests as
+        the store allows; a missing key is not an error."""
         ...
 
 
@@ -397,6 +402,13 @@ class LocalStore:
             except OSError as e:
                 raise StoreUnavailable(f"cannot delete {key!r} in {self.url}: {e}") from e
 
+    def delete_many(self, keys: Sequence[str]) -> None:
+        for key in keys:
+            self._folder(key)  # every key checked before anything is removed
+        for key in keys:
+            with contextlib.suppress(NotFound):
+                self.delete(key)
+
 
 class S3Store:
     """An S3 bucket and prefix; conditional writes are S3's conditional PUT."""
@@ -574,6 +586,19 @@ class S3Store:
             if self.etag(key) is None:
                 raise NotFound(key) from None
             raise
+
+    def delete_many(self, keys: Sequence[str]) -> None:
+        for i in range(0, len(keys), 1000):  # S3's limit per DeleteObjects request
+            batch = keys[i:i + 1000]
+            objects = [{"Key": self._key(k)} for k in batch]
+            resp = self._call(batch[0], self.client.delete_objects,
+                              Delete={"Objects": objects, "Quiet": True})
+            failed = resp.get("Errors") or []
+            if failed:
+                first = failed[0]
+                raise StoreUnavailable(
+                    f"cannot delete {len(failed)} of {len(batch)} objects in {self.url}: "
+                    f"{first.get('Key')}: {first.get('Code')} {first.get('Message', '')}".rstrip())
 
 
 class _SignedClient:

@@ -241,3 +241,54 @@ def test_two_servers_many_threads_never_share_a_crop(kind: str, tmp_path: Path,
     counts = Counter(img for img, _ in got)
     assert counts.most_common(1)[0][1] == 1, counts.most_common(3)
     assert set(counts) == {f"cone_img/{n}" for n in names}
+
+
+def test_served_queue_deletes_the_claims_of_saved_crops_in_batches(race_store: Store,
+                                                                   monkeypatch) -> None:
+    names = fill(race_store, 30)
+    q = ClaimQueue(race_store, background_release=True)
+    calls: list[int] = []
+    real = race_store.delete_many
+    monkeypatch.setattr(race_store, "delete_many", lambda keys: (calls.append(len(keys)), real(keys))[1])
+    claims = [q.next(f"ann{i}") for i in range(len(names))]
+    assert sorted(c.name for c in claims if c) == names
+    kept = claims.pop()  # still being labelled: its claim must stay
+    for c in claims:
+        race_store.put(annotation_key(c.name), b"{}")
+        q.saved(c.name, c)
+    deadline = time.monotonic() + 10
+    while race_store.etag(claim_key(claims[-1].name)) is not None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert [k for k in race_store.list("claims/")] == [claim_key(kept.name)]
+    assert sum(calls) == len(claims) and len(calls) < len(claims)  # batched, none twice
+
+
+def test_claim_cleaner_survives_a_store_that_fails(local_store: LocalStore, monkeypatch,
+                                                   caplog) -> None:
+    from conedata.storage import StoreUnavailable
+
+    names = fill(local_store, 4)
+    q = ClaimQueue(local_store, background_release=True)
+    claims = [q.next(f"ann{i}") for i in range(len(names))]
+    real = local_store.delete_many
+    failing = [True]
+
+    def flaky(keys: list[str]) -> None:
+        if failing[0]:
+            failing[0] = False
+            raise StoreUnavailable("disk gone for a moment")
+        real(keys)
+
+    monkeypatch.setattr(local_store, "delete_many", flaky)
+    q.saved(claims[0].name, claims[0])
+    deadline = time.monotonic() + 10
+    while failing[0] and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.1)
+    assert any("could not delete the claims" in r.getMessage() for r in caplog.records)
+    for c in claims[1:]:
+        q.saved(c.name, c)
+    while list(local_store.list("claims/")) != [claim_key(claims[0].name)] and time.monotonic() < deadline:
+        time.sleep(0.05)
+    # The failed batch's claim stays (it expires); the cleaner went on with the next ones.
+    assert list(local_store.list("claims/")) == [claim_key(claims[0].name)]

@@ -113,6 +113,16 @@ def test_delete(store: Store) -> None:
         store.delete("claims/c.json")
 
 
+def test_delete_many_removes_what_exists_and_ignores_the_rest(store: Store) -> None:
+    keys = [f"claims/c{i:04d}.json" for i in range(1203)]  # two DeleteObjects requests on S3
+    for key in keys[::2]:
+        store.put(key, b"c", durable=False)
+    store.put("claims/kept.json", b"k")
+    store.delete_many(keys)
+    assert list(store.list("claims/")) == ["claims/kept.json"]
+    store.delete_many([])  # nothing to do, no request
+
+
 def test_list_sorted_with_prefix_and_start_after(store: Store) -> None:
     keys = ["cone_img/b.jpg", "cone_img/a.jpg", "cone_img/a.b.jpg", "cone_img/a-1.jpg",
             "annotations/a.jpg.json", "cone_imgs/z.jpg"]
@@ -158,6 +168,8 @@ def test_bad_keys_refused(store: Store, key: str) -> None:
         store.read(key)
     with pytest.raises(InvalidKey):
         store.delete(key)
+    with pytest.raises(InvalidKey):
+        store.delete_many(["claims/fine.json", key])
     assert list(store.list()) == []
 
 
@@ -258,7 +270,7 @@ def test_dead_endpoint_is_unavailable_not_a_hang() -> None:
     store = open_store("s3://cones/x", endpoint_url=endpoint)
     t = time.monotonic()
     for op in (lambda: store.get("a"), lambda: store.read("a"), lambda: store.put("a", b"x"),
-               lambda: list(store.list())):
+               lambda: list(store.list()), lambda: store.delete_many(["a"])):
         with pytest.raises(StoreUnavailable, match=endpoint.replace(".", r"\.")):
             op()
     assert time.monotonic() - t < 60
