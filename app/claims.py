@@ -39,8 +39,9 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp", ".bmp")
 # Look for crops added behind the cursor this often (a cheap listing after the last name).
 REFRESH_SECONDS = 15.0
 # A labeler's cached claims: how many to resume before handing out new ones.
-CLEAN_PAUSE = 0.2  # seconds the claim cleaner lets deletions gather into one request
 MAX_HELD = 8
+# Seconds the claim cleaner lets deletions gather into one request.
+CLEAN_PAUSE = 0.2
 # Served processes split each page of names into blocks of this many and shuffle the blocks.
 BLOCK = 32
 # No claiming ahead once fewer crops than this may be left: a spare held in one process while

@@ -192,7 +192,6 @@ def _open_spec(spec: tuple[Any, ...]) -> Store:
 class CropResult:
     """One annotation inside a worker, between its reading, its images and its text."""
 
-    name: str
     status: str | None = None
     crop: Crop | None = None
     split: str = ""
@@ -278,7 +277,7 @@ def _init_worker(spec: tuple[Any, ...]) -> None:
 
 def _load(store: Store, item: Item, cfg: BuildConfig) -> tuple[CropResult, bytes | None]:
     """Read and check the annotation, then (if it is usable) read the image: I/O only."""
-    res = CropResult(item.name)
+    res = CropResult()
     images = {item.name} if item.image_size is not None else set()
     collisions = {item.name: item.collides_with} if item.collides_with else {}
     res.status, got = filters.read_crop(item.name, filters.fetch(store, f"annotations/{item.name}.json"),
@@ -578,13 +577,12 @@ def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
                 continue
             summary.crops[done.split] += 1
             groups[done.split].add(done.group)
-            writer.counts[done.split] += done.outputs
             summary.outputs[done.split] += done.outputs
             if done.shape:
                 mean.add(done.shape)
         writer.write(chunk.without(drop) if drop else chunk.streams)
     bar.close()
-    writer.finish()
+    writer.finish(summary.outputs)
     summary.groups = {s: len(g) for s, g in groups.items()}
     _tally(summary, problems, cfg)
     rep = filters.report("", problems, {"crops_in_release": sum(summary.crops.values())})

@@ -270,7 +270,7 @@ class Writer:
                  license_name: str) -> None:
         self.root, self.formats, self.names, self.size = root, tuple(formats), tuple(names), size
         self.license = license_name
-        self.counts = {s: 0 for s in SPLITS}
+        self.counts: dict[str, int] = {}  # output images per split, given to finish()
         self._files: dict[str, BinaryIO] = {}
 
     def stream(self, rel: str) -> BinaryIO:
@@ -285,13 +285,14 @@ class Writer:
         return f
 
     def write(self, streams: dict[str, bytes]) -> None:
-        """Append bytes to files: a chunk's records, in release order. (The caller counts the
-        outputs of each split in `counts`.)"""
+        """Append bytes to files: a chunk's records, in release order."""
         for rel, data in streams.items():
             self.stream(rel).write(data)
 
-    def finish(self) -> None:
-        """Close the streams and assemble COCO JSON, npz and YOLO's data.yaml."""
+    def finish(self, outputs: dict[str, int]) -> None:
+        """Close the streams and assemble COCO JSON, npz and YOLO's data.yaml, given how many
+        output images each split got."""
+        self.counts = dict(outputs)
         for f in self._files.values():
             f.close()
         for s in SPLITS:
