@@ -126,7 +126,7 @@ class _ImageCache:
         with self._lock:
             if name in self._colors:
                 return self._colors[name]
-        got = guess_color(self.get(store, name)[0])
+        got = guess_color(self.get(store, name)[0], self.size(store, name))
         with self._lock:
             if len(self._colors) > 500_000:
                 self._colors.clear()

@@ -2,23 +2,25 @@
 
 from __future__ import annotations
 
-import colorsys
-
+import cv2
 import numpy as np
 import pytest
 
-from app.colors import _hsv, guess_color
+from app.colors import guess_color
 from conedata import synth
 
 
-def test_hsv_is_colorsys() -> None:
-    rng = np.random.default_rng(0)
-    rgb = rng.integers(0, 256, size=(5000, 3)).astype(np.float64) / 255
-    rgb[:50] = rgb[:50, :1]  # greys, where colorsys answers hue 0
-    rgb[50:60] = 0.0
-    hue, sat, val = _hsv(rgb)
-    want = np.array([colorsys.rgb_to_hsv(*p) for p in rgb])
-    np.testing.assert_allclose(np.c_[hue, sat, val], want, atol=1e-12)
+@pytest.mark.parametrize(("bgr", "want"), [
+    ((200, 60, 20), "blue_cone"), ((20, 210, 230), "yellow_cone"), ((10, 100, 240), "orange_cone"),
+    ((128, 128, 128), None), ((200, 60, 200), None)])  # grey and magenta: no cone colour
+@pytest.mark.parametrize("size", [(40, 60), (300, 280)])
+@pytest.mark.parametrize("ext", [".jpg", ".png"])
+def test_guess_of_a_plain_colour(bgr: tuple[int, int, int], want: str | None, size: tuple[int, int],
+                                 ext: str) -> None:
+    img = np.full((size[1], size[0], 3), bgr, np.uint8)
+    data = cv2.imencode(ext, img)[1].tobytes()
+    assert guess_color(data) == want
+    assert guess_color(data, size) == want  # the reduced-scale decode of a big JPEG
 
 
 @pytest.mark.parametrize("color", ["blue_cone", "yellow_cone", "orange_cone"])
