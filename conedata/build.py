@@ -10,6 +10,7 @@ the crop name. The build happens in `<out>.partial` and is renamed into place on
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import multiprocessing
 import os
@@ -17,6 +18,7 @@ import platform
 import random
 import shutil
 import sys
+import tempfile
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
@@ -29,6 +31,7 @@ import numpy as np
 
 from conedata import __version__, augment, export, filters
 from conedata.filters import Crop, Problem
+from conedata.ledger import Annotated, Ledger
 from conedata.schema import (
     CONE_COLORS,
     KEYPOINT_COLORS,
@@ -241,16 +244,9 @@ class ChunkOut:
         return out
 
 
-class Item(NamedTuple):  # a tuple: pickled to a worker for every crop
-    name: str
-    image_size: int | None  # None: no image in the store
-    collides_with: str | None
-    has_meta: bool = False  # crops/<name>.json from `conedata crop`
-
-
 @dataclass(frozen=True)
 class Task:
-    items: list[Item]
+    items: list[Annotated]
     config: BuildConfig
     root: str
     threads: int
@@ -275,7 +271,7 @@ def _init_worker(spec: tuple[Any, ...]) -> None:
     cv2.setNumThreads(1)
 
 
-def _load(store: Store, item: Item, cfg: BuildConfig) -> tuple[CropResult, bytes | None]:
+def _load(store: Store, item: Annotated, cfg: BuildConfig) -> tuple[CropResult, bytes | None]:
     """Read and check the annotation, then (if it is usable) read the image: I/O only."""
     res = CropResult()
     images = {item.name} if item.image_size is not None else set()
@@ -445,19 +441,21 @@ def _pool(store: Store, workers: int) -> ProcessPoolExecutor | None:
 
 
 def _run(tasks: Iterable[Task], store: Store, pool: ProcessPoolExecutor | None,
-         workers: int) -> Iterator[ChunkOut]:
-    """The chunks' results in task order, with at most 2 x workers chunks in flight."""
+         workers: int) -> Iterator[tuple[Task, ChunkOut]]:
+    """Each task with its result, in order, with at most 2 x workers chunks in flight."""
     if pool is None:
         for task in tasks:
-            yield process_chunk(task, store)
+            yield task, process_chunk(task, store)
         return
-    pending: deque[Future[ChunkOut]] = deque()
+    pending: deque[tuple[Task, Future[ChunkOut]]] = deque()
     for task in tasks:
-        pending.append(pool.submit(process_chunk, task))
+        pending.append((task, pool.submit(process_chunk, task)))
         if len(pending) >= 2 * workers:
-            yield pending.popleft().result()
+            task, fut = pending.popleft()
+            yield task, fut.result()
     while pending:
-        yield pending.popleft().result()
+        task, fut = pending.popleft()
+        yield task, fut.result()
 
 
 @dataclass
@@ -530,14 +528,21 @@ def build(store: Store, out: str | os.PathLike[str], cfg: BuildConfig, *, worker
 
 def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
            pool: ProcessPoolExecutor | None, progress: bool, tqdm: Any) -> Summary:
+    # The listing, the digests and the groups live in SQLite, not in this process: its memory
+    # grew with the store [measured: 0.33 KB a crop, 31 MB for the listing of 100,000].
+    with tempfile.TemporaryDirectory(prefix="conedata-build-") as tmp:
+        ledger = Ledger(Path(tmp) / "ledger.sqlite")
+        try:
+            return _build_from(ledger, store, out, stage, cfg, workers, pool, progress, tqdm)
+        finally:
+            ledger.close()
+
+
+def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: BuildConfig,
+                workers: int, pool: ProcessPoolExecutor | None, progress: bool,
+                tqdm: Any) -> Summary:
     summary = Summary(out=str(out))
-    lst = filters.listing(store)
-    problems = list(lst.problems)
-    # Each worker reads the annotation, places the crop's group in its split (a pure function
-    # of salt and group, so before and independent of any augmentation) and renders it.
-    items = [Item(n, lst.images.get(n), lst.collisions.get(n), n in lst.crop_meta)
-             for n in lst.annotated]
-    del lst  # the items hold what the workers need; the listing would double the memory
+    problems = filters.list_into(store, ledger)
     _, names, _, _ = export.keypoint_layout(cfg.keypoints)
     for s in SPLITS:
         for rel in export.image_paths(cfg.formats, s, "x"):
@@ -547,43 +552,46 @@ def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
     if "legacy" in cfg.formats:
         (stage / "legacy/annotations").mkdir(parents=True, exist_ok=True)
     threads = 16 if isinstance(store, S3Store) else 0
-    tasks = (Task(items[i:i + CHUNK], cfg, str(stage), threads) for i in range(0, len(items), CHUNK))
+    # Each worker reads the annotation, places the crop's group in its split (a pure function
+    # of salt and group, so before and independent of any augmentation) and renders it.
+    crops = ledger.annotated()
+    tasks = (Task(chunk, cfg, str(stage), threads)
+             for chunk in iter(lambda: list(itertools.islice(crops, CHUNK)), []))
     writer = export.Writer(stage, cfg.formats, names, cfg.size, cfg.license)
-    dups = filters.Duplicates()
-    groups: dict[str, set[str]] = {s: set() for s in SPLITS}
+    dups = filters.Duplicates(ledger)
     mean = _MeanShape(len(names))
     writer.stream(MANIFEST_STAGE)
     writer.stream(INPUTS).write(
         b"crop,group,bucket,split,width,height,image_sha256,annotation_sha256\n")
-    bar = tqdm(total=len(items), desc="build", unit="crop", disable=not progress)
-    in_order = iter(items)
-    for chunk in _run(tasks, store, pool, workers):
+    bar = tqdm(total=ledger.count_annotated(), desc="build", unit="crop", disable=not progress)
+    for task, chunk in _run(tasks, store, pool, workers):
         bar.update(len(chunk.crops))
-        drop = set()
-        for i, done in enumerate(chunk.crops):
-            name = next(in_order).name
-            if done.status:
-                summary.statuses[done.status] = summary.statuses.get(done.status, 0) + 1
-            dup = dups.see(name, done.digest) if done.digest and not any(
-                p.severity == "error" for p in done.problems) else None
-            if dup:
-                drop.add(i)
-                for rel in done.files:
-                    (stage / rel).unlink()
-                problems.append(dup)
-                continue
-            problems += done.problems
-            if not done.outputs:
-                continue
-            summary.crops[done.split] += 1
-            groups[done.split].add(done.group)
-            summary.outputs[done.split] += done.outputs
-            if done.shape:
-                mean.add(done.shape)
+        drop, groups = set(), set()
+        with ledger.transaction():  # the chunk's digests and groups in one commit
+            for i, (item, done) in enumerate(zip(task.items, chunk.crops, strict=True)):
+                if done.status:
+                    summary.statuses[done.status] = summary.statuses.get(done.status, 0) + 1
+                dup = dups.see(item.name, done.digest) if done.digest and not any(
+                    p.severity == "error" for p in done.problems) else None
+                if dup:
+                    drop.add(i)
+                    for rel in done.files:
+                        (stage / rel).unlink()
+                    problems.append(dup)
+                    continue
+                problems += done.problems
+                if not done.outputs:
+                    continue
+                summary.crops[done.split] += 1
+                groups.add((done.split, done.group))
+                summary.outputs[done.split] += done.outputs
+                if done.shape:
+                    mean.add(done.shape)
+            ledger.add_groups(groups)
         writer.write(chunk.without(drop) if drop else chunk.streams)
     bar.close()
     writer.finish(summary.outputs)
-    summary.groups = {s: len(g) for s, g in groups.items()}
+    summary.groups = dict.fromkeys(SPLITS, 0) | ledger.group_counts()
     _tally(summary, problems, cfg)
     rep = filters.report("", problems, {"crops_in_release": sum(summary.crops.values())})
     rep.pop("store")

@@ -22,6 +22,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from conedata import geometry
+from conedata.ledger import Ledger
 from conedata.schema import Annotation, bounds_problems, format_errors
 from conedata.storage import Store
 
@@ -184,29 +185,38 @@ class Listing:
     problems: list[Problem] = field(default_factory=list)
 
 
+def list_into(store: Store, ledger: Ledger) -> list[Problem]:
+    """List cone_img/, annotations/ and crops/ into `ledger` (no object is read); returns the
+    problems the names alone show: stray files and unlabelled images."""
+    problems = []
+
+    def annotated() -> Iterator[str]:
+        for key in store.list("annotations/"):
+            name = key[len("annotations/"):]
+            if not name.endswith(".json") or "/" in name:
+                problems.append(Problem("stray_file", key, "not named annotations/<image>.json"))
+                continue
+            yield name[:-len(".json")]
+
+    ledger.add_images((e.key[len("cone_img/"):], e.size) for e in store.entries("cone_img/"))
+    ledger.add_annotations(annotated())
+    ledger.add_meta(k[len("crops/"):-len(".json")] for k in store.list("crops/") if k.endswith(".json"))
+    problems += [Problem("unlabelled", f"cone_img/{n}", "no annotation") for n in ledger.unlabelled()]
+    return problems
+
+
 def listing(store: Store) -> Listing:
-    """List cone_img/ and annotations/ (no object is read)."""
-    out = Listing()
-    for entry in store.entries("cone_img/"):
-        out.images[entry.key[len("cone_img/"):]] = entry.size
-    for key in store.list("annotations/"):
-        name = key[len("annotations/"):]
-        if not name.endswith(".json") or "/" in name:
-            out.problems.append(Problem("stray_file", key, "not named annotations/<image>.json"))
-            continue
-        out.annotated.append(name[:-len(".json")])
-    out.annotated.sort()
-    out.crop_meta = {k[len("crops/"):-len(".json")] for k in store.list("crops/") if k.endswith(".json")}
-    labelled = set(out.annotated)
-    stems: dict[str, str] = {}
-    for name in out.annotated:
-        if name in out.images:
-            stem = name.rsplit(".", 1)[0]
-            if stem in stems:
-                out.collisions[name] = stems[stem]
-            stems.setdefault(stem, name)
-    out.problems += [Problem("unlabelled", f"cone_img/{n}", "no annotation")
-                     for n in out.images if n not in labelled]
+    """List cone_img/ and annotations/ (no object is read), held in memory."""
+    ledger = Ledger()
+    try:
+        out = Listing(problems=list_into(store, ledger), images=dict(ledger.images()),
+                      crop_meta=set(ledger.metas()))
+        for crop in ledger.annotated():
+            out.annotated.append(crop.name)
+            if crop.collides_with:
+                out.collisions[crop.name] = crop.collides_with
+    finally:
+        ledger.close()
     return out
 
 
@@ -331,11 +341,15 @@ def check_crop(crop: Crop, width: int, height: int) -> tuple[list[Problem], list
 class Duplicates:
     """Remembers image digests in the order crops are seen; the first name keeps the bytes."""
 
-    def __init__(self) -> None:
+    def __init__(self, ledger: Ledger | None = None) -> None:
         self.first: dict[str | bytes, str] = {}
+        self.ledger = ledger  # kept there instead of in memory
 
     def see(self, name: str, digest: str | bytes) -> Problem | None:
-        kept = self.first.setdefault(digest, name)
+        if self.ledger is not None:
+            kept = self.ledger.first_with(digest, name)
+        else:
+            kept = self.first.setdefault(digest, name)
         if kept == name:
             return None
         return Problem("duplicate_image", f"cone_img/{name}", f"same bytes as cone_img/{kept}")

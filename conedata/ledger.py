@@ -1,0 +1,122 @@
+"""A store's names, joined and remembered on disk (SQLite), so a build's memory does not grow
+with the store: the listing of images, annotations and crop records, the image digests seen
+(duplicates) and the split groups met. `conedata.filters` says what the names mean."""
+
+from __future__ import annotations
+
+import contextlib
+import sqlite3
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from typing import NamedTuple
+
+_SCHEMA = """
+CREATE TABLE image (name TEXT PRIMARY KEY, size INTEGER NOT NULL) WITHOUT ROWID;
+CREATE TABLE annotation (name TEXT PRIMARY KEY, stem TEXT NOT NULL) WITHOUT ROWID;
+CREATE INDEX annotation_stem ON annotation (stem, name);
+CREATE TABLE meta (name TEXT PRIMARY KEY) WITHOUT ROWID;
+CREATE TABLE digest (digest BLOB PRIMARY KEY, name TEXT NOT NULL) WITHOUT ROWID;
+CREATE TABLE split_group (split TEXT, name TEXT, PRIMARY KEY (split, name)) WITHOUT ROWID;
+"""
+
+# Names compare as SQLite's BINARY collation does (memcmp of UTF-8), which is code point order:
+# the order of Python's sorted() and of an S3 listing.
+_ANNOTATED = """
+SELECT a.name, i.size,
+       CASE WHEN i.name IS NOT NULL THEN (
+           SELECT min(b.name) FROM annotation b JOIN image j ON j.name = b.name
+           WHERE b.stem = a.stem AND b.name < a.name) END,
+       m.name IS NOT NULL
+FROM annotation a LEFT JOIN image i ON i.name = a.name LEFT JOIN meta m ON m.name = a.name
+ORDER BY a.name
+"""
+
+
+class Annotated(NamedTuple):  # a tuple: pickled to a build worker for every crop
+    name: str  # annotations/<name>.json exists
+    image_size: int | None  # None: no cone_img/<name>
+    collides_with: str | None  # the first annotated image with the same stem, if not this one
+    has_meta: bool  # crops/<name>.json exists
+
+
+def stem(name: str) -> str:
+    """The name without its extension: two crops with one stem would share release names."""
+    return name.rsplit(".", 1)[0]
+
+
+class Ledger:
+    """One SQLite database: a file (a build's, in a temporary folder) or ":memory:"."""
+
+    def __init__(self, path: str | Path = ":memory:") -> None:
+        self.db = sqlite3.connect(path, isolation_level=None)
+        # A scratch file, deleted after the build: nothing to sync; the journal (in memory)
+        # is only there for ROLLBACK.
+        self.db.executescript("PRAGMA journal_mode = MEMORY; PRAGMA synchronous = OFF; PRAGMA locking_mode = EXCLUSIVE;" + _SCHEMA)
+
+    def close(self) -> None:
+        self.db.close()
+
+    @contextlib.contextmanager
+    def transaction(self) -> Iterator[None]:
+        """One transaction for what runs inside (nested: the outer one): a commit per crop
+        cost more than the crop's bookkeeping [measured: 15 us]."""
+        if self.db.in_transaction:
+            yield
+            return
+        self.db.execute("BEGIN")
+        try:
+            yield
+        except BaseException:
+            self.db.execute("ROLLBACK")
+            raise
+        self.db.execute("COMMIT")
+
+    def _insert(self, sql: str, rows: Iterable[tuple[object, ...]]) -> None:
+        with self.transaction():
+            self.db.executemany(sql, rows)  # rows may come from a store listing that fails
+
+    def add_images(self, entries: Iterable[tuple[str, int]]) -> None:
+        self._insert("INSERT OR REPLACE INTO image VALUES (?, ?)", entries)
+
+    def add_annotations(self, names: Iterable[str]) -> None:
+        self._insert("INSERT OR IGNORE INTO annotation VALUES (?, ?)",
+                     ((n, stem(n)) for n in names))
+
+    def add_meta(self, names: Iterable[str]) -> None:
+        self._insert("INSERT OR IGNORE INTO meta VALUES (?)", ((n,) for n in names))
+
+    def annotated(self) -> Iterator[Annotated]:
+        """Every annotated name in order, with what the listing knows of it."""
+        for name, size, other, meta in self.db.execute(_ANNOTATED):
+            yield Annotated(name, size, other, bool(meta))
+
+    def count_annotated(self) -> int:
+        return int(self.db.execute("SELECT count(*) FROM annotation").fetchone()[0])
+
+    def unlabelled(self) -> Iterator[str]:
+        """Image names without an annotation, in order."""
+        for (name,) in self.db.execute(
+                "SELECT name FROM image WHERE name NOT IN (SELECT name FROM annotation) "
+                "ORDER BY name"):
+            yield name
+
+    def images(self) -> Iterator[tuple[str, int]]:
+        yield from self.db.execute("SELECT name, size FROM image ORDER BY name")
+
+    def metas(self) -> Iterator[str]:
+        for (name,) in self.db.execute("SELECT name FROM meta ORDER BY name"):
+            yield name
+
+    def first_with(self, digest: bytes | str, name: str) -> str:
+        """The first name seen with these image bytes: `name` itself if they are new."""
+        key = digest if isinstance(digest, bytes) else digest.encode()
+        if self.db.execute("INSERT OR IGNORE INTO digest VALUES (?, ?)", (key, name)).rowcount:
+            return name
+        return str(self.db.execute("SELECT name FROM digest WHERE digest = ?", (key,)).fetchone()[0])
+
+    def add_groups(self, pairs: Iterable[tuple[str, str]]) -> None:
+        """Note that these (split, group) pairs have crops in the release."""
+        self._insert("INSERT OR IGNORE INTO split_group VALUES (?, ?)", pairs)
+
+    def group_counts(self) -> dict[str, int]:
+        return dict(self.db.execute("SELECT split, count(*) FROM split_group GROUP BY split"))

@@ -1,0 +1,115 @@
+"""The on-disk ledger behind a build's listing, duplicates and groups."""
+
+from __future__ import annotations
+
+import socket
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pipeline_data import good_store
+
+from conedata import build, filters
+from conedata.ledger import Ledger
+from conedata.storage import LocalStore, S3Store, StoreUnavailable, s3_client
+
+
+def _reference(images: set[str], annotated: set[str]) -> tuple[list[str], dict[str, str]]:
+    """The rule as it was written in memory: sorted names; a name collides with the first
+    earlier annotated image that has its stem."""
+    names, stems, collisions = sorted(annotated), {}, {}
+    for name in names:
+        if name in images:
+            stem = name.rsplit(".", 1)[0]
+            if stem in stems:
+                collisions[name] = stems[stem]
+            stems.setdefault(stem, name)
+    return names, collisions
+
+
+NAME = st.builds(lambda stem, ext: stem + ext,
+                 st.text(alphabet="a.-_Z0é\u4e2d", min_size=1, max_size=6),
+                 st.sampled_from([".jpg", ".png", ".jpeg", ""]))
+
+
+@settings(max_examples=200, deadline=None)
+@given(images=st.sets(NAME, max_size=12), annotated=st.sets(NAME, max_size=12))
+def test_order_and_collisions_are_the_in_memory_rule(images: set[str], annotated: set[str]) -> None:
+    ledger = Ledger()
+    ledger.add_images((n, len(n)) for n in sorted(images))
+    ledger.add_annotations(sorted(annotated, reverse=True))  # the order they come in is no matter
+    rows = list(ledger.annotated())
+    names, collisions = _reference(images, annotated)
+    assert [r.name for r in rows] == names
+    assert {r.name: r.collides_with for r in rows if r.collides_with} == collisions
+    assert [r.image_size for r in rows] == [len(n) if n in images else None for n in names]
+    assert list(ledger.unlabelled()) == sorted(images - annotated)
+
+
+@pytest.mark.parametrize("names", [
+    ["a.jpg", "a.jpg-1.png", "a.jpg.png"],  # "-" sorts before "." but after the shorter name
+    ["Z.jpg", "a.jpg", "é.jpg", "\u4e2d.png"],  # code point order, as sorted() and S3 agree
+])
+def test_annotated_comes_in_sorted_order(names: list[str]) -> None:
+    ledger = Ledger()
+    ledger.add_annotations(reversed(names))
+    assert [r.name for r in ledger.annotated()] == sorted(names)
+
+
+def test_the_first_name_keeps_the_digest_across_transactions() -> None:
+    ledger = Ledger()
+    with ledger.transaction():
+        assert ledger.first_with(b"d1", "a.jpg") == "a.jpg"
+        assert ledger.first_with(b"d1", "b.jpg") == "a.jpg"
+    assert ledger.first_with(b"d1", "c.jpg") == "a.jpg"
+    assert ledger.first_with("d2", "c.jpg") == "c.jpg"  # a hex digest as text works too
+    dups = filters.Duplicates(ledger)
+    again = dups.see("d.jpg", b"d1")
+    assert again is not None and "cone_img/a.jpg" in again.message
+    assert dups.see("a.jpg", b"d1") is None
+
+
+def test_a_failed_transaction_leaves_nothing() -> None:
+    ledger = Ledger()
+    with pytest.raises(RuntimeError), ledger.transaction():
+        ledger.first_with(b"d1", "a.jpg")
+        raise RuntimeError("the chunk failed")
+    assert ledger.first_with(b"d1", "b.jpg") == "b.jpg"
+
+
+def test_a_listing_that_fails_midway_adds_nothing() -> None:
+    def entries() -> Iterator[tuple[str, int]]:
+        yield "a.jpg", 1
+        raise StoreUnavailable("the endpoint went away")
+
+    ledger = Ledger()
+    with pytest.raises(StoreUnavailable):
+        ledger.add_images(entries())
+    assert list(ledger.images()) == []
+
+
+def test_groups_are_counted_once_per_split() -> None:
+    ledger = Ledger()
+    ledger.add_groups([("train", "f1"), ("train", "f2"), ("val", "f3")])
+    ledger.add_groups([("train", "f1"), ("test", "f4")])
+    assert ledger.group_counts() == {"test": 1, "train": 2, "val": 1}
+
+
+def test_the_build_leaves_no_ledger_behind(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+    store = LocalStore(tmp_path / "store")
+    good_store(store, count=3)
+    summary = build.build(store, tmp_path / "rel", build.BuildConfig(size=32), workers=1)
+    assert sum(summary.crops.values()) == 3 and sum(summary.groups.values()) >= 1
+    assert list(scratch.iterdir()) == []
+    with socket.socket() as s:  # a port nobody listens on: the listing fails
+        s.bind(("127.0.0.1", 0))
+        dead = S3Store(s3_client(f"http://127.0.0.1:{s.getsockname()[1]}"), "cones", "ds")
+    with pytest.raises(StoreUnavailable):
+        build.build(dead, tmp_path / "rel2", build.BuildConfig(size=32), workers=1)
+    assert list(scratch.iterdir()) == [] and not (tmp_path / "rel2").exists()
