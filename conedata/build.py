@@ -542,7 +542,9 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
                 workers: int, pool: ProcessPoolExecutor | None, progress: bool,
                 tqdm: Any) -> Summary:
     summary = Summary(out=str(out))
-    problems = filters.list_into(store, ledger)
+    # Problems go to the ledger as found (a store of mostly unlabelled crops has many).
+    ledger.add_problems(_rows(filters.list_into(store, ledger)))
+    ledger.add_problems(_rows(filters.unlabelled(ledger)))
     _, names, _, _ = export.keypoint_layout(cfg.keypoints)
     for s in SPLITS:
         for rel in export.image_paths(cfg.formats, s, "x"):
@@ -566,7 +568,7 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
     bar = tqdm(total=ledger.count_annotated(), desc="build", unit="crop", disable=not progress)
     for task, chunk in _run(tasks, store, pool, workers):
         bar.update(len(chunk.crops))
-        drop, groups = set(), set()
+        drop, groups, problems = set(), set(), []
         with ledger.transaction():  # the chunk's digests and groups in one commit
             for i, (item, done) in enumerate(zip(task.items, chunk.crops, strict=True)):
                 if done.status:
@@ -588,14 +590,18 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
                 if done.shape:
                     mean.add(done.shape)
             ledger.add_groups(groups)
+            ledger.add_problems(_rows(problems))
         writer.write(chunk.without(drop) if drop else chunk.streams)
     bar.close()
     writer.finish(summary.outputs)
     summary.groups = dict.fromkeys(SPLITS, 0) | ledger.group_counts()
-    _tally(summary, problems, cfg)
-    rep = filters.report("", problems, {"crops_in_release": sum(summary.crops.values())})
+    found = (Problem(*row) for row in ledger.problems())
+    rep = filters.summary("", found, {"crops_in_release": sum(summary.crops.values())})
     rep.pop("store")
-    (stage / "validation.json").write_text(json.dumps(rep, indent=1) + "\n")
+    _tally(summary, rep["reasons"], cfg)
+    with open(stage / "validation.json", "w") as fp:
+        filters.write_report(fp, rep, (Problem(*row) for row in ledger.problems()))
+        fp.write("\n")
     (stage / "keypoints.png").write_bytes(mean.picture(names))
     (stage / "dataset-metadata.json").write_text(json.dumps(export.kaggle_metadata(
         title=cfg.title, kaggle_id=cfg.kaggle_id, license_name=cfg.license,
@@ -611,18 +617,23 @@ def _csv(v: str) -> str:
     return '"' + v.replace('"', '""') + '"' if any(c in v for c in ',"\n') else v
 
 
-def _tally(summary: Summary, problems: list[Problem], cfg: BuildConfig) -> None:
-    for p in problems:
-        sev = p.severity
+def _rows(problems: Iterable[Problem]) -> Iterator[tuple[str, str, str]]:
+    return ((p.reason, p.key, p.message) for p in problems)
+
+
+def _tally(summary: Summary, reasons: dict[str, dict[str, Any]], cfg: BuildConfig) -> None:
+    """The summary's counts from the report's reasons."""
+    for reason, info in reasons.items():
+        n, sev = info["count"], info["severity"]
         if sev == "error":
-            summary.dropped[p.reason] = summary.dropped.get(p.reason, 0) + 1
-            summary.errors += 1
+            summary.dropped[reason] = summary.dropped.get(reason, 0) + n
+            summary.errors += n
         elif sev == "warning":
-            bucket_ = summary.dropped if cfg.drop == "warnings" and p.reason.startswith("geometry:") else summary.warnings
-            bucket_[p.reason] = bucket_.get(p.reason, 0) + 1
+            bucket_ = summary.dropped if cfg.drop == "warnings" and reason.startswith("geometry:") else summary.warnings
+            bucket_[reason] = bucket_.get(reason, 0) + n
         else:
-            key = p.reason.split(":")[0]
-            summary.excluded[key] = summary.excluded.get(key, 0) + 1
+            key = reason.split(":")[0]
+            summary.excluded[key] = summary.excluded.get(key, 0) + n
 
 
 class _MeanShape:

@@ -11,11 +11,12 @@ from __future__ import annotations
 import hashlib
 import json
 import struct
+import textwrap
 from collections import Counter, deque
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import IO, Any, TypeVar
 
 import cv2
 import numpy as np
@@ -187,29 +188,34 @@ class Listing:
 
 def list_into(store: Store, ledger: Ledger) -> list[Problem]:
     """List cone_img/, annotations/ and crops/ into `ledger` (no object is read); returns the
-    problems the names alone show: stray files and unlabelled images."""
-    problems = []
+    stray files under annotations/. `unlabelled(ledger)` has the other problems names show."""
+    strays = []
 
     def annotated() -> Iterator[str]:
         for key in store.list("annotations/"):
             name = key[len("annotations/"):]
             if not name.endswith(".json") or "/" in name:
-                problems.append(Problem("stray_file", key, "not named annotations/<image>.json"))
+                strays.append(Problem("stray_file", key, "not named annotations/<image>.json"))
                 continue
             yield name[:-len(".json")]
 
     ledger.add_images((e.key[len("cone_img/"):], e.size) for e in store.entries("cone_img/"))
     ledger.add_annotations(annotated())
     ledger.add_meta(k[len("crops/"):-len(".json")] for k in store.list("crops/") if k.endswith(".json"))
-    problems += [Problem("unlabelled", f"cone_img/{n}", "no annotation") for n in ledger.unlabelled()]
-    return problems
+    return strays
+
+
+def unlabelled(ledger: Ledger) -> Iterator[Problem]:
+    for name in ledger.unlabelled():
+        yield Problem("unlabelled", f"cone_img/{name}", "no annotation")
 
 
 def listing(store: Store) -> Listing:
     """List cone_img/ and annotations/ (no object is read), held in memory."""
     ledger = Ledger()
     try:
-        out = Listing(problems=list_into(store, ledger), images=dict(ledger.images()),
+        problems = list_into(store, ledger) + list(unlabelled(ledger))
+        out = Listing(problems=problems, images=dict(ledger.images()),
                       crop_meta=set(ledger.metas()))
         for crop in ledger.annotated():
             out.annotated.append(crop.name)
@@ -411,29 +417,47 @@ def validate(store: Store, *, threads: int = THREADS, progress: bool = False) ->
 def report(store_url: str, problems: list[Problem], counts: dict[str, int]) -> dict[str, Any]:
     """The JSON report: counts, one entry per reason (count + examples), every problem."""
     problems = sorted(problems, key=lambda p: (p.key, p.reason))
-    by_reason: dict[str, list[Problem]] = {}
+    rep = summary(store_url, problems, counts)
+    rep["problems"] = [p.to_dict() for p in problems]
+    return rep
+
+
+def summary(store_url: str, problems: Iterable[Problem], counts: dict[str, int]) -> dict[str, Any]:
+    """The report without its list of every problem, from problems sorted by key and reason
+    (one pass, memory bounded by the number of reasons)."""
+    by_reason: dict[str, dict[str, Any]] = {}
+    severities: Counter[str] = Counter()
     for p in problems:
-        by_reason.setdefault(p.reason, []).append(p)
+        got = by_reason.setdefault(p.reason, {"count": 0, "examples": []})
+        got["count"] += 1
+        if len(got["examples"]) < EXAMPLES:
+            got["examples"].append({"key": p.key, "message": p.message})
+        severities[p.severity] += 1
     order = {"error": 0, "warning": 1, "info": 2}
     reasons = {}
     for reason in sorted(by_reason, key=lambda r: (order[reason_info(r)[0]], r)):
-        items = by_reason[reason]
         severity, description = reason_info(reason)
-        reasons[reason] = {
-            "severity": severity,
-            "description": description,
-            "count": len(items),
-            "examples": [{"key": p.key, "message": p.message} for p in items[:EXAMPLES]],
-        }
-    severities = Counter(p.severity for p in problems)
+        reasons[reason] = {"severity": severity, "description": description, **by_reason[reason]}
     return {
         "store": store_url,
         "counts": counts,
         "errors": severities["error"],
         "warnings": severities["warning"],
         "reasons": reasons,
-        "problems": [p.to_dict() for p in problems],
     }
+
+
+def write_report(fp: IO[str], rep: dict[str, Any], problems: Iterable[Problem]) -> None:
+    """`json.dump({**rep, "problems": [...]}, fp, indent=1)`, the problems streamed one by one
+    (sorted as for `summary`): a store of a million unlabelled crops is a million problems."""
+    head = json.dumps({**rep, "problems": []}, indent=1)
+    assert head.endswith('"problems": []\n}')
+    fp.write(head[:-len("]\n}")])
+    first = True
+    for p in problems:
+        fp.write(("\n" if first else ",\n") + textwrap.indent(json.dumps(p.to_dict(), indent=1), "  "))
+        first = False
+    fp.write("\n ]\n}" if not first else "]\n}")
 
 
 def format_table(rep: dict[str, Any], width: int | None = None) -> str:

@@ -1,6 +1,7 @@
 """A store's names, joined and remembered on disk (SQLite), so a build's memory does not grow
 with the store: the listing of images, annotations and crop records, the image digests seen
-(duplicates) and the split groups met. `conedata.filters` says what the names mean."""
+(duplicates), the split groups met and the problems found. `conedata.filters` says what the
+names and problems mean."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ CREATE INDEX annotation_stem ON annotation (stem, name);
 CREATE TABLE meta (name TEXT PRIMARY KEY) WITHOUT ROWID;
 CREATE TABLE digest (digest BLOB PRIMARY KEY, name TEXT NOT NULL) WITHOUT ROWID;
 CREATE TABLE split_group (split TEXT, name TEXT, PRIMARY KEY (split, name)) WITHOUT ROWID;
+CREATE TABLE problem (seq INTEGER PRIMARY KEY, key TEXT, reason TEXT, message TEXT);
 """
 
 # Names compare as SQLite's BINARY collation does (memcmp of UTF-8), which is code point order:
@@ -120,3 +122,12 @@ class Ledger:
 
     def group_counts(self) -> dict[str, int]:
         return dict(self.db.execute("SELECT split, count(*) FROM split_group GROUP BY split"))
+
+    def add_problems(self, rows: Iterable[tuple[str, str, str]]) -> None:
+        """(reason, key, message) of each problem, in the order found."""
+        self._insert("INSERT INTO problem (reason, key, message) VALUES (?, ?, ?)", rows)
+
+    def problems(self) -> Iterator[tuple[str, str, str]]:
+        """(reason, key, message) by key, then reason, then the order found (a stable sort)."""
+        yield from self.db.execute(
+            "SELECT reason, key, message FROM problem ORDER BY key, reason, seq")

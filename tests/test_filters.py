@@ -178,3 +178,20 @@ def test_bounded_map_keeps_order_and_reads_ahead_at_most_a_window() -> None:
     got = filters.bounded_map(lambda i: i * i, items(), threads=4, window=8)
     assert next(got) == 0 and pulled <= 8
     assert list(got) == [i * i for i in range(1, 200)]
+
+
+@pytest.mark.parametrize("problems", [
+    [],
+    [Problem("unlabelled", "cone_img/b.jpg", "no annotation")],
+    [Problem("invalid_json", "annotations/a.jpg.json", 'not "valid" JSON: \u00e9\n'),
+     Problem("unlabelled", "cone_img/z.jpg", "no annotation"),
+     Problem("geometry:left_right_swap", "annotations/a.jpg.json", "left and right swapped")],
+])
+def test_the_streamed_report_is_the_report(problems: list[Problem]) -> None:
+    import io
+
+    counts = {"images": 3}
+    ordered = sorted(problems, key=lambda p: (p.key, p.reason))
+    out = io.StringIO()
+    filters.write_report(out, filters.summary("s", ordered, counts), ordered)
+    assert out.getvalue() == json.dumps(filters.report("s", problems, counts), indent=1)

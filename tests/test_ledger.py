@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import socket
 import tempfile
 from collections.abc import Iterator
@@ -113,3 +114,16 @@ def test_the_build_leaves_no_ledger_behind(tmp_path: Path, monkeypatch: pytest.M
     with pytest.raises(StoreUnavailable):
         build.build(dead, tmp_path / "rel2", build.BuildConfig(size=32), workers=1)
     assert list(scratch.iterdir()) == [] and not (tmp_path / "rel2").exists()
+
+
+def test_many_unlabelled_crops_are_all_in_the_release_report(tmp_path: Path) -> None:
+    store = LocalStore(tmp_path / "store")
+    crops = good_store(store, count=3)
+    for i in range(40):
+        store.put(f"cone_img/new_{i:03d}.jpg", crops[0].data)
+    build.build(store, tmp_path / "rel", build.BuildConfig(size=32), workers=1)
+    rep = json.loads((tmp_path / "rel" / "validation.json").read_text())
+    assert rep["reasons"]["unlabelled"]["count"] == 40
+    keys = [(p["key"], p["reason"]) for p in rep["problems"]]
+    assert keys == sorted(keys) and len(keys) == sum(r["count"] for r in rep["reasons"].values())
+    assert [k for k, r in keys if r == "unlabelled"] == [f"cone_img/new_{i:03d}.jpg" for i in range(40)]
