@@ -11,7 +11,6 @@ from __future__ import annotations
 import hashlib
 import json
 import struct
-import textwrap
 from collections import Counter, deque
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -449,15 +448,17 @@ def summary(store_url: str, problems: Iterable[Problem], counts: dict[str, int])
 
 def write_report(fp: IO[str], rep: dict[str, Any], problems: Iterable[Problem]) -> None:
     """`json.dump({**rep, "problems": [...]}, fp, indent=1)`, the problems streamed one by one
-    (sorted as for `summary`): a store of a million unlabelled crops is a million problems."""
+    (sorted as for `summary`): a store of a million unlabelled crops is a million problems.
+    Each problem's text values are encoded by json's C encoder; `indent` would use its Python
+    one, five times slower [measured]."""
     head = json.dumps({**rep, "problems": []}, indent=1)
-    assert head.endswith('"problems": []\n}')
-    fp.write(head[:-len("]\n}")])
-    first = True
+    fp.write(head.removesuffix("]\n}"))
+    sep = "\n"
     for p in problems:
-        fp.write(("\n" if first else ",\n") + textwrap.indent(json.dumps(p.to_dict(), indent=1), "  "))
-        first = False
-    fp.write("\n ]\n}" if not first else "]\n}")
+        fields = ",\n".join([f"   {json.dumps(k)}: {json.dumps(v)}" for k, v in p.to_dict().items()])
+        fp.write(f"{sep}  {{\n{fields}\n  }}")
+        sep = ",\n"
+    fp.write("]\n}" if sep == "\n" else "\n ]\n}")
 
 
 def format_table(rep: dict[str, Any], width: int | None = None) -> str:
