@@ -7,7 +7,9 @@ build's very images (decode, one resize with the build's filter, the exact rotat
 write; checked byte-identical on a sample), the literal one the issue's wording (rotate the full
 crop, then resize each output). Build and floors alternate twice on a settled disk and the best
 of each is printed. Peak memory is the largest sum of PSS over the build's process tree, sampled
-every 50 ms in one extra run. Synthetic stores are cached in /tmp between runs.
+every 50 ms in one extra run. With --big, also the peak memory of a build of a store with a
+tenth of its images labelled (the rest are problems in the report). Synthetic stores are
+cached in /tmp between runs.
 """
 
 from __future__ import annotations
@@ -219,6 +221,29 @@ def bench_local(count: int, repeats: int = 2) -> None:
     shutil.rmtree(out, ignore_errors=True)
 
 
+def bench_unlabelled(count: int, labelled: int) -> None:
+    """Peak memory of a build of a store where most images are not labelled yet (each one is
+    a problem in the report), made of hard links to the cached store's files."""
+    full = cached_store(count)
+    root = Path(f"/tmp/conedata-bench-{count}-{labelled}-labelled")
+    if not (root / ".complete").exists():
+        shutil.rmtree(root, ignore_errors=True)
+        shutil.copytree(full / "cone_img", root / "cone_img", copy_function=os.link)
+        (root / "annotations").mkdir()
+        for name in sorted(os.listdir(full / "annotations"))[:labelled]:
+            os.link(full / "annotations" / name, root / "annotations" / name)
+        (root / ".complete").write_text("ok")
+    out = Path(f"/tmp/conedata-bench-out-unlabelled-{count}")
+    settle(out)
+    wall, peak, cpu = run([CONEDATA, "build", "--store", str(root), "--out", str(out), *FLAGS])
+    report = json.loads((out / "validation.json").read_text())
+    print(f"folder store, {count} images, {labelled} labelled "
+          f"({report['reasons']['unlabelled']['count']} unlabelled problems in the report)")
+    print(f"  conedata build   {wall:6.1f} s wall {cpu:6.1f} s CPU   peak memory "
+          f"{peak[1] / 2**20:4.0f} MB PSS ({peak[0] / 2**20:.0f} MB summed RSS)")
+    shutil.rmtree(out, ignore_errors=True)
+
+
 def bench_s3(count: int) -> None:
     from conedata.filters import bounded_map
     from conedata.storage import s3_client
@@ -258,6 +283,7 @@ def main() -> None:
     bench_local(args.count)
     if args.big:
         bench_local(args.big)
+        bench_unlabelled(args.big, args.big // 10)
     if not args.no_s3:
         bench_s3(args.count)
 
