@@ -9,6 +9,8 @@ the crop name. The build happens in `<out>.partial` and is renamed into place on
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import hashlib
 import itertools
 import json
@@ -265,10 +267,26 @@ def _io_pool(threads: int) -> ThreadPoolExecutor:
     return pool
 
 
+# A crop makes thousands of short-lived objects and few cycles: the default young-generation
+# collection every 700 allocations cost 30 us a crop, 5% of the build [measured].
+GC_THRESHOLD = (10_000, 10, 10)
+
+
+@contextlib.contextmanager
+def _fewer_collections() -> Iterator[None]:
+    old = gc.get_threshold()
+    gc.set_threshold(*GC_THRESHOLD)
+    try:
+        yield
+    finally:
+        gc.set_threshold(*old)
+
+
 def _init_worker(spec: tuple[Any, ...]) -> None:
     global _STORE
     _STORE = _open_spec(spec)
     cv2.setNumThreads(1)
+    gc.set_threshold(*GC_THRESHOLD)
 
 
 def _load(store: Store, item: Annotated, cfg: BuildConfig) -> tuple[CropResult, bytes | None]:
@@ -506,18 +524,19 @@ def build(store: Store, out: str | os.PathLike[str], cfg: BuildConfig, *, worker
     stage = out.with_name(out.name + ".partial")
     shutil.rmtree(stage, ignore_errors=True)
     stage.mkdir(parents=True)
-    pool = _pool(store, workers)
-    try:
-        summary = _build(store, out, stage, cfg, workers, pool, progress, tqdm)
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(stage, out)
-    except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        raise
-    finally:
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
+    with _fewer_collections():
+        pool = _pool(store, workers)
+        try:
+            summary = _build(store, out, stage, cfg, workers, pool, progress, tqdm)
+            if out.exists():
+                shutil.rmtree(out)
+            os.replace(stage, out)
+        except BaseException:
+            shutil.rmtree(stage, ignore_errors=True)
+            raise
+        finally:
+            if pool is not None:
+                pool.shutdown(cancel_futures=True)
     if cfg.archive == "zip":
         files = [str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()]
         target = out.with_name(out.name + ".zip")
