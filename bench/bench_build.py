@@ -5,11 +5,12 @@
 Two floors, each a bare loop on all cores: the strict one does the least work that gives the
 build's very images (decode, one resize with the build's filter, the exact rotations, encode,
 write; checked byte-identical on a sample), the literal one the issue's wording (rotate the full
-crop, then resize each output). Build and floors alternate twice on a settled disk and the best
-of each is printed. Peak memory is the largest sum of PSS over the build's process tree, sampled
-every 50 ms in one extra run. With --big, also the peak memory of a build of a store with a
-tenth of its images labelled (the rest are problems in the report). Synthetic stores are
-cached in /tmp between runs.
+crop, then resize each output). Floors and build run one after the other three times on a
+settled disk; the ratio is the median over those repeats (the best of each is printed too).
+Peak memory is the largest sum of PSS over the build's process tree, sampled every 50 ms in
+one extra run. With --big, also the peak memory of a build of a store with a tenth of its
+images labelled (the rest are problems in the report). Synthetic stores are cached in /tmp
+between runs.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import json
 import os
 import resource
 import shutil
+import statistics
 import subprocess
 import sys
 import threading
@@ -185,9 +187,11 @@ def settle(*trees: Path) -> None:
     time.sleep(2)
 
 
-def bench_local(count: int, repeats: int = 2) -> None:
-    """Build and both floors, alternating, `repeats` times each; the best of each is printed
-    (the machine is shared: the best run is the one least disturbed)."""
+def bench_local(count: int, repeats: int = 3) -> None:
+    """Build and both floors, one right after the other, `repeats` times. The ratio printed is
+    the median over the repeats of each build against its own floors: this machine's speed
+    drifts by a third from minute to minute, and a best build against a best floor can pair
+    a quiet minute with a busy one. The best of each is printed too."""
     root = cached_store(count)
     out = Path(f"/tmp/conedata-bench-out-{count}")
     floor_out = Path(f"/tmp/conedata-bench-floor-{count}")
@@ -206,18 +210,28 @@ def bench_local(count: int, repeats: int = 2) -> None:
     (f, fcpu), (lit, lcpu) = min(floors), min(literals)
     same = _same_images(out, floor_out, root)
     n = json.loads((out / "manifest.json").read_text())["split"]["outputs"]
+
+    def ratios(against: list[tuple[float, float]]) -> tuple[float, float, str]:
+        walls = [b[0] / a[0] for a, b in zip(against, builds, strict=True)]
+        cpus = [b[2] / a[1] for a, b in zip(against, builds, strict=True)]
+        return (statistics.median(walls), statistics.median(cpus),
+                ", ".join(f"{x:.2f}" for x in walls))
+
+    rw, rc, each = ratios(floors)
+    lw, lc, leach = ratios(literals)
     print(f"folder store, {count} crops -> {sum(n.values())} images, {os.cpu_count()} cores, "
-          f"load average {os.getloadavg()[0]:.1f}, best of {repeats}")
-    print(f"  conedata build   {wall:6.1f} s wall {cpu:6.1f} s CPU   all runs "
-          + ", ".join(f"{b[0]:.1f}" for b in builds))
+          f"load average {os.getloadavg()[0]:.1f}, {repeats} repeats")
+    print(f"  conedata build   {wall:6.1f} s wall {cpu:6.1f} s CPU   (best; all runs "
+          + ", ".join(f"{b[0]:.1f}" for b in builds) + ")")
     print(f"  peak memory      {peak[1] / 2**20:6.0f} MB PSS ({peak[0] / 2**20:.0f} MB summed RSS, "
           "one more run, sampled every 50 ms)")
-    print(f"  floor            {f:6.1f} s wall {fcpu:6.1f} s CPU   (one resize, then rotations: "
-          f"{same})   all runs " + ", ".join(f"{x[0]:.1f}" for x in floors))
-    print(f"  ratio            {wall / f:6.2f} wall {cpu / fcpu:6.2f} CPU   "
-          "(target <= 1.3, build < 15 s, memory < 400 MB)")
-    print(f"  literal floor    {lit:6.1f} s wall {lcpu:6.1f} s CPU   (rotate, then resize each: "
-          f"ratio {wall / lit:.2f} wall {cpu / lcpu:.2f} CPU)")
+    print(f"  floor            {f:6.1f} s wall {fcpu:6.1f} s CPU   (best; one resize, then "
+          f"rotations: {same}; all runs " + ", ".join(f"{x[0]:.1f}" for x in floors) + ")")
+    print(f"  ratio            {rw:6.2f} wall {rc:6.2f} CPU   (median of the repeats, each build "
+          f"against the floor just before it: {each}; target <= 1.3, build < 15 s, "
+          "memory < 400 MB)")
+    print(f"  literal floor    {lit:6.1f} s wall {lcpu:6.1f} s CPU   (best; rotate, then resize "
+          f"each: median ratio {lw:.2f} wall {lc:.2f} CPU, repeats {leach})")
     shutil.rmtree(out, ignore_errors=True)
 
 
