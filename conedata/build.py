@@ -547,9 +547,10 @@ def build(store: Store, out: str | os.PathLike[str], cfg: BuildConfig, *, worker
 
 def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
            pool: ProcessPoolExecutor | None, progress: bool, tqdm: Any) -> Summary:
-    # The listing, the digests and the groups live in SQLite, not in this process: its memory
-    # grew with the store [measured: 0.33 KB a crop, 31 MB for the listing of 100,000].
-    with tempfile.TemporaryDirectory(prefix="conedata-build-") as tmp:
+    # The listing, digests, groups and problems live in SQLite, not in this process: its memory
+    # grew with the store [measured: 0.33 KB a crop, 31 MB for the listing of 100,000]. Beside
+    # the release, on its disk: /tmp may be memory (tmpfs).
+    with tempfile.TemporaryDirectory(prefix=f".{out.name}.ledger-", dir=out.parent) as tmp:
         ledger = Ledger(Path(tmp) / "ledger.sqlite")
         try:
             return _build_from(ledger, store, out, stage, cfg, workers, pool, progress, tqdm)

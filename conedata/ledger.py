@@ -53,7 +53,8 @@ class Ledger:
         self.db = sqlite3.connect(path, isolation_level=None)
         # A scratch file, deleted after the build: nothing to sync; the journal (in memory)
         # is only there for ROLLBACK.
-        self.db.executescript("PRAGMA journal_mode = MEMORY; PRAGMA synchronous = OFF; PRAGMA locking_mode = EXCLUSIVE;" + _SCHEMA)
+        self.db.executescript("PRAGMA journal_mode = MEMORY; PRAGMA synchronous = OFF; "
+                              "PRAGMA locking_mode = EXCLUSIVE;" + _SCHEMA)
 
     def close(self) -> None:
         self.db.close()

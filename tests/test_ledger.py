@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import socket
-import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -99,21 +98,18 @@ def test_groups_are_counted_once_per_split() -> None:
     assert ledger.group_counts() == {"test": 1, "train": 2, "val": 1}
 
 
-def test_the_build_leaves_no_ledger_behind(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    scratch = tmp_path / "tmp"
-    scratch.mkdir()
-    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+def test_the_build_leaves_no_ledger_behind(tmp_path: Path) -> None:
     store = LocalStore(tmp_path / "store")
     good_store(store, count=3)
     summary = build.build(store, tmp_path / "rel", build.BuildConfig(size=32), workers=1)
     assert sum(summary.crops.values()) == 3 and sum(summary.groups.values()) >= 1
-    assert list(scratch.iterdir()) == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rel", "store"]
     with socket.socket() as s:  # a port nobody listens on: the listing fails
         s.bind(("127.0.0.1", 0))
         dead = S3Store(s3_client(f"http://127.0.0.1:{s.getsockname()[1]}"), "cones", "ds")
     with pytest.raises(StoreUnavailable):
         build.build(dead, tmp_path / "rel2", build.BuildConfig(size=32), workers=1)
-    assert list(scratch.iterdir()) == [] and not (tmp_path / "rel2").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rel", "store"]
 
 
 def test_many_unlabelled_crops_are_all_in_the_release_report(tmp_path: Path) -> None:
