@@ -34,6 +34,7 @@ import numpy as np
 from conedata import __version__, augment, export, filters
 from conedata.filters import Crop, Problem
 from conedata.ledger import Annotated, Ledger
+from conedata.ledger import stem as name_stem
 from conedata.schema import (
     CONE_COLORS,
     KEYPOINT_COLORS,
@@ -376,7 +377,7 @@ def process_chunk(task: Task, store: Store | None = None) -> ChunkOut:
 def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Sequence[int],
             root: Path, res: CropResult) -> None:
     h, w = img.shape[:2]
-    stem = crop.name.rsplit(".", 1)[0]
+    stem = name_stem(crop.name)
     params = [cv2.IMWRITE_JPEG_QUALITY, cfg.quality]
     # Crop and resize once per variant, mirror once per variant; only rotations per output.
     bases: dict[tuple[int, bool], tuple[np.ndarray, list[tuple[float, float]], tuple[int, ...]]] = {}
@@ -564,7 +565,7 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
     summary = Summary(out=str(out))
     # Problems go to the ledger as found (a store of mostly unlabelled crops has many).
     ledger.add_problems(_rows(filters.list_into(store, ledger)))
-    ledger.add_problems(_rows(filters.unlabelled(ledger)))
+    ledger.add_problems(_rows(filters.unlabelled(ledger.unlabelled())))
     _, names, _, _ = export.keypoint_layout(cfg.keypoints)
     for s in SPLITS:
         for rel in export.image_paths(cfg.formats, s, "x"):
@@ -589,7 +590,7 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
     for task, chunk in _run(tasks, store, pool, workers):
         bar.update(len(chunk.crops))
         drop, groups, problems = set(), set(), []
-        with ledger.transaction():  # the chunk's digests and groups in one commit
+        with ledger.transaction():  # the chunk's digests, groups and problems: one commit
             for i, (item, done) in enumerate(zip(task.items, chunk.crops, strict=True)):
                 if done.status:
                     summary.statuses[done.status] = summary.statuses.get(done.status, 0) + 1

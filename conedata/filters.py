@@ -182,12 +182,14 @@ class Listing:
     annotated: list[str] = field(default_factory=list)  # names with annotations/<name>.json
     collisions: dict[str, str] = field(default_factory=dict)  # name -> the name it collides with
     crop_meta: set[str] = field(default_factory=set)  # names with crops/<name>.json (conedata crop)
+    unlabelled: list[str] = field(default_factory=list)  # images without an annotation, in order
     problems: list[Problem] = field(default_factory=list)
 
 
 def list_into(store: Store, ledger: Ledger) -> list[Problem]:
     """List cone_img/, annotations/ and crops/ into `ledger` (no object is read); returns the
-    stray files under annotations/. `unlabelled(ledger)` has the other problems names show."""
+    stray files under annotations/. `unlabelled(ledger.unlabelled())` has the other problems
+    names show."""
     strays = []
 
     def annotated() -> Iterator[str]:
@@ -204,8 +206,9 @@ def list_into(store: Store, ledger: Ledger) -> list[Problem]:
     return strays
 
 
-def unlabelled(ledger: Ledger) -> Iterator[Problem]:
-    for name in ledger.unlabelled():
+def unlabelled(names: Iterable[str]) -> Iterator[Problem]:
+    """The problem of each image without an annotation."""
+    for name in names:
         yield Problem("unlabelled", f"cone_img/{name}", "no annotation")
 
 
@@ -213,9 +216,9 @@ def listing(store: Store) -> Listing:
     """List cone_img/ and annotations/ (no object is read), held in memory."""
     ledger = Ledger()
     try:
-        problems = list_into(store, ledger) + list(unlabelled(ledger))
-        out = Listing(problems=problems, images=dict(ledger.images()),
-                      crop_meta=set(ledger.metas()))
+        strays, bare = list_into(store, ledger), list(ledger.unlabelled())
+        out = Listing(images=dict(ledger.images()), crop_meta=set(ledger.metas()), unlabelled=bare,
+                      problems=strays + list(unlabelled(bare)))
         for crop in ledger.annotated():
             out.annotated.append(crop.name)
             if crop.collides_with:
@@ -258,8 +261,7 @@ def scan(store: Store, *, threads: int = THREADS, progress: Callable[[int], None
     """List the store and read every annotation (concurrently); no image is read yet."""
     lst = listing(store)
     out = Scan(images=lst.images, problems=list(lst.problems), annotations=len(lst.annotated))
-    labelled = set(lst.annotated)
-    out.unlabelled = [n for n in lst.images if n not in labelled]
+    out.unlabelled = lst.unlabelled
     keys = [f"annotations/{n}.json" for n in lst.annotated]
     for name, data in zip(lst.annotated, bounded_map(lambda k: fetch(store, k), keys, threads),
                           strict=True):

@@ -82,9 +82,7 @@ def from_store(store: Store, *, salt: str = DEFAULT_SALT, ratios: Sequence[int] 
             return e
 
     datas = filters.bounded_map(read, keys, threads)
-    labelled = set()
     for name, data in zip(lst.annotated, datas, strict=True):
-        labelled.add(name)
         ann = filters.parse(f"annotations/{name}.json", data) if isinstance(data, bytes) else None
         if ann is None or isinstance(ann, filters.Problem):
             entries.append(Entry(name, "-", "invalid", reason=getattr(ann, "reason", "unreadable")))
@@ -96,9 +94,8 @@ def from_store(store: Store, *, salt: str = DEFAULT_SALT, ratios: Sequence[int] 
         if ann.status == "labeled" and ann.keypoints:
             e.points, e.visibility = list(ann.keypoints), list(ann.visibility or [])
         entries.append(e)
-    for name in lst.images:
-        if name not in labelled:
-            entries.append(Entry(name, assign(name, salt, ratios), "unlabelled", load=loader(name)))
+    for name in lst.unlabelled:
+        entries.append(Entry(name, assign(name, salt, ratios), "unlabelled", load=loader(name)))
     sizes = [(e.width, e.height) for e in entries if e.width and e.height]
     return Data(title=f"Store {store.url}", subtitle=f"{len(lst.images)} images, "
                 f"{len(lst.annotated)} annotations; splits as a build with salt {salt!r} would "
