@@ -22,7 +22,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from typing import Any
 
@@ -68,6 +68,9 @@ class Claim:
     claimed_at: float
     expires: float
     etag: str | None = None
+    # In this process's memory only: `next` has handed it to the labeler already, who may have
+    # saved it since through another server process.
+    handed: bool = field(default=False, compare=False)
 
     @property
     def image(self) -> str:
@@ -267,17 +270,29 @@ class ClaimQueue:
             with self._lock:
                 self._refresh()
             claim = self._claim_new(labeler, exclude, prefetch)
-        if claim is not None and self._ahead:
+        if claim is None:
+            return None
+        with self._lock:
+            mine = self._mine.get(labeler, {})
+            if claim.name in mine:
+                mine[claim.name] = replace(claim, handed=True)
+        if self._ahead:
             self._fill_later(labeler, exclude | {claim.image}, prefetch)
         return claim
 
     def _resume(self, labeler: str, exclude: set[str] | frozenset[str]) -> Claim | None:
-        now = time.time()
-        with self._lock:
-            for claim in list(self._mine.get(labeler, {}).values()):
-                if claim.image not in exclude and claim.expires > now + 30:
-                    return claim
-        return None
+        while True:
+            now = time.time()
+            with self._lock:
+                claim = next((c for c in self._mine.get(labeler, {}).values()
+                              if c.image not in exclude and c.expires > now + 30), None)
+            # A spare not handed out yet was checked when it was claimed. One handed out before
+            # may have been saved since through another process (each request of a labeler may
+            # land on either): handing it back would only earn a 412.
+            if claim is None or not claim.handed \
+                    or self.store.etag(annotation_key(claim.name)) is None:
+                return claim
+            self._mark_done(claim.name)
 
     def _fill_later(self, labeler: str, exclude: set[str] | frozenset[str],
                     prefetch: Callable[[str], Any] | None) -> None:
@@ -430,7 +445,7 @@ class ClaimQueue:
                                       durable=False)
         except PreconditionFailed:
             return None
-        claim = Claim(name, labeler, claim.claimed_at, claim.expires, etag)
+        claim = Claim(name, labeler, claim.claimed_at, claim.expires, etag, handed=True)
         with self._lock:
             self._mine.setdefault(labeler, {})[name] = claim
         return claim

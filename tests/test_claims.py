@@ -130,6 +130,25 @@ def test_a_claim_is_rechecked_against_a_save_that_raced_it(local_store: LocalSto
     assert store.etag(claim_key("c0000.png")) is None  # our claim was withdrawn
 
 
+@pytest.mark.parametrize("ahead", [False, True])
+def test_a_crop_saved_through_another_process_is_not_handed_back(local_store: LocalStore,
+                                                                 ahead: bool) -> None:
+    fill(local_store, 6)
+    a = ClaimQueue(local_store, ahead=ahead)
+    b = ClaimQueue(local_store)
+    first = a.next("ann")
+    assert a.next("ann") == first  # a reloaded page resumes its crop
+    # The save lands on the other process (a new connection may go to either).
+    local_store.put(annotation_key(first.name), b"{}")
+    b.saved(first.name, b.current(first.name))
+    again = a.next("ann")
+    assert again is not None and again.name != first.name
+    # A crop claimed for review is resumed only while it is unsaved, too.
+    c = ClaimQueue(local_store)
+    assert c.renew(first.name, "rev") is not None
+    assert c.next("rev").name != first.name
+
+
 def test_claiming_reads_the_listing_page_by_page(local_store: LocalStore) -> None:
     folder = local_store.root / "cone_img"
     folder.mkdir(parents=True)
@@ -292,3 +311,39 @@ def test_claim_cleaner_survives_a_store_that_fails(local_store: LocalStore, monk
         time.sleep(0.05)
     # The failed batch's claim stays (it expires); the cleaner went on with the next ones.
     assert list(local_store.list("claims/")) == [claim_key(claims[0].name)]
+
+
+@pytest.mark.parametrize("kind", ["local", pytest.param("seaweedfs", marks=pytest.mark.s3real)])
+def test_a_labeler_whose_requests_alternate_between_two_servers_saves_each_crop_once(
+        kind: str, tmp_path: Path, request: pytest.FixtureRequest) -> None:
+    if kind == "local":
+        store: Store = LocalStore(tmp_path / "store")
+        url, endpoint = str(tmp_path / "store"), None
+    else:
+        endpoint = request.getfixturevalue("seaweed_endpoint")
+        bucket = f"alt-{os.getpid()}-{int(time.time() * 1000) % 10**8}"
+        s3_client(endpoint).create_bucket(Bucket=bucket)
+        store = S3Store(s3_client(endpoint), bucket, "ds")
+        url = f"s3://{bucket}/ds"
+    names = fill(store, 8)
+    with serve(url, endpoint) as a, serve(url, endpoint) as b:
+        s = requests.Session()
+        token = s.get(a + "/api/session", timeout=10).json()["csrf_token"]
+        token = s.post(a + "/api/session", json={"labeler": "ann"},
+                       headers={"X-CSRF-Token": token}, timeout=10).json()["csrf_token"]
+        handed: list[str] = []
+        for i in range(len(names) + 1):
+            # Claims on one server, saves on the other: what a browser whose keep-alive
+            # connection was closed between two requests may do.
+            r = s.post((a, b)[i % 2] + "/api/next", json={}, headers={"X-CSRF-Token": token},
+                       timeout=30)
+            if r.status_code == 204:
+                break
+            assert r.status_code == 200, r.text
+            image = r.json()["image"]
+            handed.append(image)
+            r = s.put((b, a)[i % 2] + f"/api/annotations/{image}",
+                      json={"status": "rejected", "reject_reason": "blurry"},
+                      headers={"X-CSRF-Token": token, "If-None-Match": "*"}, timeout=30)
+            assert r.status_code == 201, (image, r.status_code, r.text)
+    assert sorted(handed) == [f"cone_img/{n}" for n in names]
