@@ -3,16 +3,96 @@
 from __future__ import annotations
 
 import gc
+import time
+from multiprocessing.sharedctypes import RawArray
 from pathlib import Path
 from typing import Any
 
 from gunicorn.app.base import BaseApplication
+from gunicorn.workers.gthread import ThreadWorker
 
 from .auth import is_loopback, secret_key_for
 
 
 class ServeError(ValueError):
     """A serve option that cannot work; the CLI shows the message."""
+
+
+# A keep-alive connection stays with the worker that accepted it, and which worker wins the
+# accept is luck: twenty busy labelers sat 16/4 on two workers, and the one with 16 queued
+# four times longer [measured: p95 60 ms at 16/4, 33 ms at 10/10]. So a worker holding more
+# than its share of the connections stops accepting, and every connection is closed after this
+# many requests (the client reconnects to a worker with room, at the cost of one handshake).
+REQUESTS_PER_CONNECTION = 100
+# A worker whose count is older than this (stopped, or frozen) is left out of the shares.
+STALE_SECONDS = 5.0
+HELD_BACK_POLL = 0.02
+
+
+class _Shares:
+    """Each worker's open connections, in memory shared by the master and its workers."""
+
+    def __init__(self, workers: int) -> None:
+        # Room for the workers of a reload, which start before the old ones stop.
+        self.n = 2 * workers + 2
+        self.counts = RawArray("q", self.n)
+        self.stamps = RawArray("d", self.n)  # time.monotonic() is one clock for all processes
+
+    def pre_fork(self, server: Any, worker: Any) -> None:  # in the master
+        used = {getattr(w, "slot", None) for w in server.WORKERS.values()}
+        worker.slot = next((i for i in range(self.n) if i not in used), None)
+        worker.shares = self
+        if worker.slot is not None:
+            # Counted from now, booting: the others leave it its share meanwhile.
+            self.counts[worker.slot], self.stamps[worker.slot] = 0, time.monotonic()
+
+    def child_exit(self, server: Any, worker: Any) -> None:  # in the master
+        if getattr(worker, "slot", None) is not None:
+            self.counts[worker.slot], self.stamps[worker.slot] = 0, 0.0
+
+    def publish(self, slot: int, count: int) -> None:
+        self.counts[slot], self.stamps[slot] = count, time.monotonic()
+
+    def fair(self, count: int) -> bool:
+        """Whether a worker with `count` connections is at or below the mean of live workers."""
+        fresh = time.monotonic() - STALE_SECONDS
+        live = [self.counts[i] for i in range(self.n) if self.stamps[i] > fresh]
+        return not live or count * len(live) <= sum(live)
+
+
+class _Worker(ThreadWorker):  # type: ignore[misc]
+    """gunicorn's gthread worker that takes only its share of the connections."""
+
+    slot: int | None = None  # set by _Shares.pre_fork
+    shares: _Shares | None = None
+    _held_back = False  # not accepting only because it holds more than its share
+
+    def handle_request(self, req: Any, conn: Any) -> Any:
+        conn.served = getattr(conn, "served", 0) + 1
+        if conn.served >= REQUESTS_PER_CONNECTION:
+            req.must_close = True  # answered with "Connection: close"
+        return super().handle_request(req, conn)
+
+    def _fair(self) -> bool:
+        return self.shares is None or self.slot is None or self.shares.fair(self.nr_conns)
+
+    def set_accept_enabled(self, enabled: bool) -> None:
+        # The run loop calls this on every turn while accepting is off, so it asks again.
+        fair = self._fair()
+        self._held_back = enabled and not fair
+        super().set_accept_enabled(enabled and fair)
+
+    def wait_for_and_dispatch_events(self, timeout: float) -> None:
+        if self.shares is not None and self.slot is not None:
+            self.shares.publish(self.slot, self.nr_conns)
+            if self._accepting and not self._fair():
+                super().set_accept_enabled(False)
+                self._held_back = True
+        if self._held_back:
+            # An idle worker would otherwise sleep a second before it sees that the others
+            # have caught up, and a new connection would wait for it.
+            timeout = min(timeout, HELD_BACK_POLL)
+        super().wait_for_and_dispatch_events(timeout)
 
 
 class _Gunicorn(BaseApplication):  # type: ignore[misc]
@@ -73,7 +153,7 @@ def run(config: dict[str, Any], *, host: str, port: int, workers: int, threads: 
     options = {
         "bind": bind,
         "workers": workers,
-        "worker_class": "gthread",
+        "worker_class": _Worker,
         "threads": threads,
         "timeout": 60,
         "graceful_timeout": 10,
@@ -83,4 +163,6 @@ def run(config: dict[str, Any], *, host: str, port: int, workers: int, threads: 
         "accesslog": "-" if access_log else None,
         "proc_name": "conedata",
     }
+    shares = _Shares(workers)
+    options.update(pre_fork=shares.pre_fork, child_exit=shares.child_exit)
     _Gunicorn(config, options).run()

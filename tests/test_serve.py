@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import http.client
 import os
 import socket
 import stat
@@ -29,11 +31,15 @@ def _port() -> int:
 
 
 @contextmanager
-def running(cmd: list[str], port: int, env: dict[str, str]) -> Iterator[str]:
+def running(cmd: list[str], port: int, env: dict[str, str],
+            pid: list[int] | None = None) -> Iterator[str]:
+    """The server `cmd` until the block ends; its process id is appended to `pid`."""
     proc = subprocess.Popen(cmd, env={**os.environ, **env}, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, start_new_session=True,
                             cwd=Path(__file__).resolve().parent.parent)
     url = f"http://127.0.0.1:{port}"
+    if pid is not None:
+        pid.append(proc.pid)
     try:
         deadline = time.monotonic() + 30
         while True:
@@ -111,3 +117,52 @@ def test_dockerfile_command_reads_the_environment(tmp_path: Path, moto_endpoint:
            "--worker-class", "gthread", "--threads", "4", "app:create_app()"]
     with running(cmd, port, env) as url:
         round_trip(url, store, crops, {"labeler": "dock"})
+
+
+def connections_per_worker(master: int, port: int) -> list[int]:
+    """Established connections to `port` that each gunicorn worker of `master` holds."""
+    inodes = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            f = line.split()
+            if f[3] == "01" and int(f[1].rsplit(":", 1)[1], 16) == port:  # 01: ESTABLISHED
+                inodes.add(f"socket:[{f[9]}]")
+    counts = []
+    for child in Path(f"/proc/{master}/task/{master}/children").read_text().split():
+        n = 0
+        for fd in Path(f"/proc/{child}/fd").iterdir():
+            with contextlib.suppress(OSError):
+                n += os.readlink(fd) in inodes
+        counts.append(n)
+    return counts
+
+
+def test_workers_share_the_connections_and_close_each_after_100_requests(tmp_path: Path) -> None:
+    port, pid = _port(), []
+    cmd = [str(BIN / "conedata"), "serve", "--store", str(tmp_path / "store"), "--no-auth",
+           "--port", str(port), "--workers", "2", "--threads", "2"]
+    with running(cmd, port, {"CONEDATA_SECRET_KEY": "serve-test-secret-0123456789abcdef"},
+                 pid) as url:
+        conns = []
+        for _ in range(20):  # twenty labelers' browsers, each keeping its connection open
+            c = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+            c.request("GET", "/api/session")
+            assert c.getresponse().read()
+            conns.append(c)
+        deadline = time.monotonic() + 10
+        while sum(counts := connections_per_worker(pid[0], port)) < 20:
+            assert time.monotonic() < deadline, counts
+            time.sleep(0.05)
+        assert len(counts) == 2 and max(counts) - min(counts) <= 2, counts
+        # Every 100th answer on a connection closes it, so a client moves to a worker with room.
+        c = conns[0]
+        answers = []
+        for _ in range(99):
+            c.request("GET", "/api/template")
+            r = c.getresponse()
+            r.read()
+            answers.append(r.getheader("Connection"))
+        assert answers[:98] == ["keep-alive"] * 98 and answers[98] == "close", answers[-3:]
+        assert requests.get(url + "/api/template", timeout=10).status_code == 200
+        for c in conns:
+            c.close()
