@@ -135,7 +135,8 @@ class ClaimQueue:
         self._meta: set[str] = set()  # names with crops/<name>.json (conedata crop)
         self._meta_real_last = ""
         self._meta_recheck = 0.0
-        self._held: dict[str, tuple[float, str]] = {}  # name -> (expiry, holder) of a live claim
+        # name -> (expiry, holder) of a live claim that another process made
+        self._held: dict[str, tuple[float, str]] = {}
         self._inflight: set[str] = set()
         self._mine: dict[str, dict[str, Claim]] = {}  # labeler -> name -> claim
         self._skipped: dict[str, set[str]] = {}
@@ -242,8 +243,7 @@ class ClaimQueue:
             if name in self._inflight or name in skipped or IMG_PREFIX + name in exclude:
                 continue
             held = self._held.get(name)
-            if (held is not None and held[0] > now and held[1] != labeler) \
-                    or self._known_done(name):
+            if (held is not None and held[0] > now) or self._known_done(name):
                 continue
             yield name
 
@@ -368,12 +368,12 @@ class ClaimQueue:
             except NotFound:
                 return None  # released a moment ago; the next lap may get it
             old = Claim.parse(name, data, old_etag)
-            if old.live(now) and old.labeler != labeler:
+            if old.live(now):
+                # Not even its own labeler takes over a live claim: it may be a spare that
+                # another process keeps for them and would hand them too, one crop twice.
                 with self._lock:
                     self._held[name] = (old.expires, old.labeler)
                 return None
-            if old.live(now):
-                claim = Claim(name, labeler, old.claimed_at, now + self.ttl)
             try:
                 etag = store.put(claim_key(name), claim.to_json(), if_match=old_etag,
                                  durable=False)

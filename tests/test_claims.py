@@ -149,6 +149,24 @@ def test_a_crop_saved_through_another_process_is_not_handed_back(local_store: Lo
     assert c.next("rev").name != first.name
 
 
+def test_two_processes_never_hand_one_labeler_the_same_crop(local_store: LocalStore,
+                                                            monkeypatch) -> None:
+    monkeypatch.setattr("app.claims.AHEAD_MIN_LEFT", 0)  # claim ahead even with 6 crops left
+    fill(local_store, 6)
+    a, b = ClaimQueue(local_store, ahead=True), ClaimQueue(local_store)
+    first = a.next("ann")
+    deadline = time.monotonic() + 10  # a claims a spare for ann's next request behind it
+    while len(list(local_store.list("claims/"))) < 2:
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    # ann's next request lands on b: neither the crop a handed out nor a's spare is hers again.
+    from_b = b.next("ann")
+    local_store.put(annotation_key(first.name), b"{}")
+    a.saved(first.name, first)
+    from_a = a.next("ann")
+    assert len({first.name, from_b.name, from_a.name}) == 3
+
+
 def test_claiming_reads_the_listing_page_by_page(local_store: LocalStore) -> None:
     folder = local_store.root / "cone_img"
     folder.mkdir(parents=True)
