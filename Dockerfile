@@ -23,5 +23,5 @@ USER conedata
 EXPOSE 8000
 VOLUME ["/data", "/config"]
 # Several workers share one store safely: every save and claim is a conditional write.
-CMD ["gunicorn", "--bind", "0.0.0.0:8000", "--workers", "2", "--worker-class", "gthread", \
+CMD ["gunicorn", "--bind", "0.0.0.0:8000", "--workers", "2", "--worker-class", "app.serve.Worker", \
      "--threads", "8", "--timeout", "60", "--access-logfile", "-", "app:create_app()"]

@@ -216,26 +216,27 @@ def report_cmd(store_url: str, endpoint_url: str | None, release: str | None, ou
               envvar="CONEDATA_USERS", help="Users file made by `conedata users add`.")
 @click.option("--no-auth", is_flag=True, help="No logins, labelers type a name (loopback only).")
 @click.option("--workers", type=click.IntRange(1, 64), default=2, show_default=True)
-@click.option("--threads", type=click.IntRange(1, 256), default=8, show_default=True,
-              help="Threads per worker.")
+@click.option("--threads", type=click.IntRange(1, 256),
+              help="Threads per worker [default: 4 on a folder store, 16 on S3].")
 @click.option("--access-log", is_flag=True, help="Log every request to stdout.")
 @click.option("--debug", is_flag=True, help="Flask's development server instead of gunicorn.")
 @clear_errors
 def serve(store_url: str, endpoint_url: str | None, host: str, port: int,
-          users_file: str | None, no_auth: bool, workers: int, threads: int,
+          users_file: str | None, no_auth: bool, workers: int, threads: int | None,
           access_log: bool, debug: bool) -> None:
     """Serve the labeling app on http://HOST:PORT (gunicorn, WORKERS processes)."""
     from pathlib import Path
 
-    from app.serve import ServeError, app_config, run
+    from app.serve import ServeError, app_config, default_threads, run
 
     try:
         config = app_config(store=store_url, endpoint_url=endpoint_url, users=users_file and Path(users_file),
                             no_auth=no_auth, host=host)
     except ServeError as e:
         raise click.UsageError(str(e)) from None
+    threads = threads or default_threads(store_url)
     click.echo(f"serving {store_url} on http://{host}:{port} "
-               f"({'debug' if debug else f'{workers} workers'}, "
+               f"({'debug' if debug else f'{workers} workers x {threads} threads'}, "
                f"{'no auth' if no_auth else f'users from {users_file}'})")
     run(config, host=host, port=port, workers=workers, threads=threads, debug=debug,
         access_log=access_log)

@@ -27,28 +27,25 @@ REQUESTS_PER_CONNECTION = 100
 # A worker whose count is older than this (stopped, or frozen) is left out of the shares.
 STALE_SECONDS = 5.0
 HELD_BACK_POLL = 0.02
+SLOTS = 256  # more than the workers of any reload (old and new run side by side for a while)
 
 
 class _Shares:
-    """Each worker's open connections, in memory shared by the master and its workers."""
+    """Each worker's open connections, in memory the master shares with every worker it forks."""
 
-    def __init__(self, workers: int) -> None:
-        # Room for the workers of a reload, which start before the old ones stop.
-        self.n = 2 * workers + 2
-        self.counts = RawArray("q", self.n)
-        self.stamps = RawArray("d", self.n)  # time.monotonic() is one clock for all processes
+    def __init__(self) -> None:
+        self.counts = RawArray("q", SLOTS)
+        self.stamps = RawArray("d", SLOTS)  # time.monotonic() is one clock for all processes
 
-    def pre_fork(self, server: Any, worker: Any) -> None:  # in the master
-        used = {getattr(w, "slot", None) for w in server.WORKERS.values()}
-        worker.slot = next((i for i in range(self.n) if i not in used), None)
-        worker.shares = self
-        if worker.slot is not None:
-            # Counted from now, booting: the others leave it its share meanwhile.
-            self.counts[worker.slot], self.stamps[worker.slot] = 0, time.monotonic()
-
-    def child_exit(self, server: Any, worker: Any) -> None:  # in the master
-        if getattr(worker, "slot", None) is not None:
-            self.counts[worker.slot], self.stamps[worker.slot] = 0, 0.0
+    def take(self) -> int | None:
+        """A slot for a worker about to be forked (in the master: one at a time)."""
+        now = time.monotonic()
+        for i in range(SLOTS):
+            if self.stamps[i] < now - STALE_SECONDS:  # never used, or its worker is gone
+                # Counted from now, while it boots: the others leave it its share meanwhile.
+                self.counts[i], self.stamps[i] = 0, now
+                return i
+        return None
 
     def publish(self, slot: int, count: int) -> None:
         self.counts[slot], self.stamps[slot] = count, time.monotonic()
@@ -56,16 +53,28 @@ class _Shares:
     def fair(self, count: int) -> bool:
         """Whether a worker with `count` connections is at or below the mean of live workers."""
         fresh = time.monotonic() - STALE_SECONDS
-        live = [self.counts[i] for i in range(self.n) if self.stamps[i] > fresh]
+        live = [self.counts[i] for i in range(SLOTS) if self.stamps[i] > fresh]
         return not live or count * len(live) <= sum(live)
 
 
-class _Worker(ThreadWorker):  # type: ignore[misc]
-    """gunicorn's gthread worker that takes only its share of the connections."""
+class Worker(ThreadWorker):  # type: ignore[misc]
+    """gunicorn's gthread worker that takes only its share of the connections
+    (`gunicorn --worker-class app.serve.Worker`; `conedata serve` uses it)."""
 
-    slot: int | None = None  # set by _Shares.pre_fork
-    shares: _Shares | None = None
+    _shares: _Shares | None = None
     _held_back = False  # not accepting only because it holds more than its share
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)  # in the master, just before the fork
+        if Worker._shares is None:
+            Worker._shares = _Shares()
+        self.slot = Worker._shares.take()
+
+    def init_process(self) -> None:
+        # A request makes thousands of short-lived objects and few cycles: the default
+        # collection every 700 allocations cost 2.5% of the server's CPU [measured].
+        gc.set_threshold(10_000, 10, 10)
+        super().init_process()
 
     def handle_request(self, req: Any, conn: Any) -> Any:
         conn.served = getattr(conn, "served", 0) + 1
@@ -74,7 +83,7 @@ class _Worker(ThreadWorker):  # type: ignore[misc]
         return super().handle_request(req, conn)
 
     def _fair(self) -> bool:
-        return self.shares is None or self.slot is None or self.shares.fair(self.nr_conns)
+        return self.slot is None or self._shares is None or self._shares.fair(self.nr_conns)
 
     def set_accept_enabled(self, enabled: bool) -> None:
         # The run loop calls this on every turn while accepting is off, so it asks again.
@@ -83,8 +92,8 @@ class _Worker(ThreadWorker):  # type: ignore[misc]
         super().set_accept_enabled(enabled and fair)
 
     def wait_for_and_dispatch_events(self, timeout: float) -> None:
-        if self.shares is not None and self.slot is not None:
-            self.shares.publish(self.slot, self.nr_conns)
+        if self.slot is not None and self._shares is not None:
+            self._shares.publish(self.slot, self.nr_conns)
             if self._accepting and not self._fair():
                 super().set_accept_enabled(False)
                 self._held_back = True
@@ -93,6 +102,13 @@ class _Worker(ThreadWorker):  # type: ignore[misc]
             # have caught up, and a new connection would wait for it.
             timeout = min(timeout, HELD_BACK_POLL)
         super().wait_for_and_dispatch_events(timeout)
+
+
+def default_threads(store_url: str) -> int:
+    """Threads per worker: few on a folder, whose requests are CPU work that more threads only
+    queue for the GIL (p95 under 20 busy labelers 42-46 ms at 4, 48-55 at 8 [measured]); more on
+    S3, whose requests mostly wait on the network."""
+    return 16 if str(store_url).startswith("s3://") else 4
 
 
 class _Gunicorn(BaseApplication):  # type: ignore[misc]
@@ -109,9 +125,6 @@ class _Gunicorn(BaseApplication):  # type: ignore[misc]
         # Each worker builds its own app (and its own boto3 client) after the fork.
         from . import create_app
 
-        # A request makes thousands of short-lived objects and few cycles: the default
-        # collection every 700 allocations cost 2.5% of the server's CPU [measured].
-        gc.set_threshold(10_000, 10, 10)
         return create_app(self.app_config)
 
 
@@ -153,7 +166,7 @@ def run(config: dict[str, Any], *, host: str, port: int, workers: int, threads: 
     options = {
         "bind": bind,
         "workers": workers,
-        "worker_class": _Worker,
+        "worker_class": Worker,
         "threads": threads,
         "timeout": 60,
         "graceful_timeout": 10,
@@ -163,6 +176,4 @@ def run(config: dict[str, Any], *, host: str, port: int, workers: int, threads: 
         "accesslog": "-" if access_log else None,
         "proc_name": "conedata",
     }
-    shares = _Shares(workers)
-    options.update(pre_fork=shares.pre_fork, child_exit=shares.child_exit)
     _Gunicorn(config, options).run()

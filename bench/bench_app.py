@@ -8,7 +8,7 @@ Prints requests/s and p50/p95/p99 per route, then checks the store: every acknow
 there, no crop was handed to or labelled by two labelers, every JSON is valid.
 
     python bench/bench_app.py [--labelers 20] [--seconds 20] [--crops 100000] [--stores local,s3]
-                              [--think 0.5] [--workers 2] [--threads 8]
+                              [--think 0.5] [--workers 2] [--threads N]
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
 import requests  # noqa: E402
 
+from app.serve import default_threads  # noqa: E402
 from conedata import synth  # noqa: E402
 from conedata.schema import SchemaError, parse_annotation  # noqa: E402
 from conedata.storage import LocalStore, S3Store, Store, s3_client  # noqa: E402
@@ -83,10 +84,13 @@ def seed_s3(endpoint: str, n: int) -> tuple[S3Store, str]:
 
 
 @contextmanager
-def server(store_url: str, endpoint: str | None, workers: int, threads: int = 4) -> Any:
+def server(store_url: str, endpoint: str | None, workers: int, threads: int | None) -> Any:
     port = _port()
     cmd = [CONEDATA, "serve", "--store", store_url, "--no-auth", "--port", str(port),
-           "--workers", str(workers), "--threads", str(threads)]
+           "--workers", str(workers)]
+    threads = threads or default_threads(store_url)
+    cmd += ["--threads", str(threads)]
+    print(f"  server: conedata serve, gunicorn, {workers} workers x {threads} threads")
     if endpoint:
         cmd += ["--endpoint-url", endpoint]
     log = tempfile.TemporaryFile()  # noqa: SIM115 (closed with the process below)
@@ -425,7 +429,8 @@ def main() -> int:
     p.add_argument("--seconds", type=float, default=20)
     p.add_argument("--crops", type=int, default=100_000)
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--threads", type=int, default=8, help="threads per gunicorn worker")
+    p.add_argument("--threads", type=int, default=None,
+                   help="threads per gunicorn worker (default: what `conedata serve` picks)")
     p.add_argument("--think", type=float, default=0.5,
                    help="seconds a labeler looks at a crop in the paced run (0: stress only)")
     p.add_argument("--stores", default="local,s3")

@@ -114,7 +114,7 @@ def test_dockerfile_command_reads_the_environment(tmp_path: Path, moto_endpoint:
     env = {"CONEDATA_STORE": "s3://dock/v1", "CONEDATA_ENDPOINT_URL": moto_endpoint,
            "CONEDATA_NO_AUTH": "1", "CONEDATA_SECRET_FILE": str(tmp_path / "key")}
     cmd = [str(BIN / "gunicorn"), "--bind", f"127.0.0.1:{port}", "--workers", "2",
-           "--worker-class", "gthread", "--threads", "4", "app:create_app()"]
+           "--worker-class", "app.serve.Worker", "--threads", "4", "app:create_app()"]
     with running(cmd, port, env) as url:
         round_trip(url, store, crops, {"labeler": "dock"})
 
