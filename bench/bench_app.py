@@ -337,10 +337,14 @@ def verify(store: Store, results: list[dict[str, Any]]) -> bool:
     missing = sum(1 for img in acked if img not in found)
     shared = sum(1 for who in handed.values() if len(who) > 1)
     twice = sum(1 for n in acks.values() if n > 1)
-    ok = not (invalid or wrong or missing or shared or twice)
+    # A first save refused with 412: the crop was handed out again after it was saved, and
+    # that labeler's work was for nothing.
+    redone = sum(r["errors"].get("save 412", 0) for r in results)
+    ok = not (invalid or wrong or missing or shared or twice or redone)
     print(f"  store: {len(keys)} annotations, {len(acked)} acknowledged saves; missing {missing}, "
           f"changed {wrong}, invalid JSON {invalid}, crops handed to two labelers {shared}, "
-          f"labelled twice {twice}: {'OK' if ok else 'FAILED'}")
+          f"labelled twice {twice}, handed again after saving {redone}: "
+          f"{'OK' if ok else 'FAILED'}")
     return ok
 
 
