@@ -9,8 +9,9 @@ crop, then resize each output). Floors and build run one after the other three t
 settled disk; the ratio is the median over those repeats (the best of each is printed too).
 Peak memory is the largest sum of PSS over the build's process tree, sampled every 50 ms in
 one extra run. With --big, also the peak memory of a build of a store with a tenth of its
-images labelled (the rest are problems in the report). Synthetic stores are cached in /tmp
-between runs.
+images labelled (the rest are problems in the report). On S3, the floor is the same loop
+over images read from the S3 server the way the build reads them. Synthetic stores are cached
+in /tmp between runs.
 """
 
 from __future__ import annotations
@@ -25,8 +26,10 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import Any
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
@@ -128,11 +131,15 @@ def _floor_chunk(args: tuple[str, list[str], str, bool]) -> int:
     `literal`: the floor in the issue's words instead, each output rotated from the full crop
     and then resized (four bilinear resizes of the full crop)."""
     root, names, out, literal = args
+    return _floor_images(((n, (Path(root) / "cone_img" / n).read_bytes()) for n in names), out,
+                         literal)
+
+
+def _floor_images(images: Iterable[tuple[str, bytes]], out: str, literal: bool = False) -> int:
     cv2.setNumThreads(1)
     params = [cv2.IMWRITE_JPEG_QUALITY, 95]
     n = 0
-    for name in names:
-        data = (Path(root) / "cone_img" / name).read_bytes()
+    for name, data in images:
         img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
         if not literal:
             h, w = img.shape[:2]
@@ -147,6 +154,43 @@ def _floor_chunk(args: tuple[str, list[str], str, bool]) -> int:
             (Path(out) / f"{stem}_r{angle:03d}.jpg").write_bytes(cv2.imencode(".jpg", r, params)[1])
             n += 1
     return n
+
+
+_S3_FLOOR: tuple[Any, Any] | None = None  # (store, reader threads) of an S3 floor worker
+
+
+def _s3_floor_init(endpoint: str) -> None:
+    global _S3_FLOOR
+    from concurrent.futures import ThreadPoolExecutor
+
+    from conedata.storage import S3Store, s3_client
+
+    _S3_FLOOR = S3Store(s3_client(endpoint), "bench", "ds"), ThreadPoolExecutor(16)
+
+
+def _s3_floor_chunk(args: tuple[list[str], str]) -> int:
+    """The folder floor's loop over images read from S3 as the build reads them (its store,
+    16 concurrent reads per process)."""
+    names, out = args
+    assert _S3_FLOOR is not None
+    store, threads = _S3_FLOOR
+    data = threads.map(lambda n: store.read(f"cone_img/{n}"), names)
+    return _floor_images(zip(names, data, strict=True), out)
+
+
+def floor_s3(endpoint: str, names: list[str], out: Path) -> tuple[float, float]:
+    """Wall and CPU seconds (the S3 server's excluded) of the floor reading from S3."""
+    out.mkdir(parents=True, exist_ok=True)
+    cpu = child_cpu()
+    t = time.perf_counter()
+    chunks = [(names[i:i + 64], str(out)) for i in range(0, len(names), 64)]
+    with ProcessPoolExecutor(os.cpu_count(), initializer=_s3_floor_init,
+                             initargs=(endpoint,)) as pool:
+        sum(pool.map(_s3_floor_chunk, chunks))
+    wall = time.perf_counter() - t
+    cpu = child_cpu() - cpu
+    shutil.rmtree(out, ignore_errors=True)
+    return wall, cpu
 
 
 def floor(root: Path, out: Path, literal: bool = False) -> tuple[float, float]:
@@ -275,16 +319,40 @@ def bench_s3(count: int) -> None:
                                                      Body=(root / k).read_bytes()), keys, 32))
         print(f"S3 store (SeaweedFS on loopback), {count} crops: upload {time.perf_counter() - t:.1f} s")
         out = Path(f"/tmp/conedata-bench-out-s3-{count}")
-        f, fcpu = floor(root, Path(f"/tmp/conedata-bench-floor-{count}"))
-        shutil.rmtree(out, ignore_errors=True)
+        floor_out = Path(f"/tmp/conedata-bench-floor-{count}")
+        names = sorted(os.listdir(root / "cone_img"))
+        settle(out, floor_out)
+        s3 = tree_cpu_of_weed(endpoint)
+        f, fcpu = floor_s3(endpoint, names, floor_out)
+        s3_floor, s3 = tree_cpu_of_weed(endpoint) - s3, tree_cpu_of_weed(endpoint)
+        settle(floor_out)
         wall, peak, cpu = run([CONEDATA, "build", "--store", "s3://bench/ds", "--endpoint-url",
                                endpoint, "--out", str(out), *FLAGS], env=env)
+        s3_build = tree_cpu_of_weed(endpoint) - s3
         print(f"  conedata build   {wall:6.1f} s wall {cpu:6.1f} s CPU   peak memory "
-              f"{peak[1] / 2**20:4.0f} MB PSS ({peak[0] / 2**20:.0f} MB summed RSS; CPU excludes "
-              "the S3 server's)")
-        print(f"  floor (folder)   {f:6.1f} s wall {fcpu:6.1f} s CPU")
-        print(f"  ratio            {wall / f:6.2f} wall")
+              f"{peak[1] / 2**20:4.0f} MB PSS ({peak[0] / 2**20:.0f} MB summed RSS); the S3 "
+              f"server {s3_build:.1f} s CPU")
+        print(f"  floor (S3)       {f:6.1f} s wall {fcpu:6.1f} s CPU   (the folder floor's loop, "
+              f"each image read from the S3 server as the build reads it); the S3 server "
+              f"{s3_floor:.1f} s CPU")
+        print(f"  ratio            {wall / f:6.2f} wall {cpu / fcpu:6.2f} CPU   (the build reads "
+              "two objects per crop, the annotation too)")
         shutil.rmtree(out, ignore_errors=True)
+
+
+def tree_cpu_of_weed(endpoint: str) -> float:
+    """CPU seconds the `weed` server behind `endpoint` has used since it started."""
+    flag = f"-s3.port={endpoint.rsplit(':', 1)[1]}".encode()
+    tick = os.sysconf("SC_CLK_TCK")
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                if flag in Path(f"/proc/{entry}/cmdline").read_bytes().split(b"\0"):
+                    fields = Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()
+                    return (int(fields[11]) + int(fields[12])) / tick
+            except OSError:
+                continue
+    return 0.0
 
 
 def main() -> None:
