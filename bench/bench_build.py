@@ -26,17 +26,13 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterable
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Any
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE.parent / "tests"))
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
+from floor import folder_chunk  # noqa: E402
 
 from conedata import synth  # noqa: E402
 from conedata.schema import Annotation, annotation_key, image_key  # noqa: E402
@@ -121,89 +117,13 @@ def run(cmd: list[str], env: dict[str, str] | None = None, *,
     return wall, peak, child_cpu() - cpu
 
 
-ROTATE = ((0, None), (90, cv2.ROTATE_90_CLOCKWISE), (180, cv2.ROTATE_180),
-          (270, cv2.ROTATE_90_COUNTERCLOCKWISE))
-
-
-def _floor_chunk(args: tuple[str, list[str], str, bool]) -> int:
-    """The least work that gives the build's images: decode, one resize with the build's filter
-    (area for a 2x+ shrink, else bilinear: augment.resize), the exact rotations, encode, write.
-    `literal`: the floor in the issue's words instead, each output rotated from the full crop
-    and then resized (four bilinear resizes of the full crop)."""
-    root, names, out, literal = args
-    return _floor_images(((n, (Path(root) / "cone_img" / n).read_bytes()) for n in names), out,
-                         literal)
-
-
-def _floor_images(images: Iterable[tuple[str, bytes]], out: str, literal: bool = False) -> int:
-    cv2.setNumThreads(1)
-    params = [cv2.IMWRITE_JPEG_QUALITY, 95]
-    n = 0
-    for name, data in images:
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-        if not literal:
-            h, w = img.shape[:2]
-            shrink = w >= 160 and h >= 160
-            img = cv2.resize(img, (80, 80),
-                             interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-        stem = name.rsplit(".", 1)[0]
-        for angle, code in ROTATE:
-            r = img if code is None else cv2.rotate(img, code)
-            if literal:
-                r = cv2.resize(r, (80, 80), interpolation=cv2.INTER_LINEAR)
-            (Path(out) / f"{stem}_r{angle:03d}.jpg").write_bytes(cv2.imencode(".jpg", r, params)[1])
-            n += 1
-    return n
-
-
-_S3_FLOOR: tuple[Any, Any] | None = None  # (store, reader threads) of an S3 floor worker
-
-
-def _s3_floor_init(endpoint: str) -> None:
-    global _S3_FLOOR
-    from concurrent.futures import ThreadPoolExecutor
-
-    from conedata.storage import S3Store, s3_client
-
-    _S3_FLOOR = S3Store(s3_client(endpoint), "bench", "ds"), ThreadPoolExecutor(16)
-
-
-def _s3_floor_chunk(args: tuple[list[str], str]) -> int:
-    """The folder floor's loop over images read from S3 as the build reads them (its store,
-    16 concurrent reads per process)."""
-    names, out = args
-    assert _S3_FLOOR is not None
-    store, threads = _S3_FLOOR
-    data = threads.map(lambda n: store.read(f"cone_img/{n}"), names)
-    return _floor_images(zip(names, data, strict=True), out)
-
-
-def floor_s3(endpoint: str, names: list[str], out: Path) -> tuple[float, float]:
-    """Wall and CPU seconds (the S3 server's excluded) of the floor reading from S3."""
-    out.mkdir(parents=True, exist_ok=True)
-    cpu = child_cpu()
-    t = time.perf_counter()
-    chunks = [(names[i:i + 64], str(out)) for i in range(0, len(names), 64)]
-    with ProcessPoolExecutor(os.cpu_count(), initializer=_s3_floor_init,
-                             initargs=(endpoint,)) as pool:
-        sum(pool.map(_s3_floor_chunk, chunks))
-    wall = time.perf_counter() - t
-    cpu = child_cpu() - cpu
-    shutil.rmtree(out, ignore_errors=True)
-    return wall, cpu
-
-
-def floor(root: Path, out: Path, literal: bool = False) -> tuple[float, float]:
-    """Wall and CPU seconds of the bare decode/rotate/resize/encode/write loop on all cores."""
-    out.mkdir(parents=True, exist_ok=True)
-    cpu = child_cpu()
-    t = time.perf_counter()
-    names = sorted(os.listdir(root / "cone_img"))
-    chunks = [(str(root), names[i:i + 64], str(out), literal) for i in range(0, len(names), 64)]
-    with ProcessPoolExecutor(os.cpu_count()) as pool:
-        sum(pool.map(_floor_chunk, chunks))
-    wall = time.perf_counter() - t
-    cpu = child_cpu() - cpu
+def floor(root: Path, out: Path, literal: bool = False, s3: str | None = None) -> tuple[float, float]:
+    """Wall and CPU seconds of bench/floor.py (the bare decode/rotate/resize/encode/write loop
+    on all cores), a program started like `conedata build`."""
+    cmd = [sys.executable, str(HERE / "floor.py"), str(root), str(out)]
+    cmd += ["--literal"] if literal else []
+    cmd += ["--s3", s3] if s3 else []
+    wall, _, cpu = run(cmd, sample=False)
     shutil.rmtree(out, ignore_errors=True)
     return wall, cpu
 
@@ -215,7 +135,7 @@ def _same_images(release: Path, floor_out: Path, root: Path, sample: int = 200) 
     floor_out.mkdir(parents=True, exist_ok=True)
     stems = sorted({n.rsplit("_r", 1)[0] for n in names})
     crops = {n.rsplit(".", 1)[0]: n for n in os.listdir(root / "cone_img")}
-    _floor_chunk((str(root), [crops[s] for s in stems], str(floor_out), False))
+    folder_chunk((str(root), [crops[s] for s in stems], str(floor_out), False))
     equal = sum((floor_out / n).read_bytes() == by_name[n].read_bytes() for n in names)
     shutil.rmtree(floor_out, ignore_errors=True)
     return f"{equal}/{len(names)} sampled images byte-identical to the build's"
@@ -320,10 +240,9 @@ def bench_s3(count: int) -> None:
         print(f"S3 store (SeaweedFS on loopback), {count} crops: upload {time.perf_counter() - t:.1f} s")
         out = Path(f"/tmp/conedata-bench-out-s3-{count}")
         floor_out = Path(f"/tmp/conedata-bench-floor-{count}")
-        names = sorted(os.listdir(root / "cone_img"))
         settle(out, floor_out)
         s3 = tree_cpu_of_weed(endpoint)
-        f, fcpu = floor_s3(endpoint, names, floor_out)
+        f, fcpu = floor(root, floor_out, s3=endpoint)
         s3_floor, s3 = tree_cpu_of_weed(endpoint) - s3, tree_cpu_of_weed(endpoint)
         settle(floor_out)
         wall, peak, cpu = run([CONEDATA, "build", "--store", "s3://bench/ds", "--endpoint-url",
