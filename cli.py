@@ -217,7 +217,7 @@ def report_cmd(store_url: str, endpoint_url: str | None, release: str | None, ou
 @click.option("--no-auth", is_flag=True, help="No logins, labelers type a name (loopback only).")
 @click.option("--workers", type=click.IntRange(1, 64), default=2, show_default=True)
 @click.option("--threads", type=click.IntRange(1, 256),
-              help="Threads per worker [default: 4 on a folder store, 16 on S3].")
+              help="Threads per worker [default: 2 on a folder store, 16 on S3].")
 @click.option("--access-log", is_flag=True, help="Log every request to stdout.")
 @click.option("--debug", is_flag=True, help="Flask's development server instead of gunicorn.")
 @clear_errors

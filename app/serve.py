@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import gc
+import socket
 import time
 from multiprocessing.sharedctypes import RawArray
 from pathlib import Path
 from typing import Any
 
 from gunicorn.app.base import BaseApplication
+from gunicorn.workers import gthread
 from gunicorn.workers.gthread import ThreadWorker
 
 from .auth import is_loopback, secret_key_for
@@ -27,6 +29,13 @@ REQUESTS_PER_CONNECTION = 100
 # A worker whose count is older than this (stopped, or frozen) is left out of the shares.
 STALE_SECONDS = 5.0
 HELD_BACK_POLL = 0.02
+# A new connection's first bytes may be late (a browser's speculative preconnect, a slow link):
+# gunicorn holds a thread up to 5 s for them before it leaves the socket to its poller, and a
+# worker has only a few threads. After this long, the poller waits for them instead.
+FIRST_DATA_WAIT = 0.05
+# Answers up to this size go to the kernel at once, so a labeler's slow download does not hold
+# a thread either (a crop is a few to a few hundred KB; Linux caps it at twice wmem_max).
+SEND_BUFFER = 1 << 20
 SLOTS = 256  # more than the workers of any reload (old and new run side by side for a while)
 
 
@@ -74,6 +83,9 @@ class Worker(ThreadWorker):  # type: ignore[misc]
         # A request makes thousands of short-lived objects and few cycles: the default
         # collection every 700 allocations cost 2.5% of the server's CPU [measured].
         gc.set_threshold(10_000, 10, 10)
+        gthread.DEFAULT_WORKER_DATA_TIMEOUT = FIRST_DATA_WAIT  # read by each handle()
+        for listener in self.sockets:  # accepted sockets inherit it
+            listener.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER)
         super().init_process()
 
     def handle_request(self, req: Any, conn: Any) -> Any:
@@ -105,10 +117,12 @@ class Worker(ThreadWorker):  # type: ignore[misc]
 
 
 def default_threads(store_url: str) -> int:
-    """Threads per worker: few on a folder, whose requests are CPU work that more threads only
-    queue for the GIL (p95 under 20 busy labelers 42-46 ms at 4, 48-55 at 8 [measured]); more on
-    S3, whose requests mostly wait on the network."""
-    return 16 if str(store_url).startswith("s3://") else 4
+    """Threads per worker: two on a folder, whose requests are CPU work that more threads only
+    queue for the GIL (p95 under 20 busy labelers 38 ms at 2, 51-54 at 4, 48-68 at 8, in
+    alternating runs [measured]); sixteen on S3, whose requests mostly wait on the network.
+    Few threads are enough because neither an idle connection nor a slow download holds one
+    (FIRST_DATA_WAIT, SEND_BUFFER)."""
+    return 16 if str(store_url).startswith("s3://") else 2
 
 
 class _Gunicorn(BaseApplication):  # type: ignore[misc]

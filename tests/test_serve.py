@@ -166,3 +166,24 @@ def test_workers_share_the_connections_and_close_each_after_100_requests(tmp_pat
         assert requests.get(url + "/api/template", timeout=10).status_code == 200
         for c in conns:
             c.close()
+
+
+def test_idle_connections_do_not_hold_the_threads(tmp_path: Path) -> None:
+    port = _port()
+    cmd = [str(BIN / "conedata"), "serve", "--store", str(tmp_path / "store"), "--no-auth",
+           "--port", str(port), "--workers", "2", "--threads", "1"]
+    with running(cmd, port, {"CONEDATA_SECRET_KEY": "serve-test-secret-0123456789abcdef"}) as url:
+        # Browsers open connections ahead and may send nothing on them for a while; here four,
+        # more than the server's two threads.
+        idle = [socket.create_connection(("127.0.0.1", port)) for _ in range(4)]
+        time.sleep(0.2)
+        t = time.monotonic()
+        for _ in range(5):
+            assert requests.get(url + "/api/template", timeout=10).status_code == 200
+        assert time.monotonic() - t < 2.0  # gunicorn's own wait for first bytes is 5 s
+        # A preconnected socket is still served when its request comes.
+        idle[0].sendall(b"GET /api/template HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+        idle[0].settimeout(10)
+        assert idle[0].recv(12) == b"HTTP/1.1 200"
+        for s in idle:
+            s.close()
