@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import hashlib
 import json
+import multiprocessing
+import os
 import struct
 from collections import Counter, deque
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import IO, Any, TypeVar
 
@@ -24,7 +26,7 @@ from pydantic import ValidationError
 from conedata import geometry
 from conedata.ledger import Ledger
 from conedata.schema import Annotation, bounds_problems, format_errors
-from conedata.storage import Store
+from conedata.storage import LocalStore, Store
 
 MIN_SIDE = 10  # Ultralytics and RektNet both drop crops under 10 px (toolkit-anchors.md §0)
 MAX_SIDE = 4096  # crops are 20-300 px; a bigger "crop" is a frame or a decompression bomb
@@ -374,6 +376,28 @@ def _image_check(store: Store, name: str) -> tuple[str, str | None, tuple[int, i
     return name, digest, (img.shape[1], img.shape[0]), None
 
 
+def _image_chunk(store: Store, names: list[str]) -> list[tuple[str, str | None, tuple[int, int] | None, Problem | None]]:
+    return [_image_check(store, n) for n in names]
+
+
+def _image_checks(store: Store, names: list[str], threads: int) -> Iterator[
+        tuple[str, str | None, tuple[int, int] | None, Problem | None]]:
+    """`_image_check` of each name, in order: on every core for a folder (decoding is CPU
+    work: threads kept 1.5 of 2 cores busy [measured]), on threads for S3 (network waits)."""
+    workers = os.cpu_count() or 1
+    if not isinstance(store, LocalStore) or workers < 2 or len(names) < 1000:
+        yield from bounded_map(lambda n: _image_check(store, n), names, threads)
+        return
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+        pending: deque[Future[list[Any]]] = deque()
+        for i in range(0, len(names), 256):
+            pending.append(pool.submit(_image_chunk, store, names[i:i + 256]))
+            if len(pending) > 2 * workers:
+                yield from pending.popleft().result()
+        while pending:
+            yield from pending.popleft().result()
+
+
 def validate(store: Store, *, threads: int = THREADS, progress: bool = False) -> dict[str, Any]:
     """Read every annotation and every image; the full report as a JSON-able dict."""
     from tqdm import tqdm
@@ -389,9 +413,9 @@ def validate(store: Store, *, threads: int = THREADS, progress: bool = False) ->
                  for n in sorted(too_big)]
     names = [n for n in result.images if n not in too_big]
     usable = warned = 0
-    checks = bounded_map(lambda n: _image_check(store, n), names, threads)
-    for name, digest, size, problem in tqdm(checks, total=len(names), desc="images", unit="img",
-                                            disable=not progress, leave=False):
+    for name, digest, size, problem in tqdm(_image_checks(store, names, threads), total=len(names),
+                                            desc="images", unit="img", disable=not progress,
+                                            leave=False):
         found = [problem] if problem else []
         dup = dups.see(name, digest) if digest else None
         if dup and not problem:

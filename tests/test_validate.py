@@ -80,3 +80,28 @@ def test_cli_strict_passes_on_a_clean_store(tmp_path) -> None:
 )
 def test_image_size_from_the_header(data, size) -> None:
     assert filters.image_size(data + b"\x00" * 16) == size
+
+
+def test_a_big_folder_is_checked_on_every_core_with_the_same_report(local_store, monkeypatch) -> None:
+    import cv2
+    import numpy as np
+
+    crops, _ = broken_store(local_store)  # truncated, not an image, duplicates, ...
+    rng = np.random.default_rng(0)
+    for i in range(1100):  # past the size where images are checked in worker processes
+        img = rng.integers(0, 255, (24, 24, 3), dtype=np.uint8)
+        local_store.put(f"cone_img/z{i:04d}.png", cv2.imencode(".png", img)[1].tobytes())
+    local_store.put("cone_img/z9999.png", local_store.read("cone_img/z0000.png"))  # same bytes
+    pools = []
+    monkeypatch.setattr("os.cpu_count", lambda: 2)  # whatever this machine has
+    real = filters.ProcessPoolExecutor
+    monkeypatch.setattr(filters, "ProcessPoolExecutor",
+                        lambda *a, **k: pools.append(1) or real(*a, **k))
+    pooled = filters.validate(local_store)
+    assert pools == [1]
+    monkeypatch.setattr("os.cpu_count", lambda: 1)  # threads only, as for a small store
+    threaded = filters.validate(local_store)
+    assert json.dumps(pooled) == json.dumps(threaded)
+    assert {"cone_img/z9999.png"} == {p["key"] for p in pooled["problems"]
+                                      if p["reason"] == "duplicate_image" and "z9" in p["key"]}
+    assert pooled["counts"]["unlabelled"] >= 1100
