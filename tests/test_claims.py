@@ -260,18 +260,21 @@ def http_drain(urls: list[str], threads: int) -> list[tuple[str, str]]:
     return got
 
 
+def shared_store(kind: str, tmp_path: Path,
+                 request: pytest.FixtureRequest) -> tuple[Store, str, str | None]:
+    """(store, its URL for `conedata serve`, S3 endpoint) of a fresh folder or SeaweedFS bucket."""
+    if kind == "local":
+        return LocalStore(tmp_path / "store"), str(tmp_path / "store"), None
+    endpoint = request.getfixturevalue("seaweed_endpoint")
+    bucket = f"srv-{os.getpid()}-{time.time_ns() % 10**12}"
+    s3_client(endpoint).create_bucket(Bucket=bucket)
+    return S3Store(s3_client(endpoint), bucket, "ds"), f"s3://{bucket}/ds", endpoint
+
+
 @pytest.mark.parametrize("kind", ["local", pytest.param("seaweedfs", marks=pytest.mark.s3real)])
 def test_two_servers_many_threads_never_share_a_crop(kind: str, tmp_path: Path,
                                                      request: pytest.FixtureRequest) -> None:
-    if kind == "local":
-        store: Store = LocalStore(tmp_path / "store")
-        url, endpoint = str(tmp_path / "store"), None
-    else:
-        endpoint = request.getfixturevalue("seaweed_endpoint")
-        bucket = f"race-{os.getpid()}-{int(time.time() * 1000) % 10**8}"
-        s3_client(endpoint).create_bucket(Bucket=bucket)
-        store = S3Store(s3_client(endpoint), bucket, "ds")
-        url = f"s3://{bucket}/ds"
+    store, url, endpoint = shared_store(kind, tmp_path, request)
     names = fill(store, 60)
     with serve(url, endpoint) as a, serve(url, endpoint) as b:
         got = http_drain([a, b], threads=16)
@@ -334,15 +337,7 @@ def test_claim_cleaner_survives_a_store_that_fails(local_store: LocalStore, monk
 @pytest.mark.parametrize("kind", ["local", pytest.param("seaweedfs", marks=pytest.mark.s3real)])
 def test_a_labeler_whose_requests_alternate_between_two_servers_saves_each_crop_once(
         kind: str, tmp_path: Path, request: pytest.FixtureRequest) -> None:
-    if kind == "local":
-        store: Store = LocalStore(tmp_path / "store")
-        url, endpoint = str(tmp_path / "store"), None
-    else:
-        endpoint = request.getfixturevalue("seaweed_endpoint")
-        bucket = f"alt-{os.getpid()}-{int(time.time() * 1000) % 10**8}"
-        s3_client(endpoint).create_bucket(Bucket=bucket)
-        store = S3Store(s3_client(endpoint), bucket, "ds")
-        url = f"s3://{bucket}/ds"
+    store, url, endpoint = shared_store(kind, tmp_path, request)
     names = fill(store, 8)
     with serve(url, endpoint) as a, serve(url, endpoint) as b:
         s = requests.Session()
