@@ -8,6 +8,7 @@ left out by design). The scan is the first step of `conedata build` and the whol
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import multiprocessing
@@ -15,7 +16,7 @@ import os
 import struct
 from collections import Counter, deque
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import IO, Any, TypeVar
 
@@ -129,10 +130,11 @@ R = TypeVar("R")
 
 def bounded_map(
     fn: Callable[[T], R], items: Iterable[T], threads: int = THREADS, window: int = 0,
-    pool: ThreadPoolExecutor | None = None,
+    pool: Executor | None = None,
 ) -> Iterator[R]:
-    """`map(fn, items)` on a thread pool, in order, with at most `window` results held. A
-    `pool` passed in is used and left running (its threads keep their store connections)."""
+    """`map(fn, items)` on a thread pool (or the `pool` passed), in order, with at most `window`
+    results held. A `pool` passed in is used and left running (its threads keep their store
+    connections)."""
     window = window or threads * 4
     if pool is None:
         with ThreadPoolExecutor(threads) as own:
@@ -388,14 +390,11 @@ def _image_checks(store: Store, names: list[str], threads: int) -> Iterator[
     if not isinstance(store, LocalStore) or workers < 2 or len(names) < 1000:
         yield from bounded_map(lambda n: _image_check(store, n), names, threads)
         return
+    chunks = (names[i:i + 256] for i in range(0, len(names), 256))
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
-        pending: deque[Future[list[Any]]] = deque()
-        for i in range(0, len(names), 256):
-            pending.append(pool.submit(_image_chunk, store, names[i:i + 256]))
-            if len(pending) > 2 * workers:
-                yield from pending.popleft().result()
-        while pending:
-            yield from pending.popleft().result()
+        for part in bounded_map(functools.partial(_image_chunk, store), chunks,
+                                window=2 * workers, pool=pool):
+            yield from part
 
 
 def validate(store: Store, *, threads: int = THREADS, progress: bool = False) -> dict[str, Any]:
