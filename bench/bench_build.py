@@ -32,6 +32,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE.parent / "tests"))
 
+from bench_app import s3_server_pids, tree_cpu  # noqa: E402
 from floor import folder_chunk  # noqa: E402
 
 from conedata import synth  # noqa: E402
@@ -241,13 +242,14 @@ def bench_s3(count: int) -> None:
         out = Path(f"/tmp/conedata-bench-out-s3-{count}")
         floor_out = Path(f"/tmp/conedata-bench-floor-{count}")
         settle(out, floor_out)
-        s3 = tree_cpu_of_weed(endpoint)
+        weed = s3_server_pids(endpoint)
+        before = tree_cpu(weed)
         f, fcpu = floor(root, floor_out, s3=endpoint)
-        s3_floor, s3 = tree_cpu_of_weed(endpoint) - s3, tree_cpu_of_weed(endpoint)
+        s3_floor, before = tree_cpu(weed) - before, tree_cpu(weed)
         settle(floor_out)
         wall, peak, cpu = run([CONEDATA, "build", "--store", "s3://bench/ds", "--endpoint-url",
                                endpoint, "--out", str(out), *FLAGS], env=env)
-        s3_build = tree_cpu_of_weed(endpoint) - s3
+        s3_build = tree_cpu(weed) - before
         print(f"  conedata build   {wall:6.1f} s wall {cpu:6.1f} s CPU   peak memory "
               f"{peak[1] / 2**20:4.0f} MB PSS ({peak[0] / 2**20:.0f} MB summed RSS); the S3 "
               f"server {s3_build:.1f} s CPU")
@@ -257,21 +259,6 @@ def bench_s3(count: int) -> None:
         print(f"  ratio            {wall / f:6.2f} wall {cpu / fcpu:6.2f} CPU   (the build reads "
               "two objects per crop, the annotation too)")
         shutil.rmtree(out, ignore_errors=True)
-
-
-def tree_cpu_of_weed(endpoint: str) -> float:
-    """CPU seconds the `weed` server behind `endpoint` has used since it started."""
-    flag = f"-s3.port={endpoint.rsplit(':', 1)[1]}".encode()
-    tick = os.sysconf("SC_CLK_TCK")
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                if flag in Path(f"/proc/{entry}/cmdline").read_bytes().split(b"\0"):
-                    fields = Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()
-                    return (int(fields[11]) + int(fields[12])) / tick
-            except OSError:
-                continue
-    return 0.0
 
 
 def main() -> None:
