@@ -21,7 +21,8 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
-from urllib.parse import quote, urlparse
+from urllib.parse import quote, unquote_plus, urlparse
+from xml.etree import ElementTree
 
 MAX_KEY_LENGTH = 1024
 # Enough for the app's worker threads and the pipeline's concurrent copies at once.
@@ -475,11 +476,17 @@ class S3Store:
     def _entries(self, prefix: str, start_after: str | None) -> Iterator[Entry]:
         from botocore.exceptions import BotoCoreError, ClientError
 
+        n = len(self.prefix)
+        fast = self._fast()
+        if fast is not None:
+            for key, size, etag in fast.entries(self.prefix + _check_prefix(prefix),
+                                                start_after and self.prefix + start_after):
+                yield Entry(key[n:], size, _norm_etag(etag))
+            return
         kwargs: dict[str, Any] = {"Bucket": self.bucket, "Prefix": self.prefix + _check_prefix(prefix)}
         if start_after:
             kwargs["StartAfter"] = self.prefix + start_after
         pages = self.client.get_paginator("list_objects_v2").paginate(**kwargs)
-        n = len(self.prefix)
         try:
             for page in pages:
                 for obj in page.get("Contents", []):
@@ -648,13 +655,16 @@ class _SignedClient:
             conn.close()
         self._local.conn = None
 
-    def send(self, method: str, key: str, headers: dict[str, str] | None = None,
-             body: bytes = b"") -> tuple[int, Any, bytes]:
-        """One signed request; (status, response headers, body)."""
+    def send(self, method: str, key: str | None, headers: dict[str, str] | None = None,
+             body: bytes = b"", query: str = "") -> tuple[int, Any, bytes]:
+        """One signed request on an object (or on the bucket, for key None, with a `query`
+        already encoded as SigV4 wants it); (status, response headers, body)."""
         from botocore.awsrequest import AWSRequest
 
         store = self.store
-        path = self.path + quote(store._key(key), safe="/~")
+        path = self.path + quote(store._key(key), safe="/~") if key is not None else self.path[:-1]
+        if query:
+            path += "?" + query
         req = AWSRequest(method=method, url=self.origin + path, data=body, headers=headers or {})
         self.signer.add_auth(req)
         signed = dict(req.headers.items())
@@ -679,6 +689,34 @@ class _SignedClient:
                 continue
             return resp.status, resp.msg, data
         raise AssertionError("unreachable")
+
+    def entries(self, prefix: str, start_after: str | None) -> Iterator[tuple[str, int, str | None]]:
+        """(full key, size, ETag) under `prefix` in key order, a ListObjectsV2 page at a time.
+
+        botocore's parser took 80 us of CPU per key listed (dateutil on every timestamp): 4 s
+        of a build's start on 50,000 keys [measured]; ElementTree's takes a few.
+        """
+        params = {"list-type": "2", "prefix": prefix, "encoding-type": "url"}
+        if start_after:
+            params["start-after"] = start_after
+        while True:
+            query = "&".join(f"{k}={quote(v, safe='-_.~')}" for k, v in sorted(params.items()))
+            status, _, body = self.send("GET", None, query=query)
+            self.check(prefix, status, body)
+            try:
+                root = ElementTree.fromstring(body)
+            except ElementTree.ParseError as e:
+                raise StoreUnavailable(f"S3 at {self.store.endpoint} answered a listing of "
+                                       f"{self.store.url} that is not XML: {e}") from e
+            ns = root.tag[:root.tag.find("}") + 1]  # "{...}" of S3's namespace, or none
+            for item in root.iterfind(f"{ns}Contents"):
+                # encoding-type=url, as boto3 asks: keys arrive %-encoded, '+' for a space
+                yield (unquote_plus(item.findtext(f"{ns}Key") or ""),
+                       int(item.findtext(f"{ns}Size") or 0), item.findtext(f"{ns}ETag"))
+            token = root.findtext(f"{ns}NextContinuationToken")
+            if root.findtext(f"{ns}IsTruncated") != "true" or not token:
+                return
+            params["continuation-token"] = token
 
     def check(self, key: str, status: int, data: bytes) -> None:
         """Nothing for a 2xx answer; the store error the S3 error answer means otherwise."""

@@ -158,6 +158,35 @@ def test_list_streams_past_one_page(store: Store) -> None:
     assert [keys[0], *it] == keys
 
 
+ODD_KEYS = ["cone_img/a b.jpg", "cone_img/a+b.jpg", "cone_img/100%.jpg", "cone_img/ü~(x).jpg",
+            'cone_img/"q",&<x>.jpg', "cone_img/a=b?c#d.jpg", "cone_img/日本.jpg"]
+
+
+def test_signed_listing_lists_what_boto3_lists(seaweed_store: S3Store, monkeypatch) -> None:
+    """Off AWS the listing is a plain signed request (botocore's parser cost 80 us a key): the
+    same keys, sizes and ETags, in the same order, for keys that need encoding too."""
+    for i, key in enumerate(ODD_KEYS):
+        seaweed_store.put(key, b"x" * i)
+    seaweed_store.put("annotations/a.json", b"{}")
+    with monkeypatch.context() as m:
+        m.setattr(seaweed_store.client, "get_paginator", None)  # not called on this path
+        fast = list(seaweed_store.entries("cone_img/"))
+        after = list(seaweed_store.list("cone_img/", start_after=sorted(ODD_KEYS)[2]))
+    assert sorted(e.key for e in fast) == sorted(ODD_KEYS)
+    assert {e.key: e.size for e in fast} == {k: i for i, k in enumerate(ODD_KEYS)}
+    monkeypatch.setattr(S3Store, "_fast", lambda self: None)  # boto3's paginator, as on AWS
+    assert list(seaweed_store.entries("cone_img/")) == fast
+    assert list(seaweed_store.list("cone_img/", start_after=sorted(ODD_KEYS)[2])) == after
+
+
+def test_signed_listing_of_garbage_is_a_store_error(seaweed_store: S3Store, monkeypatch) -> None:
+    signed = seaweed_store._fast()
+    assert signed is not None
+    monkeypatch.setattr(signed, "send", lambda *a, **k: (200, {}, b"<html>not a listing"))
+    with pytest.raises(StoreUnavailable, match="not XML"):
+        list(seaweed_store.list("cone_img/"))
+
+
 @pytest.mark.parametrize("key", BAD_KEYS, ids=repr)
 def test_bad_keys_refused(store: Store, key: str) -> None:
     with pytest.raises(InvalidKey):
