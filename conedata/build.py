@@ -49,7 +49,7 @@ from conedata.storage import LocalStore, S3Store, Store, s3_client, write_all
 
 MANIFEST_STAGE = ".manifest-files"  # manifest.json entries of the workers' files, staged
 INPUTS = "inputs.csv"
-CHUNK = 64  # crops per task: part of the release order, so never derived from --workers
+CHUNK = 128  # crops per task: part of the release order, so never derived from --workers
 KAGGLE_LICENSES = ("CC0-1.0", "CC-BY-4.0", "CC-BY-SA-4.0", "CC-BY-NC-SA-4.0", "ODbL-1.0",
                    "apache-2.0", "GPL-3.0", "copyright-authors", "other", "unknown")
 

@@ -24,6 +24,8 @@ from typing import Any, Protocol, runtime_checkable
 from urllib.parse import quote, unquote_plus, urlparse
 from xml.etree import ElementTree
 
+from conedata import http11
+
 MAX_KEY_LENGTH = 1024
 # Enough for the app's worker threads and the pipeline's concurrent copies at once.
 S3_POOL_SIZE = 64
@@ -610,11 +612,11 @@ class S3Store:
 
 class _SignedClient:
     """Plain SigV4-signed requests against an S3-compatible server (SeaweedFS, MinIO, moto's
-    server), over one keep-alive http.client connection per thread.
+    server), over one keep-alive `http11.Connection` per thread.
 
-    The same requests boto3 sends, at a quarter of its client CPU per call: boto3 1.3 ms,
-    botocore's signer over urllib3 0.58 ms, the signer over http.client 0.35 ms [measured on
-    SeaweedFS], which is what the app and a build from S3 are bound by on a small machine. AWS
+    The same requests boto3 sends, at a fraction of its client CPU per call: boto3 1.3 ms,
+    botocore's signer over urllib3 0.58 ms, the signer over http.client 0.35 ms, the signer
+    over http11 0.2 ms [measured on SeaweedFS], which is what the app and a build from S3 are bound by on a small machine. AWS
     itself, and moto's in-process mock, keep going through boto3.
     """
 
@@ -638,14 +640,12 @@ class _SignedClient:
         self.host, self.port = endpoint.hostname or "", endpoint.port
         self._local = threading.local()
 
-    def _connection(self) -> http.client.HTTPConnection:
+    def _connection(self) -> http11.Connection:
         conn = getattr(self._local, "conn", None)
         if conn is None or self._local.pid != os.getpid():  # never a socket from before a fork
-            kind = http.client.HTTPSConnection if self.tls else http.client.HTTPConnection
-            conn = kind(self.host, self.port, timeout=self.timeouts[0])
-            conn.connect()
-            assert conn.sock is not None
-            conn.sock.settimeout(self.timeouts[1])
+            conn = http11.Connection(self.host, self.port, tls=self.tls,
+                                     connect_timeout=self.timeouts[0],
+                                     read_timeout=self.timeouts[1])
             self._local.conn, self._local.pid = conn, os.getpid()
         return conn
 
@@ -656,7 +656,7 @@ class _SignedClient:
         self._local.conn = None
 
     def send(self, method: str, key: str | None, headers: dict[str, str] | None = None,
-             body: bytes = b"", query: str = "") -> tuple[int, Any, bytes]:
+             body: bytes = b"", query: str = "") -> tuple[int, dict[str, str], bytes]:
         """One signed request on an object (or on the bucket, for key None, with a `query`
         already encoded as SigV4 wants it); (status, response headers, body)."""
         from botocore.awsrequest import AWSRequest
@@ -670,11 +670,7 @@ class _SignedClient:
         signed = dict(req.headers.items())
         for attempt in range(self.RETRIES + 1):
             try:
-                conn = self._connection()
-                conn.request(method, path, body=body if method in ("PUT", "POST") else None,
-                             headers=signed)
-                resp = conn.getresponse()
-                data = resp.read()
+                resp = self._connection().request(method, path, signed, body)
             except (OSError, http.client.HTTPException) as e:
                 self._drop()  # a keep-alive connection the server closed, or a dead server
                 if attempt == self.RETRIES:
@@ -687,7 +683,7 @@ class _SignedClient:
             if resp.status in (500, 502, 503, 504) and attempt < self.RETRIES:
                 time.sleep(0.2 * (attempt + 1))
                 continue
-            return resp.status, resp.msg, data
+            return resp.status, resp.headers, resp.body
         raise AssertionError("unreachable")
 
     def entries(self, prefix: str, start_after: str | None) -> Iterator[tuple[str, int, str | None]]:

@@ -224,13 +224,13 @@ def test_signed_gets_read_what_boto3_reads(seaweed_store) -> None:
 
 def test_reader_threads_keep_their_s3_connections_across_chunks(seaweed_store, tmp_path,
                                                                  monkeypatch) -> None:
-    import http.client
+    from conedata import http11
 
     good_store(seaweed_store, 2 * CHUNK + 1)  # three chunks
     connects = []
-    real = http.client.HTTPConnection.connect
-    monkeypatch.setattr(http.client.HTTPConnection, "connect",
-                        lambda self: (connects.append(1), real(self))[1])
+    real = http11.Connection.__init__
+    monkeypatch.setattr(http11.Connection, "__init__",
+                        lambda self, *a, **k: (connects.append(1), real(self, *a, **k))[1])
     summary = build(seaweed_store, tmp_path / "r", BuildConfig(size=32, formats=("native",)),
                     workers=1)
     assert sum(summary.crops.values()) == 2 * CHUNK + 1
