@@ -1,9 +1,9 @@
 """One keep-alive HTTP/1.1 client connection, for the signed S3 requests of `conedata.storage`.
 
 http.client spent 190 us of CPU on each small S3 request beyond the socket's own 60 us (a
-buffered file object per response, headers through the email parser) [measured on
-SeaweedFS]: a quarter of the app's CPU per S3 request and of a build's per image read. This
-speaks just what those requests need: a request with a body of known length, and answers with
+buffered file object per response, headers through the email parser), this 55 us [measured on
+SeaweedFS]; the request as a whole costs 0.39 ms instead of 0.45 ms. This speaks just what
+those requests need: a request with a body of known length, and answers with
 Content-Length, chunked or read-to-close bodies, HEAD and 1xx/204/304 without one.
 """
 

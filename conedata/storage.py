@@ -615,9 +615,10 @@ class _SignedClient:
     server), over one keep-alive `http11.Connection` per thread.
 
     The same requests boto3 sends, at a fraction of its client CPU per call: boto3 1.3 ms,
-    botocore's signer over urllib3 0.58 ms, the signer over http.client 0.35 ms, the signer
-    over http11 0.2 ms [measured on SeaweedFS], which is what the app and a build from S3 are bound by on a small machine. AWS
-    itself, and moto's in-process mock, keep going through boto3.
+    botocore's signer over urllib3 0.58 ms, over http.client 0.45 ms, over http11 0.39 ms
+    (user + system CPU of a small GET) [measured on SeaweedFS], which is what the app and a
+    build from S3 are bound by on a small machine. AWS itself, and moto's in-process mock,
+    keep going through boto3.
     """
 
     RETRIES = 3  # as boto3's default: connection errors and 500/502/503/504
@@ -705,9 +706,10 @@ class _SignedClient:
                 raise StoreUnavailable(f"S3 at {self.store.endpoint} answered a listing of "
                                        f"{self.store.url} that is not XML: {e}") from e
             ns = root.tag[:root.tag.find("}") + 1]  # "{...}" of S3's namespace, or none
+            # As boto3 asks, keys come %-encoded ('+' a space), if the answer says it obliged.
+            decode = unquote_plus if root.findtext(f"{ns}EncodingType") == "url" else str
             for item in root.iterfind(f"{ns}Contents"):
-                # encoding-type=url, as boto3 asks: keys arrive %-encoded, '+' for a space
-                yield (unquote_plus(item.findtext(f"{ns}Key") or ""),
+                yield (decode(item.findtext(f"{ns}Key") or ""),
                        int(item.findtext(f"{ns}Size") or 0), item.findtext(f"{ns}ETag"))
             token = root.findtext(f"{ns}NextContinuationToken")
             if root.findtext(f"{ns}IsTruncated") != "true" or not token:

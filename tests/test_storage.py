@@ -179,6 +179,21 @@ def test_signed_listing_lists_what_boto3_lists(seaweed_store: S3Store, monkeypat
     assert list(seaweed_store.list("cone_img/", start_after=sorted(ODD_KEYS)[2])) == after
 
 
+@pytest.mark.parametrize("encoding, listed", [("<EncodingType>url</EncodingType>", "a b+c%.jpg"),
+                                             ("", "a+b%2Bc%25.jpg")])
+def test_signed_listing_decodes_keys_only_when_told(seaweed_store: S3Store, monkeypatch,
+                                                    encoding: str, listed: str) -> None:
+    """A server that ignores encoding-type=url sends keys as they are: nothing to decode."""
+    signed = seaweed_store._fast()
+    assert signed is not None
+    page = (f'<ListBucketResult xmlns="http://s3.amazonaws.com/doc/2006-03-01/">{encoding}'
+            f"<IsTruncated>false</IsTruncated><Contents><Key>ds/cone_img/a+b%2Bc%25.jpg</Key>"
+            f"<Size>7</Size><ETag>&quot;e&quot;</ETag></Contents></ListBucketResult>").encode()
+    monkeypatch.setattr(signed, "send", lambda *a, **k: (200, {}, page))
+    assert [(e.key, e.size, e.etag) for e in seaweed_store.entries("cone_img/")] == [
+        (f"cone_img/{listed}", 7, "e")]
+
+
 def test_signed_listing_of_garbage_is_a_store_error(seaweed_store: S3Store, monkeypatch) -> None:
     signed = seaweed_store._fast()
     assert signed is not None
