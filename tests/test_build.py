@@ -149,6 +149,32 @@ def test_drop_warnings_drops_implausible_geometry(local_store, tmp_path) -> None
     assert c.name not in {r["crop"] for r in all_rows(tmp_path / "drop")}
 
 
+def test_checks_go_by_the_decoded_size_of_an_exif_rotated_jpeg(local_store, tmp_path) -> None:
+    """A JPEG with EXIF orientation 6 has width and height swapped in its header; the decoder
+    turns it upright, and the checks (done early by the header's size) go by the decoded one."""
+    import io
+
+    import cv2
+    import numpy as np
+    from PIL import Image
+
+    from conedata.filters import image_size
+
+    crops = good_store(local_store, 6)
+    c = next(c for c in crops if c.width != c.height)
+    upright = cv2.imdecode(np.frombuffer(c.data, np.uint8), cv2.IMREAD_COLOR)
+    stored = cv2.cvtColor(cv2.rotate(upright, cv2.ROTATE_90_COUNTERCLOCKWISE), cv2.COLOR_BGR2RGB)
+    exif = Image.Exif()
+    exif[0x0112] = 6  # shown rotated 90 degrees clockwise: upright again
+    buf = io.BytesIO()
+    Image.fromarray(stored).save(buf, "JPEG", quality=95, exif=exif.tobytes())
+    assert image_size(buf.getvalue()) == (c.height, c.width)
+    local_store.put(image_key(c.name), buf.getvalue())
+    summary = build(local_store, tmp_path / "r", BuildConfig(size=32, formats=("native",)))
+    assert sum(summary.crops.values()) == 6 and not summary.dropped
+    assert c.name in {r["crop"] for r in all_rows(tmp_path / "r")}
+
+
 def test_jitter_mirror_and_rotations_multiply_outputs(local_store, tmp_path) -> None:
     good_store(local_store, 12)
     cfg = BuildConfig(size=0, formats=("native",), crop_jitter=0.2, crop_variants=2, mirror=True,
