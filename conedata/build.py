@@ -354,8 +354,8 @@ def process_chunk(task: Task, store: Store | None = None) -> ChunkOut:
             continue
         h, w = img.shape[:2]
         res.size = (w, h)
-        size, found = checked.get(i, (None, None))
-        errors, warnings = found if found and size == (w, h) else filters.check_crop(crop, w, h)
+        early = checked.get(i)
+        errors, warnings = early[1] if early and early[0] == (w, h) else filters.check_crop(crop, w, h)
         res.problems += errors + warnings
         if errors or (warnings and cfg.drop == "warnings"):
             continue
