@@ -598,11 +598,15 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
         bar.update(len(chunk.crops))
         drop, groups, problems = set(), set(), []
         with ledger.transaction():  # the chunk's digests, groups and problems: one commit
-            for i, (item, done) in enumerate(zip(task.items, chunk.crops, strict=True)):
+            # Bytes only count for crops without errors: a broken one keeps no name.
+            hashed = [i for i, done in enumerate(chunk.crops) if done.digest and not any(
+                p.severity == "error" for p in done.problems)]
+            dup_of = dict(zip(hashed, dups.see_all(
+                [(task.items[i].name, chunk.crops[i].digest) for i in hashed]), strict=True))
+            for i, done in enumerate(chunk.crops):
                 if done.status:
                     summary.statuses[done.status] = summary.statuses.get(done.status, 0) + 1
-                dup = dups.see(item.name, done.digest) if done.digest and not any(
-                    p.severity == "error" for p in done.problems) else None
+                dup = dup_of.get(i)
                 if dup:
                     drop.add(i)
                     for rel in done.files:

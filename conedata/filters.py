@@ -15,7 +15,7 @@ import multiprocessing
 import os
 import struct
 from collections import Counter, deque
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import IO, Any, TypeVar
@@ -357,13 +357,17 @@ class Duplicates:
         self.ledger = ledger  # kept there instead of in memory
 
     def see(self, name: str, digest: str | bytes) -> Problem | None:
+        return self.see_all([(name, digest)])[0]
+
+    def see_all(self, crops: Sequence[tuple[str, str | bytes]]) -> list[Problem | None]:
+        """For each (name, digest) in order: the duplicate problem, or None for the first."""
         if self.ledger is not None:
-            kept = self.ledger.first_with(digest, name)
+            kept = self.ledger.first_with([(d, n) for n, d in crops])
         else:
-            kept = self.first.setdefault(digest, name)
-        if kept == name:
-            return None
-        return Problem("duplicate_image", f"cone_img/{name}", f"same bytes as cone_img/{kept}")
+            kept = [self.first.setdefault(d, n) for n, d in crops]
+        return [None if k == n else
+                Problem("duplicate_image", f"cone_img/{n}", f"same bytes as cone_img/{k}")
+                for (n, _), k in zip(crops, kept, strict=True)]
 
 
 def _image_check(store: Store, name: str) -> tuple[str, str | None, tuple[int, int] | None, Problem | None]:

@@ -62,22 +62,36 @@ def test_annotated_comes_in_sorted_order(names: list[str]) -> None:
 def test_the_first_name_keeps_the_digest_across_transactions() -> None:
     ledger = Ledger()
     with ledger.transaction():
-        assert ledger.first_with(b"d1", "a.jpg") == "a.jpg"
-        assert ledger.first_with(b"d1", "b.jpg") == "a.jpg"
-    assert ledger.first_with(b"d1", "c.jpg") == "a.jpg"
-    assert ledger.first_with("d2", "c.jpg") == "c.jpg"  # a hex digest as text works too
+        assert ledger.first_with([(b"d1", "a.jpg")]) == ["a.jpg"]
+        assert ledger.first_with([(b"d1", "b.jpg")]) == ["a.jpg"]
+    assert ledger.first_with([(b"d1", "c.jpg")]) == ["a.jpg"]
+    assert ledger.first_with([("d2", "c.jpg")]) == ["c.jpg"]  # a hex digest as text works too
     dups = filters.Duplicates(ledger)
     again = dups.see("d.jpg", b"d1")
     assert again is not None and "cone_img/a.jpg" in again.message
     assert dups.see("a.jpg", b"d1") is None
 
 
+@pytest.mark.parametrize("with_ledger", [True, False])
+def test_a_batch_keeps_the_first_of_its_own_duplicates_in_order(with_ledger: bool) -> None:
+    dups = filters.Duplicates(Ledger() if with_ledger else None)
+    assert dups.see("z.jpg", b"old") is None
+    # 1,200 crops (more than one lookup's worth of parameters), every third a repeat
+    crops = [(f"c{i:04d}.jpg", b"d%d" % (i // 3)) for i in range(1200)] + [("y.jpg", b"old")]
+    found = dups.see_all(crops)
+    assert [p is None for p in found[:6]] == [True, False, False, True, False, False]
+    assert found[1] is not None and found[1].key == "cone_img/c0001.jpg"
+    assert "same bytes as cone_img/c0000.jpg" in found[1].message
+    assert sum(p is None for p in found) == 400
+    assert found[-1] is not None and "cone_img/z.jpg" in found[-1].message
+
+
 def test_a_failed_transaction_leaves_nothing() -> None:
     ledger = Ledger()
     with pytest.raises(RuntimeError), ledger.transaction():
-        ledger.first_with(b"d1", "a.jpg")
+        ledger.first_with([(b"d1", "a.jpg")])
         raise RuntimeError("the chunk failed")
-    assert ledger.first_with(b"d1", "b.jpg") == "b.jpg"
+    assert ledger.first_with([(b"d1", "b.jpg")]) == ["b.jpg"]
 
 
 def test_a_listing_that_fails_midway_adds_nothing() -> None:
