@@ -115,7 +115,10 @@ class Ledger:
         name itself if they are new. One insert and one lookup per batch: a statement per crop
         was a tenth of the build's main-process CPU [measured]."""
         rows = [(d if isinstance(d, bytes) else d.encode(), n) for d, n in pairs]
+        before = self.db.total_changes
         self.db.executemany("INSERT OR IGNORE INTO digest VALUES (?, ?)", rows)
+        if self.db.total_changes - before == len(rows):
+            return [n for _, n in rows]  # all bytes new (ignored rows are no changes): no lookup
         first: dict[bytes, str] = {}
         for i in range(0, len(rows), 500):  # under SQLite's limit of bound parameters
             keys = list({d: None for d, _ in rows[i:i + 500]})
