@@ -123,7 +123,7 @@ def validate(store_url: str, endpoint_url: str | None, json_path: str | None, st
 @click.option("--license", "license_", help="Kaggle license name. [CC-BY-4.0]")
 @click.option("--archive", type=click.Choice(["zip"]), help="Also write <out>.zip.")
 @click.option("--workers", type=click.IntRange(0, 256), default=0, help="Processes; 0 = all cores.")
-@click.option("--overwrite", is_flag=True, help="Replace an existing release folder.")
+@click.option("--overwrite", is_flag=True, help="Replace the release already in --out (never a folder that is not a release).")
 @clear_errors
 def build(store_url: str, endpoint_url: str | None, out: str, config_file: str | None,
           workers: int, overwrite: bool, license_: str | None, **settings: Any) -> None:

@@ -498,6 +498,7 @@ class Summary:
     statuses: dict[str, int] = field(default_factory=dict)
     errors: int = 0
     zip: str | None = None
+    leftover: str | None = None  # the replaced release, if it could not be deleted
 
     def realised(self) -> dict[str, float]:
         total = sum(self.crops.values()) or 1
@@ -516,6 +517,8 @@ class Summary:
             if counts:
                 lines.append(f"{title}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
         lines.append(f"release: {self.out}" + (f"  zip: {self.zip}" if self.zip else ""))
+        if self.leftover:
+            lines.append(f"the release it replaced could not be deleted: {self.leftover}")
         return "\n".join(lines)
 
 
@@ -527,17 +530,20 @@ def build(store: Store, out: str | os.PathLike[str], cfg: BuildConfig, *, worker
     cfg.check()
     workers = workers or os.cpu_count() or 1
     out = Path(out).resolve()
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
-        raise BuildError(f"{out} exists and is not empty (use --overwrite to replace it)")
+    _check_out(out, store, overwrite)
     stage = out.with_name(out.name + ".partial")
     shutil.rmtree(stage, ignore_errors=True)
     stage.mkdir(parents=True)
+    old: Path | None = None
     with _fewer_collections():
         pool = _pool(store, workers)
         try:
             summary = _build(store, out, stage, cfg, workers, pool, progress, tqdm)
             if out.exists():
-                shutil.rmtree(out)
+                # Moved aside (onto an empty folder of its own), so the new release is in
+                # place before the old one is gone.
+                old = Path(tempfile.mkdtemp(prefix=f".{out.name}.replaced-", dir=out.parent))
+                os.replace(out, old)
             os.replace(stage, out)
         except BaseException:
             shutil.rmtree(stage, ignore_errors=True)
@@ -545,12 +551,56 @@ def build(store: Store, out: str | os.PathLike[str], cfg: BuildConfig, *, worker
         finally:
             if pool is not None:
                 pool.shutdown(cancel_futures=True)
+    if old is not None:
+        try:
+            remove_tree(old)
+        except OSError as e:
+            summary.leftover = f"{old} ({e})"
     if cfg.archive == "zip":
         files = [str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()]
         target = out.with_name(out.name + ".zip")
         export.write_zip(out, target, files)
         summary.zip = str(target)
     return summary
+
+
+def _check_out(out: Path, store: Store, overwrite: bool) -> None:
+    """Refuse an output folder whose replacing could lose anything but an earlier release."""
+    if out.exists() and not out.is_dir():
+        raise BuildError(f"{out} is a file, not a folder")
+    if isinstance(store, LocalStore) and store.root.is_relative_to(out):
+        raise BuildError(f"{out} holds the store {store.root}: choose another --out")
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    if not overwrite:
+        raise BuildError(f"{out} exists and is not empty (use --overwrite to replace a release)")
+    if not is_release(out):
+        raise BuildError(f"{out} is not a conedata release (no manifest.json of ours in it), so "
+                         "--overwrite leaves it alone: choose a new or empty folder")
+
+
+def is_release(folder: Path) -> bool:
+    """Whether `folder` holds a release this tool built (its manifest names the tool)."""
+    try:
+        with open(folder / "manifest.json", "rb") as f:
+            head = f.read(1 << 16)  # the manifest of a big release is tens of MB; the head says
+    except OSError:
+        return False
+    return b'\n  "tool": "conedata ' in head
+
+
+def remove_tree(root: Path, threads: int = 8) -> None:
+    """Delete a folder like `shutil.rmtree` (symlinks are removed, never followed), unlinking
+    each folder's files on threads: where the disk is mounted with `discard`, as here, an
+    unlink waits ~0.1 ms for the device [measured: 115 us a file alone, 55 on threads], 12 s
+    for a release of 100,000 crops."""
+    with ThreadPoolExecutor(threads) as pool:
+        for folder, dirs, files in os.walk(root, topdown=False):
+            links = [d for d in dirs if os.path.islink(os.path.join(folder, d))]
+            names = [os.path.join(folder, n) for n in files + links]
+            for i in range(0, len(names), 4096):  # a folder at a time, in bounded batches
+                list(pool.map(os.unlink, names[i:i + 4096], chunksize=256))
+            os.rmdir(folder)
 
 
 def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,

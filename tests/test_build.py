@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -194,10 +195,63 @@ def test_existing_release_is_not_overwritten_by_accident(local_store, tmp_path) 
     (tmp_path / "r/keep.txt").write_text("mine")
     with pytest.raises(BuildError, match="not empty"):
         build(local_store, tmp_path / "r", FAST)
+    # --overwrite replaces a release, never a folder of something else
+    with pytest.raises(BuildError, match="not a conedata release"):
+        build(local_store, tmp_path / "r", FAST, overwrite=True)
     assert (tmp_path / "r/keep.txt").read_text() == "mine"
-    build(local_store, tmp_path / "r", FAST, overwrite=True)
-    assert not (tmp_path / "r/keep.txt").exists() and (tmp_path / "r/manifest.json").exists()
     assert not (tmp_path / "r.partial").exists()
+
+
+def test_overwrite_replaces_an_earlier_release_and_nothing_it_links_to(local_store,
+                                                                      tmp_path) -> None:
+    good_store(local_store, 3)
+    build(local_store, tmp_path / "r", FAST)
+    outside = tmp_path / "outside"
+    (outside / "sub").mkdir(parents=True)
+    (outside / "sub/precious.txt").write_text("keep")
+    (tmp_path / "r/native/link").symlink_to(outside)  # a folder symlink inside the old release
+    (tmp_path / "r/native/file-link").symlink_to(outside / "sub/precious.txt")
+    (tmp_path / "r/stale.txt").write_text("from the old release")
+    summary = build(local_store, tmp_path / "r", FAST, overwrite=True)
+    assert (outside / "sub/precious.txt").read_text() == "keep"
+    assert not (tmp_path / "r/stale.txt").exists() and (tmp_path / "r/manifest.json").exists()
+    assert not (tmp_path / "r/native/link").exists()
+    assert summary.leftover is None
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["outside", "r", "store"]
+
+
+def test_a_replaced_release_that_cannot_be_deleted_is_reported(local_store, tmp_path,
+                                                                monkeypatch) -> None:
+    good_store(local_store, 3)
+    build(local_store, tmp_path / "r", FAST)
+    (tmp_path / "r/stuck.txt").write_text("x")
+    real_unlink = os.unlink
+
+    def unlink(path: str, *args: object, **kwargs: object) -> None:
+        if str(path).endswith("stuck.txt"):
+            raise PermissionError(13, "Permission denied", path)
+        real_unlink(path, *args, **kwargs)
+
+    monkeypatch.setattr(os, "unlink", unlink)
+    summary = build(local_store, tmp_path / "r", FAST, overwrite=True)
+    assert (tmp_path / "r/manifest.json").exists() and not (tmp_path / "r/stuck.txt").exists()
+    assert summary.leftover and "Permission denied" in summary.leftover
+    left = Path(summary.leftover.split(" (")[0])
+    assert (left / "stuck.txt").exists() and left.parent == tmp_path
+    assert "could not be deleted" in summary.table()
+
+
+@pytest.mark.parametrize("where", ["file", "store", "store parent"])
+def test_an_output_that_would_lose_data_is_refused(local_store, tmp_path, where) -> None:
+    good_store(local_store, 3)
+    root = Path(local_store.root)
+    out = {"file": tmp_path / "f", "store": root, "store parent": root.parent}[where]
+    if where == "file":
+        out.write_text("not a folder")
+    before = sorted(str(p) for p in tmp_path.rglob("*"))
+    with pytest.raises(BuildError, match="is a file|holds the store"):
+        build(local_store, out, FAST, overwrite=True)
+    assert sorted(str(p) for p in tmp_path.rglob("*")) == before
 
 
 @pytest.mark.parametrize(
