@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from conedata.schema import CONE_COLORS, CropInfo, crop_info_key, image_key
-from conedata.storage import Store
+from conedata.storage import PreconditionFailed, Store
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")
 # FSOCO's class titles; YOLO exports number them in this order unless told otherwise.
@@ -48,12 +48,17 @@ class CropStats:
     empty: int = 0
     unlabelled_frames: int = 0
     unknown_class: int = 0
+    unchanged: int = 0  # already in the store with the same bytes (a re-run)
+    kept: int = 0  # in the store with other bytes: never replaced
     problems: list[str] = field(default_factory=list)
 
     def summary(self) -> str:
         text = (f"{self.frames} frames -> {self.crops} crops; {self.clipped} boxes clipped to the "
                 f"frame, {self.empty} empty boxes skipped, {self.unlabelled_frames} frames "
                 f"without labels, {self.unknown_class} boxes of unknown class (unknown_cone)")
+        if self.unchanged or self.kept:
+            text += (f"; {self.unchanged} crops already in the store, {self.kept} in the store "
+                     "with other pixels and left as they were")
         if self.problems:
             text += "\n" + "\n".join(f"  {p}" for p in self.problems[:20])
         return text
@@ -175,10 +180,21 @@ def crop_frames(root: str | Path, labels: str, store: Store, *, pad: float = 0.1
             if not ok:
                 stats.problems.append(f"{frame}: cannot encode crop {i}")
                 continue
-            store.put(image_key(name), enc.tobytes())
+            data = enc.tobytes()
+            try:
+                # Never over a crop already there: its annotation was made on its pixels.
+                store.put(image_key(name), data, if_none_match=True)
+                stats.crops += 1
+            except PreconditionFailed:
+                if store.read(image_key(name)) != data:
+                    stats.kept += 1
+                    stats.problems.append(
+                        f"{image_key(name)} is already in the store with other pixels (another "
+                        f"--pad, frame or box order?): left as it was; delete it to crop it again")
+                    continue
+                stats.unchanged += 1
             info = CropInfo(source=frame.stem, color=box.color, frame=frame.name,
                             box=(x0, y0, x1, y1), frame_size=(width, height),
                             truncated=box.truncated or bool(clipped))
             store.put(crop_info_key(name), info.to_json())
-            stats.crops += 1
     return stats

@@ -53,6 +53,22 @@ def test_yolo_frames_become_padded_clipped_crops(tmp_path) -> None:
     assert json.loads(store.get("crops/amz_001_3.png.json")[0])["color"] == "unknown_cone"
 
 
+def test_a_rerun_never_replaces_a_crop_with_other_pixels(store, tmp_path) -> None:
+    frame(tmp_path / "frames/amz_001.png")
+    (tmp_path / "frames/amz_001.txt").write_text(
+        yolo_line(1, 100, 50, 140, 110) + "\n" + yolo_line(0, 200, 60, 230, 120) + "\n")
+    first = crop_frames(tmp_path / "frames", "yolo", store, pad=0.1)
+    assert first.crops == 2 and first.unchanged == first.kept == 0
+    before = {k: store.get(k)[0] for k in store.list("")}
+    again = crop_frames(tmp_path / "frames", "yolo", store, pad=0.1)  # resumed or repeated
+    assert (again.crops, again.unchanged, again.kept, again.problems) == (0, 2, 0, [])
+    wider = crop_frames(tmp_path / "frames", "yolo", store, pad=0.3)  # labelled on the old ones
+    assert (wider.crops, wider.unchanged, wider.kept) == (0, 0, 2)
+    assert "cone_img/amz_001_0.png is already in the store with other pixels" in wider.problems[0]
+    assert "left as they were" in wider.summary()
+    assert {k: store.get(k)[0] for k in store.list("")} == before
+
+
 def test_ultralytics_layout_finds_labels_under_labels(tmp_path) -> None:
     frame(tmp_path / "ds/images/train/f1.jpg")
     (tmp_path / "ds/labels/train").mkdir(parents=True)
