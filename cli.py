@@ -146,7 +146,8 @@ def build(store_url: str, endpoint_url: str | None, out: str, config_file: str |
 @clear_errors
 def copy_cmd(src: str, dst: str, endpoint_url: str | None, dst_endpoint_url: str | None,
              prefix: str) -> None:
-    """Copy store SRC to store DST (folder or s3://), skipping identical objects."""
+    """Copy store SRC to store DST (folder or s3://), skipping identical objects; what differs
+    in DST is replaced only if that loses nothing (never a crop's pixels or newer labels)."""
     from tqdm import tqdm
 
     from conedata.copy import copy
@@ -155,7 +156,11 @@ def copy_cmd(src: str, dst: str, endpoint_url: str | None, dst_endpoint_url: str
     source = open_store(src, endpoint_url)
     target = open_store(dst, dst_endpoint_url or endpoint_url)
     with tqdm(desc="copy", unit="obj") as bar:
-        result = copy(source, target, prefix=prefix, progress=bar.update)
+        def listed(n: int) -> None:
+            bar.total = n
+            bar.refresh()
+
+        result = copy(source, target, prefix=prefix, progress=bar.update, listed=listed)
     click.echo(result.summary())
     if result.failed:
         raise SystemExit(1)

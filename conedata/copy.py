@@ -3,16 +3,23 @@
 Re-running a copy resumes it: an object whose destination has the same size and the same MD5
 (S3's ETag of a single-part upload, or the MD5 of the local file) is skipped. Every write is
 atomic on both kinds of store, so an interrupted copy leaves only whole objects behind.
+
+An object that differs in the destination is replaced only where that loses nothing: never a
+crop's pixels (annotations were made on them), never an annotation at least as new as the
+source's (labelers may have saved it there since), and only if it did not change meanwhile
+(`If-Match`). What is left is listed as kept.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from conedata.filters import bounded_map
-from conedata.storage import Entry, LocalStore, Store, StoreError
+from conedata.schema import SchemaError, parse_annotation
+from conedata.storage import Entry, LocalStore, NotFound, PreconditionFailed, Store, StoreError
 
 # Short-lived labelling claims and the app's index snapshot (a cache the app rebuilds from the
 # annotations) are not part of the dataset.
@@ -28,10 +35,14 @@ class CopyResult:
     skipped: int = 0
     bytes: int = 0
     failed: list[tuple[str, str]] = field(default_factory=list)
+    kept: list[tuple[str, str]] = field(default_factory=list)  # differ in dst, left: (key, why)
 
     def summary(self) -> str:
         mb = self.bytes / 2**20
         text = f"copied {self.copied} objects ({mb:.1f} MB), skipped {self.skipped} already identical"
+        if self.kept:
+            text += (f", kept {len(self.kept)} that differ in the destination:\n"
+                     + "\n".join(f"  {k}: {why}" for k, why in self.kept[:20]))
         if self.failed:
             text += f", {len(self.failed)} FAILED:\n" + "\n".join(f"  {k}: {e}" for k, e in self.failed[:20])
         return text
@@ -70,10 +81,14 @@ def identical(src: Store, dst: Store, entry: Entry, have: Entry | None) -> bool:
 
 
 def copy(src: Store, dst: Store, *, prefix: str = "", threads: int = THREADS,
-         progress: Callable[[int], None] | None = None) -> CopyResult:
-    """Copy every object under `prefix` from src to dst (claims and the index snapshot excluded)."""
+         progress: Callable[[int], None] | None = None,
+         listed: Callable[[int], None] | None = None) -> CopyResult:
+    """Copy every object under `prefix` from src to dst (claims and the index snapshot excluded);
+    `listed(n)` is told how many objects there are to look at, `progress(1)` after each."""
     existing = {e.key: e for e in dst.entries(prefix)}
     entries = [e for e in src.entries(prefix) if not e.key.startswith(SKIP_PREFIXES)]
+    if listed:
+        listed(len(entries))
     result = CopyResult()
 
     def one(entry: Entry) -> tuple[str, int]:
@@ -81,8 +96,25 @@ def copy(src: Store, dst: Store, *, prefix: str = "", threads: int = THREADS,
             if identical(src, dst, entry, existing.get(entry.key)):
                 return "skipped", 0
             data, _ = src.get(entry.key)
-            dst.put(entry.key, data)
-            return "copied", len(data)
+            listed = entry.key in existing
+            for _ in range(3):  # the destination may change under us; then look again
+                have: bytes | None = None
+                etag: str | None = None
+                if listed:  # not listed: created below only if it is still not there
+                    with contextlib.suppress(NotFound):
+                        have, etag = dst.get(entry.key)
+                listed = True
+                if have == data:
+                    return "skipped", 0
+                why = None if have is None else keeps(entry.key, data, have)
+                if why:
+                    return f"kept:{why}", 0
+                try:
+                    dst.put(entry.key, data, if_match=etag, if_none_match=have is None)
+                    return "copied", len(data)
+                except PreconditionFailed:
+                    continue
+            return "kept:it changed in the destination while being copied", 0
         except StoreError as e:
             return f"failed:{e}", 0
 
@@ -94,6 +126,27 @@ def copy(src: Store, dst: Store, *, prefix: str = "", threads: int = THREADS,
             result.bytes += size
         elif what == "skipped":
             result.skipped += 1
+        elif what.startswith("kept:"):
+            result.kept.append((entry.key, what[len("kept:"):]))
         else:
             result.failed.append((entry.key, what.split(":", 1)[1]))
     return result
+
+
+def keeps(key: str, new: bytes, old: bytes) -> str | None:
+    """Why the destination's `old` bytes of `key` must not be replaced by `new`, if they must not."""
+    if key.startswith("cone_img/"):
+        return "a crop with other pixels (its annotation was made on them); delete it to replace it"
+    if key.startswith("annotations/"):
+        try:
+            have = parse_annotation(old)
+        except SchemaError:
+            return None  # not a labeler's work: no save of the app writes an invalid annotation
+        try:
+            revision = parse_annotation(new).revision
+        except SchemaError:
+            return "the source's annotation is not valid"
+        if have.revision >= revision:
+            return (f"revision {have.revision} here, {revision} in the source: saved here since "
+                    f"(by {have.labeler or 'someone'})")
+    return None

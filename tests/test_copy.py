@@ -10,6 +10,7 @@ from pipeline_data import good_store
 
 from cli import main
 from conedata.copy import copy
+from conedata.schema import annotation_key, image_key, parse_annotation
 from conedata.storage import LocalStore, S3Store, s3_client
 
 
@@ -46,9 +47,67 @@ def test_resume_copies_only_what_is_missing_or_changed(tmp_path) -> None:
     data = bytearray(dst.get(key2)[0])
     data[-3] ^= 0xFF  # same size, different bytes
     dst.put(key2, bytes(data))
-    res = copy(src, dst)
+    told, ticks = [], []
+    res = copy(src, dst, listed=told.append, progress=ticks.append)
     assert res.copied == 3 and res.skipped == 17
+    assert told == [20] and ticks == [1] * 20  # a progress bar with its total
     assert contents(src) == contents(dst)
+
+
+def _bumped(store, key: str, **changes) -> bytes:
+    """The annotation at `key` saved once more (the next revision), with `changes`."""
+    ann = parse_annotation(store.get(key)[0])
+    return ann.model_copy(update={"revision": ann.revision + 1, **changes}).to_json()
+
+
+@pytest.mark.parametrize("kind", ["local", "seaweed"])
+def test_copy_never_replaces_newer_work_or_a_crops_pixels(kind, request, tmp_path) -> None:
+    src = LocalStore(tmp_path / "src")
+    dst = LocalStore(tmp_path / "dst") if kind == "local" else request.getfixturevalue(
+        "seaweed_store")
+    names = [c.name for c in good_store(src, 4)]
+    copy(src, dst)
+    a0, a1, a3 = (annotation_key(names[i]) for i in (0, 1, 3))
+    mine = _bumped(dst, a0, labeler="ana")  # saved in the bucket after the first copy
+    dst.put(a0, mine)
+    newer = _bumped(src, a1, labeler="ben")  # corrected in the source since
+    src.put(a1, newer)
+    other_pixels = bytes(src.get(image_key(names[2]))[0][:-2]) + b"\x00\xd9"
+    old_pixels = dst.get(image_key(names[2]))[0]
+    src.put(image_key(names[2]), other_pixels)
+    dst.put(a3, b"{not json")  # no save of the app writes this
+    src.put(a0, _bumped(src, a0, labeler="carl"))  # one edit here too: as new, not newer
+    res = copy(src, dst)
+    assert (res.copied, res.skipped, not res.failed) == (2, 4, True)
+    assert dict(res.kept).keys() == {a0, image_key(names[2])}
+    assert "revision 2 here, 2 in the source" in dict(res.kept)[a0]
+    assert dst.get(a0)[0] == mine and dst.get(image_key(names[2]))[0] == old_pixels
+    assert dst.get(a1)[0] == newer and dst.get(a3)[0] == src.get(a3)[0]
+    assert "kept 2 that differ in the destination" in res.summary()
+
+
+@pytest.mark.parametrize("kind", ["local", "seaweed"])
+def test_a_save_that_lands_during_the_copy_is_not_overwritten(kind, request, tmp_path) -> None:
+    src = LocalStore(tmp_path / "src")
+    dst = LocalStore(tmp_path / "dst") if kind == "local" else request.getfixturevalue(
+        "seaweed_store")
+    name = good_store(src, 1)[0].name
+    key = annotation_key(name)
+    copy(src, dst)
+    dst.put(key, b"{broken")  # would be replaced...
+    src.put(key, _bumped(src, key))
+    saved = _bumped(src, key, labeler="dora")  # ...but a labeler saves between read and write
+    real_put = dst.put
+
+    def put(k, data, **kw):
+        if k == key and data != saved:
+            real_put(k, saved)
+        return real_put(k, data, **kw)
+
+    dst.put = put
+    res = copy(src, dst)
+    assert res.copied == 0 and [k for k, _ in res.kept] == [key]
+    assert real_put.__self__.get(key)[0] == saved
 
 
 def test_cli_copy_between_real_s3_buckets_and_folders(seaweed_endpoint, tmp_path) -> None:
