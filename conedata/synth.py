@@ -43,6 +43,7 @@ from conedata.schema import (
     annotation_key,
     image_key,
 )
+from conedata.storage import PreconditionFailed
 
 MIN_SIZE, MAX_SIZE = 20, 300  # crop height in pixels, log-uniform between
 SUPERSAMPLE = 4  # 4x4 sub-pixels per pixel: edges land within 1/8 px of the vertex
@@ -485,8 +486,18 @@ def _demo_kind(u: float) -> str:
 def write_demo_store(
     store: PutStore, count: int, seed: int, progress: bool = True, *, workers: int = 1
 ) -> dict[str, int]:
-    """Write `count` crops and a mix of ground-truth labels, rejections and unlabelled crops."""
-    counts = {"images": 0, "labeled": 0, "rejected": 0, "unlabeled": 0}
+    """Write `count` crops and a mix of ground-truth labels, rejections and unlabelled crops.
+
+    Nothing already in the store is replaced (a labeler may have worked on an earlier demo
+    store): those objects are counted as `kept`."""
+    counts = {"images": 0, "labeled": 0, "rejected": 0, "unlabeled": 0, "kept": 0}
+
+    def create(key: str, data: bytes) -> None:
+        try:
+            store.put(key, data, if_none_match=True)
+        except PreconditionFailed:
+            counts["kept"] += 1
+
     # A fixed time, not the clock: the same seed must give the same bytes.
     now = DEMO_TIME
     # Closed here even when a put fails, so the worker pool stops now, not whenever the
@@ -495,12 +506,12 @@ def write_demo_store(
         for i, crop in enumerate(
             tqdm(crops, total=count, disable=not progress, desc="synth", unit="crop")
         ):
-            store.put(image_key(crop.name), crop.data)
+            create(image_key(crop.name), crop.data)
             counts["images"] += 1
             rng = np.random.default_rng([seed, 3, i])
             kind = _demo_kind(rng.random())
             ann = demo_annotation(crop, kind, rng, now)
             if ann is not None:
-                store.put(annotation_key(crop.name), ann.to_json())
+                create(annotation_key(crop.name), ann.to_json())
             counts[kind] += 1
     return counts

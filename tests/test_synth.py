@@ -12,7 +12,7 @@ import pytest
 
 from conedata import synth
 from conedata.schema import NOT_IN_CROP, parse_annotation
-from conedata.storage import LocalStore
+from conedata.storage import LocalStore, PreconditionFailed
 
 
 class DictStore:
@@ -24,6 +24,8 @@ class DictStore:
     def put(
         self, key: str, data: bytes, *, if_match: str | None = None, if_none_match: bool = False
     ) -> str:
+        if if_none_match and key in self.data:
+            raise PreconditionFailed(key)
         self.data[key] = data
         return str(len(self.data))
 
@@ -202,3 +204,15 @@ def test_write_demo_store_local(tmp_path: Path) -> None:
     counts = synth.write_demo_store(store, 60, seed=2, progress=False)
     data = {k: store.get(k)[0] for k in store.list("")}
     _check_demo_store(data, counts, 60)
+    assert counts["kept"] == 0
+
+
+def test_a_demo_store_written_again_keeps_what_labelers_did(tmp_path: Path) -> None:
+    store = LocalStore(tmp_path)
+    synth.write_demo_store(store, 30, seed=2, progress=False)
+    mine = b'{"not": "the demo label"}'
+    key = sorted(store.list("annotations/"))[0]
+    store.put(key, mine)
+    again = synth.write_demo_store(store, 30, seed=2, progress=False)
+    assert again["kept"] == 30 + again["labeled"] + again["rejected"]
+    assert store.get(key)[0] == mine
