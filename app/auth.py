@@ -6,6 +6,7 @@ import contextlib
 import hmac
 import ipaddress
 import json
+import logging
 import os
 import re
 import secrets
@@ -22,6 +23,8 @@ from werkzeug.security import check_password_hash, generate_password_hash
 ROLES = ("labeler", "reviewer", "admin")
 NAME_RE = re.compile(r"^[\w][\w.\- ]{0,39}$")
 SAFE_METHODS = {"GET", "HEAD", "OPTIONS"}
+
+log = logging.getLogger("conedata.app")
 
 
 def valid_name(name: Any) -> bool:
@@ -99,7 +102,11 @@ class Users:
         except FileNotFoundError:
             return {}
         if mtime != self._mtime:
-            self._users = read_users(self.path)
+            try:
+                self._users = read_users(self.path)
+            except ValueError as e:  # half-edited, say: keep the users we had, look again later
+                log.warning("%s", e)
+                return self._users
             self._mtime = mtime
         return self._users
 
@@ -122,13 +129,25 @@ class Users:
 _DUMMY_HASH = generate_password_hash("not a password")
 
 
-def read_users(path: Path) -> dict[str, dict[str, str]]:
-    """The users in a users file, {} if it does not exist."""
-    if not path.exists():
+def _users_in(path: Path) -> dict[str, Any]:
+    """Every entry of a users file as written, {} if it does not exist; ValueError if it is
+    not one (so that nothing rewrites it without entries it could not read)."""
+    text = path.read_text() if path.exists() else ""
+    if not text.strip():  # none yet (an empty file holds nothing to lose)
         return {}
-    data = json.loads(path.read_text())
-    users = data.get("users", {}) if isinstance(data, dict) else {}
-    return {k: v for k, v in users.items() if isinstance(v, dict) and v.get("role") in ROLES}
+    try:
+        data = json.loads(text)
+    except ValueError as e:
+        raise ValueError(f"{path} is not a users file (not JSON: {e}); left as it is") from None
+    if not isinstance(data, dict) or not isinstance(data.get("users", {}), dict):
+        raise ValueError(f'{path} is not a users file (not {{"users": {{...}}}}); left as it is')
+    return dict(data.get("users", {}))
+
+
+def read_users(path: Path) -> dict[str, dict[str, str]]:
+    """The valid users in a users file, {} if it does not exist."""
+    return {k: v for k, v in _users_in(path).items()
+            if isinstance(v, dict) and v.get("role") in ROLES}
 
 
 def add_user(path: Path, name: str, password: str, role: str) -> bool:
@@ -139,7 +158,7 @@ def add_user(path: Path, name: str, password: str, role: str) -> bool:
         raise ValueError(f"role must be one of {', '.join(ROLES)}")
     if len(password) < 8:
         raise ValueError("password must be at least 8 characters")
-    users = read_users(path)
+    users = _users_in(path)  # entries this version cannot read are kept as they are
     new = name not in users
     users[name] = {"role": role, "password_hash": generate_password_hash(password)}
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -50,6 +50,47 @@ def login(app: Any, name: str, password: str) -> tuple[Any, str]:
     return c, (r.json or {}).get("csrf_token", token) if r.status_code == 200 else r.status_code
 
 
+@pytest.mark.parametrize("text", ['["lara"]', '{"users": ["lara"]}', '{"users": {"lara": ', "\x00"])
+def test_adding_to_a_file_that_is_not_a_users_file_changes_nothing(tmp_path, text) -> None:
+    path = tmp_path / "users.json"
+    path.write_text(text)
+    with pytest.raises(ValueError, match="not a users file"):
+        add_user(path, "nina", "a-long-pass", "labeler")
+    assert path.read_text() == text
+    res = CliRunner().invoke(main, ["users", "add", "nina", "--users", str(path),
+                                    "--password", "a-long-pass"])
+    assert res.exit_code == 1 and "not a users file" in res.output and "Traceback" not in res.output
+    assert path.read_text() == text
+
+
+def test_an_empty_users_file_is_one_without_users(tmp_path) -> None:
+    path = tmp_path / "users.json"
+    path.write_text("\n")
+    assert read_users(path) == {} and add_user(path, "nina", "a-long-pass", "labeler")
+    assert set(read_users(path)) == {"nina"}
+
+
+def test_adding_a_user_keeps_entries_it_cannot_read(users_file: Path) -> None:
+    data = json.loads(users_file.read_text())
+    data["users"]["old"] = {"role": "superuser", "password_hash": "x"}  # a newer version's role?
+    users_file.write_text(json.dumps(data))
+    add_user(users_file, "nina", "a-long-pass", "labeler")
+    kept = json.loads(users_file.read_text())["users"]
+    assert kept["old"] == {"role": "superuser", "password_hash": "x"}
+    assert set(read_users(users_file)) == {"lara", "lena", "rita", "nina"}
+
+
+def test_a_half_edited_users_file_keeps_the_users_the_app_had(app, users_file: Path) -> None:
+    assert login(app, "rita", "reviewer-pass")[1] != 401
+    text = users_file.read_text()
+    users_file.write_text(text[: len(text) // 2])  # saved mid-edit
+    os.utime(users_file, (1, 1))  # a new mtime even on a coarse clock
+    c, token = login(app, "rita", "reviewer-pass")
+    assert isinstance(token, str)  # logged in: not a 500, not everyone locked out
+    users_file.write_text(text)
+    assert isinstance(login(app, "lara", "labeler-pass")[1], str)
+
+
 def test_users_file_holds_hashes_only(users_file: Path) -> None:
     text = users_file.read_text()
     assert "labeler-pass" not in text
