@@ -91,6 +91,17 @@ def test_a_half_edited_users_file_keeps_the_users_the_app_had(app, users_file: P
     assert isinstance(login(app, "lara", "labeler-pass")[1], str)
 
 
+def test_the_session_signer_follows_the_secret_key(app) -> None:
+    c, token = login(app, "rita", "reviewer-pass")
+    assert c.get("/api/session").json["labeler"] == "rita"
+    old, cookie = app.secret_key, c.get_cookie("conedata_session").value
+    app.secret_key = "a-new-key-" + "x" * 40  # rotated: the signer made for the old key is stale
+    assert c.get("/api/session").json["labeler"] is None
+    c.set_cookie("conedata_session", cookie)
+    app.config["SECRET_KEY_FALLBACKS"] = [old]
+    assert c.get("/api/session").json["labeler"] == "rita"
+
+
 def test_users_file_holds_hashes_only(users_file: Path) -> None:
     text = users_file.read_text()
     assert "labeler-pass" not in text
