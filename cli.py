@@ -66,7 +66,7 @@ def demo(out: str, count: int, seed: int, endpoint_url: str | None) -> None:
     store = open_store(out, endpoint_url)
     counts = synth.write_demo_store(store, count, seed, workers=os.cpu_count() or 1)
     kept = counts.pop("kept")
-    click.echo(f"wrote {count} crops to {out}: " + ", ".join(f"{v} {k}" for k, v in counts.items())
+    click.echo(f"demo store {out}, {count} crops: " + ", ".join(f"{v} {k}" for k, v in counts.items())
                + (f"; {kept} files already there were left as they were" if kept else ""))
 
 

@@ -48,6 +48,7 @@ from conedata.split import DEFAULT_SALT, SPLITS, bucket, group_of, parse_ratios,
 from conedata.storage import LocalStore, S3Store, Store, s3_client, write_all
 
 MANIFEST_STAGE = ".manifest-files"  # manifest.json entries of the workers' files, staged
+STAGE_MARK = ".conedata-stage"  # in <out>.partial while a build fills it: only such is deleted
 INPUTS = "inputs.csv"
 CHUNK = 128  # crops per task: part of the release order, so never derived from --workers
 KAGGLE_LICENSES = ("CC0-1.0", "CC-BY-4.0", "CC-BY-SA-4.0", "CC-BY-NC-SA-4.0", "ODbL-1.0",
@@ -532,8 +533,12 @@ def build(store: Store, out: str | os.PathLike[str], cfg: BuildConfig, *, worker
     out = Path(out).resolve()
     _check_out(out, store, overwrite)
     stage = out.with_name(out.name + ".partial")
-    shutil.rmtree(stage, ignore_errors=True)
+    if stage.exists() and not (stage / STAGE_MARK).exists():
+        raise BuildError(f"{stage} is in the way: a build stages the release there, and this "
+                         "folder is not one a build left behind; move it")
+    shutil.rmtree(stage, ignore_errors=True)  # what an interrupted build left
     stage.mkdir(parents=True)
+    (stage / STAGE_MARK).touch()
     old: Path | None = None
     with _fewer_collections():
         pool = _pool(store, workers)
@@ -544,6 +549,7 @@ def build(store: Store, out: str | os.PathLike[str], cfg: BuildConfig, *, worker
                 # place before the old one is gone.
                 old = Path(tempfile.mkdtemp(prefix=f".{out.name}.replaced-", dir=out.parent))
                 os.replace(out, old)
+            (stage / STAGE_MARK).unlink()
             os.replace(stage, out)
         except BaseException:
             shutil.rmtree(stage, ignore_errors=True)
@@ -795,7 +801,7 @@ def _manifest(stage: Path, cfg: BuildConfig, summary: Summary, names: Sequence[s
         dirs[:] = [d for d in dirs if os.path.normpath(os.path.join(rel_dir, d)) not in skip]
         for name in files:
             rel = name if rel_dir == "." else f"{rel_dir}/{name}"
-            if rel != MANIFEST_STAGE:
+            if rel not in (MANIFEST_STAGE, STAGE_MARK):
                 extra.append(rel)
     extra.sort()
     head = {

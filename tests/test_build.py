@@ -220,6 +220,24 @@ def test_overwrite_replaces_an_earlier_release_and_nothing_it_links_to(local_sto
     assert sorted(p.name for p in tmp_path.iterdir()) == ["outside", "r", "store"]
 
 
+def test_a_folder_where_the_build_stages_is_deleted_only_if_a_build_left_it(local_store,
+                                                                            tmp_path) -> None:
+    good_store(local_store, 3)
+    (tmp_path / "r.partial").mkdir()
+    (tmp_path / "r.partial/mine.txt").write_text("not a build's")
+    with pytest.raises(BuildError, match="in the way"):
+        build(local_store, tmp_path / "r", FAST)
+    assert (tmp_path / "r.partial/mine.txt").read_text() == "not a build's"
+    (tmp_path / "r.partial/mine.txt").unlink()
+    (tmp_path / "r.partial/.conedata-stage").touch()  # as an interrupted build leaves it
+    (tmp_path / "r.partial/half.jpg").write_bytes(b"x")
+    build(local_store, tmp_path / "r", FAST)
+    files = {str(p.relative_to(tmp_path / "r")) for p in (tmp_path / "r").rglob("*")}
+    assert "half.jpg" not in files and ".conedata-stage" not in files
+    assert ".conedata-stage" not in (tmp_path / "r/manifest.json").read_text()
+    assert not (tmp_path / "r.partial").exists()
+
+
 def test_a_replaced_release_that_cannot_be_deleted_is_reported(local_store, tmp_path,
                                                                 monkeypatch) -> None:
     good_store(local_store, 3)
