@@ -110,6 +110,18 @@ def test_a_save_that_lands_during_the_copy_is_not_overwritten(kind, request, tmp
     assert real_put.__self__.get(key)[0] == saved
 
 
+@pytest.mark.parametrize("inner", ["dst", "src"])
+def test_a_folder_is_not_copied_into_itself(tmp_path, inner) -> None:
+    outer = LocalStore(tmp_path / "data")
+    good_store(outer, 2)
+    before = contents(outer)
+    nested = str(tmp_path / "data" / "backup")
+    args = [str(tmp_path / "data"), nested] if inner == "dst" else [nested, str(tmp_path / "data")]
+    res = CliRunner().invoke(main, ["copy", *args])
+    assert res.exit_code == 1 and "one inside the other" in res.output
+    assert contents(outer) == before and not (tmp_path / "data" / "backup").exists()
+
+
 def test_cli_copy_between_real_s3_buckets_and_folders(seaweed_endpoint, tmp_path) -> None:
     src = LocalStore(tmp_path / "src")
     good_store(src, 6)
