@@ -553,6 +553,12 @@ def build(store: Store, out: str | os.PathLike[str], cfg: BuildConfig, *, worker
             os.replace(stage, out)
         except BaseException:
             shutil.rmtree(stage, ignore_errors=True)
+            if old is not None:
+                if out.exists():
+                    with contextlib.suppress(OSError):
+                        old.rmdir()  # still the empty folder made for it
+                else:
+                    os.replace(old, out)  # the earlier release back where it was
             raise
         finally:
             if pool is not None:

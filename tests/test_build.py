@@ -238,6 +238,25 @@ def test_a_folder_where_the_build_stages_is_deleted_only_if_a_build_left_it(loca
     assert not (tmp_path / "r.partial").exists()
 
 
+def test_a_failure_while_swapping_puts_the_earlier_release_back(local_store, tmp_path,
+                                                                monkeypatch) -> None:
+    good_store(local_store, 3)
+    build(local_store, tmp_path / "r", FAST)
+    before = (tmp_path / "r/manifest.json").read_bytes()
+    real_replace = os.replace
+
+    def replace(src, dst):  # the second move (stage -> out) fails, say the disk is gone
+        if str(src).endswith(".partial"):
+            raise OSError(5, "Input/output error")
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace)
+    with pytest.raises(OSError, match="Input/output"):
+        build(local_store, tmp_path / "r", FAST, overwrite=True)
+    assert (tmp_path / "r/manifest.json").read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r", "store"]
+
+
 def test_a_replaced_release_that_cannot_be_deleted_is_reported(local_store, tmp_path,
                                                                 monkeypatch) -> None:
     good_store(local_store, 3)
