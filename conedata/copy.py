@@ -101,14 +101,14 @@ def copy(src: Store, dst: Store, *, prefix: str = "", threads: int = THREADS,
             if identical(src, dst, entry, existing.get(entry.key)):
                 return "skipped", 0
             data, _ = src.get(entry.key)
-            listed = entry.key in existing
+            look = entry.key in existing  # not listed: created below only if still not there
             for _ in range(3):  # the destination may change under us; then look again
                 have: bytes | None = None
                 etag: str | None = None
-                if listed:  # not listed: created below only if it is still not there
+                if look:
                     with contextlib.suppress(NotFound):
                         have, etag = dst.get(entry.key)
-                listed = True
+                look = True
                 if have == data:
                     return "skipped", 0
                 why = None if have is None else keeps(entry.key, data, have)
