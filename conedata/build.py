@@ -536,7 +536,7 @@ def build(store: Store, out: str | os.PathLike[str], cfg: BuildConfig, *, worker
     if stage.exists() and not (stage / STAGE_MARK).exists():
         raise BuildError(f"{stage} is in the way: a build stages the release there, and this "
                          "folder is not one a build left behind; move it")
-    shutil.rmtree(stage, ignore_errors=True)  # what an interrupted build left
+    remove_tree(stage)  # what an interrupted build left: perhaps a whole release
     stage.mkdir(parents=True)
     (stage / STAGE_MARK).touch()
     old: Path | None = None
@@ -552,7 +552,8 @@ def build(store: Store, out: str | os.PathLike[str], cfg: BuildConfig, *, worker
             (stage / STAGE_MARK).unlink()
             os.replace(stage, out)
         except BaseException:
-            shutil.rmtree(stage, ignore_errors=True)
+            with contextlib.suppress(OSError):  # the error that got us here is the one to tell
+                remove_tree(stage)
             if old is not None:
                 if out.exists():
                     with contextlib.suppress(OSError):
@@ -606,6 +607,9 @@ def remove_tree(root: Path, threads: int = 8) -> None:
     each folder's files on threads: where the disk is mounted with `discard`, as here, an
     unlink waits ~0.1 ms for the device [measured: 115 us a file alone, 55 on threads], 12 s
     for a release of 100,000 crops."""
+    if os.path.islink(root):
+        os.unlink(root)  # the link, never what it points to
+        return
     with ThreadPoolExecutor(threads) as pool:
         for folder, dirs, files in os.walk(root, topdown=False):
             links = [d for d in dirs if os.path.islink(os.path.join(folder, d))]

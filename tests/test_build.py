@@ -217,6 +217,10 @@ def test_overwrite_replaces_an_earlier_release_and_nothing_it_links_to(local_sto
     assert not (tmp_path / "r/stale.txt").exists() and (tmp_path / "r/manifest.json").exists()
     assert not (tmp_path / "r/native/link").exists()
     assert summary.leftover is None
+    (tmp_path / "r.partial").symlink_to(outside, target_is_directory=True)
+    (outside / ".conedata-stage").touch()  # a link where the build stages, to a marked folder
+    build(local_store, tmp_path / "r", FAST, overwrite=True)
+    assert (outside / "sub/precious.txt").read_text() == "keep"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["outside", "r", "store"]
 
 
