@@ -328,8 +328,8 @@ def process_chunk(task: Task, store: Store | None = None) -> ChunkOut:
     """Read, check, transform, encode and write every output of a chunk of annotations."""
     store = store or _STORE
     assert store is not None
-    cfg, root = task.config, Path(task.root)
-    keep, _, _, _ = export.keypoint_layout(cfg.keypoints)
+    cfg = task.config
+    plan = _Plan.of(cfg, task.root)
     if task.threads:
         loaded: Iterable[tuple[CropResult, bytes | None]] = filters.bounded_map(
             lambda it: _load(store, it, cfg), task.items, task.threads,
@@ -360,7 +360,7 @@ def process_chunk(task: Task, store: Store | None = None) -> ChunkOut:
         res.problems += errors + warnings
         if errors or (warnings and cfg.drop == "warnings"):
             continue
-        _render(crop, res.split, img, cfg, keep, root, res)
+        _render(crop, res.split, img, plan, res)
     # The text of the whole chunk in a second pass, after its images: the codecs' pixel
     # buffers push the interpreter's own data out of the CPU caches between crops.
     crops, parts = [], {}  # parts: stream -> one bytes per crop (b"" for a crop without)
@@ -382,18 +382,37 @@ def process_chunk(task: Task, store: Store | None = None) -> ChunkOut:
                     {rel: [len(d) for d in v] for rel, v in parts.items()})
 
 
-def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Sequence[int],
-            root: Path, res: CropResult) -> None:
+@dataclass(frozen=True)
+class _Plan:
+    """What every crop of a chunk shares, worked out once per chunk rather than per crop."""
+
+    cfg: BuildConfig
+    keep: tuple[int, ...]  # the template indices the release keeps
+    base: str  # the release root, ending in a slash
+    params: list[int]  # JPEG encoder settings
+    views: dict[str, list[tuple[int, bool, int]]]  # split -> (variant, mirrored, rotation)
+    folders: dict[str, list[str]]  # split -> each format's image folder, ending in a slash
+    label_files: bool  # a per-image label file (YOLO txt, legacy JSON) is written
+    npz: bool
+
+    @classmethod
+    def of(cls, cfg: BuildConfig, root: str) -> _Plan:
+        keep, _, _, _ = export.keypoint_layout(cfg.keypoints)
+        return cls(cfg, tuple(keep), root + "/", [cv2.IMWRITE_JPEG_QUALITY, cfg.quality],
+                   {s: cfg.views(s) for s in SPLITS},
+                   {s: export.image_paths(cfg.formats, s, "") for s in SPLITS},
+                   bool({"yolo", "legacy"} & set(cfg.formats)), "npz" in cfg.formats)
+
+
+def _render(crop: Crop, split: str, img: np.ndarray, plan: _Plan, res: CropResult) -> None:
+    cfg, keep, base = plan.cfg, plan.keep, plan.base
     h, w = img.shape[:2]
     stem = name_stem(crop.name)
-    params = [cv2.IMWRITE_JPEG_QUALITY, cfg.quality]
     # Crop and resize once per variant, mirror once per variant; only rotations per output.
     bases: dict[tuple[int, bool], tuple[np.ndarray, list[tuple[float, float]], tuple[int, ...]]] = {}
-    source, color = res.group, crop.color or "unknown_cone"
-    labeler, base = crop.labeler or "", str(root) + "/"
-    folders = export.image_paths(cfg.formats, split, "")  # each ends where the file name goes
-    npz = "npz" in cfg.formats
-    for variant, mirrored, rotation in cfg.views(split):
+    source, color, labeler = res.group, crop.color or "unknown_cone", crop.labeler or ""
+    folders = plan.folders[split]
+    for variant, mirrored, rotation in plan.views[split]:
         got = bases.get((variant, mirrored))
         if got is None:
             box = None
@@ -411,7 +430,7 @@ def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Seq
         # Points in plain floats, image by cv2: numpy on six points cost more than the maths.
         out_img = augment.rotate_image(base_img, rotation)
         oid = f"{stem}_r{rotation:03d}" + (f"_c{variant}" if variant else "") + ("_m" if mirrored else "")
-        ok, enc = cv2.imencode(".jpg", out_img, params)
+        ok, enc = cv2.imencode(".jpg", out_img, plan.params)
         if not ok:
             raise RuntimeError(f"JPEG encoding failed for {oid}")
         jpeg = memoryview(enc).cast("B")  # hashed and written without a copy
@@ -434,16 +453,17 @@ def _render(crop: Crop, split: str, img: np.ndarray, cfg: BuildConfig, keep: Seq
                     _write(base + rel, jpeg)
             res.files.append(rel)
             res.entries.append((rel, digest, size))
-        for rel, data in export.label_files(out, cfg.formats).items():
-            _write(base + rel, data)
-            res.files.append(rel)
-            res.entries.append((rel, hashlib.sha256(data).hexdigest(), len(data)))
+        if plan.label_files:
+            for rel, data in export.label_files(out, cfg.formats).items():
+                _write(base + rel, data)
+                res.files.append(rel)
+                res.entries.append((rel, hashlib.sha256(data).hexdigest(), len(data)))
         if rotation == 0 and not variant and not mirrored:
             res.shape = [(x, y, v) for (x, y), v in zip(
                 augment.normalize_xy(out.keypoints, out.width, out.height), out.visibility,
                 strict=True)]
         res.outs.append(out)
-        res.rgbs.append(cv2.cvtColor(out_img, cv2.COLOR_BGR2RGB) if npz else None)
+        res.rgbs.append(cv2.cvtColor(out_img, cv2.COLOR_BGR2RGB) if plan.npz else None)
 
 
 def _write(path: str, data: bytes | memoryview) -> None:
