@@ -45,7 +45,7 @@ from conedata.schema import (
     parse_crop_info,
 )
 from conedata.split import DEFAULT_SALT, SPLITS, bucket, group_of, parse_ratios, split_of_bucket
-from conedata.storage import LocalStore, S3Store, Store, s3_client, write_all
+from conedata.storage import LocalStore, S3Store, Store, TooLarge, s3_client, write_all
 
 MANIFEST_STAGE = ".manifest-files"  # manifest.json entries of the workers' files, staged
 STAGE_MARK = ".conedata-stage"  # in <out>.partial while a build fills it: only such is deleted
@@ -294,7 +294,7 @@ def _init_worker(spec: tuple[Any, ...]) -> None:
 def _load(store: Store, item: Annotated, cfg: BuildConfig) -> tuple[CropResult, bytes | None]:
     """Read and check the annotation, then (if it is usable) read the image: I/O only."""
     res = CropResult()
-    images = {item.name} if item.image_size is not None else set()
+    images = {item.name} if item.has_image else set()
     collisions = {item.name: item.collides_with} if item.collides_with else {}
     res.status, got = filters.read_crop(item.name, filters.fetch(store, f"annotations/{item.name}.json"),
                                         images, collisions)
@@ -310,7 +310,10 @@ def _load(store: Store, item: Annotated, cfg: BuildConfig) -> tuple[CropResult, 
     if (item.image_size or 0) > filters.MAX_BYTES:
         res.problems.append(Problem("image_too_large", got.image_key, f"{item.image_size} bytes"))
         return res, None
-    data = filters.fetch(store, got.image_key)
+    data = filters.fetch(store, got.image_key, filters.MAX_BYTES)
+    if isinstance(data, TooLarge):
+        res.problems.append(Problem("image_too_large", got.image_key, f"{data.size} bytes"))
+        return res, None
     if isinstance(data, Exception):
         res.problems.append(Problem("unreadable", got.image_key, f"{type(data).__name__}: {data}"))
         return res, None
@@ -657,7 +660,8 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
                 tqdm: Any) -> Summary:
     summary = Summary(out=str(out))
     # Problems go to the ledger as found (a store of mostly unlabelled crops has many).
-    ledger.add_problems(_rows(filters.list_into(store, ledger)))
+    # Image sizes come with each read (checked against the limit before the bytes are).
+    ledger.add_problems(_rows(filters.list_into(store, ledger, sizes=False)))
     ledger.add_problems(_rows(filters.unlabelled(ledger.unlabelled())))
     _, names, _, _ = export.keypoint_layout(cfg.keypoints)
     for s in SPLITS:

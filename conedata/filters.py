@@ -149,11 +149,11 @@ def bounded_map(
         yield pending.popleft().result()
 
 
-def fetch(store: Store, key: str) -> bytes | Exception:
+def fetch(store: Store, key: str, limit: int | None = None) -> bytes | Exception:
     """The object's bytes, or the exception that says why not (never raised: one unreadable
-    object is that crop's problem, not the run's)."""
+    object is that crop's problem, not the run's); TooLarge over `limit` bytes."""
     try:
-        return store.read(key)
+        return store.read(key, limit=limit)
     except Exception as e:  # every store failure is this crop's problem, not the build's
         return e
 
@@ -190,10 +190,11 @@ class Listing:
     problems: list[Problem] = field(default_factory=list)
 
 
-def list_into(store: Store, ledger: Ledger) -> list[Problem]:
+def list_into(store: Store, ledger: Ledger, *, sizes: bool = True) -> list[Problem]:
     """List cone_img/, annotations/ and crops/ into `ledger` (no object is read); returns the
     stray files under annotations/. `unlabelled(ledger.unlabelled())` has the other problems
-    names show."""
+    names show. Without `sizes`, images are listed by name only (a folder store stats each
+    file for its size: a third of a build's listing [measured])."""
     strays = []
 
     def annotated() -> Iterator[str]:
@@ -204,7 +205,11 @@ def list_into(store: Store, ledger: Ledger) -> list[Problem]:
                 continue
             yield name[:-len(".json")]
 
-    ledger.add_images((e.key[len("cone_img/"):], e.size) for e in store.entries("cone_img/"))
+    n = len("cone_img/")
+    if sizes:
+        ledger.add_images((e.key[n:], e.size) for e in store.entries("cone_img/"))
+    else:
+        ledger.add_images((key[n:], None) for key in store.list("cone_img/"))
     ledger.add_annotations(annotated())
     ledger.add_meta(k[len("crops/"):-len(".json")] for k in store.list("crops/") if k.endswith(".json"))
     return strays

@@ -25,6 +25,14 @@ class Response(NamedTuple):
     will_close: bool  # the server closes the connection after this answer
 
 
+class BodyTooLarge(Exception):
+    """A successful answer's body is over the limit the request set (it was not read)."""
+
+    def __init__(self, size: int) -> None:
+        super().__init__(f"body of {size} bytes")
+        self.size = size
+
+
 class Connection:
     """A connection to host:port; `request` sends one request and reads its whole answer.
     Socket errors are OSError, a malformed or cut-off answer an http.client.HTTPException."""
@@ -51,7 +59,9 @@ class Connection:
         self.sock.close()
 
     def request(self, method: str, target: str, headers: dict[str, str],
-                body: bytes = b"") -> Response:
+                body: bytes = b"", *, limit: int | None = None) -> Response:
+        """Send and read the answer; BodyTooLarge, with the body unread (so the connection
+        is of no further use), if a 2xx answer's body has more than `limit` bytes."""
         lines = [f"{method} {target} HTTP/1.1", f"Host: {self.host}", "Accept-Encoding: identity"]
         lines += [f"{k}: {v}" for k, v in headers.items()]
         if body or method in ("PUT", "POST"):
@@ -73,9 +83,13 @@ class Connection:
             except ValueError:
                 raise http.client.HTTPException(
                     f"bad Content-Length {found['content-length']!r}") from None
+            if limit is not None and length > limit and 200 <= status < 300:
+                raise BodyTooLarge(length)
             data = self._exact(length)
         else:
             data, close = self._to_close(), True
+        if limit is not None and len(data) > limit and 200 <= status < 300:
+            raise BodyTooLarge(len(data))
         return Response(status, found, data, close)
 
     def _fill(self) -> None:

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 _SCHEMA = """
-CREATE TABLE image (name TEXT PRIMARY KEY, size INTEGER NOT NULL) WITHOUT ROWID;
+CREATE TABLE image (name TEXT PRIMARY KEY, size INTEGER) WITHOUT ROWID;  -- NULL: not listed
 CREATE TABLE annotation (name TEXT PRIMARY KEY, stem TEXT NOT NULL) WITHOUT ROWID;
 CREATE INDEX annotation_stem ON annotation (stem, name);
 CREATE TABLE meta (name TEXT PRIMARY KEY) WITHOUT ROWID;
@@ -24,7 +24,7 @@ CREATE TABLE problem (seq INTEGER PRIMARY KEY, key TEXT, reason TEXT, message TE
 # Names compare as SQLite's BINARY collation does (memcmp of UTF-8), which is code point order:
 # the order of Python's sorted() and of an S3 listing.
 _ANNOTATED = """
-SELECT a.name, i.size,
+SELECT a.name, i.name IS NOT NULL, i.size,
        CASE WHEN i.name IS NOT NULL THEN (
            SELECT min(b.name) FROM annotation b JOIN image j ON j.name = b.name
            WHERE b.stem = a.stem AND b.name < a.name) END,
@@ -36,7 +36,8 @@ ORDER BY a.name
 
 class Annotated(NamedTuple):  # a tuple: pickled to a build worker for every crop
     name: str  # annotations/<name>.json exists
-    image_size: int | None  # None: no cone_img/<name>
+    has_image: bool  # cone_img/<name> exists
+    image_size: int | None  # None: no image, or a listing without sizes
     collides_with: str | None  # the first annotated image with the same stem, if not this one
     has_meta: bool  # crops/<name>.json exists
 
@@ -78,7 +79,8 @@ class Ledger:
         with self.transaction():
             self.db.executemany(sql, rows)  # rows may come from a store listing that fails
 
-    def add_images(self, entries: Iterable[tuple[str, int]]) -> None:
+    def add_images(self, entries: Iterable[tuple[str, int | None]]) -> None:
+        """(name, size in bytes, or None where the listing did not give it) of each image."""
         self._insert("INSERT OR REPLACE INTO image VALUES (?, ?)", entries)
 
     def add_annotations(self, names: Iterable[str]) -> None:
@@ -90,8 +92,8 @@ class Ledger:
 
     def annotated(self) -> Iterator[Annotated]:
         """Every annotated name in order, with what the listing knows of it."""
-        for name, size, other, meta in self.db.execute(_ANNOTATED):
-            yield Annotated(name, size, other, bool(meta))
+        for name, image, size, other, meta in self.db.execute(_ANNOTATED):
+            yield Annotated(name, bool(image), size, other, bool(meta))
 
     def count_annotated(self) -> int:
         return int(self.db.execute("SELECT count(*) FROM annotation").fetchone()[0])
@@ -103,7 +105,7 @@ class Ledger:
                 "ORDER BY name"):
             yield name
 
-    def images(self) -> Iterator[tuple[str, int]]:
+    def images(self) -> Iterator[tuple[str, int | None]]:
         yield from self.db.execute("SELECT name, size FROM image ORDER BY name")
 
     def metas(self) -> Iterator[str]:

@@ -54,6 +54,14 @@ class InvalidKey(StoreError, ValueError):
     """A key that could escape the store's root or prefix."""
 
 
+class TooLarge(StoreError):
+    """An object over the size a reader allows (none of it was read)."""
+
+    def __init__(self, key: str, size: int) -> None:
+        super().__init__(f"{key}: {size} bytes")
+        self.key, self.size = key, size
+
+
 @dataclass(frozen=True)
 class Entry:
     """One listed object; `etag` is None where listing cannot know it without reading."""
@@ -81,8 +89,9 @@ class Store(Protocol):
         """The object's bytes and ETag; NotFound if missing."""
         ...
 
-    def read(self, key: str) -> bytes:
-        """The object's bytes only, by the cheapest path the store has; NotFound if missing."""
+    def read(self, key: str, *, limit: int | None = None) -> bytes:
+        """The object's bytes only, by the cheapest path the store has; NotFound if missing,
+        TooLarge if it has more than `limit` bytes."""
         ...
 
     def etag(self, key: str) -> str | None:
@@ -230,53 +239,44 @@ class LocalStore:
             os.close(fd)  # closing the descriptor releases the flock
 
     def list(self, prefix: str = "", *, start_after: str | None = None) -> Iterator[str]:
-        for entry in self._walk(_check_prefix(prefix), start_after, sizes=False):
-            yield entry.key
+        yield from self._walk(_check_prefix(prefix), start_after)
 
     def entries(self, prefix: str = "") -> Iterator[Entry]:
-        yield from self._walk(_check_prefix(prefix), None)
+        root = self.url + "/"
+        for key in self._walk(_check_prefix(prefix), None):
+            yield Entry(key, os.stat(root + key).st_size)
 
-    def _walk(self, prefix: str, start_after: str | None, *, sizes: bool = True) -> Iterator[Entry]:
-        # Walk only the folders the prefix can reach, in sorted order so listing matches S3's.
+    def _walk(self, prefix: str, start_after: str | None) -> Iterator[str]:
+        """The keys under `prefix` (after `start_after`), walking only the folders the prefix
+        can reach, in sorted order so listing matches S3's."""
         base, _, _ = prefix.rpartition("/")
         start = str(self.root / base if base else self.root)
 
-        def walk(folder: str, rel: str) -> Iterator[Entry]:
+        def walk(folder: str, rel: str) -> Iterator[str]:
             # A folder sorts as "name/", so the walk yields full keys in S3's order. Only the
             # sort keys are held, not one DirEntry per file: sorting 100,000 DirEntry objects
-            # was the build's peak memory (~70 MB) [measured].
-            dirs: set[str] = set()  # real folders (a symlink to one sorts as one, is a file)
+            # was the build's peak memory (~70 MB) [measured]. One answer per entry: a
+            # symlinked folder is neither walked nor sorted as a folder, it is a file.
             try:
                 with os.scandir(folder) as it:
-                    order = []
-                    for d in it:
-                        # One answer per entry: a symlinked folder is neither walked nor
-                        # sorted as a folder.
-                        if d.is_dir(follow_symlinks=False):
-                            dirs.add(d.name)
-                            order.append(d.name + "/")
-                        else:
-                            order.append(d.name)
+                    order = [d.name + "/" if d.is_dir(follow_symlinks=False) else d.name
+                             for d in it]
                 order.sort()
             except FileNotFoundError:
                 return
             except OSError as e:
                 raise StoreUnavailable(f"cannot list {folder} in {self.url}: {e}") from e
-            here = folder + "/"  # os.path.join per file was a tenth of a 100,000-file listing
+            if not rel:
+                order = [item for item in order if not item.startswith(".")]  # .locks, .tmp
             for item in order:
-                name = item[:-1] if item.endswith("/") else item
-                if not rel and name.startswith("."):
-                    continue  # .locks, .tmp
-                key = f"{rel}{name}"
-                if name in dirs:
-                    sub = key + "/"
-                    if (sub.startswith(prefix) or prefix.startswith(sub)) and not (
-                        start_after and sub < start_after[: len(sub)]
+                key = rel + item
+                if item[-1] == "/":
+                    if (key.startswith(prefix) or prefix.startswith(key)) and not (
+                        start_after and key < start_after[: len(key)]
                     ):
-                        yield from walk(here + name, sub)
+                        yield from walk(f"{folder}/{item[:-1]}", key)
                 elif key.startswith(prefix) and (start_after is None or key > start_after):
-                    size = os.stat(here + name).st_size if sizes else 0
-                    yield Entry(key, size)
+                    yield key
 
         yield from walk(start, base + "/" if base else "")
 
@@ -284,7 +284,7 @@ class LocalStore:
         data = self.read(key)
         return data, md5_etag(data)
 
-    def read(self, key: str) -> bytes:
+    def read(self, key: str, *, limit: int | None = None) -> bytes:
         # get without the MD5 ETag, which nobody reading a release needs.
         self._folder(key)
         try:
@@ -296,9 +296,13 @@ class LocalStore:
                 fd = os.open(self._resolved(key), os.O_RDONLY | os.O_CLOEXEC)
             try:
                 size = os.fstat(fd).st_size
+                if limit is not None and size > limit:
+                    raise TooLarge(key, size)
                 data = os.read(fd, size + 1)
                 if len(data) != size:  # a short read, or the file grew: read to the end
                     data += b"".join(iter(lambda: os.read(fd, 1 << 20), b""))
+                    if limit is not None and len(data) > limit:
+                        raise TooLarge(key, len(data))
                 return data
             finally:
                 os.close(fd)
@@ -511,8 +515,27 @@ class S3Store:
             raise self._error(e, key) from e
         return data, _norm_etag(resp["ETag"]) or md5_etag(data)
 
-    def read(self, key: str) -> bytes:
-        return self.get(key)[0]  # off AWS already the plain signed GET
+    def read(self, key: str, *, limit: int | None = None) -> bytes:
+        if limit is None:
+            return self.get(key)[0]  # off AWS already the plain signed GET
+        from botocore.exceptions import BotoCoreError
+
+        fast = self._fast()
+        if fast is not None:
+            try:
+                status, _, data = fast.send("GET", key, limit=limit)
+            except http11.BodyTooLarge as e:
+                raise TooLarge(key, e.size) from None
+            fast.check(key, status, data)
+            return data
+        resp = self._call(key, self.client.get_object, Key=self._key(key))
+        if resp["ContentLength"] > limit:
+            resp["Body"].close()  # before its bytes are read
+            raise TooLarge(key, resp["ContentLength"])
+        try:
+            return resp["Body"].read()
+        except BotoCoreError as e:
+            raise self._error(e, key) from e
 
     def _fast(self) -> _SignedClient | None:
         """The plain signed-request client off AWS (one per process); None on AWS and moto."""
@@ -657,9 +680,11 @@ class _SignedClient:
         self._local.conn = None
 
     def send(self, method: str, key: str | None, headers: dict[str, str] | None = None,
-             body: bytes = b"", query: str = "") -> tuple[int, dict[str, str], bytes]:
+             body: bytes = b"", query: str = "", *,
+             limit: int | None = None) -> tuple[int, dict[str, str], bytes]:
         """One signed request on an object (or on the bucket, for key None, with a `query`
-        already encoded as SigV4 wants it); (status, response headers, body)."""
+        already encoded as SigV4 wants it); (status, response headers, body).
+        http11.BodyTooLarge if a 2xx answer's body is over `limit` bytes."""
         from botocore.awsrequest import AWSRequest
 
         store = self.store
@@ -671,7 +696,10 @@ class _SignedClient:
         signed = dict(req.headers.items())
         for attempt in range(self.RETRIES + 1):
             try:
-                resp = self._connection().request(method, path, signed, body)
+                resp = self._connection().request(method, path, signed, body, limit=limit)
+            except http11.BodyTooLarge:
+                self._drop()  # the body is still on the wire
+                raise
             except (OSError, http.client.HTTPException) as e:
                 self._drop()  # a keep-alive connection the server closed, or a dead server
                 if attempt == self.RETRIES:

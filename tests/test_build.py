@@ -13,7 +13,7 @@ from click.testing import CliRunner
 from pipeline_data import broken_store, good_store, put_crop
 
 from cli import main
-from conedata import synth
+from conedata import filters, synth
 from conedata.build import CHUNK, BuildConfig, BuildError, build
 from conedata.schema import Annotation, annotation_key, image_key
 from conedata.storage import LocalStore
@@ -48,6 +48,20 @@ def test_broken_store_builds_the_good_crops_and_reports_every_bad_one(store, tmp
     errors = [r for r in expected.values() if r != "unlabelled" and not r.startswith("rejected")]
     assert summary.dropped == dict(sorted({r: errors.count(r) for r in errors}.items()))
     assert summary.excluded == {"rejected": 1, "unlabelled": 1}
+
+
+def test_an_image_over_the_byte_limit_is_reported_not_read(store, tmp_path, monkeypatch) -> None:
+    """The build lists images by name only; each read refuses an image over the limit."""
+    crops = good_store(store, 8)
+    limit = sorted(len(c.data) for c in crops)[-3]  # the two largest are over it
+    big = {c.name for c in crops if len(c.data) > limit}
+    monkeypatch.setattr(filters, "MAX_BYTES", limit)  # forked workers see it too
+    summary = build(store, tmp_path / "rel", FAST, workers=2)
+    assert {r["crop"] for r in all_rows(tmp_path / "rel")} == {c.name for c in crops} - big
+    rep = json.loads((tmp_path / "rel/validation.json").read_text())
+    assert {p["key"] for p in rep["problems"] if p["reason"] == "image_too_large"} == {
+        f"cone_img/{n}" for n in big}
+    assert summary.dropped == {"image_too_large": len(big)}
 
 
 @pytest.mark.parametrize("workers", [1, 2])

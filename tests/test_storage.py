@@ -22,6 +22,7 @@ from conedata.storage import (
     Store,
     StoreError,
     StoreUnavailable,
+    TooLarge,
     md5_etag,
     open_store,
     s3_client,
@@ -135,6 +136,18 @@ def test_list_sorted_with_prefix_and_start_after(store: Store) -> None:
                                               "cone_img/a.jpg"]
     sizes = {e.key: e.size for e in store.entries("annotations/")}
     assert sizes == {"annotations/a.jpg.json": len(b"annotations/a.jpg.json")}
+
+
+def test_a_read_with_a_limit_refuses_a_larger_object_unread(store: Store) -> None:
+    store.put("cone_img/big.jpg", b"x" * 1000)
+    store.put("cone_img/small.jpg", b"y" * 10)
+    with pytest.raises(TooLarge) as e:
+        store.read("cone_img/big.jpg", limit=999)
+    assert (e.value.key, e.value.size) == ("cone_img/big.jpg", 1000)
+    assert store.read("cone_img/big.jpg", limit=1000) == b"x" * 1000  # at the limit is fine
+    assert store.read("cone_img/small.jpg", limit=999) == b"y" * 10  # the store still answers
+    with pytest.raises(NotFound):
+        store.read("cone_img/none.jpg", limit=10)
 
 
 @pytest.mark.parametrize("kind", ["local", "moto"])
