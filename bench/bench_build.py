@@ -1,11 +1,11 @@
 """Benchmark `conedata build` against the codec floor, on a folder and on a real S3 server.
 
-    python bench/bench_build.py [--count 25000] [--big 100000 | --big 0] [--no-s3]
+    python bench/bench_build.py [--count 25000] [--repeats 5] [--big 100000 | --big 0] [--no-s3]
 
 Two floors, each a bare loop on all cores: the strict one does the least work that gives the
 build's very images (decode, one resize with the build's filter, the exact rotations, encode,
 write; checked byte-identical on a sample), the literal one the issue's wording (rotate the full
-crop, then resize each output). Floors and build run one after the other three times on a
+crop, then resize each output). Floors and build run one after the other five times (three at --big) on a
 settled disk; the ratio is the median over those repeats (the best of each is printed too).
 Peak memory is the largest sum of PSS over the build's process tree, sampled every 50 ms in
 one extra run. With --big, also the peak memory of a build of a store with a tenth of its
@@ -142,6 +142,15 @@ def _same_images(release: Path, floor_out: Path, root: Path, sample: int = 200) 
     return f"{equal}/{len(names)} sampled images byte-identical to the build's"
 
 
+def warm(root: Path) -> None:
+    """Read every file of the store, so that no timed run reads from the disk: the floor never
+    reads the annotations, and a build that found them evicted from the page cache took 2 s
+    longer [measured: 10.1 against 8.1 s], which made the first repeat the outlier."""
+    for folder in ("cone_img", "annotations"):
+        for name in os.listdir(root / folder):
+            (root / folder / name).read_bytes()
+
+
 def settle(*trees: Path) -> None:
     """Delete earlier outputs and let the disk finish with them before the next timed run:
     removing 100,000 files leaves journal and discard work behind (this disk is mounted with
@@ -152,7 +161,7 @@ def settle(*trees: Path) -> None:
     time.sleep(2)
 
 
-def bench_local(count: int, repeats: int = 3) -> None:
+def bench_local(count: int, repeats: int) -> None:
     """Build and both floors, one right after the other, `repeats` times. The ratio printed is
     the median over the repeats of each build against its own floors: this machine's speed
     drifts by a third from minute to minute, and a best build against a best floor can pair
@@ -162,15 +171,19 @@ def bench_local(count: int, repeats: int = 3) -> None:
     floor_out = Path(f"/tmp/conedata-bench-floor-{count}")
     builds, floors, literals = [], [], []
     for _ in range(repeats):
+        # The strict floor right before its build: runs a minute apart differ more than runs
+        # side by side, and the ratio pairs these two.
         settle(out, floor_out)
-        floors.append(floor(root, floor_out))
-        settle(floor_out)
+        warm(root)
         literals.append(floor(root, floor_out, literal=True))
+        settle(floor_out)
+        floors.append(floor(root, floor_out))
         settle(floor_out)
         builds.append(run([CONEDATA, "build", "--store", str(root), "--out", str(out), *FLAGS],
                           sample=False))
     wall, _, cpu = min(builds)
     settle(out)
+    warm(root)
     _, peak, _ = run([CONEDATA, "build", "--store", str(root), "--out", str(out), *FLAGS])
     (f, fcpu), (lit, lcpu) = min(floors), min(literals)
     same = _same_images(out, floor_out, root)
@@ -267,10 +280,13 @@ def main() -> None:
     ap.add_argument("--big", type=int, default=100_000,
                     help="also run the folder bench at this count (0: skip)")
     ap.add_argument("--no-s3", action="store_true")
+    # Repeats of one pair differ by up to a sixth on this shared machine [measured]: five
+    # give a median that one busy minute cannot move; three at --big, where a repeat is 90 s.
+    ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
-    bench_local(args.count)
+    bench_local(args.count, args.repeats)
     if args.big:
-        bench_local(args.big)
+        bench_local(args.big, 3)
         bench_unlabelled(args.big, args.big // 10)
     if not args.no_s3:
         bench_s3(args.count)
