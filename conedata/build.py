@@ -235,6 +235,11 @@ class ChunkOut:
     streams: dict[str, bytes]  # release-relative file -> bytes to append
     spans: dict[str, list[int]]  # the same file -> bytes of each crop, in crop order
 
+    def __reduce__(self) -> tuple[Any, ...]:
+        # Crops pickled as plain tuples: a NamedTuple is pickled through a Python-level
+        # __getnewargs__ each, two thirds of a chunk's pickling [measured: 480 -> 170 us].
+        return _chunk_out, ([tuple(c) for c in self.crops], self.streams, self.spans)
+
     def without(self, drop: set[int]) -> dict[str, bytes]:
         """The streams with the bytes of the crops at positions `drop` cut out."""
         out = {}
@@ -246,6 +251,11 @@ class ChunkOut:
                 at += n
             out[rel] = b"".join(parts)
         return out
+
+
+def _chunk_out(rows: list[tuple[Any, ...]], streams: dict[str, bytes],
+               spans: dict[str, list[int]]) -> ChunkOut:
+    return ChunkOut([Done._make(r) for r in rows], streams, spans)
 
 
 @dataclass(frozen=True)
