@@ -317,10 +317,7 @@ def _load(store: Store, item: Annotated, cfg: BuildConfig) -> tuple[CropResult, 
     res.group = group_of(got.name, got.source)
     res.bucket = bucket(res.group, cfg.salt)
     res.split = split_of_bucket(res.bucket, cfg.split)
-    if (item.image_size or 0) > filters.MAX_BYTES:
-        res.problems.append(Problem("image_too_large", got.image_key, f"{item.image_size} bytes"))
-        return res, None
-    data = filters.fetch(store, got.image_key, filters.MAX_BYTES)
+    data = filters.fetch(store, got.image_key, filters.MAX_BYTES)  # refused before it is read
     if isinstance(data, TooLarge):
         res.problems.append(Problem("image_too_large", got.image_key, f"{data.size} bytes"))
         return res, None
@@ -670,7 +667,7 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
                 tqdm: Any) -> Summary:
     summary = Summary(out=str(out))
     # Problems go to the ledger as found (a store of mostly unlabelled crops has many).
-    # Image sizes come with each read (checked against the limit before the bytes are).
+    # Images by name only: each read checks the size against the limit first.
     ledger.add_problems(_rows(filters.list_into(store, ledger, sizes=False)))
     ledger.add_problems(_rows(filters.unlabelled(ledger.unlabelled())))
     _, names, _, _ = export.keypoint_layout(cfg.keypoints)

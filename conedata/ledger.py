@@ -24,7 +24,7 @@ CREATE TABLE problem (seq INTEGER PRIMARY KEY, key TEXT, reason TEXT, message TE
 # Names compare as SQLite's BINARY collation does (memcmp of UTF-8), which is code point order:
 # the order of Python's sorted() and of an S3 listing.
 _ANNOTATED = """
-SELECT a.name, i.name IS NOT NULL, i.size,
+SELECT a.name, i.name IS NOT NULL,
        CASE WHEN i.name IS NOT NULL THEN (
            SELECT min(b.name) FROM annotation b JOIN image j ON j.name = b.name
            WHERE b.stem = a.stem AND b.name < a.name) END,
@@ -36,8 +36,7 @@ ORDER BY a.name
 
 class Annotated(NamedTuple):  # a tuple: pickled to a build worker for every crop
     name: str  # annotations/<name>.json exists
-    has_image: bool  # cone_img/<name> exists
-    image_size: int | None  # None: no image, or a listing without sizes
+    has_image: bool  # cone_img/<name> exists (its size comes with its read)
     collides_with: str | None  # the first annotated image with the same stem, if not this one
     has_meta: bool  # crops/<name>.json exists
 
@@ -92,8 +91,8 @@ class Ledger:
 
     def annotated(self) -> Iterator[Annotated]:
         """Every annotated name in order, with what the listing knows of it."""
-        for name, image, size, other, meta in self.db.execute(_ANNOTATED):
-            yield Annotated(name, bool(image), size, other, bool(meta))
+        for name, image, other, meta in self.db.execute(_ANNOTATED):
+            yield Annotated(name, bool(image), other, bool(meta))
 
     def count_annotated(self) -> int:
         return int(self.db.execute("SELECT count(*) FROM annotation").fetchone()[0])

@@ -46,7 +46,7 @@ def test_order_and_collisions_are_the_in_memory_rule(images: set[str], annotated
     assert [r.name for r in rows] == names
     assert {r.name: r.collides_with for r in rows if r.collides_with} == collisions
     assert [r.has_image for r in rows] == [n in images for n in names]
-    assert [r.image_size for r in rows] == [len(n) if n in images else None for n in names]
+    assert list(ledger.images()) == [(n, len(n)) for n in sorted(images)]
     assert list(ledger.unlabelled()) == sorted(images - annotated)
 
 
