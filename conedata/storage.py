@@ -501,41 +501,33 @@ class S3Store:
             raise self._error(e, prefix) from e
 
     def get(self, key: str) -> tuple[bytes, str]:
-        from botocore.exceptions import BotoCoreError
-
-        fast = self._fast()
-        if fast is not None:
-            status, headers, data = fast.send("GET", key)
-            fast.check(key, status, data)
-            return data, _norm_etag(headers.get("etag")) or md5_etag(data)
-        resp = self._call(key, self.client.get_object, Key=self._key(key))
-        try:
-            data = resp["Body"].read()
-        except BotoCoreError as e:
-            raise self._error(e, key) from e
-        return data, _norm_etag(resp["ETag"]) or md5_etag(data)
+        data, etag = self._get(key, None)
+        return data, etag or md5_etag(data)
 
     def read(self, key: str, *, limit: int | None = None) -> bytes:
-        if limit is None:
-            return self.get(key)[0]  # off AWS already the plain signed GET
+        return self._get(key, limit)[0]  # off AWS the plain signed GET
+
+    def _get(self, key: str, limit: int | None) -> tuple[bytes, str | None]:
+        """The object's bytes and the ETag its answer gave; TooLarge, unread, over `limit`."""
         from botocore.exceptions import BotoCoreError
 
         fast = self._fast()
         if fast is not None:
             try:
-                status, _, data = fast.send("GET", key, limit=limit)
+                status, headers, data = fast.send("GET", key, limit=limit)
             except http11.BodyTooLarge as e:
                 raise TooLarge(key, e.size) from None
             fast.check(key, status, data)
-            return data
+            return data, _norm_etag(headers.get("etag"))
         resp = self._call(key, self.client.get_object, Key=self._key(key))
-        if resp["ContentLength"] > limit:
+        if limit is not None and resp["ContentLength"] > limit:
             resp["Body"].close()  # before its bytes are read
             raise TooLarge(key, resp["ContentLength"])
         try:
-            return resp["Body"].read()
+            data = resp["Body"].read()
         except BotoCoreError as e:
             raise self._error(e, key) from e
+        return data, _norm_etag(resp["ETag"])
 
     def _fast(self) -> _SignedClient | None:
         """The plain signed-request client off AWS (one per process); None on AWS and moto."""
