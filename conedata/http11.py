@@ -26,7 +26,8 @@ class Response(NamedTuple):
 
 
 class BodyTooLarge(Exception):
-    """A successful answer's body is over the limit the request set (it was not read)."""
+    """A successful answer's body is over the limit the request set (not read if its
+    Content-Length said so; a chunked or read-to-close one is only known once read)."""
 
     def __init__(self, size: int) -> None:
         super().__init__(f"body of {size} bytes")
@@ -60,8 +61,8 @@ class Connection:
 
     def request(self, method: str, target: str, headers: dict[str, str],
                 body: bytes = b"", *, limit: int | None = None) -> Response:
-        """Send and read the answer; BodyTooLarge, with the body unread (so the connection
-        is of no further use), if a 2xx answer's body has more than `limit` bytes."""
+        """Send and read the answer; BodyTooLarge if a 2xx answer's body has more than `limit`
+        bytes (unread where Content-Length tells, so the connection is of no further use)."""
         lines = [f"{method} {target} HTTP/1.1", f"Host: {self.host}", "Accept-Encoding: identity"]
         lines += [f"{k}: {v}" for k, v in headers.items()]
         if body or method in ("PUT", "POST"):
