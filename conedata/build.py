@@ -47,6 +47,7 @@ from conedata.schema import (
 from conedata.split import DEFAULT_SALT, SPLITS, bucket, group_of, parse_ratios, split_of_bucket
 from conedata.storage import LocalStore, S3Store, Store, TooLarge, s3_client, write_all
 
+SEGMENTS = ".segments"  # in <out>.partial: the stream bytes of the chunks in flight
 MANIFEST_STAGE = ".manifest-files"  # manifest.json entries of the workers' files, staged
 STAGE_MARK = ".conedata-stage"  # in <out>.partial while a build fills it: only such is deleted
 INPUTS = "inputs.csv"
@@ -229,33 +230,42 @@ class Done(NamedTuple):  # a tuple: one per crop through the result pipe
 
 @dataclass
 class ChunkOut:
-    """A chunk's crops in order and, per output stream, the bytes they add and each one's share."""
+    """A chunk's crops in order and, per output stream, the bytes each crop adds to it: the
+    bytes themselves wait in the chunk's segment file, streams back to back in `spans` order."""
 
     crops: list[Done]
-    streams: dict[str, bytes]  # release-relative file -> bytes to append
-    spans: dict[str, list[int]]  # the same file -> bytes of each crop, in crop order
+    segment: str  # the file the worker left the chunk's stream bytes in
+    spans: dict[str, list[int]]  # release-relative file -> bytes of each crop, in crop order
 
     def __reduce__(self) -> tuple[Any, ...]:
         # Crops pickled as plain tuples: a NamedTuple is pickled through a Python-level
         # __getnewargs__ each, two thirds of a chunk's pickling [measured: 480 -> 170 us].
-        return _chunk_out, ([tuple(c) for c in self.crops], self.streams, self.spans)
+        return _chunk_out, ([tuple(c) for c in self.crops], self.segment, self.spans)
 
-    def without(self, drop: set[int]) -> dict[str, bytes]:
-        """The streams with the bytes of the crops at positions `drop` cut out."""
-        out = {}
-        for rel, data in self.streams.items():
-            parts, at = [], 0
-            for i, n in enumerate(self.spans[rel]):
+    def streams(self, drop: set[int] | frozenset[int] = frozenset()) -> dict[str, memoryview]:
+        """Per stream, the bytes to append: those of the crops at positions `drop` cut out."""
+        total = sum(sum(sizes) for sizes in self.spans.values())
+        with open(self.segment, "rb", buffering=0) as f:
+            data = memoryview(f.read(total))
+        if len(data) != total:
+            raise RuntimeError(f"{self.segment} holds {len(data)} of the chunk's {total} bytes")
+        out, at = {}, 0
+        for rel, sizes in self.spans.items():
+            if not drop:
+                out[rel] = data[at:at + sum(sizes)]
+                at += sum(sizes)
+                continue
+            parts = []
+            for i, n in enumerate(sizes):
                 if i not in drop:
                     parts.append(data[at:at + n])
                 at += n
-            out[rel] = b"".join(parts)
+            out[rel] = memoryview(b"".join(parts))
         return out
 
 
-def _chunk_out(rows: list[tuple[Any, ...]], streams: dict[str, bytes],
-               spans: dict[str, list[int]]) -> ChunkOut:
-    return ChunkOut([Done._make(r) for r in rows], streams, spans)
+def _chunk_out(rows: list[tuple[Any, ...]], segment: str, spans: dict[str, list[int]]) -> ChunkOut:
+    return ChunkOut([Done._make(r) for r in rows], segment, spans)
 
 
 @dataclass(frozen=True)
@@ -264,6 +274,7 @@ class Task:
     config: BuildConfig
     root: str
     threads: int
+    segment: str  # where the worker leaves the chunk's stream bytes (see _segments)
 
 
 _STORE: Store | None = None
@@ -388,8 +399,25 @@ def process_chunk(task: Task, store: Store | None = None) -> ChunkOut:
         crops.append(Done(res.status, res.problems,
                           bytes.fromhex(res.digest[:32]) if res.digest else None,
                           res.split, res.group, len(res.outs), res.shape, tuple(res.files)))
-    return ChunkOut(crops, {rel: b"".join(v) for rel, v in parts.items()},
-                    {rel: [len(d) for d in v] for rel, v in parts.items()})
+    _put_segment(task.segment, [b"".join(v) for v in parts.values()])
+    return ChunkOut(crops, task.segment, {rel: [len(d) for d in v] for rel, v in parts.items()})
+
+
+def _put_segment(path: str, blobs: list[bytes]) -> None:
+    """Write `blobs` back to back from the start of the file, over what an earlier chunk left
+    there. A chunk's text (~430 KB at 128 crops) went through the result pipe before: pickled,
+    pushed 64 KB at a time with the worker waiting on the main process in between, unpickled
+    [measured at 25k: a worker's result sends 0.12 -> 0.075 s of CPU]."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_CLOEXEC, 0o600)
+    try:
+        at = 0
+        for blob in blobs:
+            view = memoryview(blob)
+            while view:
+                n = os.pwrite(fd, view, at)
+                view, at = view[n:], at + n
+    finally:
+        os.close(fd)
 
 
 @dataclass(frozen=True)
@@ -497,9 +525,19 @@ def _pool(store: Store, workers: int) -> ProcessPoolExecutor | None:
     return pool
 
 
+IN_FLIGHT = 2  # chunks per worker submitted ahead of the one the main process consumes
+
+
+def _segments(folder: Path, workers: int) -> Iterator[str]:
+    """A segment file for each task in turn, reused once its chunk is consumed: `_run` submits
+    a task only after the one IN_FLIGHT x workers before it was consumed."""
+    folder.mkdir(exist_ok=True)
+    return itertools.cycle([str(folder / str(i)) for i in range(IN_FLIGHT * max(workers, 1))])
+
+
 def _run(tasks: Iterable[Task], store: Store, pool: ProcessPoolExecutor | None,
          workers: int) -> Iterator[tuple[Task, ChunkOut]]:
-    """Each task with its result, in order, with at most 2 x workers chunks in flight."""
+    """Each task with its result, in order, with at most IN_FLIGHT x workers chunks in flight."""
     if pool is None:
         for task in tasks:
             yield task, process_chunk(task, store)
@@ -507,7 +545,7 @@ def _run(tasks: Iterable[Task], store: Store, pool: ProcessPoolExecutor | None,
     pending: deque[tuple[Task, Future[ChunkOut]]] = deque()
     for task in tasks:
         pending.append((task, pool.submit(process_chunk, task)))
-        if len(pending) >= 2 * workers:
+        if len(pending) >= IN_FLIGHT * workers:
             task, fut = pending.popleft()
             yield task, fut.result()
     while pending:
@@ -682,7 +720,8 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
     # Each worker reads the annotation, places the crop's group in its split (a pure function
     # of salt and group, so before and independent of any augmentation) and renders it.
     crops = ledger.annotated()
-    tasks = (Task(chunk, cfg, str(stage), threads)
+    segments = _segments(stage / SEGMENTS, workers)
+    tasks = (Task(chunk, cfg, str(stage), threads, next(segments))
              for chunk in iter(lambda: list(itertools.islice(crops, CHUNK)), []))
     writer = export.Writer(stage, cfg.formats, names, cfg.size, cfg.license)
     dups = filters.Duplicates(ledger)
@@ -691,10 +730,13 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
     writer.stream(INPUTS).write(
         b"crop,group,bucket,split,width,height,image_sha256,annotation_sha256\n")
     bar = tqdm(total=ledger.count_annotated(), desc="build", unit="crop", disable=not progress)
-    for task, chunk in _run(tasks, store, pool, workers):
-        bar.update(len(chunk.crops))
-        drop, groups, problems = set(), set(), []
-        with ledger.transaction():  # the chunk's digests, groups and problems: one commit
+    # One transaction for the whole run: a commit per chunk wrote out the pages it dirtied
+    # each time, and the pages it adds are new, so not journaled [measured at 25k: commits
+    # 0.07 -> 0.003 s of the main process's CPU].
+    with ledger.transaction():
+        for task, chunk in _run(tasks, store, pool, workers):
+            bar.update(len(chunk.crops))
+            drop, groups, problems = set(), set(), []
             # Bytes only count for crops without errors: a broken one keeps no name.
             hashed = [i for i, done in enumerate(chunk.crops) if done.digest and not any(
                 p.severity == "error" for p in done.problems)]
@@ -720,8 +762,9 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
                     mean.add(done.shape)
             ledger.add_groups(groups)
             ledger.add_problems(_rows(problems))
-        writer.write(chunk.without(drop) if drop else chunk.streams)
+            writer.write(chunk.streams(drop))
     bar.close()
+    shutil.rmtree(stage / SEGMENTS)
     writer.finish(summary.outputs)
     summary.groups = dict.fromkeys(SPLITS, 0) | ledger.group_counts()
     found = (Problem(*row) for row in ledger.problems())

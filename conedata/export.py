@@ -17,7 +17,7 @@ import os
 import re
 import shutil
 import zipfile
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -284,7 +284,7 @@ class Writer:
                 f.write(_csv_row(csv_columns(len(self.names))).encode())
         return f
 
-    def write(self, streams: dict[str, bytes]) -> None:
+    def write(self, streams: Mapping[str, bytes | memoryview]) -> None:
         """Append bytes to files: a chunk's records, in release order."""
         for rel, data in streams.items():
             self.stream(rel).write(data)

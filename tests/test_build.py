@@ -107,6 +107,26 @@ def test_two_builds_are_byte_identical_across_worker_counts(local_store, tmp_pat
     assert (tmp_path / "a.zip").read_bytes() == (tmp_path / "b.zip").read_bytes()
 
 
+def test_chunk_size_and_reused_segment_files_do_not_change_a_byte(local_store, tmp_path,
+                                                                  monkeypatch) -> None:
+    # Chunks of 3 make a dozen chunks through the 4 segment files of 2 workers, each file
+    # overwritten by chunks of other lengths (broken crops add no bytes), with a duplicate
+    # and a broken crop among them.
+    crops, _ = broken_store(local_store)
+    local_store.put(image_key("zz_copy.jpg"), crops[0].data)
+    local_store.put(annotation_key("zz_copy.jpg"), Annotation.model_validate(
+        {**json.loads(local_store.read(annotation_key(crops[0].name))),
+         "image": image_key("zz_copy.jpg")}).to_json())
+    cfg = BuildConfig(size=40, mirror=True, formats=("native", "coco", "yolo", "legacy", "npz"))
+    whole = build(local_store, tmp_path / "a", cfg, workers=1)
+    monkeypatch.setattr("conedata.build.CHUNK", 3)
+    chunked = build(local_store, tmp_path / "b", cfg, workers=2)
+    assert digests(tmp_path / "a") == digests(tmp_path / "b")
+    assert chunked.dropped == whole.dropped
+    assert whole.dropped["duplicate_image"] == 2  # broken_store's and this one
+    assert not list(tmp_path.glob("*/.segments"))
+
+
 @pytest.mark.parametrize("kind", ["moto", "seaweed"])
 def test_s3_release_is_byte_identical_to_the_local_one(kind, request, tmp_path) -> None:
     s3 = request.getfixturevalue(f"{kind}_store")
