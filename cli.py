@@ -2,16 +2,17 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 from collections.abc import Callable
 from functools import wraps
+from pathlib import Path
 from typing import Any
 
 import click
 
 from conedata import __version__
-from conedata.schema import SchemaError
 from conedata.storage import StoreError
 
 
@@ -22,7 +23,7 @@ def clear_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return fn(*args, **kwargs)
-        except (StoreError, SchemaError, OSError, ValueError) as e:
+        except (StoreError, OSError, ValueError) as e:  # ValueError: also schema.SchemaError
             raise click.ClickException(f"{type(e).__name__}: {e}") from None
 
     return wrapper
@@ -130,12 +131,19 @@ def validate(store_url: str, endpoint_url: str | None, json_path: str | None, st
 def build(store_url: str, endpoint_url: str | None, out: str, config_file: str | None,
           workers: int, overwrite: bool, license_: str | None, **settings: Any) -> None:
     """Build a release: filter, split by source frame, augment, export."""
-    from conedata.build import BuildConfig, build
-    from conedata.storage import open_store
+    from conedata.ledger import ListingChild
+    from conedata.storage import LocalStore, open_store
 
-    cfg = BuildConfig.load(config_file, license=license_, **settings)
-    summary = build(open_store(store_url, endpoint_url), out, cfg, workers=workers,
-                    overwrite=overwrite, progress=True)
+    store = open_store(store_url, endpoint_url)
+    with contextlib.ExitStack() as stack:
+        # A folder store is listed in a child process while the pipeline's modules load.
+        listing = (stack.enter_context(ListingChild(store, out))
+                   if isinstance(store, LocalStore) and Path(out).resolve().parent.is_dir() else None)
+        from conedata.build import BuildConfig, build
+
+        cfg = BuildConfig.load(config_file, license=license_, **settings)
+        summary = build(store, out, cfg, workers=workers, overwrite=overwrite, progress=True,
+                        listing=listing)
     click.echo(summary.table())
 
 

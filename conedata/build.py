@@ -34,7 +34,7 @@ import numpy as np
 
 from conedata import __version__, augment, export, filters
 from conedata.filters import Crop, Problem
-from conedata.ledger import Annotated, Ledger
+from conedata.ledger import Annotated, Ledger, ListingChild
 from conedata.ledger import stem as name_stem
 from conedata.schema import (
     CONE_COLORS,
@@ -618,8 +618,10 @@ class Summary:
 
 
 def build(store: Store, out: str | os.PathLike[str], cfg: BuildConfig, *, workers: int = 0,
-          overwrite: bool = False, progress: bool = False) -> Summary:
-    """Build the release of `store` into the folder `out`."""
+          overwrite: bool = False, progress: bool = False,
+          listing: ListingChild | None = None) -> Summary:
+    """Build the release of `store` into the folder `out`; `listing`, if given, is the listing
+    of `store` already under way (else the store is listed here)."""
     from tqdm import tqdm
 
     cfg.check()
@@ -637,7 +639,7 @@ def build(store: Store, out: str | os.PathLike[str], cfg: BuildConfig, *, worker
     with _fewer_collections():
         pool = _pool(store, workers)
         try:
-            summary = _build(store, out, stage, cfg, workers, pool, progress, tqdm)
+            summary = _build(store, out, stage, cfg, workers, pool, progress, tqdm, listing)
             if out.exists():
                 # Moved aside (onto an empty folder of its own), so the new release is in
                 # place before the old one is gone.
@@ -714,26 +716,29 @@ def remove_tree(root: Path, threads: int = 8) -> None:
 
 
 def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
-           pool: ProcessPoolExecutor | None, progress: bool, tqdm: Any) -> Summary:
+           pool: ProcessPoolExecutor | None, progress: bool, tqdm: Any,
+           listing: ListingChild | None) -> Summary:
     # The listing, digests, groups and problems live in SQLite, not in this process: its memory
     # grew with the store [measured: 0.33 KB a crop, 31 MB for the listing of 100,000]. Beside
     # the release, on its disk: /tmp may be memory (tmpfs).
-    with tempfile.TemporaryDirectory(prefix=f".{out.name}.ledger-", dir=out.parent) as tmp:
-        ledger = Ledger(Path(tmp) / "ledger.sqlite")
-        try:
-            return _build_from(ledger, store, out, stage, cfg, workers, pool, progress, tqdm)
-        finally:
-            ledger.close()
+    with contextlib.ExitStack() as stack:
+        if listing is not None:
+            ledger = listing.ledger()  # in the listing's folder, which its owner deletes
+            stack.callback(ledger.close)
+        else:
+            tmp = stack.enter_context(tempfile.TemporaryDirectory(
+                prefix=f".{out.name}.ledger-", dir=out.parent))
+            ledger = Ledger(Path(tmp) / "ledger.sqlite")
+            stack.callback(ledger.close)
+            ledger.fill(store, sizes=False)  # by name only: each read checks the size first
+        return _build_from(ledger, store, out, stage, cfg, workers, pool, progress, tqdm)
 
 
 def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: BuildConfig,
                 workers: int, pool: ProcessPoolExecutor | None, progress: bool,
                 tqdm: Any) -> Summary:
-    summary = Summary(out=str(out))
     # Problems go to the ledger as found (a store of mostly unlabelled crops has many).
-    # Images by name only: each read checks the size against the limit first.
-    ledger.add_problems(_rows(filters.list_into(store, ledger, sizes=False)))
-    ledger.add_problems(_rows(filters.unlabelled(ledger.unlabelled())))
+    summary = Summary(out=str(out))
     _, names, _, _ = export.keypoint_layout(cfg.keypoints)
     for s in SPLITS:
         for rel in export.image_paths(cfg.formats, s, "x"):

@@ -190,44 +190,14 @@ class Listing:
     problems: list[Problem] = field(default_factory=list)
 
 
-def list_into(store: Store, ledger: Ledger, *, sizes: bool = True) -> list[Problem]:
-    """List cone_img/, annotations/ and crops/ into `ledger` (no object is read); returns the
-    stray files under annotations/. `unlabelled(ledger.unlabelled())` has the other problems
-    names show. Without `sizes`, images are listed by name only (a folder store stats each
-    file for its size: a third of a build's listing [measured])."""
-    strays = []
-
-    def annotated() -> Iterator[str]:
-        for key in store.list("annotations/"):
-            name = key[len("annotations/"):]
-            if not name.endswith(".json") or "/" in name:
-                strays.append(Problem("stray_file", key, "not named annotations/<image>.json"))
-                continue
-            yield name[:-len(".json")]
-
-    n = len("cone_img/")
-    if sizes:
-        ledger.add_images((e.key[n:], e.size) for e in store.entries("cone_img/"))
-    else:
-        ledger.add_images((key[n:], None) for key in store.list("cone_img/"))
-    ledger.add_annotations(annotated())
-    ledger.add_meta(k[len("crops/"):-len(".json")] for k in store.list("crops/") if k.endswith(".json"))
-    return strays
-
-
-def unlabelled(names: Iterable[str]) -> Iterator[Problem]:
-    """The problem of each image without an annotation."""
-    for name in names:
-        yield Problem("unlabelled", f"cone_img/{name}", "no annotation")
-
-
 def listing(store: Store) -> Listing:
     """List cone_img/ and annotations/ (no object is read), held in memory."""
     ledger = Ledger()
     try:
-        strays, bare = list_into(store, ledger), list(ledger.unlabelled())
-        out = Listing(images=dict(ledger.images()), crop_meta=set(ledger.metas()), unlabelled=bare,
-                      problems=strays + list(unlabelled(bare)))
+        ledger.fill(store)
+        out = Listing(images=dict(ledger.images()), crop_meta=set(ledger.metas()),
+                      unlabelled=list(ledger.unlabelled()),
+                      problems=[Problem(*row) for row in ledger.problems()])
         for crop in ledger.annotated():
             out.annotated.append(crop.name)
             if crop.collides_with:

@@ -1,24 +1,36 @@
 """A store's names, joined and remembered on disk (SQLite), so a build's memory does not grow
 with the store: the listing of images, annotations and crop records, the image digests seen
 (duplicates), the split groups met and the problems found. `conedata.filters` says what the
-names and problems mean."""
+names and problems mean; this module knows only the problems a listing shows.
+
+Light on purpose (SQLite and the store only): `conedata build` lists the store in a child
+process (`ListingChild`) while it loads the rest of the pipeline.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import os
+import pickle
+import shutil
+import signal
 import sqlite3
+import tempfile
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
+from conedata.storage import LocalStore, Store, write_all
+
+# IF NOT EXISTS: a ledger file another process filled opens as it is.
 _SCHEMA = """
-CREATE TABLE image (name TEXT PRIMARY KEY, size INTEGER) WITHOUT ROWID;  -- NULL: not listed
-CREATE TABLE annotation (name TEXT PRIMARY KEY, stem TEXT NOT NULL) WITHOUT ROWID;
-CREATE INDEX annotation_stem ON annotation (stem, name);
-CREATE TABLE meta (name TEXT PRIMARY KEY) WITHOUT ROWID;
-CREATE TABLE digest (digest BLOB PRIMARY KEY, name TEXT NOT NULL) WITHOUT ROWID;
-CREATE TABLE split_group (split TEXT, name TEXT, PRIMARY KEY (split, name)) WITHOUT ROWID;
-CREATE TABLE problem (seq INTEGER PRIMARY KEY, key TEXT, reason TEXT, message TEXT);
+CREATE TABLE IF NOT EXISTS image (name TEXT PRIMARY KEY, size INTEGER) WITHOUT ROWID;  -- NULL: not listed
+CREATE TABLE IF NOT EXISTS annotation (name TEXT PRIMARY KEY, stem TEXT NOT NULL) WITHOUT ROWID;
+CREATE INDEX IF NOT EXISTS annotation_stem ON annotation (stem, name);
+CREATE TABLE IF NOT EXISTS meta (name TEXT PRIMARY KEY) WITHOUT ROWID;
+CREATE TABLE IF NOT EXISTS digest (digest BLOB PRIMARY KEY, name TEXT NOT NULL) WITHOUT ROWID;
+CREATE TABLE IF NOT EXISTS split_group (split TEXT, name TEXT, PRIMARY KEY (split, name)) WITHOUT ROWID;
+CREATE TABLE IF NOT EXISTS problem (seq INTEGER PRIMARY KEY, key TEXT, reason TEXT, message TEXT);
 """
 
 # Names compare as SQLite's BINARY collation does (memcmp of UTF-8), which is code point order:
@@ -58,6 +70,33 @@ class Ledger:
 
     def close(self) -> None:
         self.db.close()
+
+    def fill(self, store: Store, *, sizes: bool = True) -> None:
+        """List cone_img/, annotations/ and crops/ of `store` into the ledger (no object is
+        read), with the problems names alone show: stray files under annotations/, then each
+        image without an annotation. Without `sizes`, images are listed by name only (a
+        folder store stats each file for its size: a third of a build's listing [measured])."""
+        strays = []
+
+        def annotated() -> Iterator[str]:
+            for key in store.list("annotations/"):
+                name = key[len("annotations/"):]
+                if not name.endswith(".json") or "/" in name:
+                    strays.append(("stray_file", key, "not named annotations/<image>.json"))
+                    continue
+                yield name[:-len(".json")]
+
+        n = len("cone_img/")
+        if sizes:
+            self.add_images((e.key[n:], e.size) for e in store.entries("cone_img/"))
+        else:
+            self.add_images((key[n:], None) for key in store.list("cone_img/"))
+        self.add_annotations(annotated())
+        self.add_meta(k[len("crops/"):-len(".json")] for k in store.list("crops/")
+                      if k.endswith(".json"))
+        self.add_problems(strays)
+        self.add_problems(("unlabelled", f"cone_img/{name}", "no annotation")
+                          for name in self.unlabelled())
 
     @contextlib.contextmanager
     def transaction(self) -> Iterator[None]:
@@ -143,3 +182,76 @@ class Ledger:
         """(reason, key, message) by key, then reason, then the order found (a stable sort)."""
         yield from self.db.execute(
             "SELECT reason, key, message FROM problem ORDER BY key, reason, seq")
+
+
+class ListingChild:
+    """`Ledger.fill` of a folder store in a forked child process, into a ledger file of its
+    own, while this process goes on: `conedata build` loads the pipeline's modules meanwhile,
+    which takes longer than listing 25,000 crops [measured: 0.25 and 0.14 s; the first image
+    of a build is written 0.11 s sooner, median of 12]."""
+
+    def __init__(self, store: LocalStore, near: str | os.PathLike[str]) -> None:
+        """List `store` into a temporary folder beside `near` (whose parent must exist)."""
+        self.folder = Path(tempfile.mkdtemp(prefix=f".{Path(near).name}.ledger-",
+                                            dir=Path(near).resolve().parent))
+        self.path = self.folder / "ledger.sqlite"
+        self.pid: int | None = None
+        read, write = os.pipe()
+        try:
+            pid = os.fork()
+        except OSError:
+            os.close(read)
+            os.close(write)
+            shutil.rmtree(self.folder, ignore_errors=True)
+            raise
+        if pid == 0:  # the child: fill the ledger, send back the error if any, and leave
+            try:
+                os.close(read)
+                report = b""
+                try:
+                    ledger = Ledger(self.path)
+                    try:
+                        ledger.fill(store, sizes=False)
+                    finally:
+                        ledger.close()
+                except BaseException as e:  # told to the parent, which raises it
+                    try:
+                        report = pickle.dumps(e)
+                        pickle.loads(report)  # what the parent will do with it
+                    except Exception:
+                        report = pickle.dumps(RuntimeError(f"{type(e).__name__}: {e}"))
+                write_all(write, report)
+            finally:
+                os._exit(0)  # never back into the parent's code, whatever happened
+        os.close(write)
+        self.pid, self._read = pid, read
+
+    def ledger(self) -> Ledger:
+        """Wait for the child and open what it filled; the child's error is raised here."""
+        if self.pid is None:
+            raise RuntimeError("the listing was already taken or cancelled")
+        with os.fdopen(self._read, "rb") as f:
+            report = f.read()
+        _, status = os.waitpid(self.pid, 0)
+        self.pid = None
+        if report:
+            raise pickle.loads(report)
+        if status:
+            raise RuntimeError(f"the listing process ended with status {status}")
+        return Ledger(self.path)
+
+    def close(self) -> None:
+        """Stop the child if it still runs and delete the folder with the ledger."""
+        if self.pid is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.pid, signal.SIGKILL)
+            os.waitpid(self.pid, 0)
+            os.close(self._read)
+            self.pid = None
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+    def __enter__(self) -> ListingChild:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

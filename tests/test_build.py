@@ -348,6 +348,7 @@ def test_cli_refuses_bad_settings_with_a_message(flags, message, tmp_path) -> No
                                     str(tmp_path / "r"), *flags])
     assert res.exit_code == 1 and message in res.output, res.output
     assert "Traceback" not in res.output and not (tmp_path / "r").exists()
+    assert not list(tmp_path.glob(".r.*"))  # nor the ledger the store was listed into
 
 
 def test_cli_build_with_a_config_file_and_flags(tmp_path) -> None:
@@ -364,6 +365,19 @@ def test_cli_build_with_a_config_file_and_flags(tmp_path) -> None:
     assert man["config"]["formats"] == ["native", "yolo"] and man["split"]["salt"] == "x"
     assert not (tmp_path / "r/coco").exists()
     assert "--size 32" in man["command"] and "--salt x" in man["command"]
+
+
+def test_the_cli_lists_in_a_child_and_builds_the_release_the_api_builds(local_store,
+                                                                         tmp_path) -> None:
+    _, expected = broken_store(local_store)
+    build(local_store, tmp_path / "api", FAST, workers=2)
+    res = CliRunner().invoke(main, ["build", "--store", str(local_store.root), "--out",
+                                    str(tmp_path / "cli"), "--size", "48", "--workers", "2"])
+    assert res.exit_code == 0, res.output
+    assert digests(tmp_path / "cli") == digests(tmp_path / "api")
+    rep = json.loads((tmp_path / "cli/validation.json").read_text())
+    assert set(expected.items()) <= {(p["key"], p["reason"]) for p in rep["problems"]}
+    assert not list(tmp_path.glob(".cli.*"))
 
 
 def test_signed_gets_read_what_boto3_reads(seaweed_store) -> None:

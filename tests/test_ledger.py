@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import socket
 from collections.abc import Iterator
 from pathlib import Path
@@ -13,7 +14,7 @@ from hypothesis import strategies as st
 from pipeline_data import good_store
 
 from conedata import build, filters
-from conedata.ledger import Ledger
+from conedata.ledger import Ledger, ListingChild
 from conedata.storage import LocalStore, S3Store, StoreUnavailable, s3_client
 
 
@@ -138,3 +139,63 @@ def test_many_unlabelled_crops_are_all_in_the_release_report(tmp_path: Path) -> 
     keys = [(p["key"], p["reason"]) for p in rep["problems"]]
     assert keys == sorted(keys) and len(keys) == sum(r["count"] for r in rep["reasons"].values())
     assert [k for k, r in keys if r == "unlabelled"] == [f"cone_img/new_{i:03d}.jpg" for i in range(40)]
+
+
+def _odd_store(root: Path) -> LocalStore:
+    """Collisions, a stray file, an unlabelled image and a crop record."""
+    store = LocalStore(root)
+    for name in ("a.jpg", "a.png", "b.jpg", "c.jpg", "d e,f.jpg"):
+        store.put(f"cone_img/{name}", b"x")
+    for name in ("a.jpg", "a.png", "b.jpg", "d e,f.jpg", "gone.jpg"):
+        store.put(f"annotations/{name}.json", b"{}")
+    store.put("annotations/notes.txt", b"stray")
+    store.put("crops/b.jpg.json", b"{}")
+    return store
+
+
+def _contents(ledger: Ledger) -> tuple[list[object], ...]:
+    return (list(ledger.annotated()), list(ledger.images()), list(ledger.metas()),
+            list(ledger.problems()))
+
+
+def test_a_listing_child_fills_the_ledger_the_process_would(tmp_path: Path) -> None:
+    store = _odd_store(tmp_path / "s")
+    here = Ledger()
+    here.fill(store, sizes=False)
+    with ListingChild(store, tmp_path / "rel") as child:
+        [folder] = tmp_path.glob(".rel.ledger-*")
+        there = child.ledger()
+        assert _contents(there) == _contents(here)
+        assert [r[0] for r in here.problems()] == ["stray_file", "unlabelled"]
+        there.close()
+    assert not folder.exists()
+    with pytest.raises(RuntimeError, match="already taken"):
+        child.ledger()
+
+
+class _Unreachable(LocalStore):
+    def list(self, prefix: str = "") -> Iterator[str]:
+        if prefix == "annotations/":
+            raise StoreUnavailable(f"cannot list {prefix} (disk gone)")
+        return super().list(prefix)
+
+
+def test_a_listing_child_raises_the_stores_error_and_leaves_nothing(tmp_path: Path) -> None:
+    store = _Unreachable(tmp_path / "s")
+    good_store(store, 3)
+    with ListingChild(store, tmp_path / "rel") as child, pytest.raises(StoreUnavailable,
+                                                                        match="disk gone"):
+        child.ledger()
+    assert not list(tmp_path.glob(".rel.*"))
+
+
+def test_a_listing_child_left_running_is_stopped(tmp_path: Path) -> None:
+    store = LocalStore(tmp_path / "s")
+    good_store(store, 3)
+    child = ListingChild(store, tmp_path / "rel")
+    pid = child.pid
+    assert pid is not None
+    child.close()
+    with pytest.raises(ChildProcessError):  # reaped: no zombie left behind
+        os.waitpid(pid, 0)
+    assert not list(tmp_path.glob(".rel.*"))
