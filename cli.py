@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import sys
 from collections.abc import Callable
 from functools import wraps
-from pathlib import Path
 from typing import Any
 
 import click
@@ -131,14 +129,11 @@ def validate(store_url: str, endpoint_url: str | None, json_path: str | None, st
 def build(store_url: str, endpoint_url: str | None, out: str, config_file: str | None,
           workers: int, overwrite: bool, license_: str | None, **settings: Any) -> None:
     """Build a release: filter, split by source frame, augment, export."""
-    from conedata.ledger import ListingChild
-    from conedata.storage import LocalStore, open_store
+    from conedata.ledger import listed_ahead
+    from conedata.storage import open_store
 
     store = open_store(store_url, endpoint_url)
-    with contextlib.ExitStack() as stack:
-        # A folder store is listed in a child process while the pipeline's modules load.
-        listing = (stack.enter_context(ListingChild(store, out))
-                   if isinstance(store, LocalStore) and Path(out).resolve().parent.is_dir() else None)
+    with listed_ahead(store, out) as listing:  # while the pipeline's modules load, just below
         from conedata.build import BuildConfig, build
 
         cfg = BuildConfig.load(config_file, license=license_, **settings)

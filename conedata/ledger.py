@@ -255,3 +255,15 @@ class ListingChild:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+@contextlib.contextmanager
+def listed_ahead(store: Store, near: str | os.PathLike[str]) -> Iterator[ListingChild | None]:
+    """A `ListingChild` of a folder store whose ledger goes beside `near`; None for an S3 store
+    (a forked child would share the parent's TLS connections) or where `near`'s folder does not
+    exist yet (the build makes it, if its settings hold)."""
+    if not isinstance(store, LocalStore) or not Path(near).resolve().parent.is_dir():
+        yield None
+        return
+    with ListingChild(store, near) as child:
+        yield child

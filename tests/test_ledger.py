@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from pipeline_data import good_store
 
 from conedata import build, filters
-from conedata.ledger import Ledger, ListingChild
+from conedata.ledger import Ledger, ListingChild, listed_ahead
 from conedata.storage import LocalStore, S3Store, StoreUnavailable, s3_client
 
 
@@ -198,4 +198,21 @@ def test_a_listing_child_left_running_is_stopped(tmp_path: Path) -> None:
     child.close()
     with pytest.raises(ChildProcessError):  # reaped: no zombie left behind
         os.waitpid(pid, 0)
+    assert not list(tmp_path.glob(".rel.*"))
+
+
+def test_only_a_folder_store_with_a_place_for_the_ledger_is_listed_ahead(tmp_path: Path,
+                                                                        moto_store) -> None:
+    local = LocalStore(tmp_path / "s")
+    good_store(local, 2)
+    with listed_ahead(moto_store, tmp_path / "rel") as listing:
+        assert listing is None  # forked, it would share this process's TLS connections
+    with listed_ahead(local, tmp_path / "not yet" / "rel") as listing:
+        assert listing is None and not (tmp_path / "not yet").exists()
+    with listed_ahead(local, tmp_path / "rel") as listing:
+        assert isinstance(listing, ListingChild)
+        ledger = listing.ledger()
+        assert [r.name for r in ledger.annotated()] == sorted(
+            k[len("annotations/"):-len(".json")] for k in local.list("annotations/"))
+        ledger.close()
     assert not list(tmp_path.glob(".rel.*"))
