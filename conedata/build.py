@@ -255,8 +255,7 @@ class ChunkOut:
         out, at = {}, 0
         for rel, sizes in self.spans.items():
             if not drop:
-                out[rel] = data[at:at + sum(sizes)]
-                at += sum(sizes)
+                out[rel], at = data[at:at + sum(sizes)], at + sum(sizes)
                 continue
             parts = []
             for i, n in enumerate(sizes):
@@ -737,7 +736,6 @@ def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
 def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: BuildConfig,
                 workers: int, pool: ProcessPoolExecutor | None, progress: bool,
                 tqdm: Any) -> Summary:
-    # Problems go to the ledger as found (a store of mostly unlabelled crops has many).
     summary = Summary(out=str(out))
     _, names, _, _ = export.keypoint_layout(cfg.keypoints)
     for s in SPLITS:
@@ -792,6 +790,7 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
                 if done.shape:
                     mean.add(done.shape)
             ledger.add_groups(groups)
+            # Problems go to the ledger as found (a store of mostly unlabelled crops has many).
             ledger.add_problems(_rows(problems))
             writer.write(chunk.streams(drop))
     bar.close()
