@@ -34,7 +34,7 @@ import numpy as np
 
 from conedata import __version__, augment, export, filters
 from conedata.filters import Crop, Problem
-from conedata.ledger import Annotated, Ledger, ListingChild
+from conedata.ledger import Annotated, Ledger, ListingChild, scratch_folder
 from conedata.ledger import stem as name_stem
 from conedata.schema import (
     CONE_COLORS,
@@ -718,16 +718,15 @@ def _build(store: Store, out: Path, stage: Path, cfg: BuildConfig, workers: int,
            pool: ProcessPoolExecutor | None, progress: bool, tqdm: Any,
            listing: ListingChild | None) -> Summary:
     # The listing, digests, groups and problems live in SQLite, not in this process: its memory
-    # grew with the store [measured: 0.33 KB a crop, 31 MB for the listing of 100,000]. Beside
-    # the release, on its disk: /tmp may be memory (tmpfs).
+    # grew with the store [measured: 0.33 KB a crop, 31 MB for the listing of 100,000].
     with contextlib.ExitStack() as stack:
         if listing is not None:
             ledger = listing.ledger()  # in the listing's folder, which its owner deletes
             stack.callback(ledger.close)
         else:
-            tmp = stack.enter_context(tempfile.TemporaryDirectory(
-                prefix=f".{out.name}.ledger-", dir=out.parent))
-            ledger = Ledger(Path(tmp) / "ledger.sqlite")
+            folder = scratch_folder(out)
+            stack.callback(shutil.rmtree, folder)
+            ledger = Ledger(folder / "ledger.sqlite")
             stack.callback(ledger.close)
             ledger.fill(store, sizes=False)  # by name only: each read checks the size first
         return _build_from(ledger, store, out, stage, cfg, workers, pool, progress, tqdm)

@@ -184,6 +184,13 @@ class Ledger:
             "SELECT reason, key, message FROM problem ORDER BY key, reason, seq")
 
 
+def scratch_folder(near: str | os.PathLike[str]) -> Path:
+    """A new folder for a build's ledger, beside its release `near` and so on its disk: /tmp
+    may be memory (tmpfs). The caller deletes it."""
+    near = Path(near).resolve()
+    return Path(tempfile.mkdtemp(prefix=f".{near.name}.ledger-", dir=near.parent))
+
+
 class ListingChild:
     """`Ledger.fill` of a folder store in a forked child process, into a ledger file of its
     own, while this process goes on: `conedata build` loads the pipeline's modules meanwhile,
@@ -192,8 +199,7 @@ class ListingChild:
 
     def __init__(self, store: LocalStore, near: str | os.PathLike[str]) -> None:
         """List `store` into a temporary folder beside `near` (whose parent must exist)."""
-        self.folder = Path(tempfile.mkdtemp(prefix=f".{Path(near).name}.ledger-",
-                                            dir=Path(near).resolve().parent))
+        self.folder = scratch_folder(near)
         self.path = self.folder / "ledger.sqlite"
         self.pid: int | None = None
         read, write = os.pipe()
