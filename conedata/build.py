@@ -245,6 +245,13 @@ class ChunkOut:
         # __getnewargs__ each, two thirds of a chunk's pickling [measured: 480 -> 170 us].
         return _chunk_out, ([tuple(c) for c in self.crops], self.segment, self.spans)
 
+    def _layout(self) -> Iterator[tuple[str, int, list[int]]]:
+        """(stream, where its bytes start in the segment, each crop's share), in file order."""
+        at = 0
+        for rel, sizes in self.spans.items():
+            yield rel, at, sizes
+            at += sum(sizes)
+
     def streams(self, drop: set[int] | frozenset[int] = frozenset()) -> dict[str, memoryview]:
         """Per stream, the bytes to append: those of the crops at positions `drop` cut out."""
         total = sum(sum(sizes) for sizes in self.spans.values())
@@ -252,10 +259,10 @@ class ChunkOut:
             data = memoryview(f.read(total))
         if len(data) != total:
             raise RuntimeError(f"{self.segment} holds {len(data)} of the chunk's {total} bytes")
-        out, at = {}, 0
-        for rel, sizes in self.spans.items():
+        out = {}
+        for rel, at, sizes in self._layout():
             if not drop:
-                out[rel], at = data[at:at + sum(sizes)], at + sum(sizes)
+                out[rel] = data[at:at + sum(sizes)]
                 continue
             parts = []
             for i, n in enumerate(sizes):
@@ -265,18 +272,14 @@ class ChunkOut:
             out[rel] = memoryview(b"".join(parts))
         return out
 
-
     def files(self, i: int) -> list[str]:
         """The files the crop at position `i` wrote: the names of its manifest entries."""
-        at = 0
-        for rel, sizes in self.spans.items():
-            if rel == MANIFEST_STAGE:
-                at += sum(sizes[:i])
+        for rel, at, sizes in self._layout():
+            if rel == MANIFEST_STAGE and sizes[i]:
                 with open(self.segment, "rb") as f:
-                    f.seek(at)
+                    f.seek(at + sum(sizes[:i]))
                     entries = f.read(sizes[i]).decode()
-                return list(json.loads("{" + entries[1:] + "}")) if entries else []
-            at += sum(sizes)
+                return list(json.loads("{" + entries[1:] + "}"))
         return []
 
 
