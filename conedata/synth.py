@@ -7,7 +7,7 @@ rounded top) and the stripe band(s). The keypoints are polygon vertices: the bas
 the silhouette meets the plate, the stripe corners where a stripe's edge meets the silhouette.
 One affine map (roll, shear, fit into the crop) moves polygons and keypoints alike, and the
 polygons are filled at 4x with sub-pixel vertices and area-averaged down, so a vertex at
-continuous (x, y) lies on the colour edge in the corner-origin convention of DESIGN.md.
+continuous (x, y) lies on the colour edge in the corner-origin convention of docs/design.md.
 
 Large orange cones (two white stripes) are labelled on their LOWER stripe: points 1/4 are the
 lower stripe's bottom corners and 2/3 its top corners.

@@ -13,6 +13,13 @@ from conedata.storage import LocalStore, S3Store, Store, s3_client
 from s3servers import CREDENTIALS, moto_server, seaweedfs, weed_binary
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Mark every test that starts SeaweedFS as `s3real`, so `make test-fast` can leave it out."""
+    for item in items:
+        if {"seaweed_endpoint", "seaweed_store"} & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.s3real)
+
+
 @pytest.fixture(autouse=True, scope="session")
 def _aws_credentials() -> Iterator[None]:
     """Fake credentials so no test can ever reach a real AWS account."""
@@ -74,7 +81,7 @@ def local_store(tmp_path: Path) -> LocalStore:
     return LocalStore(tmp_path / "store")
 
 
-@pytest.fixture(params=["local", "moto", "seaweed"])
+@pytest.fixture(params=["local", "moto", pytest.param("seaweed", marks=pytest.mark.s3real)])
 def store(request: pytest.FixtureRequest) -> Store:
     """The same contract tests run on all three stores."""
     return request.getfixturevalue(f"{request.param}_store")

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from conedata import geometry, synth
 from conedata.schema import FLIP_IDX, NOT_IN_CROP
 
-# A hand-made upright 48x64 crop (the DESIGN.md example).
+# A hand-made upright 48x64 crop (the example in docs/design.md).
 GOOD = [(9.5, 55.0), (12.2, 40.1), (15.0, 22.8), (32.6, 22.5), (35.1, 39.7), (38.4, 54.6)]
 
 
