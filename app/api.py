@@ -9,12 +9,18 @@ import math
 import threading
 import time
 from collections import OrderedDict
-from datetime import UTC, datetime
 from typing import Any
 
 from flask import Blueprint, Response, abort, current_app, jsonify, request, session
 from PIL import Image, UnidentifiedImageError
 
+from conedata.saving import (
+    ClaimedByOther,
+    Conflict,
+    Precondition,
+    SaveRefused,
+    save_annotation,
+)
 from conedata.schema import (
     TEMPLATE,
     CropInfo,
@@ -25,7 +31,7 @@ from conedata.schema import (
     parse_annotation,
     parse_crop_info,
 )
-from conedata.storage import NotFound, PreconditionFailed, StoreError, check_key, md5_etag
+from conedata.storage import NotFound, StoreError, check_key, md5_etag
 
 from . import auth, geom
 from .claims import ClaimQueue, iso
@@ -37,7 +43,6 @@ bp = Blueprint("api", __name__, url_prefix="/api")
 
 MIME = {".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".png": "image/png",
         ".webp": "image/webp", ".bmp": "image/bmp"}
-SERVER_FIELDS = ("labeler", "updated_at", "revision", "width", "height", "image")
 MAX_LIST = 500
 
 
@@ -64,15 +69,6 @@ def _name(image: str) -> str:
 
 def _etag_header(etag: str) -> str:
     return f'"{etag}"'
-
-
-def _unquote(value: str | None) -> str | None:
-    if value is None:
-        return None
-    value = value.strip()
-    if value.startswith("W/"):
-        value = value[2:]
-    return value.strip('"') or None
 
 
 # --- image bytes and sizes (crops are never rewritten, so both caches are always valid) --------
@@ -358,71 +354,37 @@ def _conflict(name: str, message: str) -> Response:
 def put_annotation(image: str) -> Any:
     name = _name(image)
     labeler, role = auth.current_user()
-    store = _store()
     body = _json_body()
     if not isinstance(body, dict):
         abort(400, "an annotation must be a JSON object")
-    if_match = _unquote(request.headers.get("If-Match"))
-    creating = request.headers.get("If-None-Match", "").strip() == "*"
-    if not if_match and not creating:
-        abort(428, "send If-None-Match: * for a first save, If-Match: <etag> for later ones")
     try:
-        width, height = _images().size(store, name)
-    except NotFound:
-        abort(404, f"no crop {image_key(name)}")
-
-    claim = _queue().held(name, labeler) or _queue().current(name)
-    if claim is not None and claim.live() and claim.labeler != labeler:
-        return error_response(409, f"{image_key(name)} is claimed by {claim.labeler} until "
-                              f"{iso(claim.expires)}", claimed_by=claim.labeler,
-                              claim_expires_at=iso(claim.expires))
-    previous = None
-    cur_etag = None
-    if not creating:
-        # A first save needs no read: the conditional create below fails if a file exists.
+        precondition = Precondition.from_headers(request.headers.get("If-Match"),
+                                                 request.headers.get("If-None-Match"))
         try:
-            cur_bytes, cur_etag = store.get(annotation_key(name))
+            size = _images().size(_store(), name)
         except NotFound:
-            return _conflict(name, f"{image_key(name)} has no annotation to update")
-        if if_match != cur_etag:
-            return _conflict(name, f"{image_key(name)} changed since you loaded it")
-        try:
-            previous = parse_annotation(cur_bytes)
-        except SchemaError:
-            previous = None
-    if (previous is not None and role == "labeler" and previous.labeler
-            and previous.labeler != labeler):
-        abort(403, f"{image_key(name)} was labelled by {previous.labeler}; only reviewers may "
-                   "edit another labeler's crop")
-
-    fields = {k: v for k, v in body.items() if k not in SERVER_FIELDS}
-    fields.setdefault("schema_version", 1)
-    if "source" not in fields:
-        if previous is not None and previous.source:
-            fields["source"] = previous.source
-        elif src := _crop_info(name).source:
-            fields["source"] = src
-    now = datetime.now(UTC)
-    fields.update(image=image_key(name), width=width, height=height, labeler=labeler,
-                  updated_at=now.strftime("%Y-%m-%dT%H:%M:%S.%fZ"),
-                  revision=(previous.revision if previous else 0) + 1)
-    ann = parse_annotation(fields)  # SchemaError -> 400 with the messages
-    try:
-        etag = store.put(annotation_key(name), ann.to_json(),
-                         if_match=cur_etag, if_none_match=creating)
-    except PreconditionFailed:
-        if creating:
-            return _conflict(name, f"{image_key(name)} was saved by someone else meanwhile")
-        return _conflict(name, f"{image_key(name)} changed while saving")
-
+            abort(404, f"no crop {image_key(name)}")
+        claim = _queue().held(name, labeler) or _queue().current(name)
+        saved = save_annotation(_store(), name, body, labeler=labeler, role=role,
+                                precondition=precondition, size=size, claim=claim,
+                                source=lambda: _crop_info(name).source)
+    except ClaimedByOther as e:
+        return error_response(e.status, e.message, claimed_by=e.extra["claimed_by"],
+                              claim_expires_at=iso(e.extra["expires"]))
+    except Conflict as e:
+        return _conflict(name, e.message)
+    except SaveRefused as e:
+        abort(e.status, e.message)
+    ann, etag = saved.annotation, saved.etag
+    width, height = size
     report = geom.report(list(ann.keypoints), list(ann.visibility), width, height, ann.color) \
         if ann.status == "labeled" else {"warnings": [], "score": None, "swap": False}
-    seconds = _seconds(claim if claim and claim.labeler == labeler else None)
-    _after_save(name, ann, etag, claim if claim and claim.labeler == labeler else None, seconds,
-                report["warnings"])
+    mine = claim if claim is not None and claim.labeler == labeler else None
+    seconds = _seconds(mine)
+    _after_save(name, ann, etag, mine, seconds, report["warnings"])
     resp = jsonify({"annotation": ann.model_dump(mode="json"), "etag": etag,
                     "warnings": report["warnings"], "score": report["score"]})
-    resp.status_code = 201 if creating else 200
+    resp.status_code = 201 if saved.created else 200
     resp.headers["ETag"] = _etag_header(etag)
     return resp
 

@@ -151,7 +151,7 @@ def test_a_crop_saved_through_another_process_is_not_handed_back(local_store: Lo
 
 def test_two_processes_never_hand_one_labeler_the_same_crop(local_store: LocalStore,
                                                             monkeypatch) -> None:
-    monkeypatch.setattr("app.claims.AHEAD_MIN_LEFT", 0)  # claim ahead even with 6 crops left
+    monkeypatch.setattr("app.claims.protocol.AHEAD_MIN_LEFT", 0)  # claim ahead even with 6 crops left
     fill(local_store, 6)
     a, b = ClaimQueue(local_store, ahead=True), ClaimQueue(local_store)
     first = a.next("ann")

@@ -1,99 +1,41 @@
-"""The claim queue: hand each unlabelled crop to one labeler at a time, over any number of
-processes sharing one store.
+"""The claim protocol: claim a crop for a labeler, resume it, claim one ahead, renew, release.
 
 The store is the only source of truth. A claim is the conditional create of
 `claims/<name>.json` (`If-None-Match: *`); an expired claim is taken over with `If-Match` on the
 ETag we read, so of two processes racing for one crop exactly one wins. What this module keeps in
-memory is only a cache that makes claiming cheap: the `cone_img/` listing, read lazily page by
-page behind a cursor (never the whole store per request), the names known to be annotated (merged
-from an equally lazy `annotations/` listing), and claims known to be held by others until they
-expire. A stale cache costs an extra request, never a double claim.
+memory (the listing cursor, claims known to be held by others until they expire, this process's
+own claims) only makes claiming cheap: a stale cache costs an extra request, never a double claim.
 """
 
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import os
-import queue
-import random
 import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field, replace
-from datetime import UTC, datetime
+from dataclasses import replace
 from typing import Any
 
 from conedata.schema import annotation_key
 from conedata.storage import NotFound, PreconditionFailed, Store, StoreError
 
-IMG_PREFIX = "cone_img/"
-CLAIM_PREFIX = "claims/"
-ANN_PREFIX = "annotations/"
-META_PREFIX = "crops/"
-META_REFRESH_SECONDS = 300.0
-_END = "\U0010ffff"  # after every key: the listing is exhausted
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp", ".bmp")
-# Look for crops added behind the cursor this often (a cheap listing after the last name).
-REFRESH_SECONDS = 15.0
+from .claim import IMG_PREFIX, Claim, claim_key
+from .housekeeping import ClaimCleaner
+from .listing import CropCursor
+
 # A labeler's cached claims: how many to resume before handing out new ones.
 MAX_HELD = 8
-# Seconds the claim cleaner lets deletions gather into one request.
-CLEAN_PAUSE = 0.2
-# Served processes split each page of names into blocks of this many and shuffle the blocks.
-BLOCK = 32
 # No claiming ahead once fewer crops than this may be left: a spare held in one process while
 # the labeler's next request lands in another would otherwise leave one of the last crops
 # unclaimable until it expires, and hand that labeler a 204 with work still waiting.
 AHEAD_MIN_LEFT = 1000
 log = logging.getLogger("conedata.app")
 
-
-def claim_key(name: str) -> str:
-    return f"{CLAIM_PREFIX}{name}.json"
-
-
-def iso(ts: float) -> str:
-    return datetime.fromtimestamp(ts, UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
-
-
-@dataclass(frozen=True)
-class Claim:
-    """A claim as stored in `claims/<name>.json`."""
-
-    name: str
-    labeler: str
-    claimed_at: float
-    expires: float
-    etag: str | None = None
-    # In this process's memory only: `next` has handed it to the labeler already, who may have
-    # saved it since through another server process.
-    handed: bool = field(default=False, compare=False)
-
-    @property
-    def image(self) -> str:
-        return IMG_PREFIX + self.name
-
-    def live(self, now: float | None = None) -> bool:
-        return self.expires > (time.time() if now is None else now)
-
-    def to_json(self) -> bytes:
-        return json.dumps({
-            "image": self.image, "labeler": self.labeler,
-            "claimed_at": iso(self.claimed_at), "expires_at": iso(self.expires),
-            "claimed_ts": self.claimed_at, "expires_ts": self.expires,
-        }).encode()
-
-    @classmethod
-    def parse(cls, name: str, data: bytes, etag: str | None) -> Claim:
-        try:
-            d = json.loads(data)
-            return cls(name, str(d["labeler"]), float(d["claimed_ts"]), float(d["expires_ts"]), etag)
-        except (ValueError, KeyError, TypeError):
-            # An unreadable claim protects nothing: treat it as long expired.
-            return cls(name, "", 0.0, 0.0, etag)
+Names = set[str] | frozenset[str]
+Prefetch = Callable[[str], Any] | None
 
 
 class ClaimQueue:
@@ -103,6 +45,7 @@ class ClaimQueue:
                  shuffle: bool = False, ahead: bool = False) -> None:
         self.store = store
         self.ttl = ttl
+        self.cursor = CropCursor(store, shuffle=shuffle)
         # Served apps claim each labeler's next crop in the background as soon as one is handed
         # out, so `next` usually answers from memory. The spare is a real claim in the store
         # (exclusive, with the same expiry), only made earlier.
@@ -110,147 +53,46 @@ class ClaimQueue:
         self._ahead_pool: ThreadPoolExecutor | None = None
         self._ahead_pid: int | None = None
         self._filling: dict[str, Future[None]] = {}
-        # Served processes visit each page of names in their own random order, so two of them
-        # rarely race for the same crop (a lost race costs two requests); tests keep the order.
-        self._rng = random.Random() if shuffle else None
-        self._last_listed: str | None = None
-        # Served apps delete the claims of saved crops in a housekeeping thread: a saved crop is
-        # never handed out again whether its claim file is gone yet or not, so the save need not
-        # wait for that delete.
-        self._background = background_release
-        self._releases: queue.SimpleQueue[str] = queue.SimpleQueue()
-        self._cleaner_pid: int | None = None
+        # Served apps delete the claims of saved crops in a housekeeping thread.
+        self._cleaner = ClaimCleaner(store) if background_release else None
         self._pool: ThreadPoolExecutor | None = None
         self._pool_pid: int | None = None
         self._lock = threading.Lock()
-        self._names: list[str] = []  # cone_img/ names read so far, sorted
-        self._listing: Iterator[str] | None = None
-        self._complete = False
-        self._last_refresh = 0.0
-        self._ann_iter: Iterator[str] | None = None
-        self._ann_last = ""  # last annotations/ key merged into _done
-        self._done: set[str] = set()
-        self._meta_iter: Iterator[str] | None = None
-        self._meta_last = ""
-        self._meta: set[str] = set()  # names with crops/<name>.json (conedata crop)
-        self._meta_real_last = ""
-        self._meta_recheck = 0.0
         # name -> (expiry, holder) of a live claim that another process made
         self._held: dict[str, tuple[float, str]] = {}
         self._inflight: set[str] = set()
         self._mine: dict[str, dict[str, Claim]] = {}  # labeler -> name -> claim
         self._skipped: dict[str, set[str]] = {}
-        self._pos = 0
-
-    # --- the cached listing ---------------------------------------------------------------
-
-    def _more_names(self, n: int = 32 * BLOCK) -> bool:
-        """Read up to `n` more crop names behind the cursor; False when the listing is done."""
-        if self._complete:
-            return False
-        if self._listing is None:
-            last = IMG_PREFIX + self._last_listed if self._last_listed else None
-            self._listing = self.store.list(IMG_PREFIX, start_after=last)
-        page: list[str] = []
-        for key in self._listing:
-            name = key[len(IMG_PREFIX):]
-            self._last_listed = name
-            if "/" in name or not name.lower().endswith(IMAGE_SUFFIXES):
-                continue
-            page.append(name)
-            if len(page) >= n:
-                break
-        else:
-            self._listing = None
-            self._complete = True
-            self._last_refresh = time.monotonic()
-        if self._rng is not None:
-            # Visit the page's blocks in this process's own order, each block in name order:
-            # two processes then mostly work in different blocks.
-            blocks = [page[i:i + BLOCK] for i in range(0, len(page), BLOCK)]
-            self._rng.shuffle(blocks)
-            page = [name for block in blocks for name in block]
-        self._names += page
-        return bool(page)
 
     def warm(self) -> None:
         """Read the first page of names now, so the first labeler does not wait for it."""
         try:
             with self._lock:
-                if not self._names:
-                    self._more_names()
+                if not self.cursor.names:
+                    self.cursor.more()
         except StoreError as e:
             log.warning("could not list the crops yet: %s", e)
 
-    def _refresh(self) -> None:
-        """After a complete pass, look for crops added after the last known name."""
-        if self._complete and time.monotonic() - self._last_refresh > REFRESH_SECONDS:
-            self._complete = False
-            self._more_names()
-
-    def _known_done(self, name: str) -> bool:
-        """Merge the annotations/ listing up to `name` (both are sorted) and look it up."""
-        target = annotation_key(name)
-        while self._ann_last < target:
-            if self._ann_iter is None:
-                self._ann_iter = self.store.list(ANN_PREFIX, start_after=self._ann_last or None)
-            key = next(self._ann_iter, None)
-            if key is None:
-                self._ann_iter = None
-                self._ann_last = _END  # listing exhausted; the check after claiming covers the rest
-                break
-            self._ann_last = key
-            if key.endswith(".json"):
-                self._done.add(key[len(ANN_PREFIX):-5])
-        return name in self._done
-
     def has_meta(self, name: str) -> bool:
         """Whether `crops/<name>.json` exists, from a lazily merged listing of `crops/`."""
-        target = f"{META_PREFIX}{name}.json"
-        with self._lock:
-            if self._meta_last == _END and time.monotonic() > self._meta_recheck:
-                self._meta_last = self._meta_real_last  # look for records made since
-            while self._meta_last < target:
-                if self._meta_iter is None:
-                    self._meta_iter = self.store.list(META_PREFIX,
-                                                      start_after=self._meta_last or None)
-                key = next(self._meta_iter, None)
-                if key is None:
-                    self._meta_iter = None
-                    self._meta_last = _END
-                    self._meta_recheck = time.monotonic() + META_REFRESH_SECONDS
-                    break
-                self._meta_last = self._meta_real_last = key
-                if key.endswith(".json"):
-                    self._meta.add(key[len(META_PREFIX):-5])
-            return name in self._meta
+        return self.cursor.has_meta(name)
 
-    def _candidates(self, labeler: str, exclude: set[str] | frozenset[str]) -> Iterator[str]:
+    def _candidates(self, labeler: str, exclude: Names) -> Iterator[str]:
         """Names worth trying, starting after the last one handed out, one full lap."""
         now = time.time()
         skipped = self._skipped.get(labeler, set())
-        seen = 0
-        while True:
-            if self._pos >= len(self._names) and not self._more_names():
-                if not self._names:
-                    return
-                self._pos = 0
-            if self._complete and seen >= len(self._names):
-                return
-            name = self._names[self._pos]
-            self._pos += 1
-            seen += 1
+        for name in self.cursor.lap():
             if name in self._inflight or name in skipped or IMG_PREFIX + name in exclude:
                 continue
             held = self._held.get(name)
-            if (held is not None and held[0] > now) or self._known_done(name):
+            if (held is not None and held[0] > now) or self.cursor.known_done(name):
                 continue
             yield name
 
     # --- claiming -----------------------------------------------------------------------------
 
-    def next(self, labeler: str, *, exclude: set[str] | frozenset[str] = frozenset(),
-             prefetch: Callable[[str], Any] | None = None) -> Claim | None:
+    def next(self, labeler: str, *, exclude: Names = frozenset(),
+             prefetch: Prefetch = None) -> Claim | None:
         """Claim the next unlabelled crop for `labeler`; None when nothing is left.
 
         A claim the labeler already holds (and has not got in `exclude`) is handed back first,
@@ -268,7 +110,7 @@ class ClaimQueue:
                 claim = self._resume(labeler, exclude)
         if claim is None:
             with self._lock:
-                self._refresh()
+                self.cursor.refresh()
             claim = self._claim_new(labeler, exclude, prefetch)
         if claim is None:
             return None
@@ -280,7 +122,7 @@ class ClaimQueue:
             self._fill_later(labeler, exclude | {claim.image}, prefetch)
         return claim
 
-    def _resume(self, labeler: str, exclude: set[str] | frozenset[str]) -> Claim | None:
+    def _resume(self, labeler: str, exclude: Names) -> Claim | None:
         while True:
             now = time.time()
             with self._lock:
@@ -294,14 +136,14 @@ class ClaimQueue:
                 return claim
             self._mark_done(claim.name)
 
-    def _fill_later(self, labeler: str, exclude: set[str] | frozenset[str],
-                    prefetch: Callable[[str], Any] | None) -> None:
+    def _fill_later(self, labeler: str, exclude: Names, prefetch: Prefetch) -> None:
         """Claim a spare crop for `labeler` in the background unless one is held or coming."""
         now = time.time()
         with self._lock:
             if labeler in self._filling:
                 return
-            if self._complete and len(self._names) - len(self._done) < AHEAD_MIN_LEFT:
+            left = self.cursor.left()
+            if left is not None and left < AHEAD_MIN_LEFT:
                 return
             mine = self._mine.get(labeler, {})
             if any(c.image not in exclude and c.expires > now + 30 for c in mine.values()):
@@ -314,8 +156,7 @@ class ClaimQueue:
             fut = self._ahead_pool.submit(self._fill, labeler, taken, prefetch)
             self._filling[labeler] = fut
 
-    def _fill(self, labeler: str, exclude: frozenset[str],
-              prefetch: Callable[[str], Any] | None) -> None:
+    def _fill(self, labeler: str, exclude: frozenset[str], prefetch: Prefetch) -> None:
         try:
             self._claim_new(labeler, exclude, prefetch)
         except Exception as e:  # a spare is only a head start; next() claims one itself
@@ -324,26 +165,24 @@ class ClaimQueue:
             with self._lock:
                 self._filling.pop(labeler, None)
 
-    def _claim_new(self, labeler: str, exclude: set[str] | frozenset[str],
-                   prefetch: Callable[[str], Any] | None) -> Claim | None:
+    def _claim_new(self, labeler: str, exclude: Names, prefetch: Prefetch) -> Claim | None:
         while True:
             with self._lock:
                 name = next(self._candidates(labeler, exclude), None)
                 if name is None:
                     return None
                 self._inflight.add(name)
-                at = self._pos - 1
+                at = self.cursor.pos - 1
             try:
                 claim = self._try_claim(name, labeler, prefetch)
             finally:
                 with self._lock:
                     self._inflight.discard(name)
-            if claim is None and self._rng is not None:
+            if claim is None and self.cursor.shuffled:
                 # Taken or saved by someone else: another process is likely working through
                 # this block. Leave it to them (the next lap comes back to it).
                 with self._lock:
-                    if self._pos > at:
-                        self._pos = max(self._pos, (at // BLOCK + 1) * BLOCK)
+                    self.cursor.skip_block(at)
             if claim is not None:
                 with self._lock:
                     mine = self._mine.setdefault(labeler, {})
@@ -352,16 +191,15 @@ class ClaimQueue:
                         mine.pop(next(iter(mine)))
                 return claim
 
-    def _try_claim(self, name: str, labeler: str,
-                   prefetch: Callable[[str], Any] | None = None) -> Claim | None:
-        # No look for an annotation first: the listing merged in _known_done covers those saved
+    def _try_claim(self, name: str, labeler: str, prefetch: Prefetch = None) -> Claim | None:
+        # No look for an annotation first: the listing merged by the cursor covers those saved
         # before it, and the check after claiming covers the rest (one round trip fewer).
         store = self.store
         now = time.time()
         claim = Claim(name, labeler, now, now + self.ttl)
         try:
             etag = store.put(claim_key(name), claim.to_json(), if_none_match=True,
-                              durable=False)
+                             durable=False)
         except PreconditionFailed:
             try:
                 data, old_etag = store.get(claim_key(name))
@@ -400,7 +238,7 @@ class ClaimQueue:
 
     def _mark_done(self, name: str) -> None:
         with self._lock:
-            self._done.add(name)
+            self.cursor.mark_done(name)
             self._held.pop(name, None)
             for mine in self._mine.values():
                 mine.pop(name, None)
@@ -463,32 +301,12 @@ class ClaimQueue:
         self._mark_done(name)
         if claim is None:
             return
-        if not self._background:
+        if self._cleaner is None:
             self._delete_quietly(name, claim.etag)
-            return
-        with self._lock:
-            if self._cleaner_pid != os.getpid():  # first use in this (forked) process
-                self._cleaner_pid = os.getpid()
-                threading.Thread(target=self._clean, name="conedata-claims", daemon=True).start()
-        self._releases.put(name)
-
-    def _clean(self) -> None:
-        # Whatever queued up meanwhile goes in one request (S3 DeleteObjects): a busy server
-        # made one DELETE per saved crop. A saved crop's claim is dropped whoever holds it now:
-        # nobody can save it again, and a claimer that took it over checks for the annotation.
-        while True:
-            names = [self._releases.get()]
-            time.sleep(CLEAN_PAUSE)
-            with contextlib.suppress(queue.Empty):
-                while len(names) < 1000:
-                    names.append(self._releases.get_nowait())
-            try:
-                self.store.delete_many([claim_key(n) for n in names])
-            except StoreError as e:
-                log.warning("could not delete the claims of %d saved crops (%s, ...): %s",
-                            len(names), names[0], e)
+        else:
+            self._cleaner.saved(name)
 
     def stats(self) -> dict[str, Any]:
         with self._lock:
-            return {"listed": len(self._names), "complete": self._complete,
-                    "known_done": len(self._done)}
+            return {"listed": len(self.cursor.names), "complete": self.cursor.complete,
+                    "known_done": len(self.cursor.done.names)}

@@ -1,0 +1,12 @@
+"""Claims: hand each unlabelled crop to one labeler at a time, over any number of processes
+sharing one store.
+
+`claim` is the stored record, `listing` the cached cursor over the crops, `protocol` the claim
+queue itself (claim, resume, claim ahead, renew, release) and `housekeeping` what runs behind it
+(deleting the claims of saved crops).
+"""
+
+from .claim import Claim, claim_key, iso
+from .protocol import ClaimQueue
+
+__all__ = ["Claim", "ClaimQueue", "claim_key", "iso"]

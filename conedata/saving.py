@@ -1,0 +1,149 @@
+"""The save rules of one annotation: who may write it, under which precondition, which fields the
+server sets. Flask-free: the API view parses the request, calls `save_annotation` and answers."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Any, Protocol
+
+from .schema import Annotation, SchemaError, annotation_key, image_key, parse_annotation
+from .storage import NotFound, PreconditionFailed, Store
+
+# Fields only the server writes; a client's values for them are ignored.
+SERVER_FIELDS = ("labeler", "updated_at", "revision", "width", "height", "image")
+
+
+def iso(ts: datetime) -> str:
+    return ts.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+class SaveRefused(Exception):
+    """A save the rules refuse; `status` is the HTTP status the API answers with."""
+
+    status = 400
+
+    def __init__(self, message: str, **extra: Any) -> None:
+        super().__init__(message)
+        self.message = message
+        self.extra = extra
+
+
+class PreconditionRequired(SaveRefused):
+    status = 428
+
+
+class NotYours(SaveRefused):
+    """A labeler editing a crop another labeler saved (only reviewers may)."""
+
+    status = 403
+
+
+class ClaimedByOther(SaveRefused):
+    status = 409
+
+
+class Conflict(SaveRefused):
+    """The stored annotation is not the one the save was based on (412)."""
+
+    status = 412
+
+
+class HeldClaim(Protocol):
+    """What the rules need of a claim (app.claims.Claim has it)."""
+
+    labeler: str
+    expires: float
+
+    def live(self, now: float | None = None) -> bool: ...
+
+
+@dataclass(frozen=True)
+class Precondition:
+    """`If-None-Match: *` (a first save) or `If-Match: <etag>` (an update of that version)."""
+
+    if_match: str | None = None
+    create: bool = False
+
+    @classmethod
+    def from_headers(cls, if_match: str | None, if_none_match: str | None) -> Precondition:
+        create = (if_none_match or "").strip() == "*"
+        etag = _unquote(if_match)
+        if not etag and not create:
+            raise PreconditionRequired(
+                "send If-None-Match: * for a first save, If-Match: <etag> for later ones")
+        return cls(if_match=etag, create=create)
+
+
+def _unquote(value: str | None) -> str | None:
+    if value is None:
+        return None
+    value = value.strip()
+    if value.startswith("W/"):
+        value = value[2:]
+    return value.strip('"') or None
+
+
+@dataclass(frozen=True)
+class Saved:
+    annotation: Annotation
+    etag: str
+    created: bool
+    previous: Annotation | None = field(default=None, compare=False)
+
+
+def save_annotation(store: Store, name: str, body: Mapping[str, Any], *, labeler: str, role: str,
+                    precondition: Precondition, size: tuple[int, int],
+                    claim: HeldClaim | None = None,
+                    source: Callable[[], str | None] = lambda: None,
+                    now: datetime | None = None) -> Saved:
+    """Write `body` as the annotation of crop `name` (`size` = its width, height) for `labeler`.
+
+    Raises a `SaveRefused` subclass (claimed by someone else, not this labeler's crop, a stale
+    or missing precondition) or `SchemaError` for a body the schema refuses. `source()` gives the
+    crop's source when neither the body nor the previous version has one.
+    """
+    key = image_key(name)
+    if claim is not None and claim.live() and claim.labeler != labeler:
+        raise ClaimedByOther(f"{key} is claimed by {claim.labeler} until "
+                             f"{iso(datetime.fromtimestamp(claim.expires, UTC))}",
+                             claimed_by=claim.labeler, expires=claim.expires)
+    previous = None
+    cur_etag = None
+    if not precondition.create:
+        # A first save needs no read: the conditional create below fails if a file exists.
+        try:
+            cur_bytes, cur_etag = store.get(annotation_key(name))
+        except NotFound:
+            raise Conflict(f"{key} has no annotation to update") from None
+        if precondition.if_match != cur_etag:
+            raise Conflict(f"{key} changed since you loaded it")
+        try:
+            previous = parse_annotation(cur_bytes)
+        except SchemaError:
+            previous = None  # a hand-edited file the schema refuses: this save replaces it
+    if (previous is not None and role == "labeler" and previous.labeler
+            and previous.labeler != labeler):
+        raise NotYours(f"{key} was labelled by {previous.labeler}; only reviewers may edit "
+                       "another labeler's crop")
+
+    fields = {k: v for k, v in body.items() if k not in SERVER_FIELDS}
+    fields.setdefault("schema_version", 1)
+    if "source" not in fields:
+        if previous is not None and previous.source:
+            fields["source"] = previous.source
+        elif src := source():
+            fields["source"] = src
+    width, height = size
+    fields.update(image=key, width=width, height=height, labeler=labeler,
+                  updated_at=iso(now or datetime.now(UTC)),
+                  revision=(previous.revision if previous else 0) + 1)
+    ann = parse_annotation(fields)
+    try:
+        etag = store.put(annotation_key(name), ann.to_json(),
+                         if_match=cur_etag, if_none_match=precondition.create)
+    except PreconditionFailed:
+        raise Conflict(f"{key} was saved by someone else meanwhile" if precondition.create
+                       else f"{key} changed while saving") from None
+    return Saved(ann, etag, precondition.create, previous)
