@@ -27,6 +27,12 @@ def clear_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
+class BadInput(click.ClickException):
+    """A one-line error for input that cannot work (exit 2, no usage text)."""
+
+    exit_code = 2
+
+
 store_option = click.option(
     "--store",
     "store_url",
@@ -209,6 +215,29 @@ def report_cmd(store_url: str, endpoint_url: str | None, release: str | None, ou
     data = report.from_release(release) if release else report.from_store(
         open_store(store_url, endpoint_url))
     click.echo(f"wrote {report.write(data, out)}")
+
+
+# ---- the quality loop: restore, gold, clean (issue 19) --------------------------------------
+
+
+@main.command("restore")
+@store_option
+@endpoint_option
+@click.argument("image")
+@click.option("--revision", type=click.IntRange(0), help="The kept revision to put back [the last one replaced].")
+@clear_errors
+def restore_cmd(store_url: str, endpoint_url: str | None, image: str, revision: int | None) -> None:
+    """Put a kept version of IMAGE's annotation back from history/ (the current one is kept)."""
+    from conedata.history import HistoryError, restore
+    from conedata.storage import open_store
+
+    try:
+        click.echo(restore(open_store(store_url, endpoint_url), image, revision).summary())
+    except HistoryError as e:
+        raise BadInput(str(e)) from None
+
+
+# ---- end of the quality loop ----------------------------------------------------------------
 
 
 # ---- end of dataset pipeline ----------------------------------------------------------------

@@ -7,7 +7,8 @@ atomic on both kinds of store, so an interrupted copy leaves only whole objects 
 An object that differs in the destination is replaced only where that loses nothing: never a
 crop's pixels (annotations were made on them), never an annotation at least as new as the
 source's (labelers may have saved it there since), and only if it did not change meanwhile
-(`If-Match`). What is left is listed as kept.
+(`If-Match`). What is left is listed as kept. `history/` is copied like the rest, and never
+rewritten; an annotation the copy replaces in the destination is kept in its history first.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from conedata import history
 from conedata.filters import bounded_map
 from conedata.schema import SchemaError, parse_annotation
 from conedata.storage import Entry, LocalStore, NotFound, PreconditionFailed, Store, StoreError
@@ -25,6 +27,7 @@ from conedata.storage import Entry, LocalStore, NotFound, PreconditionFailed, St
 # annotations) are not part of the dataset.
 SKIP_PREFIXES = ("claims/", "index/")
 THREADS = 32
+ANNOTATIONS = "annotations/"
 
 
 @dataclass
@@ -114,6 +117,8 @@ def copy(src: Store, dst: Store, *, prefix: str = "", threads: int = THREADS,
                 why = None if have is None else keeps(entry.key, data, have)
                 if why:
                     return f"kept:{why}", 0
+                if have is not None and entry.key.startswith(ANNOTATIONS):
+                    history.keep(dst, entry.key[len(ANNOTATIONS):-len(".json")], have)
                 try:
                     dst.put(entry.key, data, if_match=etag, if_none_match=have is None)
                     return "copied", len(data)
@@ -142,7 +147,9 @@ def keeps(key: str, new: bytes, old: bytes) -> str | None:
     """Why the destination's `old` bytes of `key` must not be replaced by `new`, if they must not."""
     if key.startswith("cone_img/"):
         return "a crop with other pixels (its annotation was made on them); delete it to replace it"
-    if key.startswith("annotations/"):
+    if key.startswith(history.PREFIX):
+        return "a kept version of an annotation: history is never rewritten"
+    if key.startswith(ANNOTATIONS):
         try:
             have = parse_annotation(old)
         except SchemaError:

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any, Protocol
 
+from . import history
 from .schema import Annotation, SchemaError, annotation_key, image_key, parse_annotation
 from .storage import NotFound, PreconditionFailed, Store
 
@@ -140,6 +141,8 @@ def save_annotation(store: Store, name: str, body: Mapping[str, Any], *, labeler
                   updated_at=iso(now or datetime.now(UTC)),
                   revision=(previous.revision if previous else 0) + 1)
     ann = parse_annotation(fields)
+    if not precondition.create:
+        history.keep(store, name, cur_bytes)  # before the write that replaces it
     try:
         etag = store.put(annotation_key(name), ann.to_json(),
                          if_match=cur_etag, if_none_match=precondition.create)

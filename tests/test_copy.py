@@ -51,7 +51,11 @@ def test_resume_copies_only_what_is_missing_or_changed(tmp_path) -> None:
     res = copy(src, dst, listed=told.append, progress=ticks.append)
     assert res.copied == 3 and res.skipped == 17
     assert told == [20] and ticks == [1] * 20  # a progress bar with its total
-    assert contents(src) == contents(dst)
+    # The annotations the copy replaced are kept in the destination's history.
+    kept = {k: v for k, v in contents(dst).items() if k.startswith("history/")}
+    assert sorted(kept.values()) == sorted(b for k, b in [(keys[1], b"stale"), (key2, bytes(data))]
+                                           if k.startswith("annotations/"))
+    assert contents(src) == {k: v for k, v in contents(dst).items() if k not in kept}
 
 
 def _bumped(store, key: str, **changes) -> bytes:
