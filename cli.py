@@ -14,6 +14,12 @@ from conedata import __version__
 from conedata.storage import StoreError
 
 
+class BadInput(click.ClickException):
+    """Bad input or configuration: `Error: <message>` on one line, exit 2 (no usage text)."""
+
+    exit_code = 2
+
+
 def clear_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
     """Turn library errors into one-line messages and exit 1, never a traceback."""
 
@@ -266,13 +272,14 @@ def serve(store_url: str, endpoint_url: str | None, host: str, port: int,
     """Serve the labeling app on http://HOST:PORT (gunicorn, WORKERS processes)."""
     from pathlib import Path
 
-    from app.serve import ServeError, app_config, default_threads, run
+    from app.errors import ConfigError
+    from app.serve import app_config, default_threads, run
 
     try:
         config = app_config(store=store_url, endpoint_url=endpoint_url, users=users_file and Path(users_file),
                             no_auth=no_auth, host=host)
-    except ServeError as e:
-        raise click.UsageError(str(e)) from None
+    except ConfigError as e:
+        raise BadInput(str(e)) from None
     threads = threads or default_threads(store_url)
     click.echo(f"serving {store_url} on http://{host}:{port} "
                f"({'debug' if debug else f'{workers} workers x {threads} threads'}, "
@@ -317,7 +324,11 @@ def users_list(users_file: str) -> None:
 
     from app.auth import read_users
 
-    for name, user in sorted(read_users(Path(users_file)).items()):
+    path = Path(users_file)
+    if not path.is_file():
+        raise BadInput(f"users file {users_file} does not exist; make it with "
+                               f"`conedata users add NAME --users {users_file}`")
+    for name, user in sorted(read_users(path).items()):
         click.echo(f"{name}\t{user['role']}")
 
 

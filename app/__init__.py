@@ -64,7 +64,7 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
     if not app.config.get("SECRET_KEY"):
         app.config["SECRET_KEY"] = auth.secret_key(app)
     if not app.config["NO_AUTH"] and not app.config["USERS_FILE"]:
-        raise RuntimeError(
+        raise auth.ConfigError(
             "no users file: pass USERS_FILE (conedata serve --users FILE) or NO_AUTH on loopback"
         )
 

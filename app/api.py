@@ -34,6 +34,7 @@ from conedata.schema import (
 from conedata.storage import NotFound, StoreError, check_key, md5_etag
 
 from . import auth, geom
+from .bodies import json_body
 from .claims import ClaimQueue, iso
 from .colors import guess_color
 from .errors import error_response, log
@@ -64,6 +65,7 @@ def _name(image: str) -> str:
     if not name or "/" in name:
         abort(400, f"invalid image {image!r}: crops live directly under cone_img/")
     check_key(image_key(name))  # InvalidKey -> 400
+    check_key(annotation_key(name))  # the longest key made from a name (".json" added)
     return name
 
 
@@ -143,18 +145,6 @@ def _images() -> _ImageCache:
     return cache  # type: ignore[no-any-return]
 
 
-def _json_body(*, required: bool = True) -> Any:
-    raw = request.get_data(cache=True)
-    if not raw.strip():
-        if required:
-            abort(400, "empty request body: send JSON")
-        return {}
-    try:
-        return json.loads(raw)
-    except (ValueError, UnicodeDecodeError) as e:
-        abort(400, f"request body is not valid JSON: {e}")
-
-
 # --- session ---------------------------------------------------------------------------------
 
 
@@ -172,7 +162,7 @@ def get_session() -> Any:
 @bp.post("/session")
 def post_session() -> Any:
     """No-auth: `{"labeler": NAME}` sets the name. Otherwise `{"labeler", "password"}` logs in."""
-    body = _json_body()
+    body = json_body()
     if not isinstance(body, dict):
         abort(400, "send a JSON object")
     name = body.get("labeler")
@@ -209,7 +199,7 @@ def template() -> Any:
 @bp.post("/next")
 @auth.login_required
 def next_crop() -> Any:
-    body = _json_body(required=False)
+    body = json_body(required=False)
     exclude = body.get("exclude", []) if isinstance(body, dict) else []
     if not isinstance(exclude, list) or not all(isinstance(x, str) for x in exclude):
         abort(400, "exclude must be a list of image keys")
@@ -354,7 +344,7 @@ def _conflict(name: str, message: str) -> Response:
 def put_annotation(image: str) -> Any:
     name = _name(image)
     labeler, role = auth.current_user()
-    body = _json_body()
+    body = json_body()
     if not isinstance(body, dict):
         abort(400, "an annotation must be a JSON object")
     try:
@@ -489,7 +479,7 @@ def progress() -> Any:
 @auth.login_required
 def geometry() -> Any:
     """Warnings for six points: `{"keypoints", "visibility", "width", "height", "color"}`."""
-    body = _json_body()
+    body = json_body()
     if not isinstance(body, dict):
         abort(400, "send a JSON object")
     try:

@@ -21,6 +21,8 @@ from flask import Flask, abort, current_app, request, session
 from flask.sessions import SecureCookieSessionInterface
 from werkzeug.security import check_password_hash, generate_password_hash
 
+from .errors import ConfigError
+
 ROLES = ("labeler", "reviewer", "admin")
 NAME_RE = re.compile(r"^[\w][\w.\- ]{0,39}$")
 SAFE_METHODS = {"GET", "HEAD", "OPTIONS"}
@@ -52,8 +54,9 @@ def secret_key_for(config: Any, instance_path: str) -> str:
     """
     env = os.environ.get("CONEDATA_SECRET_KEY")
     if env:
-        if len(env) < 16:
-            raise RuntimeError("CONEDATA_SECRET_KEY must be at least 16 characters")
+        if len(env) < 16 or len(set(env)) < 8:
+            raise ConfigError("CONEDATA_SECRET_KEY is too weak: use at least 16 characters, 8 "
+                              "of them different (e.g. `openssl rand -hex 32`)")
         return env
     if config.get("SECRET_FILE"):
         path = Path(config["SECRET_FILE"])
@@ -66,6 +69,14 @@ def secret_key_for(config: Any, instance_path: str) -> str:
 
 def ensure_secret_file(path: Path) -> str:
     """Read the key in `path`, creating it (mode 0600, atomically) if it does not exist."""
+    try:
+        return _secret_file(path)
+    except OSError as e:
+        raise ConfigError(f"cannot read or make the secret key file {path}: {e.strerror}; "
+                          "set CONEDATA_SECRET_KEY or a writable CONEDATA_SECRET_FILE") from None
+
+
+def _secret_file(path: Path) -> str:
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".secret-")
@@ -80,10 +91,10 @@ def ensure_secret_file(path: Path) -> str:
             os.unlink(tmp)
     mode = path.stat().st_mode & 0o777
     if mode & 0o077:
-        raise RuntimeError(f"secret key file {path} is readable by others (mode {mode:o}); chmod 600")
+        raise ConfigError(f"secret key file {path} is readable by others (mode {mode:o}); chmod 600")
     key = path.read_text().strip()
     if len(key) < 32:
-        raise RuntimeError(f"secret key file {path} holds a key shorter than 32 characters")
+        raise ConfigError(f"secret key file {path} holds a key shorter than 32 characters")
     return key
 
 

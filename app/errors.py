@@ -14,6 +14,10 @@ from conedata.storage import InvalidKey, NotFound, StoreError, StoreUnavailable
 log = logging.getLogger("conedata.app")
 
 
+class ConfigError(ValueError):
+    """A configuration the app cannot start with (key, users file, store); one-line message."""
+
+
 def error_response(status: int, message: str, details: Any = None, **extra: Any) -> Response:
     """`{"error": <HTTP phrase>, "message": ..., "details": ...}` with `status`."""
     from http import HTTPStatus
@@ -42,10 +46,11 @@ def init_app(app: Flask) -> None:
         resp = _render(e.code or 500, e.description or "")
         return resp
 
+    # Store errors name keys, folders and endpoints: the log gets them, never the client.
     @app.errorhandler(StoreUnavailable)
     def _unavailable(e: StoreUnavailable) -> Any:
         log.warning("store unavailable: %s", e)
-        resp = _render(503, f"the store is unavailable, try again shortly: {e}")
+        resp = _render(503, "the store is unavailable, try again shortly")
         if isinstance(resp, Response):
             resp.headers["Retry-After"] = "5"
         return resp
@@ -66,7 +71,7 @@ def init_app(app: Flask) -> None:
     def _store(e: StoreError) -> Any:
         # Bucket missing, access denied: the operator must act; the labeler can only wait.
         log.error("store error: %s", e)
-        return _render(503, f"store error: {e}")
+        return _render(503, "the store refused the request; the server log has the details")
 
     @app.errorhandler(InternalServerError)
     def _internal(e: InternalServerError) -> Any:

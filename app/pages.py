@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
 from functools import wraps
 from typing import Any
@@ -58,9 +59,15 @@ def progress() -> Any:
     return render_template("progress.html", page="progress")
 
 
+# A path on this site: no scheme or host ("//x", "/\\x" are hosts to a browser), no control
+# characters (CR/LF would split the Location header), nothing but printable ASCII.
+_SAFE_PATH = re.compile(r"/(?![/\\])[\x21-\x7e]*")
+
+
 def _safe_next(target: str | None) -> str:
-    # Only same-site paths: never an open redirect to another host.
-    if not target or urlparse(target).netloc or not target.startswith("/") or target.startswith("//"):
+    """Where to go after logging in: `target` if it is a path on this site, else the queue."""
+    if not target or not _SAFE_PATH.fullmatch(target) or "\\" in target \
+            or urlparse(target).netloc:
         return url_for("pages.label")
     return target
 

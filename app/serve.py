@@ -14,9 +14,10 @@ from gunicorn.workers import gthread
 from gunicorn.workers.gthread import ThreadWorker
 
 from .auth import is_loopback, secret_key_for
+from .errors import ConfigError
 
 
-class ServeError(ValueError):
+class ServeError(ConfigError):
     """A serve option that cannot work; the CLI shows the message."""
 
 

@@ -95,6 +95,14 @@ def _fail(kind: str, message: str) -> PydanticCustomError:
     return PydanticCustomError(kind, message)
 
 
+def _finite(v: float) -> bool:
+    """math.isfinite, and False for an integer too large for a float (not an OverflowError)."""
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
+
+
 class Annotation(BaseModel):
     """One crop's annotation: six keypoints, or a rejection with a reason."""
 
@@ -149,7 +157,7 @@ class Annotation(BaseModel):
         # doubt falls through to the loop below, which names the first bad value.
         if all(type(p) is list and len(p) == 2 for p in value):
             flat = [v for p in value for v in p]
-            if all(type(v) is float or type(v) is int for v in flat) and all(map(math.isfinite, flat)):
+            if all(type(v) is float or type(v) is int for v in flat) and all(map(_finite, flat)):
                 return value
         for i, point in enumerate(value):
             if not isinstance(point, list | tuple) or len(point) != 2:
@@ -157,8 +165,9 @@ class Annotation(BaseModel):
             for axis, v in zip("xy", point, strict=True):
                 if isinstance(v, bool) or not isinstance(v, int | float):
                     raise _fail("keypoint_type", f"{_point_label(i)}: {axis}={v!r} is not a number")
-                if not math.isfinite(v):
-                    raise _fail("keypoint_finite", f"{_point_label(i)}: {axis}={v} is not finite")
+                if not _finite(v):
+                    shown = v if isinstance(v, float) else "an integer too large for a float"
+                    raise _fail("keypoint_finite", f"{_point_label(i)}: {axis}={shown} is not finite")
         return value
 
     @field_validator("visibility", mode="before")

@@ -27,6 +27,9 @@ from xml.etree import ElementTree
 from conedata import http11
 
 MAX_KEY_LENGTH = 1024
+# A folder store keeps each segment as one file or folder name, which Linux caps at 255 bytes;
+# the same limit everywhere so that any key can be copied between stores.
+MAX_SEGMENT_BYTES = 255
 # Enough for the app's worker threads and the pipeline's concurrent copies at once.
 S3_POOL_SIZE = 64
 
@@ -140,6 +143,8 @@ def check_key(key: str) -> str:
     parts = key.split("/")
     if any(p in ("", ".", "..") for p in parts):
         raise InvalidKey(f"key has an empty, '.' or '..' segment: {key!r}")
+    if any(len(p.encode("utf-8", "surrogatepass")) > MAX_SEGMENT_BYTES for p in parts):
+        raise InvalidKey(f"key has a name longer than {MAX_SEGMENT_BYTES} bytes")
     if parts[0].startswith("."):
         raise InvalidKey(f"key starts with a reserved '.' folder: {key!r}")
     if _CONTROL.search(key):

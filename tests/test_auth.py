@@ -13,6 +13,7 @@ from click.testing import CliRunner
 
 from app import create_app
 from app.auth import add_user, ensure_secret_file, is_loopback, read_users
+from app.errors import ConfigError
 from app.serve import ServeError, app_config
 from cli import main
 from conedata import synth
@@ -219,10 +220,10 @@ def test_secret_key_file_is_made_once_with_0600(tmp_path: Path, monkeypatch: pyt
     c = create_app({"STORE": local_store, "USERS_FILE": str(users_file)})
     assert Path(str(users_file) + ".secret").exists() and c.secret_key != a.secret_key
     key_file.chmod(0o644)
-    with pytest.raises(RuntimeError, match="readable by others"):
+    with pytest.raises(ConfigError, match="readable by others"):
         ensure_secret_file(key_file)
     monkeypatch.setenv("CONEDATA_SECRET_KEY", "short")
-    with pytest.raises(RuntimeError, match="at least 16"):
+    with pytest.raises(ConfigError, match="at least 16"):
         create_app({"STORE": local_store, "NO_AUTH": True})
 
 
@@ -234,7 +235,7 @@ def test_no_placeholder_secret_anywhere() -> None:
 
 
 def test_app_needs_users_or_no_auth(local_store: LocalStore) -> None:
-    with pytest.raises(RuntimeError, match="no users file"):
+    with pytest.raises(ConfigError, match="no users file"):
         create_app({"STORE": local_store, "SECRET_KEY": "x" * 32})
 
 
