@@ -14,12 +14,6 @@ from conedata import __version__
 from conedata.storage import StoreError
 
 
-class BadInput(click.ClickException):
-    """Bad input or configuration: `Error: <message>` on one line, exit 2 (no usage text)."""
-
-    exit_code = 2
-
-
 def clear_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
     """Turn library errors into one-line messages and exit 1, never a traceback."""
 
