@@ -112,23 +112,24 @@ def validate(store_url: str, endpoint_url: str | None, json_path: str | None, st
 @store_option
 @endpoint_option
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Release folder.")
+# The settings are text here: BuildConfig's pydantic model checks flags and --config alike.
 @click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False),
               help="JSON or TOML file of settings; flags override it.")
-@click.option("--size", type=click.IntRange(0, 4096), help="Output side in px, 0 = native. [80]")
+@click.option("--size", help="Output side in px (16-4096), 0 = native. [80]")
 @click.option("--rotations", help="Clockwise rotations for augmented splits. [0,90,180,270]")
 @click.option("--augment-splits", help="Splits that get rotations/jitter/mirror. [train]")
-@click.option("--crop-jitter", type=float, help="Max margin cut off each side, fraction. [0]")
-@click.option("--crop-variants", type=click.IntRange(0, 20), help="Jittered copies per crop. [0]")
+@click.option("--crop-jitter", help="Max margin cut off each side, fraction. [0]")
+@click.option("--crop-variants", help="Jittered copies per crop, 0-20. [0]")
 @click.option("--mirror/--no-mirror", default=None, help="Add mirrored copies (flip_idx). [no]")
 @click.option("--split", help="train,val,test percentages. [70,20,10]")
 @click.option("--salt", help="Split salt; changing it makes a new split. [conedata-v1]")
-@click.option("--keypoints", type=click.Choice(["all", "stripe"]), help="All six or the four stripe points.")
-@click.option("--drop", type=click.Choice(["errors", "warnings"]), help="Also drop geometry warnings?")
+@click.option("--keypoints", help="all (six points) or stripe (the four stripe points). [all]")
+@click.option("--drop", help="errors, or warnings to also drop implausible geometry. [errors]")
 @click.option("--formats", help="Any of native,coco,yolo,legacy,npz. [all]")
-@click.option("--quality", type=click.IntRange(1, 100), help="JPEG quality. [95]")
-@click.option("--kaggle-id", help="OWNER/SLUG for dataset-metadata.json.")
+@click.option("--quality", help="JPEG quality, 1-100. [95]")
+@click.option("--kaggle-id", help="OWNER/SLUG for dataset-metadata.json (needed to upload).")
 @click.option("--license", "license_", help="Kaggle license name. [CC-BY-4.0]")
-@click.option("--archive", type=click.Choice(["zip"]), help="Also write <out>.zip.")
+@click.option("--archive", help="zip: also write <out>.zip (needs --kaggle-id).")
 @click.option("--workers", type=click.IntRange(0, 256), default=0, help="Processes; 0 = all cores.")
 @click.option("--overwrite", is_flag=True, help="Replace the release already in --out (never a folder that is not a release).")
 @clear_errors
@@ -140,11 +141,14 @@ def build(store_url: str, endpoint_url: str | None, out: str, config_file: str |
 
     store = open_store(store_url, endpoint_url)
     with listed_ahead(store, out) as listing:  # while the pipeline's modules load, just below
-        from conedata.build import BuildConfig, build
+        from conedata.build import BuildConfig, BuildError, build
 
-        cfg = BuildConfig.load(config_file, license=license_, **settings)
-        summary = build(store, out, cfg, workers=workers, overwrite=overwrite, progress=True,
-                        listing=listing)
+        try:
+            cfg = BuildConfig.load(config_file, license=license_, **settings)
+            summary = build(store, out, cfg, workers=workers, overwrite=overwrite, progress=True,
+                            listing=listing)
+        except BuildError as e:
+            raise BadInput(str(e)) from None
     click.echo(summary.table())
 
 

@@ -81,6 +81,16 @@ def rotate_xy(
     raise ValueError(f"rotation must be one of {ROTATIONS}, got {angle}")
 
 
+def clamp_hidden(
+    points: Sequence[tuple[float, float]], visibility: Sequence[int], width: int, height: int
+) -> list[tuple[float, float]]:
+    """Points not in the crop (v = 0) moved onto the nearest point of [0, W] x [0, H]; the
+    others as they are. Loaders that ignore visibility then never see a point off the image,
+    and clamping commutes with the 90-degree rotations."""
+    return [(min(max(x, 0.0), width), min(max(y, 0.0), height)) if not v else (x, y)
+            for (x, y), v in zip(points, visibility, strict=True)]
+
+
 def rotate_image(image: np.ndarray, angle: int) -> np.ndarray:
     """The image rotated by 0/90/180/270 degrees clockwise (0 returns it unchanged)."""
     if angle == 0:

@@ -10,6 +10,7 @@ the crop name. The build happens in `<out>.partial` and is renamed into place on
 from __future__ import annotations
 
 import contextlib
+import functools
 import gc
 import hashlib
 import itertools
@@ -18,10 +19,12 @@ import multiprocessing
 import os
 import platform
 import random
+import re
 import shutil
 import struct
 import sys
 import tempfile
+import zipfile
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
@@ -31,8 +34,9 @@ from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
+from pydantic import TypeAdapter, ValidationError
 
-from conedata import __version__, augment, export, filters
+from conedata import __version__, augment, export, filters, synth
 from conedata.filters import Crop, Problem
 from conedata.ledger import Annotated, Ledger, ListingChild, scratch_folder
 from conedata.ledger import stem as name_stem
@@ -45,7 +49,7 @@ from conedata.schema import (
     crop_info_key,
     parse_crop_info,
 )
-from conedata.split import DEFAULT_SALT, SPLITS, bucket, group_of, parse_ratios, split_of_bucket
+from conedata.split import DEFAULT_SALT, SPLITS, bucket, group_of, split_of_bucket
 from conedata.storage import LocalStore, S3Store, Store, TooLarge, s3_client, write_all
 
 SEGMENTS = ".segments"  # in <out>.partial: the stream bytes of the chunks in flight
@@ -55,6 +59,12 @@ INPUTS = "inputs.csv"
 CHUNK = 128  # crops per task: part of the release order, so never derived from --workers
 KAGGLE_LICENSES = ("CC0-1.0", "CC-BY-4.0", "CC-BY-SA-4.0", "CC-BY-NC-SA-4.0", "ODbL-1.0",
                    "apache-2.0", "GPL-3.0", "copyright-authors", "other", "unknown")
+
+
+MIN_SIZE = 16  # the smallest side a keypoint model can use; 0 keeps each crop's own size
+PLACEHOLDER_KAGGLE_ID = "your-kaggle-user/cone-keypoints"
+# Kaggle's client refuses slugs outside 6-50 characters; its site takes a-z, 0-9 and '-'.
+KAGGLE_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*/[a-z0-9][a-z0-9-]{5,49}")
 
 
 class BuildError(ValueError):
@@ -71,30 +81,24 @@ class BuildConfig:
     crop_jitter: float = 0.0
     crop_variants: int = 0
     mirror: bool = False
-    split: tuple[int, int, int] = (70, 20, 10)
+    split: tuple[int, ...] = (70, 20, 10)
     salt: str = DEFAULT_SALT
     keypoints: str = "all"
     drop: str = "errors"
     formats: tuple[str, ...] = export.FORMATS
     quality: int = 95
-    kaggle_id: str = "your-kaggle-user/cone-keypoints"
+    kaggle_id: str = PLACEHOLDER_KAGGLE_ID
     license: str = "CC-BY-4.0"
     title: str = "Cone keypoints (Formula Student)"
     archive: str | None = None
 
     @classmethod
     def load(cls, path: str | os.PathLike[str] | None, **overrides: Any) -> BuildConfig:
-        """Defaults, then a JSON or TOML file, then the non-None overrides (CLI flags)."""
+        """Defaults, then a JSON or TOML file, then the non-None overrides (CLI flags), each
+        checked by the one pydantic model of the settings: a bad one is one BuildError line."""
         values: dict[str, Any] = {}
         if path:
-            text = Path(path).read_bytes()
-            if str(path).endswith(".toml"):
-                import tomllib
-
-                values = tomllib.loads(text.decode())
-            else:
-                values = json.loads(text)
-            values = {k.replace("-", "_"): v for k, v in values.items()}
+            values = _read_settings(Path(path))
         values.update({k: v for k, v in overrides.items() if v is not None})
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(values) - known)
@@ -103,22 +107,22 @@ class BuildConfig:
         return cls()._with(values)
 
     def _with(self, values: dict[str, Any]) -> BuildConfig:
-        def csv_of(v: Any) -> tuple[str, ...]:
-            items = v.split(",") if isinstance(v, str) else v
-            return tuple(str(x).strip() for x in items if str(x).strip())
-
-        conv: dict[str, Callable[[Any], Any]] = {
-            "rotations": lambda v: tuple(int(x) for x in csv_of(v)),
-            "augment_splits": csv_of,
-            "formats": csv_of,
-            "split": parse_ratios,
-        }
-        cfg = replace(self, **{k: conv.get(k, lambda v: v)(v) for k, v in values.items()})
+        merged = asdict(self) | {k: _LISTS.get(k, _same)(v) for k, v in values.items()}
+        try:
+            cfg = _settings().validate_python(merged)
+        except ValidationError as e:
+            raise BuildError(_one_line(e)) from None
         cfg.check()
         return cfg
 
     def check(self) -> None:
         """Raise BuildError naming the first bad setting."""
+        for name in ("rotations", "augment_splits", "formats"):
+            values = getattr(self, name)
+            twice = sorted({str(v) for v in values if values.count(v) > 1})
+            if twice:
+                raise BuildError(f"--{name.replace('_', '-')} names {', '.join(twice)} more than "
+                                 "once: each value may appear once")
         bad = [r for r in self.rotations if r not in augment.ROTATIONS]
         if bad or not self.rotations:
             raise BuildError(f"--rotations takes values from 0,90,180,270, got {self.rotations}")
@@ -126,8 +130,12 @@ class BuildConfig:
             raise BuildError(f"--augment-splits takes train,val,test, got {self.augment_splits}")
         if not self.formats or not set(self.formats) <= set(export.FORMATS):
             raise BuildError(f"--formats takes {','.join(export.FORMATS)}, got {self.formats}")
-        if not 0 <= self.size <= 4096:
-            raise BuildError(f"--size must be 0 (native) or a side in px, got {self.size}")
+        if len(self.split) != 3 or any(p < 0 for p in self.split) or sum(self.split) != 100:
+            raise BuildError("--split must be three percentages train,val,test summing to 100, "
+                             f"got {','.join(str(p) for p in self.split)}")
+        if not (self.size == 0 or MIN_SIZE <= self.size <= 4096):
+            raise BuildError(f"--size must be 0 (native) or a side of {MIN_SIZE}-4096 px, got "
+                             f"{self.size}")
         if "npz" in self.formats and not self.size:
             raise BuildError("npz needs one image size: give --size, or drop npz from --formats")
         if self.keypoints not in ("all", "stripe"):
@@ -138,19 +146,29 @@ class BuildConfig:
             raise BuildError(f"--drop is errors or warnings, got {self.drop!r}")
         if not 0 <= self.crop_jitter < 0.5:
             raise BuildError(f"--crop-jitter is a fraction in [0, 0.5), got {self.crop_jitter}")
-        if self.crop_variants < 0 or (self.crop_variants and not self.crop_jitter):
+        if not 0 <= self.crop_variants <= 20:
+            raise BuildError(f"--crop-variants is 0-20, got {self.crop_variants}")
+        if self.crop_variants and not self.crop_jitter:
             raise BuildError("--crop-variants needs a --crop-jitter above 0")
         if not 1 <= self.quality <= 100:
             raise BuildError(f"--quality is 1-100, got {self.quality}")
-        owner, _, slug = self.kaggle_id.partition("/")
-        if not owner or not 3 <= len(slug) <= 50 or "/" in slug:
-            raise BuildError(f"--kaggle-id must be OWNER/SLUG (slug 3-50 chars), got {self.kaggle_id!r}")
+        if not KAGGLE_ID.fullmatch(self.kaggle_id):
+            raise BuildError("--kaggle-id must be OWNER/SLUG, the slug 6-50 characters of "
+                             f"a-z, 0-9 and '-' (Kaggle's rule), got {self.kaggle_id!r}")
         if self.license not in KAGGLE_LICENSES:
             raise BuildError(f"--license must be one of {', '.join(KAGGLE_LICENSES)}")
         if not 6 <= len(self.title) <= 50:
             raise BuildError("the title must be 6-50 characters (Kaggle)")
         if self.archive not in (None, "zip"):
             raise BuildError(f"--archive is zip, got {self.archive!r}")
+        if self.archive and self.kaggle_id == PLACEHOLDER_KAGGLE_ID:
+            raise BuildError("--archive packs the release for Kaggle: give --kaggle-id "
+                             "OWNER/SLUG (the default is a placeholder that cannot upload)")
+
+    @property
+    def placeholder_id(self) -> bool:
+        """Whether dataset-metadata.json carries the default id, which must be set to upload."""
+        return self.kaggle_id == PLACEHOLDER_KAGGLE_ID
 
     def views(self, split: str) -> list[tuple[int, bool, int]]:
         """(variant, mirrored, rotation) of every output a crop of this split gets."""
@@ -176,6 +194,54 @@ class BuildConfig:
             elif v is not None:
                 parts.append(f"{flag} {v}")
         return " ".join(parts)
+
+
+def _read_settings(path: Path) -> dict[str, Any]:
+    """The settings of a JSON or TOML file, names as flags or as fields."""
+    text = path.read_bytes()
+    try:
+        if path.suffix == ".toml":
+            import tomllib
+
+            values = tomllib.loads(text.decode())
+        else:
+            values = json.loads(text)
+    except (ValueError, UnicodeDecodeError) as e:
+        raise BuildError(f"{path} is not valid {path.suffix.lstrip('.').upper() or 'JSON'}: "
+                         f"{e}") from None
+    if not isinstance(values, dict):
+        raise BuildError(f"{path} must hold a table of settings, not a {type(values).__name__}")
+    return {str(k).replace("-", "_"): v for k, v in values.items()}
+
+
+def _same(v: Any) -> Any:
+    return v
+
+
+def _items(v: Any) -> Any:
+    """A comma-separated flag as its list of items (a list from a file stays as it is)."""
+    if isinstance(v, str):
+        return [x.strip() for x in v.split(",") if x.strip()]
+    return v
+
+
+# The settings given as lists: a flag is text, a file may hold either.
+_LISTS: dict[str, Callable[[Any], Any]] = dict.fromkeys(
+    ("rotations", "augment_splits", "formats", "split"), _items)
+
+
+@functools.cache
+def _settings() -> TypeAdapter[BuildConfig]:
+    """The pydantic model of BuildConfig: the types of the flags and of a config file."""
+    return TypeAdapter(BuildConfig)
+
+
+def _one_line(e: ValidationError) -> str:
+    err = e.errors()[0]
+    name, *rest = err["loc"] or ("settings",)
+    where = f"--{str(name).replace('_', '-')}" + "".join(f"[{p}]" for p in rest)
+    more = f" (and {e.error_count() - 1} more)" if e.error_count() > 1 else ""
+    return f"{where}: {err['msg']}, got {err['input']!r}{more}"
 
 
 def store_spec(store: Store) -> tuple[Any, ...]:
@@ -229,6 +295,7 @@ class Done(NamedTuple):  # a tuple: one per crop through the result pipe
     # pickle rather than 25 (and no file names) [measured: a chunk's result pickles in 48 us,
     # was 135; unpickles in 68 us, was 168].
     shape: bytes | None
+    synthetic: bool  # rendered by `conedata demo`, not cut from a camera frame
 
 
 @dataclass
@@ -428,7 +495,8 @@ def process_chunk(task: Task, store: Store | None = None) -> ChunkOut:
         crops.append(Done(res.status, res.problems,
                           bytes.fromhex(res.digest[:32]) if res.digest else None,
                           res.split, res.group, len(res.outs), res.shape and struct.pack(
-                              f"<{3 * len(res.shape)}d", *itertools.chain.from_iterable(res.shape))))
+                              f"<{3 * len(res.shape)}d", *itertools.chain.from_iterable(res.shape)),
+                          synth.is_synthetic(res.group)))
     _put_segment(task.segment, [b"".join(v) for v in parts.values()])
     return ChunkOut(crops, task.segment, {rel: [len(d) for d in v] for rel, v in parts.items()})
 
@@ -491,8 +559,9 @@ def _render(crop: Crop, split: str, img: np.ndarray, plan: _Plan, res: CropResul
                                          cfg.crop_jitter, rng)
             b_img, b_pts, vis = augment.apply_xy(
                 img, crop.keypoints, crop.visibility, box=box, size=cfg.size, mirrored=mirrored)
-            got = bases[(variant, mirrored)] = (
-                b_img, [b_pts[k] for k in keep], tuple(vis[k] for k in keep))
+            b_vis = tuple(vis[k] for k in keep)
+            got = bases[(variant, mirrored)] = (b_img, augment.clamp_hidden(
+                [b_pts[k] for k in keep], b_vis, b_img.shape[1], b_img.shape[0]), b_vis)
         base_img, kept, visibility = got
         bh, bw = base_img.shape[:2]
         # Points in plain floats, image by cv2: numpy on six points cost more than the maths.
@@ -594,7 +663,10 @@ class Summary:
     warnings: dict[str, int] = field(default_factory=dict)
     statuses: dict[str, int] = field(default_factory=dict)
     errors: int = 0
+    synthetic: int = 0  # crops of the release rendered by `conedata demo`
+    placeholder_id: bool = False  # dataset-metadata.json's id is the default: set it to upload
     zip: str | None = None
+    stale_zip: str | None = None  # the replaced release's archive, deleted
     leftover: str | None = None  # the replaced release, if it could not be deleted
 
     def realised(self) -> dict[str, float]:
@@ -614,6 +686,12 @@ class Summary:
             if counts:
                 lines.append(f"{title}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
         lines.append(f"release: {self.out}" + (f"  zip: {self.zip}" if self.zip else ""))
+        if self.stale_zip:
+            lines.append(f"deleted {self.stale_zip}: the archive of the release this one replaced")
+        if self.placeholder_id:
+            lines.append(f"Kaggle: dataset-metadata.json has the placeholder id {PLACEHOLDER_KAGGLE_ID}; "
+                         f"rebuild with --kaggle-id OWNER/SLUG before `kaggle datasets create -p "
+                         f"{self.out} --dir-mode zip`")
         if self.leftover:
             lines.append(f"the release it replaced could not be deleted: {self.leftover}")
         return "\n".join(lines)
@@ -667,11 +745,14 @@ def build(store: Store, out: str | os.PathLike[str], cfg: BuildConfig, *, worker
             remove_tree(old)
         except OSError as e:
             summary.leftover = f"{old} ({e})"
+    target = out.with_name(out.name + ".zip")
     if cfg.archive == "zip":
         files = [str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()]
-        target = out.with_name(out.name + ".zip")
         export.write_zip(out, target, files)
         summary.zip = str(target)
+    elif is_release_zip(target):
+        target.unlink()  # an archive of the release just replaced: it would pass for this one
+        summary.stale_zip = str(target)
     return summary
 
 
@@ -681,6 +762,10 @@ def _check_out(out: Path, store: Store, overwrite: bool) -> None:
         raise BuildError(f"{out} is a file, not a folder")
     if isinstance(store, LocalStore) and store.root.is_relative_to(out):
         raise BuildError(f"{out} holds the store {store.root}: choose another --out")
+    archive = out.with_name(out.name + ".zip")
+    if archive.exists() and not is_release_zip(archive):
+        raise BuildError(f"{archive} is in the way: a rebuild replaces or deletes the archive "
+                         "of the release beside it, and this is not one; move it")
     if not out.is_dir() or not any(out.iterdir()):
         return
     if not overwrite:
@@ -698,6 +783,15 @@ def is_release(folder: Path) -> bool:
     except OSError:
         return False
     return b'\n  "tool": "conedata ' in head
+
+
+def is_release_zip(path: Path) -> bool:
+    """Whether `path` is an archive of a release this tool built (`--archive zip`)."""
+    try:
+        with zipfile.ZipFile(path) as zf, zf.open("manifest.json") as f:
+            return b'\n  "tool": "conedata ' in f.read(1 << 16)
+    except (OSError, KeyError, zipfile.BadZipFile):
+        return False
 
 
 def remove_tree(root: Path, threads: int = 8) -> None:
@@ -758,8 +852,7 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
     dups = filters.Duplicates(ledger)
     mean = _MeanShape(len(names))
     writer.stream(MANIFEST_STAGE)
-    writer.stream(INPUTS).write(
-        b"crop,group,bucket,split,width,height,image_sha256,annotation_sha256\n")
+    writer.stream(INPUTS).write((",".join(export.INPUT_COLUMNS) + "\n").encode())
     bar = tqdm(total=ledger.count_annotated(), desc="build", unit="crop", disable=not progress)
     # One transaction for the whole run: a commit per chunk wrote out the pages it dirtied
     # each time, and the pages it adds are new, so not journaled [measured at 25k: commits
@@ -787,6 +880,7 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
                 if not done.outputs:
                     continue
                 summary.crops[done.split] += 1
+                summary.synthetic += done.synthetic
                 groups.add((done.split, done.group))
                 summary.outputs[done.split] += done.outputs
                 if done.shape:
@@ -807,11 +901,11 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
         filters.write_report(fp, rep, (Problem(*row) for row in ledger.problems()))
         fp.write("\n")
     (stage / "keypoints.png").write_bytes(mean.picture(names))
+    summary.placeholder_id = cfg.placeholder_id
     (stage / "dataset-metadata.json").write_text(json.dumps(export.kaggle_metadata(
         title=cfg.title, kaggle_id=cfg.kaggle_id, license_name=cfg.license,
         subtitle=f"Cone crops with {len(names)} keypoints, train/val/test, for FS driverless",
-        description=_readme(cfg, summary, names, short=True), names=names, splits=SPLITS,
-        native="native" in cfg.formats), indent=2) + "\n")
+        description=_readme(cfg, summary, names, short=True)), indent=2) + "\n")
     (stage / "README.md").write_text(_readme(cfg, summary, names))
     _manifest(stage, cfg, summary, names)
     return summary
@@ -976,14 +1070,22 @@ def _readme(cfg: BuildConfig, summary: Summary, names: Sequence[str], short: boo
     order = "\n".join(f"| {i} | `{n}` |" for i, n in enumerate(names))
     _, _, flip, skeleton = export.keypoint_layout(cfg.keypoints)
     size = f"{cfg.size} x {cfg.size} px" if cfg.size else "their native size"
-    intro = (f"Cone crops from Formula Student camera frames, each with {len(names)} keypoints, "
+    crops = sum(summary.crops.values())
+    if crops and summary.synthetic == crops:
+        origin = "Synthetic cone crops (rendered by `conedata demo`, not camera frames)"
+    elif summary.synthetic:
+        origin = (f"Cone crops from Formula Student camera frames ({summary.synthetic} of the "
+                  f"{crops} synthetic, rendered by `conedata demo`)")
+    else:
+        origin = "Cone crops from Formula Student camera frames"
+    intro = (f"{origin}, each with {len(names)} keypoints, "
              f"resized to {size}, split {cfg.split[0]}/{cfg.split[1]}/{cfg.split[2]} by source "
              f"frame. Built by conedata {__version__}.")
     if short:
         return intro + "\n\n" + table + "\n\nSee README.md for the conventions.\n"
     formats = {
         "native": "`native/<split>/images/*.jpg`, `native/<split>/labels.csv` and `labels.jsonl` "
-                  "(one row per image; columns in `dataset-metadata.json`)",
+                  "(one row per image; columns below)",
         "coco": "`coco/annotations/<split>.json` (COCO keypoints: flat x, y, v triples; v = 0 "
                 "points are 0, 0, 0; bbox = the whole crop) with images in `coco/images/<split>/`",
         "yolo": "`yolo/data.yaml` (`kpt_shape: [K, 3]`, `flip_idx`, class = cone colour), "
@@ -991,10 +1093,19 @@ def _readme(cfg: BuildConfig, summary: Summary, names: Sequence[str], short: boo
         "legacy": "`legacy/cone_img/`, `legacy/annotations/<image>.json` (`keypoints`, "
                   "`status`), `legacy/splits/<split>.txt`: loads in the authors' `ConeDataset`",
         "npz": "`npz/<split>.npz`: `images` (N, S, S, 3) uint8 RGB, `keypoints` (N, K, 2) "
-               "float32 px, `visibility` (N, K) uint8, `ids` (N,)",
+               "float32 px, `visibility` (N, K) uint8, `ids` (N,). The images are the pixels "
+               "before JPEG encoding (the same resize and rotation as the JPEGs, without the "
+               f"JPEG's loss at quality {cfg.quality}): decoding the JPEGs gives pixels a grey "
+               "level or two away from them",
     }
     fmt = "\n".join(f"- **{f}**: {formats[f]}" for f in export.FORMATS if f in cfg.formats)
     aug = ", ".join(cfg.augment_splits) or "no split"
+    columns = ""
+    if "native" in cfg.formats:
+        columns = ("Columns of `labels.csv` (`labels.jsonl` has the same fields, points as "
+                   "lists):\n\n| column | type | meaning |\n|---|---|---|\n" + "\n".join(
+                       f"| `{f['name']}` | {f['type']} | {f['description']} |"
+                       for f in export.csv_schema(len(names), names)) + "\n\n")
     return f"""# {cfg.title}
 
 {intro}
@@ -1014,6 +1125,9 @@ unlabelled (`validation.json` lists every one with its reason).
 
 Mirror permutation `flip_idx = {flip}`; skeleton (0-based) `{skeleton}`.
 Visibility follows COCO: 2 visible, 1 occluded (position estimated), 0 not in the crop.
+A point not in the crop (v = 0) is placed on the nearest point of the image's border in
+native CSV/JSONL, legacy and npz, so every point lies in [0, W] x [0, H]; COCO and YOLO write
+such a point as 0, 0, 0, as their formats say. Use the visibility to leave those points out.
 
 ## Coordinates
 
@@ -1027,9 +1141,12 @@ assumes COCO keypoints are pixel indices and adds 0.5 on load; these are not pix
 
 {fmt}
 
-{_loading(cfg)}Always: `manifest.json` (sha256 of every file, the config, tool and library versions),
+{_loading(cfg)}{columns}Always: `manifest.json` (sha256 of every file, the config, tool and library versions),
 `inputs.csv` (every crop used, its split bucket and the sha256 of its image and annotation),
-`validation.json`, `dataset-metadata.json` (for `kaggle datasets create -p . -r zip`).
+`validation.json`, `dataset-metadata.json` (for Kaggle).
+
+To publish on Kaggle, build with `--kaggle-id OWNER/SLUG` (the slug 6-50 characters of a-z, 0-9
+and '-'), then upload the release folder: `kaggle datasets create -p <release> --dir-mode zip`.
 
 ## How it was built
 

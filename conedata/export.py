@@ -93,6 +93,8 @@ def label_files(out: Output, formats: Sequence[str]) -> dict[str, bytes]:
                 parts += ["0", "0", "0"]
         files[f"yolo/labels/{out.split}/{out.id}.txt"] = (" ".join(parts) + "\n").encode()
     if "legacy" in formats:
+        # Only fields of the annotation schema: the legacy folder is a store conedata reads
+        # back (the crop, rotation and split of each image are in the native labels).
         ann = {
             "keypoints": [[float(_num(x)), float(_num(y))] for x, y in out.keypoints],
             "status": "labeled",
@@ -101,9 +103,6 @@ def label_files(out: Output, formats: Sequence[str]) -> dict[str, bytes]:
             "height": out.height,
             "color": out.color,
             "source": out.source,
-            "crop": out.crop,
-            "rotation": out.rotation,
-            "split": out.split,
         }
         files[f"legacy/annotations/{out.file}.json"] = (json.dumps(ann) + "\n").encode()
     return files
@@ -378,6 +377,8 @@ class Writer:
             f"flip_idx: [{', '.join(str(i) for i in flip)}]",
             "names:",
             *[f"  {i}: {c}" for i, c in enumerate(CONE_COLORS)],
+            "kpt_names:  # per class, as Ultralytics reads them: every class has the same points",
+            *[f"  {i}: [{', '.join(self.names)}]" for i in range(len(CONE_COLORS))],
         ]
         (self.root / "yolo").mkdir(parents=True, exist_ok=True)
         (self.root / "yolo/data.yaml").write_text("\n".join(lines) + "\n")
@@ -402,18 +403,47 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
+INPUT_COLUMNS = ("crop", "group", "bucket", "split", "width", "height", "image_sha256",
+                 "annotation_sha256")
+
+
+def inputs_schema() -> list[dict[str, str]]:
+    """Frictionless field list of inputs.csv, for Kaggle's dataset-metadata.json."""
+    desc = {
+        "crop": ("string", "crop file name in the store"),
+        "group": ("string", "split group: the camera frame the crop was cut from"),
+        "bucket": ("integer", "the group's split bucket, 0-99 (see manifest.json split.rule)"),
+        "split": ("string", "train, val or test"),
+        "width": ("integer", "crop width in px, as stored"),
+        "height": ("integer", "crop height in px, as stored"),
+        "image_sha256": ("string", "sha256 of the stored image"),
+        "annotation_sha256": ("string", "sha256 of the stored annotation JSON"),
+    }
+    return [{"name": c, "description": desc[c][1], "type": desc[c][0]} for c in INPUT_COLUMNS]
+
+
+# Kaggle's client (kaggle 2.2.5, `upload_files`) matches a resource to what it uploads by the
+# top-level name only, and refuses a resource that is not a file: folders go up as archives
+# (`--dir-mode zip`) that no resource can describe. So only top-level files are listed.
+TOP_FILES = {
+    "inputs.csv": "every crop in the release: its split group, bucket and the sha256 of its "
+                  "image and annotation",
+    "manifest.json": "sha256 and size of every file, the build settings, tool and library "
+                     "versions",
+    "validation.json": "every crop left out, with its reason",
+    "README.md": "the datacard: splits, keypoint order, coordinates, formats",
+    "keypoints.png": "the mean position of each keypoint, with its index and name",
+}
+
+
 def kaggle_metadata(*, title: str, kaggle_id: str, license_name: str, subtitle: str,
-                    description: str, names: Sequence[str], splits: Iterable[str],
-                    native: bool) -> dict[str, Any]:
-    """dataset-metadata.json for `kaggle datasets create -p DIR -r zip`."""
-    resources = []
-    if native:
-        for s in splits:
-            resources.append({
-                "path": f"native/{s}/labels.csv",
-                "description": f"{s} split: one row per image, keypoints in px",
-                "schema": {"fields": csv_schema(len(names), names)},
-            })
+                    description: str) -> dict[str, Any]:
+    """dataset-metadata.json for `kaggle datasets create -p DIR --dir-mode zip`."""
+    resources: list[dict[str, Any]] = []
+    for path, text in TOP_FILES.items():
+        resources.append({"path": path, "description": text})
+        if path == "inputs.csv":
+            resources[-1]["schema"] = {"fields": inputs_schema()}
     return {
         "title": title,
         "subtitle": subtitle,

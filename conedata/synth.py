@@ -403,11 +403,19 @@ def frame_plan(count: int, seed: int) -> list[tuple[int, int]]:
     return plan[:count]
 
 
+SOURCE_PREFIX = "synth_"  # the source frame of every synthetic crop: a release can tell
+
+
+def is_synthetic(source: str | None) -> bool:
+    """Whether a crop with this source frame was rendered by `conedata demo`."""
+    return bool(source) and str(source).startswith(SOURCE_PREFIX)
+
+
 def make_crop(seed: int, i: int, frame: int, j: int, *, clean: bool = False) -> SynthCrop:
     """Crop `i` of the set made from `seed`; it depends only on (seed, i, frame)."""
     rng = np.random.default_rng([seed, 0, i])
     r = render_cone(rng, scene_rng=np.random.default_rng([seed, 1, frame]), clean=clean)
-    source = f"synth_{frame:05d}"
+    source = f"{SOURCE_PREFIX}{frame:05d}"
     if not clean and rng.random() < JPEG_P:
         quality = int(rng.integers(70, 96))
         ok, buf = cv2.imencode(".jpg", r.image, [cv2.IMWRITE_JPEG_QUALITY, quality])

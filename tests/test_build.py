@@ -6,8 +6,10 @@ import csv
 import hashlib
 import json
 import os
+from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
 from pipeline_data import broken_store, good_store, put_crop
@@ -99,7 +101,8 @@ def test_duplicates_leave_no_trace_in_any_file_within_or_across_chunks(local_sto
 
 def test_two_builds_are_byte_identical_across_worker_counts(local_store, tmp_path) -> None:
     broken_store(local_store)
-    cfg = BuildConfig(size=40, crop_jitter=0.15, crop_variants=2, mirror=True, archive="zip")
+    cfg = BuildConfig(size=40, crop_jitter=0.15, crop_variants=2, mirror=True, archive="zip",
+                      kaggle_id="tester/cone-keypoints")
     build(local_store, tmp_path / "a", cfg, workers=1)
     build(local_store, tmp_path / "b", cfg, workers=2)
     a, b = digests(tmp_path / "a"), digests(tmp_path / "b")
@@ -339,16 +342,162 @@ def test_an_output_that_would_lose_data_is_refused(local_store, tmp_path, where)
         (["--keypoints", "stripe"], "legacy needs"),
         (["--crop-variants", "2"], "crop-jitter"),
         (["--kaggle-id", "noslash"], "OWNER/SLUG"),
+        (["--kaggle-id", "me/abc"], "6-50 characters"),
         (["--license", "WTFPL"], "license"),
+        (["--rotations", "90,90"], "--rotations names 90 more than once"),
+        (["--formats", "native,coco,native"], "--formats names native more than once"),
+        (["--augment-splits", "train,val,train"], "--augment-splits names train more than once"),
+        (["--split", "a,b,c"], "--split[0]: Input should be a valid integer"),
+        (["--size", "1"], "--size must be 0 (native) or a side of 16-4096 px"),
+        (["--size", "15", "--formats", "native"], "16-4096"),
+        (["--size", "eighty"], "eighty"),
+        (["--archive", "zip"], "give --kaggle-id"),
     ],
 )
 def test_cli_refuses_bad_settings_with_a_message(flags, message, tmp_path) -> None:
     good_store(LocalStore(tmp_path / "s"), 2)
     res = CliRunner().invoke(main, ["build", "--store", str(tmp_path / "s"), "--out",
                                     str(tmp_path / "r"), *flags])
-    assert res.exit_code == 1 and message in res.output, res.output
+    assert res.exit_code == 2 and message in res.output, res.output
+    assert len(res.output.strip().splitlines()) == 1, res.output
     assert "Traceback" not in res.output and not (tmp_path / "r").exists()
     assert not list(tmp_path.glob(".r.*"))  # nor the ledger the store was listed into
+
+
+@pytest.mark.parametrize(("name", "text", "message"), [
+    ("c.toml", 'size = "eighty"\n', "--size: Input should be a valid integer"),
+    ("c.json", '{"size": [80]}', "--size: Input should be a valid integer"),
+    ("c.json", '{"mirror": "perhaps"}', "--mirror: Input should be a valid boolean"),
+    ("c.json", '{"rotations": [0, "ninety"]}', "--rotations[1]: Input should be a valid integer"),
+    ("c.json", '{"rotations": [90, 90]}', "--rotations names 90 more than once"),
+    ("c.json", '{"salt": 7}', "--salt: Input should be a valid string"),
+    ("c.json", '[1, 2]', "must hold a table of settings"),
+    ("c.json", '{"size": 80', "is not valid JSON"),
+    ("c.toml", 'size = = 80', "is not valid TOML"),
+])
+def test_a_config_file_is_checked_by_the_model_of_the_flags(tmp_path, name, text,
+                                                             message) -> None:
+    good_store(LocalStore(tmp_path / "s"), 2)
+    (tmp_path / name).write_text(text)
+    res = CliRunner().invoke(main, ["build", "--store", str(tmp_path / "s"), "--out",
+                                    str(tmp_path / "r"), "--config", str(tmp_path / name)])
+    assert res.exit_code == 2 and message in res.output, res.output
+    assert len(res.output.strip().splitlines()) == 1 and "Traceback" not in res.output
+
+
+def test_a_config_number_given_as_text_is_read_as_the_number(tmp_path) -> None:
+    (tmp_path / "c.json").write_text('{"size": "48", "split": "60,30,10"}')
+    cfg = BuildConfig.load(tmp_path / "c.json")
+    assert cfg.size == 48 and cfg.split == (60, 30, 10)
+
+
+def test_the_summary_says_when_the_kaggle_id_is_the_placeholder(tmp_path) -> None:
+    good_store(LocalStore(tmp_path / "s"), 3)
+    args = ["build", "--store", str(tmp_path / "s"), "--size", "32", "--formats", "native"]
+    res = CliRunner().invoke(main, [*args, "--out", str(tmp_path / "a")])
+    assert res.exit_code == 0, res.output
+    assert "placeholder id your-kaggle-user/cone-keypoints" in res.output
+    assert "--kaggle-id OWNER/SLUG" in res.output
+    res = CliRunner().invoke(main, [*args, "--out", str(tmp_path / "b"), "--kaggle-id",
+                                    "team/cone-keypoints"])
+    assert res.exit_code == 0 and "placeholder" not in res.output, res.output
+    meta = json.loads((tmp_path / "b/dataset-metadata.json").read_text())
+    assert meta["id"] == "team/cone-keypoints"
+
+
+def test_a_stale_archive_goes_when_the_release_is_rebuilt_without_one(local_store,
+                                                                       tmp_path) -> None:
+    good_store(local_store, 4)
+    out = tmp_path / "r"
+    cfg = BuildConfig(size=32, formats=("native",), kaggle_id="team/cone-keypoints")
+    build(local_store, out, replace(cfg, archive="zip"))
+    assert (tmp_path / "r.zip").is_file()
+    summary = build(local_store, out, cfg, overwrite=True)
+    assert not (tmp_path / "r.zip").exists() and summary.stale_zip == str(tmp_path / "r.zip")
+    assert "deleted" in summary.table() and "r.zip" in summary.table()
+    (tmp_path / "r.zip").write_bytes(b"someone's own file")  # not ours: left, and said so
+    with pytest.raises(BuildError, match="r.zip is in the way"):
+        build(local_store, out, cfg, overwrite=True)
+    assert (tmp_path / "r.zip").read_bytes() == b"someone's own file"
+
+
+def _labels(root: Path) -> dict[str, tuple[str, ...]]:
+    """Each output's labels by its image's stem: split, source, colour, points, visibility."""
+    got = {}
+    for r in all_rows(root):
+        pts = tuple(r[f"kp{k}_{a}"] for k in range(6) for a in "xy")
+        vis = tuple(r[f"v{k}"] for k in range(6))
+        got[r["image"].rsplit("/", 1)[-1].rsplit(".", 1)[0]] = (
+            r["split"], r["source"], r["color"], *pts, *vis)
+    return got
+
+
+def test_the_legacy_export_is_a_store_conedata_reads_back(local_store, tmp_path) -> None:
+    good_store(local_store, 24)
+    first = tmp_path / "first"
+    build(local_store, first, BuildConfig(size=0, formats=("native", "legacy")), workers=2)
+    res = CliRunner().invoke(main, ["validate", "--store", str(first / "legacy"), "--strict"])
+    assert res.exit_code == 0, res.output
+    assert "schema" not in res.output, res.output
+    again = tmp_path / "again"
+    cfg = BuildConfig(size=0, rotations=(0,), formats=("native", "legacy"))
+    build(LocalStore(first / "legacy"), again, cfg, workers=2)
+    before = _labels(first)
+    after = {stem.removesuffix("_r000"): v for stem, v in _labels(again).items()}
+    assert len(before) > 24 and after == before  # every rotated copy, with the same labels
+
+
+def test_points_not_in_the_crop_are_clamped_to_the_border_in_every_format(local_store,
+                                                                          tmp_path) -> None:
+    crops = good_store(local_store, 6)
+    crop = crops[0]
+    points = [list(p) for p in crop.keypoints]
+    points[0] = [-7.25, crop.height + 11.5]  # beyond the crop, as labelers place cut points
+    points[5] = [crop.width + 3.0, 4.0]
+    vis = [0, *crop.visibility[1:5], 0]
+    put_crop(local_store, crop, keypoints=points, visibility=vis)
+    build(local_store, tmp_path / "r", FAST, workers=1)
+    rel = tmp_path / "r"
+    rows_ = [r for r in all_rows(rel) if r["crop"] == crop.name]
+    assert len(rows_) in (1, 4)
+    for r in rows_:
+        w, h = int(r["width"]), int(r["height"])
+        for k in (0, 5):
+            assert r[f"v{k}"] == "0"
+            x, y = float(r[f"kp{k}_x"]), float(r[f"kp{k}_y"])
+            assert 0 <= x <= w and 0 <= y <= h and (x in (0, w) or y in (0, h)), (r["id"], k, x, y)
+        by_id = {r["id"]: r for r in rows_}
+    for s in ("train", "val", "test"):
+        for line in (rel / f"native/{s}/labels.jsonl").read_text().splitlines():
+            j = json.loads(line)
+            if j["crop"] == crop.name:
+                r = by_id[j["id"]]
+                assert j["keypoints"][0] == [float(r["kp0_x"]), float(r["kp0_y"])]
+                assert j["keypoints"][5] == [float(r["kp5_x"]), float(r["kp5_y"])]
+        d = np.load(rel / f"npz/{s}.npz")
+        for i, oid in enumerate(d["ids"]):
+            if str(oid) in by_id:
+                r = by_id[str(oid)]
+                assert d["keypoints"][i][0].tolist() == [float(r["kp0_x"]), float(r["kp0_y"])]
+                assert d["visibility"][i][0] == 0
+    for oid, r in by_id.items():
+        legacy = json.loads((rel / f"legacy/annotations/{oid}.jpg.json").read_text())
+        assert legacy["keypoints"][0] == [float(r["kp0_x"]), float(r["kp0_y"])]
+        yolo = (rel / f"yolo/labels/{r['split']}/{oid}.txt").read_text().split()
+        assert yolo[5:8] == ["0", "0", "0"]
+    readme = " ".join((rel / "README.md").read_text().split())
+    assert "nearest point of the image's border" in readme
+
+
+def test_a_demo_store_release_says_its_crops_are_synthetic(tmp_path) -> None:
+    store = LocalStore(tmp_path / "s")
+    synth.write_demo_store(store, 40, 0, progress=False)
+    build(store, tmp_path / "r", BuildConfig(size=32, formats=("native",)), workers=1)
+    readme = (tmp_path / "r/README.md").read_text()
+    assert readme.splitlines()[2].startswith("Synthetic cone crops")
+    assert "camera frames)" in readme and "Cone crops from Formula Student" not in readme
+    meta = json.loads((tmp_path / "r/dataset-metadata.json").read_text())
+    assert meta["description"].startswith("Synthetic cone crops")
 
 
 def test_cli_build_with_a_config_file_and_flags(tmp_path) -> None:

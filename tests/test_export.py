@@ -17,8 +17,8 @@ from PIL import Image
 from pipeline_data import good_store
 
 from conedata import augment, export
-from conedata.build import BuildConfig, build
-from conedata.schema import KEYPOINT_NAMES, SKELETON
+from conedata.build import BuildConfig, BuildError, build
+from conedata.schema import CONE_COLORS, KEYPOINT_NAMES, SKELETON
 from conedata.storage import LocalStore
 
 SPLITS = ("train", "val", "test")
@@ -29,7 +29,8 @@ def release(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("export")
     store = LocalStore(root / "store")
     good_store(store, 30)
-    build(store, root / "rel", BuildConfig(size=64, archive="zip"), workers=2)
+    build(store, root / "rel", BuildConfig(size=64, archive="zip", kaggle_id="tester/cone-keypoints"),
+          workers=2)
     return root / "rel"
 
 
@@ -184,14 +185,92 @@ def test_npz_feeds_a_training_loop(release) -> None:
 def test_kaggle_metadata(release) -> None:
     meta = json.loads((release / "dataset-metadata.json").read_text())
     assert 6 <= len(meta["title"]) <= 50 and 20 <= len(meta["subtitle"]) <= 80
-    owner, slug = meta["id"].split("/")
-    assert owner and 3 <= len(slug) <= 50
+    assert meta["id"] == "tester/cone-keypoints"
     assert len(meta["licenses"]) == 1 and meta["licenses"][0]["name"] == "CC-BY-4.0"
-    for res in meta["resources"]:
-        header = (release / res["path"]).read_text().splitlines()[0].split(",")
-        assert [f["name"] for f in res["schema"]["fields"]] == header
-        assert all(f["type"] in ("string", "integer", "numeric", "boolean")
-                   for f in res["schema"]["fields"])
+    (inputs,) = [r for r in meta["resources"] if "schema" in r]
+    header = (release / inputs["path"]).read_text().splitlines()[0].split(",")
+    assert [f["name"] for f in inputs["schema"]["fields"]] == header
+    assert all(f["type"] in ("string", "integer", "numeric", "boolean")
+               for f in inputs["schema"]["fields"])
+
+
+def test_kaggle_client_attaches_every_resource_and_column(release, monkeypatch) -> None:
+    """The kaggle 2.2.5 client's own create path, from the folder to the request it would
+    send, with the blob upload and the HTTP client stood in for: no network."""
+    from kaggle.api.kaggle_api_extended import ApiCreateDatasetResponse, KaggleApi
+    from requests.exceptions import HTTPError
+
+    api = KaggleApi()
+    api.config_values = {api.CONFIG_NAME_USER: "tester"}
+    uploaded: dict[str, str] = {}  # token -> the name the client uploaded the file under
+
+    def upload_blob(path: str, *args: object, **kwargs: object) -> str:
+        uploaded[token := f"t{len(uploaded)}"] = os.path.basename(path)
+        return token
+
+    def no_such_dataset(ref: str) -> None:
+        raise HTTPError(f"404 {ref}")
+
+    sent = []
+
+    class Client:
+        def __enter__(self) -> Client:
+            return self
+
+        def __exit__(self, *exc: object) -> None:
+            pass
+
+        @property
+        def datasets(self) -> object:
+            def create(request: object) -> ApiCreateDatasetResponse:
+                sent.append(request)
+                return ApiCreateDatasetResponse()
+
+            return type("D", (), {"dataset_api_client": type("C", (), {
+                "create_dataset": staticmethod(create)})})()
+
+    monkeypatch.setattr(api, "_upload_blob", upload_blob)
+    monkeypatch.setattr(api, "dataset_status", no_such_dataset)
+    monkeypatch.setattr(api, "build_kaggle_client", Client)
+    api.dataset_create_new(str(release), dir_mode="zip", quiet=True)
+    (request,) = sent
+    assert request.owner_slug == "tester" and request.slug == "cone-keypoints"
+    files = {uploaded[f.token]: f for f in request.files}
+    assert {"native.zip", "coco.zip", "yolo.zip", "legacy.zip", "npz.zip", "inputs.csv"} <= set(files)
+    meta = json.loads((release / "dataset-metadata.json").read_text())
+    for res in meta["resources"]:  # each one reached the file it describes
+        assert files[res["path"]].description == res["description"], res["path"]
+    header = (release / "inputs.csv").read_text().splitlines()[0].split(",")
+    assert [c.name for c in files["inputs.csv"].columns] == header
+    assert [c.type for c in files["inputs.csv"].columns] == [
+        f["type"] for f in export.inputs_schema()]
+
+
+@pytest.mark.parametrize("kaggle_id", ["me/abcde", "me/" + "a" * 51, "Me/Cone_Keypoints!",
+                                       "noslash", "/cone-keypoints", "me/cone/keypoints"])
+def test_kaggle_ids_the_client_would_refuse_are_refused(kaggle_id: str) -> None:
+    with pytest.raises(BuildError, match="--kaggle-id must be OWNER/SLUG"):
+        BuildConfig.load(None, kaggle_id=kaggle_id)
+    assert BuildConfig.load(None, kaggle_id="Me-2/cone-keypoints-6").kaggle_id
+
+
+def test_yolo_data_yaml_names_the_points_per_class(release) -> None:
+    import yaml
+
+    data = yaml.safe_load((release / "yolo/data.yaml").read_text())
+    assert data["kpt_names"] == {i: list(KEYPOINT_NAMES) for i in range(len(CONE_COLORS))}
+    assert data["kpt_shape"] == [6, 3] and len(data["names"]) == len(CONE_COLORS)
+
+
+def test_npz_holds_the_pixels_before_jpeg_encoding_as_the_datacard_says(release) -> None:
+    assert "pixels before JPEG encoding" in " ".join((release / "README.md").read_text().split())
+    d = np.load(release / "npz/train.npz")
+    rows = {r["id"]: r for r in csv_rows(release, "train")}
+    diffs = []
+    for i, oid in enumerate(d["ids"][:8]):
+        jpeg = np.asarray(Image.open(release / "native/train" / rows[str(oid)]["image"]).convert("RGB"))
+        diffs.append(np.abs(jpeg.astype(int) - d["images"][i]).mean())
+    assert 0 < float(np.mean(diffs)) < 6  # not the decoded JPEG, but the same picture
 
 
 def test_manifest_lists_every_file_with_its_sha256(release) -> None:
