@@ -14,6 +14,7 @@ from typing import Any
 from flask import Blueprint, Response, abort, current_app, jsonify, request, session
 from PIL import Image, UnidentifiedImageError
 
+from conedata.layout import IMAGES, annotation_key, crop_info_key, image_key
 from conedata.saving import (
     ClaimedByOther,
     Conflict,
@@ -25,9 +26,6 @@ from conedata.schema import (
     TEMPLATE,
     CropInfo,
     SchemaError,
-    annotation_key,
-    crop_info_key,
-    image_key,
     parse_annotation,
     parse_crop_info,
 )
@@ -61,9 +59,9 @@ def _store() -> Any:
 
 def _name(image: str) -> str:
     """The crop file name of `cone_img/<name>` or `<name>`; 400 for anything else."""
-    name = image[len("cone_img/"):] if image.startswith("cone_img/") else image
+    name = image[len(IMAGES):] if image.startswith(IMAGES) else image
     if not name or "/" in name:
-        abort(400, f"invalid image {image!r}: crops live directly under cone_img/")
+        abort(400, f"invalid image {image!r}: crops live directly under {IMAGES}")
     check_key(image_key(name))  # InvalidKey -> 400
     check_key(annotation_key(name))  # the longest key made from a name (".json" added)
     return name
@@ -111,7 +109,7 @@ class _ImageCache:
             with Image.open(io.BytesIO(data)) as im:  # reads the header, not the pixels
                 got = (int(im.width), int(im.height))
         except (UnidentifiedImageError, OSError):
-            abort(422, f"cone_img/{name} is not an image the server can read")
+            abort(422, f"{image_key(name)} is not an image the server can read")
         with self._lock:
             if len(self._sizes) > 500_000:
                 self._sizes.clear()

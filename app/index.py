@@ -28,18 +28,17 @@ from typing import Any
 from pydantic import ValidationError
 
 from conedata import __version__
+from conedata.layout import ANNOTATIONS as ANN_PREFIX
+from conedata.layout import IMAGES
+from conedata.layout import INDEX_SNAPSHOT as SNAPSHOT_KEY
+from conedata.layout import STATS as STATS_PREFIX
 from conedata.schema import Annotation, SchemaError, parse_annotation
 from conedata.storage import InvalidKey, NotFound, Store, StoreError, check_key, md5_etag
 
 from .geom import warnings_for
-from .stats import PREFIX as STATS_PREFIX
 from .stats import read_batch
 
-ANN_PREFIX = "annotations/"
 MAX_AGE = 5.0
-# Derived data, not part of the dataset: copy skips it; validate and build never list it.
-SNAPSHOT_PREFIX = "index/"
-SNAPSHOT_KEY = f"{SNAPSHOT_PREFIX}annotations.jsonl.gz"
 SNAPSHOT_FORMAT = "conedata-annotation-index"
 # Bump when a line's meaning changes: a process ignores a snapshot of any other version.
 SNAPSHOT_VERSION = 1
@@ -288,7 +287,7 @@ class AnnotationIndex:
         """How many crops `cone_img/` holds (listed at most every 30 s)."""
         with self._lock:
             if self._total is None or time.monotonic() - self._total[1] > 30:
-                n = sum(1 for _ in self.store.list("cone_img/"))
+                n = sum(1 for _ in self.store.list(IMAGES))
                 self._total = (n, time.monotonic())
             return self._total[0]
 

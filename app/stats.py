@@ -18,9 +18,9 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
+from conedata.layout import STATS as PREFIX
 from conedata.storage import NotFound, Store, StoreError
 
-PREFIX = "stats/"
 FLUSH_SECONDS = 3.0
 log = logging.getLogger("conedata.app")
 

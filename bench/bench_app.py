@@ -39,7 +39,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 import requests  # noqa: E402
 
 from app.serve import default_threads  # noqa: E402
-from conedata import synth  # noqa: E402
+from conedata import layout, synth  # noqa: E402
 from conedata.schema import SchemaError, parse_annotation  # noqa: E402
 from conedata.storage import LocalStore, S3Store, Store, s3_client  # noqa: E402
 from s3servers import stop  # noqa: E402
@@ -79,7 +79,7 @@ def seed_s3(endpoint: str, n: int) -> tuple[S3Store, str]:
     store = S3Store(client, bucket, "ds")
     items = crop_names(n, samples())
     with ThreadPoolExecutor(64) as pool:
-        list(pool.map(lambda it: store.put(f"cone_img/{it[0]}", it[1].data), items))
+        list(pool.map(lambda it: store.put(layout.image_key(it[0]), it[1].data), items))
     return store, f"s3://{bucket}/ds"
 
 
@@ -312,7 +312,7 @@ def verify(store: Store, results: list[dict[str, Any]]) -> bool:
     for r in results:
         for img in r["claimed"]:
             handed[img].add(r["labeler"])
-    keys = list(store.list("annotations/"))
+    keys = list(store.list(layout.ANNOTATIONS))
     invalid = 0
     wrong = 0
     missing = 0
@@ -328,7 +328,7 @@ def verify(store: Store, results: list[dict[str, Any]]) -> bool:
 
     with ThreadPoolExecutor(32) as pool:
         for key, who, etag in pool.map(check, keys):
-            img = "cone_img/" + key[len("annotations/"):-5]
+            img = layout.image_key(layout.annotation_name(key) or "")
             found.add(img)
             if who is None:
                 invalid += 1

@@ -36,7 +36,8 @@ from bench_app import s3_server_pids, tree_cpu  # noqa: E402
 from floor import folder_chunk  # noqa: E402
 
 from conedata import synth  # noqa: E402
-from conedata.schema import Annotation, annotation_key, image_key  # noqa: E402
+from conedata.layout import annotation_key, image_key  # noqa: E402
+from conedata.schema import Annotation  # noqa: E402
 
 CONEDATA = str(Path(sys.executable).parent / "conedata")
 FLAGS = ["--size", "80", "--augment-splits", "train,val,test", "--formats", "native",

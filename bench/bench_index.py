@@ -24,8 +24,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
 from app.index import SNAPSHOT_KEY, AnnotationIndex  # noqa: E402
-from conedata import synth  # noqa: E402
-from conedata.schema import Annotation, annotation_key  # noqa: E402
+from conedata import layout, synth  # noqa: E402
+from conedata.layout import annotation_key, image_key  # noqa: E402
+from conedata.schema import Annotation  # noqa: E402
 from conedata.storage import NotFound, S3Store, Store, s3_client  # noqa: E402
 from s3servers import CREDENTIALS, seaweedfs  # noqa: E402
 
@@ -53,7 +54,7 @@ class Counting:
 
 def annotation_bytes(crop: synth.SynthCrop, name: str, labeler: str) -> bytes:
     return Annotation.model_validate({
-        "schema_version": 1, "image": f"cone_img/{name}", "width": crop.width,
+        "schema_version": 1, "image": image_key(name), "width": crop.width,
         "height": crop.height, "status": "labeled",
         "keypoints": [[round(x, 3), round(y, 3)] for x, y in crop.keypoints],
         "visibility": list(crop.visibility), "color": crop.color, "labeler": labeler,
@@ -72,10 +73,10 @@ def seed(store: S3Store, n: int) -> list[str]:
     batches = max(n // 100, 1)
 
     def put_batch(b: int) -> None:
-        rows = [{"image": f"cone_img/{names[i]}", "labeler": f"l{i % 12}",
+        rows = [{"image": image_key(names[i]), "labeler": f"l{i % 12}",
                  "seconds": 1.0 + (i % 50) / 10, "status": "labeled", "saved_at": 0}
                 for i in range(b, n, batches)]
-        store.put(f"stats/bench-{b:06d}.jsonl",
+        store.put(f"{layout.STATS}bench-{b:06d}.jsonl",
                   "".join(json.dumps(r) + "\n" for r in rows).encode())
 
     with ThreadPoolExecutor(64) as pool:

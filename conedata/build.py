@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 from pydantic import TypeAdapter, ValidationError
 
-from conedata import __version__, augment, export, filters, synth
+from conedata import __version__, augment, export, filters, layout, synth
 from conedata.filters import Crop, Problem
 from conedata.ledger import Annotated, Ledger, ListingChild, scratch_folder
 from conedata.ledger import stem as name_stem
@@ -46,7 +46,6 @@ from conedata.schema import (
     SCHEMA_VERSION,
     TEMPLATE,
     CropInfo,
-    crop_info_key,
     parse_crop_info,
 )
 from conedata.split import DEFAULT_SALT, SPLITS, bucket, group_of, split_of_bucket
@@ -413,7 +412,7 @@ def _load(store: Store, item: Annotated, cfg: BuildConfig) -> tuple[CropResult, 
     res = CropResult()
     images = {item.name} if item.has_image else set()
     collisions = {item.name: item.collides_with} if item.collides_with else {}
-    res.status, got = filters.read_crop(item.name, filters.fetch(store, f"annotations/{item.name}.json"),
+    res.status, got = filters.read_crop(item.name, filters.fetch(store, layout.annotation_key(item.name)),
                                         images, collisions)
     if isinstance(got, Problem):
         res.problems.append(got)
@@ -436,7 +435,7 @@ def _load(store: Store, item: Annotated, cfg: BuildConfig) -> tuple[CropResult, 
 
 def _with_crop_meta(store: Store, crop: Crop) -> Crop:
     """Fill a crop's missing source/colour from the record `conedata crop` left beside it."""
-    data = filters.fetch(store, crop_info_key(crop.name))
+    data = filters.fetch(store, layout.crop_info_key(crop.name))
     info = parse_crop_info(data if isinstance(data, bytes) else None) or CropInfo()
     return replace(crop, source=crop.source or info.source, color=crop.color or info.color)
 

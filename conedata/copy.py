@@ -18,16 +18,12 @@ import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from conedata import history
+from conedata import history, layout
 from conedata.filters import bounded_map
 from conedata.schema import SchemaError, parse_annotation
 from conedata.storage import Entry, LocalStore, NotFound, PreconditionFailed, Store, StoreError
 
-# Short-lived labelling claims and the app's index snapshot (a cache the app rebuilds from the
-# annotations) are not part of the dataset.
-SKIP_PREFIXES = ("claims/", "index/")
 THREADS = 32
-ANNOTATIONS = "annotations/"
 
 
 @dataclass
@@ -94,7 +90,7 @@ def copy(src: Store, dst: Store, *, prefix: str = "", threads: int = THREADS,
         raise ValueError(f"{dst.root} and {src.root} are one inside the other: copy to a "
                          "folder outside the store")
     existing = {e.key: e for e in dst.entries(prefix)}
-    entries = [e for e in src.entries(prefix) if not e.key.startswith(SKIP_PREFIXES)]
+    entries = [e for e in src.entries(prefix) if not e.key.startswith(layout.APP_STATE)]
     if listed:
         listed(len(entries))
     result = CopyResult()
@@ -117,8 +113,9 @@ def copy(src: Store, dst: Store, *, prefix: str = "", threads: int = THREADS,
                 why = None if have is None else keeps(entry.key, data, have)
                 if why:
                     return f"kept:{why}", 0
-                if have is not None and entry.key.startswith(ANNOTATIONS):
-                    history.keep(dst, entry.key[len(ANNOTATIONS):-len(".json")], have)
+                name = layout.annotation_name(entry.key)
+                if have is not None and name is not None:
+                    history.keep(dst, name, have)
                 try:
                     dst.put(entry.key, data, if_match=etag, if_none_match=have is None)
                     return "copied", len(data)
@@ -145,11 +142,11 @@ def copy(src: Store, dst: Store, *, prefix: str = "", threads: int = THREADS,
 
 def keeps(key: str, new: bytes, old: bytes) -> str | None:
     """Why the destination's `old` bytes of `key` must not be replaced by `new`, if they must not."""
-    if key.startswith("cone_img/"):
+    if key.startswith(layout.IMAGES):
         return "a crop with other pixels (its annotation was made on them); delete it to replace it"
-    if key.startswith(history.PREFIX):
+    if key.startswith(layout.HISTORY):
         return "a kept version of an annotation: history is never rewritten"
-    if key.startswith(ANNOTATIONS):
+    if key.startswith(layout.ANNOTATIONS):
         try:
             have = parse_annotation(old)
         except SchemaError:

@@ -18,7 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from conedata.schema import CONE_COLORS, CropInfo, crop_info_key, image_key
+from conedata.layout import crop_info_key, image_key
+from conedata.schema import CONE_COLORS, CropInfo
 from conedata.storage import PreconditionFailed, Store
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")

@@ -24,7 +24,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from conedata import augment
+from conedata import augment, layout
 from conedata.schema import CONE_COLORS, FLIP_IDX, KEYPOINT_NAMES, SKELETON, STRIPE_IDX, TEMPLATE
 from conedata.split import SPLITS
 
@@ -74,7 +74,7 @@ def image_paths(formats: Sequence[str], split: str, file: str) -> list[str]:
         "native": f"native/{split}/images/{file}",
         "coco": f"coco/images/{split}/{file}",
         "yolo": f"yolo/images/{split}/{file}",
-        "legacy": f"legacy/cone_img/{file}",
+        "legacy": f"legacy/{layout.image_key(file)}",
     }
     return [where[f] for f in FORMATS if f in formats and f in where]
 
@@ -104,7 +104,7 @@ def label_files(out: Output, formats: Sequence[str]) -> dict[str, bytes]:
             "color": out.color,
             "source": out.source,
         }
-        files[f"legacy/annotations/{out.file}.json"] = (json.dumps(ann) + "\n").encode()
+        files[f"legacy/{layout.annotation_key(out.file)}"] = (json.dumps(ann) + "\n").encode()
     return files
 
 

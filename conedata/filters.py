@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 from pydantic import ValidationError
 
-from conedata import geometry
+from conedata import geometry, layout
 from conedata.ledger import Ledger
 from conedata.schema import Annotation, bounds_problems, format_errors
 from conedata.storage import LocalStore, Store
@@ -105,11 +105,11 @@ class Crop:
 
     @property
     def image_key(self) -> str:
-        return f"cone_img/{self.name}"
+        return layout.image_key(self.name)
 
     @property
     def annotation_key(self) -> str:
-        return f"annotations/{self.name}.json"
+        return layout.annotation_key(self.name)
 
 
 @dataclass
@@ -210,7 +210,7 @@ def listing(store: Store) -> Listing:
 def read_crop(name: str, data: bytes | Exception, images: dict[str, int] | set[str],
               collisions: dict[str, str]) -> tuple[str | None, Crop | Problem]:
     """(status, crop or the problem that keeps it out) for annotations/<name>.json."""
-    key = f"annotations/{name}.json"
+    key = layout.annotation_key(name)
     if isinstance(data, Exception):
         return None, Problem("unreadable", key, str(data))
     ann = parse(key, data)
@@ -219,7 +219,7 @@ def read_crop(name: str, data: bytes | Exception, images: dict[str, int] | set[s
     if ann.status == "rejected":
         return "rejected", Problem(f"rejected:{ann.reject_reason}", key, ann.reject_reason or "")
     if name not in images:
-        return ann.status, Problem("missing_image", key, f"no cone_img/{name} in the store")
+        return ann.status, Problem("missing_image", key, f"no {layout.image_key(name)} in the store")
     if name in collisions:
         return ann.status, Problem("name_collision", key,
                                    f"{name} and {collisions[name]} would share release names")
@@ -241,7 +241,7 @@ def scan(store: Store, *, threads: int = THREADS, progress: Callable[[int], None
     lst = listing(store)
     out = Scan(images=lst.images, problems=list(lst.problems), annotations=len(lst.annotated))
     out.unlabelled = lst.unlabelled
-    keys = [f"annotations/{n}.json" for n in lst.annotated]
+    keys = [layout.annotation_key(n) for n in lst.annotated]
     for name, data in zip(lst.annotated, bounded_map(lambda k: fetch(store, k), keys, threads),
                           strict=True):
         if progress:
@@ -341,12 +341,12 @@ class Duplicates:
         else:
             kept = [self.first.setdefault(d, n) for n, d in crops]
         return [None if k == n else
-                Problem("duplicate_image", f"cone_img/{n}", f"same bytes as cone_img/{k}")
+                Problem("duplicate_image", layout.image_key(n), f"same bytes as {layout.image_key(k)}")
                 for (n, _), k in zip(crops, kept, strict=True)]
 
 
 def _image_check(store: Store, name: str) -> tuple[str, str | None, tuple[int, int] | None, Problem | None]:
-    key = f"cone_img/{name}"
+    key = layout.image_key(name)
     data = fetch(store, key)
     if isinstance(data, Exception):
         return name, None, None, Problem("unreadable", key, str(data))
@@ -387,7 +387,7 @@ def validate(store: Store, *, threads: int = THREADS, progress: bool = False) ->
     crops = {c.name: c for c in result.crops}
     dups = Duplicates()
     too_big = {n for n, size in result.images.items() if size > MAX_BYTES}
-    problems += [Problem("image_too_large", f"cone_img/{n}", f"{result.images[n]} bytes")
+    problems += [Problem("image_too_large", layout.image_key(n), f"{result.images[n]} bytes")
                  for n in sorted(too_big)]
     names = [n for n in result.images if n not in too_big]
     usable = warned = 0

@@ -17,10 +17,9 @@ import json
 from dataclasses import dataclass
 from datetime import UTC, datetime
 
-from conedata.schema import SchemaError, annotation_key, parse_annotation
+from conedata.layout import annotation_key, crop_name, history_prefix
+from conedata.schema import SchemaError, parse_annotation
 from conedata.storage import NotFound, PreconditionFailed, Store, md5_etag
-
-PREFIX = "history/"
 
 
 class HistoryError(ValueError):
@@ -35,14 +34,10 @@ class Version:
     key: str
 
 
-def _name(image: str) -> str:
-    return image.rsplit("/", 1)[-1]
-
-
 def history_key(image: str, revision: int, etag: str | None = None) -> str:
     """`history/<name>/<revision>.json` (or `<revision>.<etag>.json` for a second file of one revision)."""
     tail = f"{revision}.{etag}" if etag else str(revision)
-    return f"{PREFIX}{_name(image)}/{tail}.json"
+    return f"{history_prefix(image)}{tail}.json"
 
 
 def _revision(data: bytes) -> int:
@@ -80,7 +75,7 @@ def keep(store: Store, image: str, data: bytes) -> str:
 
 def versions(store: Store, image: str) -> list[Version]:
     """The kept versions of `image`, oldest revision first."""
-    prefix = f"{PREFIX}{_name(image)}/"
+    prefix = history_prefix(image)
     out = []
     for key in store.list(prefix):
         head = key[len(prefix):].split(".", 1)[0]
@@ -113,10 +108,10 @@ def restore(store: Store, image: str, revision: int | None = None) -> Restored:
     file is kept first, so a restore can be undone by another. The write is conditional on the
     current file as read (PreconditionFailed if someone saves meanwhile).
     """
-    name = _name(image)
+    name = crop_name(image)
     kept = versions(store, name)
     if not kept:
-        raise HistoryError(f"no kept versions of {annotation_key(name)} under {PREFIX}{name}/")
+        raise HistoryError(f"no kept versions of {annotation_key(name)} under {history_prefix(name)}")
     try:
         current, etag = store.get(annotation_key(name))
     except NotFound:

@@ -20,6 +20,7 @@ from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
+from conedata import layout
 from conedata.storage import LocalStore, Store, write_all
 
 # IF NOT EXISTS: a ledger file another process filled opens as it is.
@@ -79,23 +80,24 @@ class Ledger:
         strays = []
 
         def annotated() -> Iterator[str]:
-            for key in store.list("annotations/"):
-                name = key[len("annotations/"):]
-                if not name.endswith(".json") or "/" in name:
-                    strays.append(("stray_file", key, "not named annotations/<image>.json"))
+            for key in store.list(layout.ANNOTATIONS):
+                name = layout.annotation_name(key)
+                if name is None:
+                    strays.append(("stray_file", key,
+                                   f"not named {layout.annotation_key('<image>')}"))
                     continue
-                yield name[:-len(".json")]
+                yield name
 
-        n = len("cone_img/")
         if sizes:
-            self.add_images((e.key[n:], e.size) for e in store.entries("cone_img/"))
+            self.add_images((layout.image_name(e.key), e.size)
+                            for e in store.entries(layout.IMAGES))
         else:
-            self.add_images((key[n:], None) for key in store.list("cone_img/"))
+            self.add_images((layout.image_name(key), None) for key in store.list(layout.IMAGES))
         self.add_annotations(annotated())
-        self.add_meta(k[len("crops/"):-len(".json")] for k in store.list("crops/")
-                      if k.endswith(".json"))
+        self.add_meta(k[len(layout.CROPS):-len(layout.JSON)] for k in store.list(layout.CROPS)
+                      if k.endswith(layout.JSON))
         self.add_problems(strays)
-        self.add_problems(("unlabelled", f"cone_img/{name}", "no annotation")
+        self.add_problems(("unlabelled", layout.image_key(name), "no annotation")
                           for name in self.unlabelled())
 
     @contextlib.contextmanager

@@ -23,7 +23,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from conedata import filters, geometry
+from conedata import filters, geometry, layout
 from conedata.schema import CONE_COLORS, KEYPOINT_COLORS, KEYPOINT_NAMES, SKELETON
 from conedata.split import DEFAULT_SALT, SPLITS, assign, group_of
 from conedata.storage import Store
@@ -69,11 +69,11 @@ def from_store(store: Store, *, salt: str = DEFAULT_SALT, ratios: Sequence[int] 
                threads: int = filters.THREADS) -> Data:
     """Read every annotation of a store (images only for the crops shown)."""
     lst = filters.listing(store)
-    keys = [f"annotations/{n}.json" for n in lst.annotated]
+    keys = [layout.annotation_key(n) for n in lst.annotated]
     entries = []
 
     def loader(name: str) -> Callable[[], bytes]:
-        return lambda: store.get(f"cone_img/{name}")[0]
+        return lambda: store.get(layout.image_key(name))[0]
 
     def read(key: str) -> bytes | Exception:
         try:
@@ -83,7 +83,7 @@ def from_store(store: Store, *, salt: str = DEFAULT_SALT, ratios: Sequence[int] 
 
     datas = filters.bounded_map(read, keys, threads)
     for name, data in zip(lst.annotated, datas, strict=True):
-        ann = filters.parse(f"annotations/{name}.json", data) if isinstance(data, bytes) else None
+        ann = filters.parse(layout.annotation_key(name), data) if isinstance(data, bytes) else None
         if ann is None or isinstance(ann, filters.Problem):
             entries.append(Entry(name, "-", "invalid", reason=getattr(ann, "reason", "unreadable")))
             continue

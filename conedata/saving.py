@@ -9,7 +9,8 @@ from datetime import UTC, datetime
 from typing import Any, Protocol
 
 from . import history
-from .schema import Annotation, SchemaError, annotation_key, image_key, parse_annotation
+from .layout import annotation_key, image_key
+from .schema import Annotation, SchemaError, parse_annotation
 from .storage import NotFound, PreconditionFailed, Store
 
 # Fields only the server writes; a client's values for them are ignored.

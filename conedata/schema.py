@@ -17,6 +17,8 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
+from conedata import layout
+
 SCHEMA_VERSION = 1
 
 # The authors' order: up the left silhouette, then down the right one (seed-world.md §1.3).
@@ -209,7 +211,7 @@ class Annotation(BaseModel):
     @property
     def name(self) -> str | None:
         """The crop's file name, the part of `image` after `cone_img/`."""
-        return self.image.rsplit("/", 1)[-1] if self.image else None
+        return layout.crop_name(self.image) if self.image else None
 
     def to_json(self) -> bytes:
         """The bytes stored in `annotations/<image>.json`."""
@@ -279,21 +281,6 @@ def parse_annotation(data: bytes | str | dict[str, Any]) -> Annotation:
         return Annotation.model_validate(data)
     except ValidationError as e:
         raise SchemaError(format_errors(e)) from None
-
-
-def annotation_key(image_name: str) -> str:
-    """`annotations/<image file name>.json` for a crop name or `cone_img/` key."""
-    return f"annotations/{image_name.rsplit('/', 1)[-1]}.json"
-
-
-def image_key(image_name: str) -> str:
-    """`cone_img/<name>` for a crop file name."""
-    return f"cone_img/{image_name.rsplit('/', 1)[-1]}"
-
-
-def crop_info_key(image_name: str) -> str:
-    """`crops/<image file name>.json`: what `conedata crop` knows of a crop before labelling."""
-    return f"crops/{image_name.rsplit('/', 1)[-1]}.json"
 
 
 class CropInfo(BaseModel):

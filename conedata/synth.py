@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from conedata.layout import annotation_key, image_key
 from conedata.schema import (
     LARGE_CONE_HEIGHTS,
     LARGE_CONE_UPPER_STRIPE,
@@ -40,8 +41,6 @@ from conedata.schema import (
     SMALL_CONE_HEIGHTS,
     VISIBLE,
     Annotation,
-    annotation_key,
-    image_key,
 )
 from conedata.storage import PreconditionFailed
 

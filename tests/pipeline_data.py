@@ -9,7 +9,8 @@ import cv2
 import numpy as np
 
 from conedata import synth
-from conedata.schema import Annotation, annotation_key, image_key
+from conedata.layout import annotation_key, image_key
+from conedata.schema import Annotation
 from conedata.storage import Store
 
 

@@ -12,7 +12,8 @@ from jinja2 import StrictUndefined
 from app import create_app
 from app.stats import read_batch
 from conedata import synth
-from conedata.schema import TEMPLATE, annotation_key, image_key, parse_annotation
+from conedata.layout import annotation_key, image_key
+from conedata.schema import TEMPLATE, parse_annotation
 from conedata.storage import S3Store, Store, md5_etag, s3_client
 
 SECRET = "test-secret-key-0123456789abcdef"

@@ -17,7 +17,8 @@ from app.errors import ConfigError
 from app.serve import ServeError, app_config
 from cli import main
 from conedata import synth
-from conedata.schema import annotation_key, image_key, parse_annotation
+from conedata.layout import annotation_key, image_key
+from conedata.schema import parse_annotation
 from conedata.storage import LocalStore
 
 

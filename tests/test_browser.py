@@ -16,7 +16,8 @@ from werkzeug.serving import ThreadedWSGIServer, make_server
 
 from app import create_app
 from conedata import synth
-from conedata.schema import annotation_key, image_key, parse_annotation
+from conedata.layout import annotation_key, image_key
+from conedata.schema import parse_annotation
 from conedata.storage import LocalStore
 
 pytestmark = pytest.mark.browser

@@ -17,7 +17,8 @@ from pipeline_data import broken_store, good_store, put_crop
 from cli import main
 from conedata import filters, synth
 from conedata.build import CHUNK, BuildConfig, BuildError, build
-from conedata.schema import Annotation, annotation_key, image_key
+from conedata.layout import annotation_key, image_key
+from conedata.schema import Annotation
 from conedata.storage import LocalStore
 
 FAST = BuildConfig(formats=("native", "coco", "yolo", "legacy", "npz"), size=48)

@@ -19,7 +19,7 @@ import pytest
 import requests
 
 from app.claims import Claim, ClaimQueue, claim_key
-from conedata.schema import annotation_key
+from conedata.layout import annotation_key
 from conedata.storage import LocalStore, S3Store, Store, s3_client
 from s3servers import stop
 

@@ -10,7 +10,8 @@ from pipeline_data import good_store
 
 from cli import main
 from conedata.copy import copy
-from conedata.schema import annotation_key, image_key, parse_annotation
+from conedata.layout import annotation_key, image_key
+from conedata.schema import parse_annotation
 from conedata.storage import LocalStore, S3Store, s3_client
 
 

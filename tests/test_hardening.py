@@ -13,7 +13,8 @@ from app import create_app
 from app.bodies import MAX_DEPTH, BadBody, parse_json
 from cli import main
 from conedata import synth
-from conedata.schema import SchemaError, image_key, parse_annotation
+from conedata.layout import image_key
+from conedata.schema import SchemaError, parse_annotation
 from conedata.storage import LocalStore
 
 SECRET = "hardening-secret-0123456789abcdef"

@@ -12,7 +12,8 @@ from test_api import Labeler, make_app
 from cli import main
 from conedata import history
 from conedata.copy import copy
-from conedata.schema import annotation_key, image_key, parse_annotation
+from conedata.layout import annotation_key, image_key
+from conedata.schema import parse_annotation
 from conedata.storage import LocalStore, PreconditionFailed, Store
 
 

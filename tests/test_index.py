@@ -24,7 +24,8 @@ from app.index import (
 from cli import main
 from conedata import synth
 from conedata.copy import copy
-from conedata.schema import Annotation, annotation_key
+from conedata.layout import annotation_key
+from conedata.schema import Annotation
 from conedata.storage import LocalStore, NotFound, S3Store, Store, s3_client
 
 SECRET = "test-secret-key-0123456789abcdef"

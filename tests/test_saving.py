@@ -9,6 +9,7 @@ from datetime import UTC, datetime
 
 import pytest
 
+from conedata.layout import annotation_key
 from conedata.saving import (
     ClaimedByOther,
     Conflict,
@@ -17,7 +18,7 @@ from conedata.saving import (
     PreconditionRequired,
     save_annotation,
 )
-from conedata.schema import SchemaError, annotation_key
+from conedata.schema import SchemaError
 from conedata.storage import Store
 
 NAME = "c0001.png"

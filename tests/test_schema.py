@@ -14,8 +14,6 @@ from conedata.schema import (
     TEMPLATE,
     Annotation,
     SchemaError,
-    annotation_key,
-    image_key,
     json_schema,
     parse_annotation,
 )
@@ -182,12 +180,6 @@ def test_json_schema_describes_the_file() -> None:
     schema = json_schema()
     assert {"keypoints", "visibility", "status", "reject_reason"} <= set(schema["properties"])
     assert json.dumps(schema)  # serialisable as printed by `conedata schema`
-
-
-@pytest.mark.parametrize("name", ["amz_1.jpg", "cone_img/amz_1.jpg"])
-def test_keys(name: str) -> None:
-    assert annotation_key(name) == "annotations/amz_1.jpg.json"
-    assert image_key(name) == "cone_img/amz_1.jpg"
 
 
 def test_annotation_model_direct() -> None:

@@ -18,7 +18,8 @@ import requests
 
 from app.auth import add_user
 from conedata import synth
-from conedata.schema import annotation_key, image_key, parse_annotation
+from conedata.layout import annotation_key, image_key
+from conedata.schema import parse_annotation
 from conedata.storage import LocalStore, S3Store, Store, s3_client
 
 BIN = Path(sys.executable).parent

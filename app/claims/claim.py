@@ -7,12 +7,7 @@ import time
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 
-IMG_PREFIX = "cone_img/"
-CLAIM_PREFIX = "claims/"
-
-
-def claim_key(name: str) -> str:
-    return f"{CLAIM_PREFIX}{name}.json"
+from conedata.layout import IMAGES as IMG_PREFIX
 
 
 def iso(ts: float) -> str:

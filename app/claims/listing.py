@@ -12,12 +12,12 @@ import threading
 import time
 from collections.abc import Iterator
 
+from conedata.layout import ANNOTATIONS as ANN_PREFIX
+from conedata.layout import CROPS as META_PREFIX
 from conedata.storage import Store
 
 from .claim import IMG_PREFIX
 
-ANN_PREFIX = "annotations/"
-META_PREFIX = "crops/"
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp", ".bmp")
 _END = "\U0010ffff"  # after every key: the listing is exhausted
 # Look for crops added behind the cursor this often (a cheap listing after the last name).

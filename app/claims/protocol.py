@@ -19,7 +19,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import replace
 from typing import Any
 
-from conedata.schema import annotation_key
+from conedata.layout import annotation_key
 from conedata.storage import NotFound, PreconditionFailed, Store, StoreError
 
 from .claim import IMG_PREFIX, Claim, claim_key

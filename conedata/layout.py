@@ -1,0 +1,104 @@
+"""The store layout: every prefix of a conedata store and the key of each object in it.
+
+A store (a folder or an S3 bucket/prefix) holds one object per crop under each prefix, named
+after the crop's file name (`<name>`, e.g. `synth_00001_0.jpg`):
+
+    cone_img/<name>              the crop image (JPEG or PNG)
+    annotations/<name>.json      its label (conedata.schema.Annotation)
+    crops/<name>.json            what `conedata crop` knew of it (conedata.schema.CropInfo)
+    claims/<name>.json           which labeler holds it now (app state; not copied)
+    stats/<stem>.jsonl           time spent per crop, written in batches by the app
+    index/annotations.jsonl.gz   the app's shared review snapshot (app state; not copied)
+    predictions/<name>.json      a model's points for the crop
+    history/<name>/<version>     every replaced label version
+    second/<name>.json           a second, independent labeling (for agreement)
+    gold/<name>.json             a reference labeling (for labeler scores)
+
+Every module asks this one for a prefix or a key; none spells a prefix out itself.
+"""
+
+from __future__ import annotations
+
+IMAGES = "cone_img/"
+ANNOTATIONS = "annotations/"
+CROPS = "crops/"
+CLAIMS = "claims/"
+STATS = "stats/"
+INDEX = "index/"
+PREDICTIONS = "predictions/"
+HISTORY = "history/"
+SECOND = "second/"
+GOLD = "gold/"
+
+PREFIXES: tuple[str, ...] = (IMAGES, ANNOTATIONS, CROPS, CLAIMS, STATS, INDEX, PREDICTIONS,
+                             HISTORY, SECOND, GOLD)
+# What a running app keeps for itself: meaningless in another store, so `copy` leaves it out.
+APP_STATE: tuple[str, ...] = (CLAIMS, INDEX)
+# A store is a conedata store when it holds at least one of these.
+DATA_PREFIXES: tuple[str, ...] = (IMAGES, ANNOTATIONS)
+
+INDEX_SNAPSHOT = f"{INDEX}annotations.jsonl.gz"
+JSON = ".json"
+
+
+def crop_name(name_or_key: str) -> str:
+    """The crop file name of a crop name, a `cone_img/` key or an `image` field."""
+    return name_or_key.rsplit("/", 1)[-1]
+
+
+def image_key(image_name: str) -> str:
+    """`cone_img/<name>` for a crop file name."""
+    return f"{IMAGES}{crop_name(image_name)}"
+
+
+def annotation_key(image_name: str) -> str:
+    """`annotations/<image file name>.json` for a crop name or `cone_img/` key."""
+    return f"{ANNOTATIONS}{crop_name(image_name)}{JSON}"
+
+
+def crop_info_key(image_name: str) -> str:
+    """`crops/<image file name>.json`: what `conedata crop` knows of a crop before labelling."""
+    return f"{CROPS}{crop_name(image_name)}{JSON}"
+
+
+def claim_key(image_name: str) -> str:
+    """`claims/<image file name>.json`: who holds the crop now."""
+    return f"{CLAIMS}{crop_name(image_name)}{JSON}"
+
+
+def prediction_key(image_name: str) -> str:
+    """`predictions/<image file name>.json`: a model's points for the crop."""
+    return f"{PREDICTIONS}{crop_name(image_name)}{JSON}"
+
+
+def second_key(image_name: str) -> str:
+    """`second/<image file name>.json`: a second labeling of the crop."""
+    return f"{SECOND}{crop_name(image_name)}{JSON}"
+
+
+def gold_key(image_name: str) -> str:
+    """`gold/<image file name>.json`: the reference labeling of the crop."""
+    return f"{GOLD}{crop_name(image_name)}{JSON}"
+
+
+def history_prefix(image_name: str) -> str:
+    """`history/<image file name>/`: where the replaced versions of one crop's label lie."""
+    return f"{HISTORY}{crop_name(image_name)}/"
+
+
+def image_name(key: str) -> str:
+    """The crop name of a `cone_img/<name>` key."""
+    return key[len(IMAGES):] if key.startswith(IMAGES) else key
+
+
+def json_name(prefix: str, key: str) -> str | None:
+    """`<name>` of a `<prefix><name>.json` key directly under `prefix`; None for anything else."""
+    if not key.startswith(prefix) or not key.endswith(JSON):
+        return None
+    name = key[len(prefix):-len(JSON)]
+    return name if name and "/" not in name else None
+
+
+def annotation_name(key: str) -> str | None:
+    """`<name>` of an `annotations/<name>.json` key; None for anything else."""
+    return json_name(ANNOTATIONS, key)
