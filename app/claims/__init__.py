@@ -6,7 +6,9 @@ queue itself (claim, resume, claim ahead, renew, release) and `housekeeping` wha
 (deleting the claims of saved crops).
 """
 
-from .claim import Claim, claim_key, iso
+from conedata.layout import claim_key
+
+from .claim import Claim, iso
 from .protocol import ClaimQueue
 
 __all__ = ["Claim", "ClaimQueue", "claim_key", "iso"]

@@ -14,9 +14,8 @@ import queue
 import threading
 import time
 
+from conedata.layout import claim_key
 from conedata.storage import Store, StoreError
-
-from .claim import claim_key
 
 # Seconds the cleaner lets deletions gather into one request.
 CLEAN_PAUSE = 0.2

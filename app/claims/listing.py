@@ -14,9 +14,8 @@ from collections.abc import Iterator
 
 from conedata.layout import ANNOTATIONS as ANN_PREFIX
 from conedata.layout import CROPS as META_PREFIX
+from conedata.layout import IMAGES as IMG_PREFIX
 from conedata.storage import Store
-
-from .claim import IMG_PREFIX
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp", ".bmp")
 _END = "\U0010ffff"  # after every key: the listing is exhausted

@@ -19,10 +19,11 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import replace
 from typing import Any
 
-from conedata.layout import annotation_key
+from conedata.layout import IMAGES as IMG_PREFIX
+from conedata.layout import annotation_key, claim_key
 from conedata.storage import NotFound, PreconditionFailed, Store, StoreError
 
-from .claim import IMG_PREFIX, Claim, claim_key
+from .claim import Claim
 from .housekeeping import ClaimCleaner
 from .listing import CropCursor
 
