@@ -261,12 +261,14 @@ def restore_cmd(store_url: str, endpoint_url: str | None, image: str, revision: 
 @click.option("--workers", type=click.IntRange(1, 64), default=2, show_default=True)
 @click.option("--threads", type=click.IntRange(1, 256),
               help="Threads per worker [default: 2 on a folder store, 16 on S3].")
+@click.option("--behind-proxy", is_flag=True, envvar="CONEDATA_BEHIND_PROXY",
+              help="A TLS proxy in front: trust its X-Forwarded-* headers, Secure cookies.")
 @click.option("--access-log", is_flag=True, help="Log every request to stdout.")
 @click.option("--debug", is_flag=True, help="Flask's development server instead of gunicorn.")
 @clear_errors
 def serve(store_url: str, endpoint_url: str | None, host: str, port: int,
           users_file: str | None, no_auth: bool, workers: int, threads: int | None,
-          access_log: bool, debug: bool) -> None:
+          behind_proxy: bool, access_log: bool, debug: bool) -> None:
     """Serve the labeling app on http://HOST:PORT (gunicorn, WORKERS processes)."""
     from pathlib import Path
 
@@ -275,7 +277,7 @@ def serve(store_url: str, endpoint_url: str | None, host: str, port: int,
 
     try:
         config = app_config(store=store_url, endpoint_url=endpoint_url, users=users_file and Path(users_file),
-                            no_auth=no_auth, host=host)
+                            no_auth=no_auth, host=host, behind_proxy=behind_proxy)
     except ConfigError as e:
         raise BadInput(str(e)) from None
     threads = threads or default_threads(store_url)
@@ -311,6 +313,23 @@ def users_add(name: str, role: str, users_file: str, password: str) -> None:
 
     new = add_user(Path(users_file), name, password, role)
     click.echo(f"{'added' if new else 'updated'} {name} ({role}) in {users_file}")
+
+
+@users.command("remove")
+@click.argument("name")
+@users_file_option
+@clear_errors
+def users_remove(name: str, users_file: str) -> None:
+    """Remove a user; their sessions end at their next request."""
+    from pathlib import Path
+
+    from app.auth import remove_user
+
+    if not Path(users_file).is_file():
+        raise BadInput(f"users file {users_file} does not exist")
+    if not remove_user(Path(users_file), name):
+        raise BadInput(f"no user {name!r} in {users_file}")
+    click.echo(f"removed {name} from {users_file}")
 
 
 @users.command("list")

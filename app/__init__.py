@@ -8,6 +8,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from flask import Flask, current_app
+from werkzeug.middleware.proxy_fix import ProxyFix
 
 from conedata.storage import Store, open_store
 
@@ -32,6 +33,7 @@ def _env_config() -> dict[str, Any]:
         config["CLAIM_TTL"] = float(env["CONEDATA_CLAIM_TTL"])
     if env.get("CONEDATA_SECURE_COOKIES", "").lower() in ("1", "true", "yes"):
         config["SESSION_COOKIE_SECURE"] = True
+    config["BEHIND_PROXY"] = env.get("CONEDATA_BEHIND_PROXY", "").lower() in ("1", "true", "yes")
     return config
 
 
@@ -39,7 +41,8 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
     """Create the labeling app.
 
     `config` keys: STORE (folder, s3:// URL or a Store object), ENDPOINT_URL, USERS_FILE,
-    NO_AUTH, SECRET_KEY or SECRET_FILE, CLAIM_TTL (seconds). Without `config` everything comes
+    NO_AUTH, SECRET_KEY or SECRET_FILE, CLAIM_TTL (seconds), BEHIND_PROXY (a TLS proxy in
+    front: trust its X-Forwarded-* headers, Secure cookies), SESSION_COOKIE_SECURE. Without `config` everything comes
     from CONEDATA_* environment variables (what the Dockerfile and `conedata serve` use).
     """
     app = Flask(__name__)
@@ -55,8 +58,14 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
         SESSION_COOKIE_SAMESITE="Lax",
         SESSION_COOKIE_NAME="conedata_session",
         SESSION_REFRESH_EACH_REQUEST=False,  # no re-signed cookie on every API call
+        BEHIND_PROXY=False,
     )
     app.config.update(_env_config() if config is None else dict(config))
+    if app.config["BEHIND_PROXY"]:
+        # One proxy in front terminates TLS: trust its X-Forwarded-For (the address logins
+        # are throttled by), -Proto and -Host, and send the session cookie over HTTPS only.
+        app.wsgi_app = ProxyFix(app.wsgi_app, x_for=1, x_proto=1, x_host=1)  # type: ignore[method-assign]
+        app.config["SESSION_COOKIE_SECURE"] = True
     app.json.sort_keys = False  # type: ignore[attr-defined]
 
     from . import auth

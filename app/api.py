@@ -11,7 +11,7 @@ import time
 from collections import OrderedDict
 from typing import Any
 
-from flask import Blueprint, Response, abort, current_app, jsonify, request, session
+from flask import Blueprint, Response, abort, current_app, jsonify, request
 from PIL import Image, UnidentifiedImageError
 
 from conedata.layout import IMAGES, annotation_key, crop_info_key, image_key
@@ -169,18 +169,17 @@ def post_session() -> Any:
     if current_app.config["NO_AUTH"]:
         auth.log_in(name, "reviewer")
     else:
-        password = body.get("password")
-        users = current_app.extensions["users"]
-        role = users.check(name, password) if isinstance(password, str) else None
-        if role is None:
-            abort(401, "wrong name or password")
-        auth.log_in(name, role)
+        try:
+            role = auth.check_login(name, body.get("password"))
+        except auth.LoginRefused as e:
+            abort(401, str(e))
+        auth.log_in(name, role)  # Throttled: 429 (errors.py)
     return jsonify(_session_body())
 
 
 @bp.delete("/session")
 def delete_session() -> Any:
-    session.clear()
+    auth.log_out()
     return jsonify(_session_body())
 
 

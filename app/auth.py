@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import hmac
 import ipaddress
 import json
@@ -11,8 +12,9 @@ import os
 import re
 import secrets
 import socket
+import stat
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from functools import wraps
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -22,6 +24,7 @@ from flask.sessions import SecureCookieSessionInterface
 from werkzeug.security import check_password_hash, generate_password_hash
 
 from .errors import ConfigError
+from .throttle import LoginThrottle
 
 ROLES = ("labeler", "reviewer", "admin")
 NAME_RE = re.compile(r"^[\w][\w.\- ]{0,39}$")
@@ -102,18 +105,20 @@ def _secret_file(path: Path) -> str:
 
 
 class Users:
-    """The users file: JSON `{"users": {name: {"role", "password_hash"}}}`, re-read on change."""
+    """The users file: JSON `{"users": {name: {"role", "password_hash", "generation"}}}`,
+    re-read on change. A user's sessions carry their generation; raising it (logout, a new
+    password) ends every session made before."""
 
     def __init__(self, path: str | os.PathLike[str] | None) -> None:
         self.path = Path(path) if path else None
         self._mtime: float | None = None
-        self._users: dict[str, dict[str, str]] = {}
+        self._users: dict[str, dict[str, Any]] = {}
 
-    def _load(self) -> dict[str, dict[str, str]]:
+    def _load(self) -> dict[str, dict[str, Any]]:
         if self.path is None:
             return {}
         try:
-            mtime = self.path.stat().st_mtime
+            mtime = self.path.stat().st_mtime_ns
         except FileNotFoundError:
             return {}
         if mtime != self._mtime:
@@ -133,12 +138,27 @@ class Users:
             check_password_hash(_DUMMY_HASH, password)
             return None
         if check_password_hash(user["password_hash"], password):
-            return user["role"]
+            return str(user["role"])
         return None
 
     def role(self, name: str) -> str | None:
         user = self._load().get(name)
-        return user["role"] if user else None
+        return str(user["role"]) if user else None
+
+    def generation(self, name: str) -> int:
+        user = self._load().get(name)
+        return _generation(user) if user else 0
+
+    def end_sessions(self, name: str) -> None:
+        """End every session of `name` (on every device), by raising their generation."""
+        if self.path is not None:
+            end_sessions(self.path, name)
+            self._mtime = None  # read it again even on a coarse clock
+
+
+def _generation(user: dict[str, Any]) -> int:
+    gen = user.get("generation", 0)
+    return gen if isinstance(gen, int) and not isinstance(gen, bool) else 0
 
 
 _DUMMY_HASH = generate_password_hash("not a password")
@@ -159,31 +179,60 @@ def _users_in(path: Path) -> dict[str, Any]:
     return dict(data.get("users", {}))
 
 
-def read_users(path: Path) -> dict[str, dict[str, str]]:
+def read_users(path: Path) -> dict[str, dict[str, Any]]:
     """The valid users in a users file, {} if it does not exist."""
     return {k: v for k, v in _users_in(path).items()
             if isinstance(v, dict) and v.get("role") in ROLES}
 
 
+@contextlib.contextmanager
+def _editing(path: Path) -> Iterator[dict[str, Any]]:
+    """The users file's entries to change in place, written back atomically when the block
+    ends; one writer at a time (the CLI and every worker of every server)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(f"{path}.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        users = _users_in(path)  # entries this version cannot read are kept as they are
+        yield users
+        mode = stat.S_IMODE(path.stat().st_mode) if path.exists() else 0o600
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".users-")
+        with os.fdopen(fd, "w") as f:
+            json.dump({"users": users}, f, indent=2, sort_keys=True)
+            f.write("\n")
+        os.chmod(tmp, mode & 0o770)  # never readable by others
+        os.replace(tmp, path)
+
+
 def add_user(path: Path, name: str, password: str, role: str) -> bool:
-    """Add or update a user (hashed password) in the users file; True if the user is new."""
+    """Add or update a user (hashed password) in the users file; True if the user is new.
+    Updating a user ends the sessions they had."""
     if not valid_name(name):
         raise ValueError(f"invalid user name {name!r}: 1-40 letters, digits, '_', '.', '-', ' '")
     if role not in ROLES:
         raise ValueError(f"role must be one of {', '.join(ROLES)}")
     if len(password) < 8:
         raise ValueError("password must be at least 8 characters")
-    users = _users_in(path)  # entries this version cannot read are kept as they are
-    new = name not in users
-    users[name] = {"role": role, "password_hash": generate_password_hash(password)}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".users-")
-    with os.fdopen(fd, "w") as f:
-        json.dump({"users": users}, f, indent=2, sort_keys=True)
-        f.write("\n")
-    os.chmod(tmp, 0o600)
-    os.replace(tmp, path)
+    with _editing(path) as users:
+        old = users.get(name)
+        new = old is None
+        gen = _generation(old) + 1 if isinstance(old, dict) else 0
+        users[name] = {"role": role, "password_hash": generate_password_hash(password),
+                       "generation": gen}
     return new
+
+
+def remove_user(path: Path, name: str) -> bool:
+    """Remove a user (their sessions end with them); False if there was none of that name."""
+    with _editing(path) as users:
+        return users.pop(name, None) is not None
+
+
+def end_sessions(path: Path, name: str) -> None:
+    """Raise `name`'s session generation in the users file, ending the sessions they have."""
+    with _editing(path) as users:
+        user = users.get(name)
+        if isinstance(user, dict):
+            user["generation"] = _generation(user) + 1
 
 
 # --- sessions and CSRF ---------------------------------------------------------------------------
@@ -204,8 +253,10 @@ def current_user() -> tuple[str | None, str | None]:
         return None, None
     if current_app.config["NO_AUTH"]:
         return name, "reviewer"
-    role = current_app.extensions["users"].role(name)
-    if role is None:  # removed from the users file since logging in
+    users: Users = current_app.extensions["users"]
+    role = users.role(name)
+    # Removed from the users file, logged out or given a new password since logging in.
+    if role is None or session.get("gen") != users.generation(name):
         return None, None
     return name, role
 
@@ -214,7 +265,36 @@ def log_in(name: str, role: str | None) -> None:
     session.clear()
     session["labeler"] = name
     session["csrf"] = secrets.token_urlsafe(32)
+    if not current_app.config["NO_AUTH"]:
+        session["gen"] = current_app.extensions["users"].generation(name)
     session.permanent = True
+
+
+def log_out() -> None:
+    """End this user's sessions: this cookie, and any copy of it (on every device)."""
+    name, _ = current_user()
+    if name is not None and not current_app.config["NO_AUTH"]:
+        current_app.extensions["users"].end_sessions(name)
+    session.clear()
+
+
+def check_login(name: Any, password: Any) -> str:
+    """The role of `name` if `password` is theirs; LoginRefused (401) or Throttled (429)."""
+    throttle: LoginThrottle = current_app.extensions["login_throttle"]
+    address = request.remote_addr or "?"
+    key = name if isinstance(name, str) else "?"
+    throttle.check(key, address)
+    role = (current_app.extensions["users"].check(name, password)
+            if valid_name(name) and isinstance(password, str) else None)
+    if role is None:
+        throttle.failed(key, address)
+        raise LoginRefused("wrong name or password")
+    throttle.succeeded(name)
+    return role
+
+
+class LoginRefused(Exception):
+    """A wrong name or password."""
 
 
 def _check_csrf() -> None:
@@ -257,6 +337,9 @@ class _Sessions(SecureCookieSessionInterface):
 def init_app(app: Flask) -> None:
     app.session_interface = _Sessions()
     app.before_request(_check_csrf)
+    users = app.config["USERS_FILE"]
+    app.extensions["login_throttle"] = LoginThrottle(
+        Path(f"{users}.logins") if users and not app.config["NO_AUTH"] else None)
 
     @app.context_processor
     def _inject() -> dict[str, Any]:

@@ -11,6 +11,8 @@ from werkzeug.exceptions import HTTPException, InternalServerError
 from conedata.schema import SchemaError
 from conedata.storage import InvalidKey, NotFound, StoreError, StoreUnavailable
 
+from .throttle import Throttled
+
 log = logging.getLogger("conedata.app")
 
 
@@ -72,6 +74,13 @@ def init_app(app: Flask) -> None:
         # Bucket missing, access denied: the operator must act; the labeler can only wait.
         log.error("store error: %s", e)
         return _render(503, "the store refused the request; the server log has the details")
+
+    @app.errorhandler(Throttled)
+    def _throttled(e: Throttled) -> Any:
+        resp = _render(429, str(e))
+        if isinstance(resp, Response):
+            resp.headers["Retry-After"] = str(e.seconds)
+        return resp
 
     @app.errorhandler(InternalServerError)
     def _internal(e: InternalServerError) -> Any:

@@ -12,14 +12,15 @@ from flask import (
     Blueprint,
     current_app,
     flash,
+    make_response,
     redirect,
     render_template,
     request,
-    session,
     url_for,
 )
 
 from . import auth
+from .throttle import Throttled
 
 bp = Blueprint("pages", __name__)
 
@@ -78,19 +79,24 @@ def login() -> Any:
         return redirect(url_for("pages.label"))
     if request.method == "POST":
         name = request.form.get("username", "")
-        password = request.form.get("password", "")
-        role = current_app.extensions["users"].check(name, password) if auth.valid_name(name) else None
-        if role is None:
-            flash("Wrong name or password.")
-            return render_template("login.html", page="login"), 401
+        try:
+            role = auth.check_login(name, request.form.get("password", ""))
+        except (auth.LoginRefused, Throttled) as e:
+            flash(str(e)[:1].upper() + str(e)[1:] + ".")
+            status = 429 if isinstance(e, Throttled) else 401
+            resp = make_response(render_template("login.html", page="login", username=name),
+                                 status)
+            if isinstance(e, Throttled):
+                resp.headers["Retry-After"] = str(e.seconds)
+            return resp
         auth.log_in(name, role)
         return redirect(_safe_next(request.args.get("next")))
-    return render_template("login.html", page="login")
+    return render_template("login.html", page="login", username="")
 
 
 @bp.post("/logout")
 def logout() -> Any:
-    session.clear()
+    auth.log_out()
     return redirect(url_for("pages.login") if not current_app.config["NO_AUTH"] else url_for("pages.label"))
 
 

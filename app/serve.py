@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import os
 import socket
 import time
 from multiprocessing.sharedctypes import RawArray, RawValue
@@ -149,7 +150,8 @@ class _Gunicorn(BaseApplication):  # type: ignore[misc]
 
 
 def app_config(
-    *, store: str, endpoint_url: str | None, users: Path | None, no_auth: bool, host: str
+    *, store: str, endpoint_url: str | None, users: Path | None, no_auth: bool, host: str,
+    behind_proxy: bool = False,
 ) -> dict[str, Any]:
     """The create_app config for these options; ServeError for unsafe or impossible ones."""
     if no_auth and users:
@@ -166,7 +168,9 @@ def app_config(
                              f"`conedata users add NAME --users {users}`")
     config: dict[str, Any] = {"STORE": store, "ENDPOINT_URL": endpoint_url,
                               "USERS_FILE": str(users) if users else None, "NO_AUTH": no_auth,
-                              "SERVED": True}
+                              "SERVED": True, "BEHIND_PROXY": behind_proxy}
+    if os.environ.get("CONEDATA_SECURE_COOKIES", "").lower() in ("1", "true", "yes"):
+        config["SESSION_COOKIE_SECURE"] = True
     from flask import Flask
 
     # Made once here, before the workers fork, so every worker signs cookies with one key.
