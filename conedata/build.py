@@ -10,8 +10,12 @@ the crop name. The build happens in `<out>.partial` and is renamed into place on
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import errno
+import fcntl
 import functools
 import gc
+import glob
 import hashlib
 import itertools
 import json
@@ -21,6 +25,7 @@ import platform
 import random
 import re
 import shutil
+import signal
 import struct
 import sys
 import tempfile
@@ -400,8 +405,22 @@ def _fewer_collections() -> Iterator[None]:
         gc.set_threshold(*old)
 
 
-def _init_worker(spec: tuple[Any, ...]) -> None:
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def _die_with(parent: int) -> None:
+    """Have the kernel kill this process when its parent dies (Linux): a build killed with
+    -9 must not leave its workers running."""
+    if sys.platform.startswith("linux"):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    if os.getppid() != parent:  # the parent died before the request was made
+        os._exit(1)
+
+
+def _init_worker(spec: tuple[Any, ...], parent: int) -> None:
     global _STORE
+    _die_with(parent)
     _STORE = _open_spec(spec)
     cv2.setNumThreads(1)
     gc.set_threshold(*GC_THRESHOLD)
@@ -616,7 +635,7 @@ def _pool(store: Store, workers: int) -> ProcessPoolExecutor | None:
         return None
     ctx = multiprocessing.get_context("fork")
     pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                               initargs=(store_spec(store),))
+                               initargs=(store_spec(store), os.getpid()))
     pool.submit(int).result()  # fork start method: every worker is started on the first task
     return pool
 
@@ -700,59 +719,189 @@ def build(store: Store, out: str | os.PathLike[str], cfg: BuildConfig, *, worker
           overwrite: bool = False, progress: bool = False,
           listing: ListingChild | None = None) -> Summary:
     """Build the release of `store` into the folder `out`; `listing`, if given, is the listing
-    of `store` already under way (else the store is listed here)."""
+    of `store` already under way (else the store is listed here).
+
+    At every instant --out holds the earlier release or the new one: the new one is staged in
+    `<out>.partial` and swapped in by one atomic exchange of the two names; a build killed on
+    the way leaves a journal of the swap, which the next build of `out` finishes."""
     from tqdm import tqdm
 
     cfg.check()
     workers = workers or os.cpu_count() or 1
     out = Path(out).resolve()
-    _check_out(out, store, overwrite)
-    stage = out.with_name(out.name + ".partial")
-    if stage.exists() and not (stage / STAGE_MARK).exists():
-        raise BuildError(f"{stage} is in the way: a build stages the release there, and this "
-                         "folder is not one a build left behind; move it")
-    remove_tree(stage)  # what an interrupted build left: perhaps a whole release
-    stage.mkdir(parents=True)
-    (stage / STAGE_MARK).touch()
-    old: Path | None = None
-    with _fewer_collections():
-        pool = _pool(store, workers)
+    with _only_build_of(out):
+        _clean_after_dead_builds(out, keep=listing.folder if listing else None)
+        _check_out(out, store, overwrite)
+        stage = out.with_name(out.name + ".partial")
+        if stage.exists() and not (stage / STAGE_MARK).exists():
+            raise BuildError(f"{stage} is in the way: a build stages the release there, and "
+                             "this folder is not one a build left behind; move it")
+        remove_tree(stage)  # what an interrupted build left: perhaps a whole release
+        stage.mkdir(parents=True)
+        (stage / STAGE_MARK).touch()
+        with _fewer_collections():
+            pool = _pool(store, workers)
+            try:
+                summary = _build(store, out, stage, cfg, workers, pool, progress, tqdm, listing)
+                if cfg.archive == "zip":
+                    files = [str(p.relative_to(stage)) for p in stage.rglob("*")
+                             if p.is_file() and p.name != STAGE_MARK]
+                    export.write_zip(stage, _zip_partial(out), files)
+            except BaseException:
+                with contextlib.suppress(OSError):  # the error that got us here is the one to tell
+                    remove_tree(stage)
+                    _zip_partial(out).unlink(missing_ok=True)
+                raise
+            finally:
+                if pool is not None:
+                    pool.shutdown(cancel_futures=True)
+        new = _ident(stage)
+        _write_journal(out, {"new": new, "zip": cfg.archive == "zip"})
         try:
-            summary = _build(store, out, stage, cfg, workers, pool, progress, tqdm, listing)
-            if out.exists():
-                # Moved aside (onto an empty folder of its own), so the new release is in
-                # place before the old one is gone.
-                old = Path(tempfile.mkdtemp(prefix=f".{out.name}.replaced-", dir=out.parent))
-                os.replace(out, old)
-            (stage / STAGE_MARK).unlink()
-            os.replace(stage, out)
+            done = _finish_swap(out)
         except BaseException:
-            with contextlib.suppress(OSError):  # the error that got us here is the one to tell
-                remove_tree(stage)
-            if old is not None:
-                if out.exists():
-                    with contextlib.suppress(OSError):
-                        old.rmdir()  # still the empty folder made for it
-                else:
-                    os.replace(old, out)  # the earlier release back where it was
+            if _ident(out) != new:  # the swap failed before it began: the stage goes
+                with contextlib.suppress(OSError):
+                    remove_tree(stage)
+                    _zip_partial(out).unlink(missing_ok=True)
+                    _journal(out).unlink(missing_ok=True)
             raise
-        finally:
-            if pool is not None:
-                pool.shutdown(cancel_futures=True)
-    if old is not None:
-        try:
-            remove_tree(old)
-        except OSError as e:
-            summary.leftover = f"{old} ({e})"
-    target = out.with_name(out.name + ".zip")
+    summary.stale_zip, summary.leftover = done.stale_zip, done.leftover
     if cfg.archive == "zip":
-        files = [str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()]
-        export.write_zip(out, target, files)
-        summary.zip = str(target)
-    elif is_release_zip(target):
-        target.unlink()  # an archive of the release just replaced: it would pass for this one
-        summary.stale_zip = str(target)
+        summary.zip = str(_zip_of(out))
     return summary
+
+
+# Beside the release, named after it (the parent folder holds nothing else of ours):
+# <out>.partial (the stage, marked by STAGE_MARK), .<out>.swap (the journal of a swap under
+# way), .<out>.lock, .<out>.ledger-* (the build's scratch ledger), <out>.zip.partial.
+def _zip_of(out: Path) -> Path:
+    return out.with_name(out.name + ".zip")
+
+
+def _zip_partial(out: Path) -> Path:
+    return out.with_name(out.name + ".zip.partial")
+
+
+def _journal(out: Path) -> Path:
+    return out.with_name(f".{out.name}.swap")
+
+
+@contextlib.contextmanager
+def _only_build_of(out: Path) -> Iterator[None]:
+    """Hold the lock of `out` (a second build of it meanwhile is refused). The lock goes with
+    the process that holds it, so what a killed build left is known to be dead here."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    path = out.with_name(f".{out.name}.lock")
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise BuildError(f"another build is writing {out} (it holds {path})") from None
+        try:
+            same = os.stat(path).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:  # not a lock file its holder unlinked as we opened it
+            break
+        os.close(fd)
+    try:
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(path)  # while still held: the next build makes its own
+        os.close(fd)
+
+
+def _clean_after_dead_builds(out: Path, keep: Path | None) -> None:
+    """Finish a swap a killed build began; delete the scratch ledgers and partial zips that
+    builds of `out` left (with the lock held, no live build of `out` owns them)."""
+    if _journal(out).exists():
+        _finish_swap(out)
+    pattern = glob.escape(f".{out.name}.") + "*"
+    for path in out.parent.glob(pattern):
+        tail = path.name[len(out.name) + 2:]
+        if path != keep and tail.startswith(("ledger-", "replaced-")):
+            with contextlib.suppress(OSError):  # reported when it was left; tried again next time
+                remove_tree(path)
+    _zip_partial(out).unlink(missing_ok=True)
+
+
+def _write_journal(out: Path, state: dict[str, Any]) -> None:
+    tmp = out.with_name(f".{out.name}.swap.tmp")
+    tmp.write_text(json.dumps(state))
+    os.replace(tmp, _journal(out))
+
+
+@dataclass
+class _Swapped:
+    stale_zip: str | None = None
+    leftover: str | None = None
+
+
+def _ident(path: Path) -> list[int] | None:
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    return [st.st_dev, st.st_ino]
+
+
+def _finish_swap(out: Path) -> _Swapped:
+    """Carry out (or finish) the swap the journal describes: the stage it names takes the
+    place of --out, the earlier release is deleted, then its zip is put in place."""
+    try:
+        state = json.loads(_journal(out).read_text())
+        new, with_zip = list(state["new"]), bool(state["zip"])
+    except (OSError, ValueError, KeyError, TypeError):  # a journal cut short: no swap began
+        _journal(out).unlink(missing_ok=True)
+        return _Swapped()
+    stage, target, done = out.with_name(out.name + ".partial"), _zip_of(out), _Swapped()
+    if _ident(stage) == new:  # not swapped yet
+        (stage / STAGE_MARK).unlink(missing_ok=True)
+        if is_release_zip(target):
+            # The earlier release's archive goes first: never beside the new release.
+            target.unlink()
+            done.stale_zip = None if with_zip else str(target)
+        if out.exists():
+            _exchange(stage, out)  # now `stage` holds the earlier release
+        else:
+            os.rename(stage, out)
+    if _ident(out) == new:
+        if with_zip and _zip_partial(out).exists():
+            os.replace(_zip_partial(out), target)
+        try:
+            if stage.exists():
+                remove_tree(stage)
+        except OSError as e:
+            # Out of the stage's way, where the next build tries again.
+            aside = Path(tempfile.mkdtemp(prefix=f".{out.name}.replaced-", dir=out.parent))
+            os.replace(stage, aside)
+            done.leftover = f"{aside} ({e})"
+    _journal(out).unlink(missing_ok=True)
+    return done
+
+
+RENAME_EXCHANGE = 2  # <linux/fs.h>
+AT_FDCWD = -100
+
+
+def _exchange(a: Path, b: Path) -> None:
+    """Swap the names of two folders in one step (Linux renameat2); elsewhere, or on a file
+    system without it, in two renames that a rerun completes if they are cut between."""
+    rename2 = getattr(ctypes.CDLL(None, use_errno=True), "renameat2", None)
+    if rename2 is not None:
+        if rename2(AT_FDCWD, os.fsencode(a), AT_FDCWD, os.fsencode(b), RENAME_EXCHANGE) == 0:
+            return
+        err = ctypes.get_errno()
+        if err not in (errno.EINVAL, errno.ENOSYS):
+            raise OSError(err, os.strerror(err), str(b))
+    aside = Path(tempfile.mkdtemp(prefix=f".{b.name}.replaced-", dir=b.parent))
+    os.replace(b, aside)
+    os.replace(a, b)
+    os.replace(aside, a)
 
 
 def _check_out(out: Path, store: Store, overwrite: bool) -> None:

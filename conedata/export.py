@@ -13,7 +13,6 @@ import functools
 import hashlib
 import io
 import json
-import os
 import re
 import shutil
 import zipfile
@@ -456,12 +455,11 @@ def kaggle_metadata(*, title: str, kaggle_id: str, license_name: str, subtitle: 
 
 
 def write_zip(root: Path, target: Path, files: Sequence[str]) -> None:
-    """A deterministic zip: sorted names, fixed dates and modes; images stored, text deflated."""
-    tmp = target.with_name(target.name + ".partial")
-    with zipfile.ZipFile(tmp, "w") as zf:
+    """A deterministic zip: sorted names, fixed dates and modes; images stored, text deflated.
+    Written in place: the build writes it under a temporary name and renames it."""
+    with zipfile.ZipFile(target, "w") as zf:
         for rel in sorted(files):
             stored = rel.endswith((".jpg", ".png", ".npz"))
             info = _zipinfo(rel, zipfile.ZIP_STORED if stored else zipfile.ZIP_DEFLATED)
             with open(root / rel, "rb") as src, zf.open(info, "w", force_zip64=True) as dst:
                 shutil.copyfileobj(src, dst, 1 << 20)
-    os.replace(tmp, target)

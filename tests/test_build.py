@@ -15,6 +15,7 @@ from click.testing import CliRunner
 from pipeline_data import broken_store, good_store, put_crop
 
 from cli import main
+from conedata import build as build_module
 from conedata import filters, synth
 from conedata.build import CHUNK, BuildConfig, BuildError, build
 from conedata.layout import annotation_key, image_key
@@ -285,14 +286,11 @@ def test_a_failure_while_swapping_puts_the_earlier_release_back(local_store, tmp
     good_store(local_store, 3)
     build(local_store, tmp_path / "r", FAST)
     before = (tmp_path / "r/manifest.json").read_bytes()
-    real_replace = os.replace
 
-    def replace(src, dst):  # the second move (stage -> out) fails, say the disk is gone
-        if str(src).endswith(".partial"):
-            raise OSError(5, "Input/output error")
-        return real_replace(src, dst)
+    def exchange(a: Path, b: Path) -> None:  # the swap fails, say the disk is gone
+        raise OSError(5, "Input/output error")
 
-    monkeypatch.setattr(os, "replace", replace)
+    monkeypatch.setattr(build_module, "_exchange", exchange)
     with pytest.raises(OSError, match="Input/output"):
         build(local_store, tmp_path / "r", FAST, overwrite=True)
     assert (tmp_path / "r/manifest.json").read_bytes() == before
