@@ -11,7 +11,7 @@ from typing import Any
 import click
 
 from conedata import __version__
-from conedata.storage import StoreError
+from conedata.storage import NotAStore, StoreError
 
 
 def clear_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
@@ -21,6 +21,8 @@ def clear_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return fn(*args, **kwargs)
+        except NotAStore as e:  # a missing or mistyped store is bad input
+            raise BadInput(str(e)) from None
         except (StoreError, OSError, ValueError) as e:  # ValueError: also schema.SchemaError
             raise click.ClickException(f"{type(e).__name__}: {e}") from None
 
@@ -98,7 +100,7 @@ def validate(store_url: str, endpoint_url: str | None, json_path: str | None, st
     from conedata import filters
     from conedata.storage import open_store
 
-    rep = filters.validate(open_store(store_url, endpoint_url), progress=True)
+    rep = filters.validate(open_store(store_url, endpoint_url, existing=True), progress=True)
     click.echo(filters.format_table(rep))
     if json_path:
         with open(json_path, "w") as f:
@@ -139,7 +141,7 @@ def build(store_url: str, endpoint_url: str | None, out: str, config_file: str |
     from conedata.ledger import listed_ahead
     from conedata.storage import open_store
 
-    store = open_store(store_url, endpoint_url)
+    store = open_store(store_url, endpoint_url, existing=True)
     with listed_ahead(store, out) as listing:  # while the pipeline's modules load, just below
         from conedata.build import BuildConfig, BuildError, build
 
@@ -168,7 +170,7 @@ def copy_cmd(src: str, dst: str, endpoint_url: str | None, dst_endpoint_url: str
     from conedata.copy import copy
     from conedata.storage import open_store
 
-    source = open_store(src, endpoint_url)
+    source = open_store(src, endpoint_url, existing=True)
     target = open_store(dst, dst_endpoint_url or endpoint_url)
     with tqdm(desc="copy", unit="obj") as bar:
         def listed(n: int) -> None:
@@ -217,7 +219,7 @@ def report_cmd(store_url: str, endpoint_url: str | None, release: str | None, ou
     from conedata.storage import open_store
 
     data = report.from_release(release) if release else report.from_store(
-        open_store(store_url, endpoint_url))
+        open_store(store_url, endpoint_url, existing=True))
     click.echo(f"wrote {report.write(data, out)}")
 
 
@@ -274,12 +276,14 @@ def serve(store_url: str, endpoint_url: str | None, host: str, port: int,
 
     from app.errors import ConfigError
     from app.serve import app_config, default_threads, run
+    from conedata.storage import open_store
 
     try:
         config = app_config(store=store_url, endpoint_url=endpoint_url, users=users_file and Path(users_file),
                             no_auth=no_auth, host=host, behind_proxy=behind_proxy)
     except ConfigError as e:
         raise BadInput(str(e)) from None
+    open_store(store_url, endpoint_url, existing=True)  # before any worker starts
     threads = threads or default_threads(store_url)
     click.echo(f"serving {store_url} on http://{host}:{port} "
                f"({'debug' if debug else f'{workers} workers x {threads} threads'}, "

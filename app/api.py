@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import functools
 import io
-import json
 import math
 import threading
 import time
@@ -26,6 +25,7 @@ from conedata.schema import (
     TEMPLATE,
     CropInfo,
     SchemaError,
+    load_json,
     parse_annotation,
     parse_crop_info,
 )
@@ -307,8 +307,8 @@ def _read_annotation(name: str) -> tuple[dict[str, Any], str] | None:
     except SchemaError as e:
         # A hand-edited file the schema refuses: show it raw so a reviewer can fix it.
         try:
-            raw = json.loads(data)
-        except ValueError:
+            raw = load_json(data)
+        except (ValueError, UnicodeDecodeError):
             raw = None
         return {"invalid": e.messages, "raw": raw}, etag
 

@@ -26,7 +26,7 @@ from pydantic import ValidationError
 
 from conedata import geometry, layout
 from conedata.ledger import Ledger
-from conedata.schema import Annotation, bounds_problems, format_errors
+from conedata.schema import Annotation, bounds_problems, format_errors, load_json
 from conedata.storage import LocalStore, Store
 
 MIN_SIDE = 10  # Ultralytics and RektNet both drop crops under 10 px (toolkit-anchors.md §0)
@@ -162,10 +162,10 @@ def parse(key: str, data: bytes) -> Annotation | Problem:
     """The annotation, or the problem that names why it is not one."""
     try:  # pydantic's own JSON parser is a quarter cheaper; a refusal is retold below
         return Annotation.model_validate_json(data)
-    except ValidationError:
+    except (ValidationError, OverflowError):  # OverflowError: an integer no float can hold
         pass
     try:
-        raw = json.loads(data)
+        raw = load_json(data)
     except (ValueError, UnicodeDecodeError) as e:
         return Problem("invalid_json", key, f"not valid JSON: {e}")
     if not isinstance(raw, dict):

@@ -13,12 +13,11 @@ its ETag, `<revision>.<etag>.json`.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from datetime import UTC, datetime
 
 from conedata.layout import annotation_key, crop_name, history_prefix
-from conedata.schema import SchemaError, parse_annotation
+from conedata.schema import SchemaError, load_json, parse_annotation
 from conedata.storage import NotFound, PreconditionFailed, Store, md5_etag
 
 
@@ -43,7 +42,7 @@ def history_key(image: str, revision: int, etag: str | None = None) -> str:
 def _revision(data: bytes) -> int:
     """The file's revision, 0 where it has none or cannot be read (it is kept all the same)."""
     try:
-        value = json.loads(data).get("revision", 0)
+        value = load_json(data).get("revision", 0)
     except (ValueError, UnicodeDecodeError, AttributeError):
         return 0
     return value if isinstance(value, int) and not isinstance(value, bool) and value >= 0 else 0

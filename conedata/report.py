@@ -26,7 +26,7 @@ import numpy as np
 from conedata import filters, geometry, layout
 from conedata.schema import CONE_COLORS, KEYPOINT_COLORS, KEYPOINT_NAMES, SKELETON
 from conedata.split import DEFAULT_SALT, SPLITS, assign, group_of
-from conedata.storage import Store
+from conedata.storage import Store, StoreError
 
 SHEET = 16  # crops per split on the contact sheet
 WORST = 12
@@ -67,8 +67,11 @@ class Data:
 
 def from_store(store: Store, *, salt: str = DEFAULT_SALT, ratios: Sequence[int] = (70, 20, 10),
                threads: int = filters.THREADS) -> Data:
-    """Read every annotation of a store (images only for the crops shown)."""
+    """Every crop of a store as a build would see it: a labelled crop that the build leaves out
+    (undecodable image, wrong size, duplicate...) is counted as dropped, with its reason, so
+    this runs validate's full check (every image is read)."""
     lst = filters.listing(store)
+    dropped = build_errors(filters.validate(store, threads=threads))
     keys = [layout.annotation_key(n) for n in lst.annotated]
     entries = []
 
@@ -78,7 +81,7 @@ def from_store(store: Store, *, salt: str = DEFAULT_SALT, ratios: Sequence[int] 
     def read(key: str) -> bytes | Exception:
         try:
             return store.get(key)[0]
-        except Exception as e:  # shown as a problem, the report still renders
+        except StoreError as e:  # shown as a problem, the report still renders
             return e
 
     datas = filters.bounded_map(read, keys, threads)
@@ -88,10 +91,13 @@ def from_store(store: Store, *, salt: str = DEFAULT_SALT, ratios: Sequence[int] 
             entries.append(Entry(name, "-", "invalid", reason=getattr(ann, "reason", "unreadable")))
             continue
         split = assign(group_of(name, ann.source), salt, ratios)
-        e = Entry(name, split, ann.status, reason=ann.reject_reason, color=ann.color,
+        status, reason = ann.status, ann.reject_reason
+        if status == "labeled" and name in dropped:
+            status, reason = "dropped", dropped[name]
+        e = Entry(name, split, status, reason=reason, color=ann.color,
                   labeler=ann.labeler, width=ann.width, height=ann.height,
                   load=loader(name) if name in lst.images else None)
-        if ann.status == "labeled" and ann.keypoints:
+        if status == "labeled" and ann.keypoints:
             e.points, e.visibility = list(ann.keypoints), list(ann.visibility or [])
         entries.append(e)
     for name in lst.unlabelled:
@@ -102,6 +108,20 @@ def from_store(store: Store, *, salt: str = DEFAULT_SALT, ratios: Sequence[int] 
                 "assign them", entries=entries,
                 images=[e for e in entries if e.status == "labeled" and e.load], sizes=sizes,
                 notes=[f"{p.reason}: {p.key}" for p in lst.problems if p.reason == "stray_file"])
+
+
+def build_errors(rep: dict[str, Any]) -> dict[str, str]:
+    """Crop name -> the first error reason that keeps it out of a release, from validate's report."""
+    out: dict[str, str] = {}
+    for p in rep["problems"]:
+        if p["severity"] != "error":
+            continue
+        name = layout.annotation_name(p["key"])
+        if name is None and p["key"].startswith(layout.IMAGES):
+            name = layout.image_name(p["key"])
+        if name is not None:
+            out.setdefault(name, p["reason"])
+    return out
 
 
 def from_release(root: str | Path) -> Data:

@@ -20,6 +20,12 @@ from pydantic_core import PydanticCustomError
 from conedata import layout
 
 SCHEMA_VERSION = 1
+# An annotation nests three levels ({"keypoints": [[x, y], ...]}) and its numbers have a few
+# digits; a stored file may hold anything, and a recursing parser or a float() of a 400-digit
+# integer must fail here, as the file's problem, not deep in whatever reads it next.
+MAX_JSON_DEPTH = 8
+MAX_INT_DIGITS = 18
+MAX_INT = 10**MAX_INT_DIGITS - 1  # also fits the 64-bit integers of SQLite and NumPy
 
 # The authors' order: up the left silhouette, then down the right one (seed-world.md §1.3).
 KEYPOINT_NAMES: tuple[str, ...] = (
@@ -112,8 +118,8 @@ class Annotation(BaseModel):
 
     schema_version: Literal[1] = SCHEMA_VERSION
     image: str | None = None
-    width: int | None = Field(default=None, gt=0)
-    height: int | None = Field(default=None, gt=0)
+    width: int | None = Field(default=None, gt=0, le=MAX_INT)
+    height: int | None = Field(default=None, gt=0, le=MAX_INT)
     status: Status = "labeled"
     keypoints: list[tuple[float, float]] | None = None
     visibility: list[Literal[0, 1, 2]] | None = None
@@ -122,7 +128,7 @@ class Annotation(BaseModel):
     labeler: str | None = Field(default=None, max_length=100)
     source: str | None = Field(default=None, max_length=500)
     updated_at: datetime | None = None
-    revision: int = Field(default=0, ge=0)
+    revision: int = Field(default=0, ge=0, le=MAX_INT)
 
     @model_validator(mode="before")
     @classmethod
@@ -267,12 +273,44 @@ _OWN_TYPES = {
 }
 
 
+
+
+def _bounded_int(text: str) -> int:
+    if len(text.lstrip("-")) > MAX_INT_DIGITS:
+        raise ValueError(f"number {text[:12]}... has more than {MAX_INT_DIGITS} digits")
+    return int(text)
+
+
+def _depth(value: Any) -> int:
+    """How deeply `value` nests lists and objects, counted without recursion."""
+    deepest, todo = 0, [(value, 1)]
+    while todo:
+        item, depth = todo.pop()
+        if isinstance(item, dict | list):
+            deepest = max(deepest, depth)
+            if depth > MAX_JSON_DEPTH:
+                break
+            todo += [(v, depth + 1) for v in (item.values() if isinstance(item, dict) else item)]
+    return deepest
+
+
+def load_json(data: bytes | str) -> Any:
+    """The JSON value in `data`; ValueError if it is not JSON, nests deeper than MAX_JSON_DEPTH
+    or holds an integer of more than MAX_INT_DIGITS digits. NaN passes (the schema names it)."""
+    try:
+        value = json.loads(data, parse_int=_bounded_int)
+    except RecursionError:
+        raise ValueError(f"nested more than {MAX_JSON_DEPTH} levels deep") from None
+    if _depth(value) > MAX_JSON_DEPTH:
+        raise ValueError(f"nested more than {MAX_JSON_DEPTH} levels deep")
+    return value
+
+
 def parse_annotation(data: bytes | str | dict[str, Any]) -> Annotation:
     """Validate JSON bytes, text or a dict; raise SchemaError with readable messages."""
     if isinstance(data, bytes | str):
         try:
-            # json.loads accepts NaN; the point validator then names the point that holds it.
-            data = json.loads(data)
+            data = load_json(data)
         except (ValueError, UnicodeDecodeError) as e:
             raise SchemaError([f"not valid JSON: {e}"]) from None
     if not isinstance(data, dict):
@@ -281,6 +319,8 @@ def parse_annotation(data: bytes | str | dict[str, Any]) -> Annotation:
         return Annotation.model_validate(data)
     except ValidationError as e:
         raise SchemaError(format_errors(e)) from None
+    except (OverflowError, RecursionError) as e:  # a number or a nesting no validator can take
+        raise SchemaError([f"not an annotation: {e}"]) from None
 
 
 class CropInfo(BaseModel):

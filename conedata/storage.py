@@ -24,7 +24,7 @@ from typing import Any, Protocol, runtime_checkable
 from urllib.parse import quote, unquote_plus, urlparse
 from xml.etree import ElementTree
 
-from conedata import http11
+from conedata import http11, layout
 
 MAX_KEY_LENGTH = 1024
 # A folder store keeps each segment as one file or folder name, which Linux caps at 255 bytes;
@@ -51,6 +51,10 @@ class PreconditionFailed(StoreError):
 
 class StoreUnavailable(StoreError):
     """The store cannot be reached (endpoint down, timeouts, I/O failure)."""
+
+
+class NotAStore(StoreError):
+    """The store named does not exist, or holds none of a conedata store's data: bad input."""
 
 
 class InvalidKey(StoreError, ValueError):
@@ -457,7 +461,7 @@ class S3Store:
         if code in ("NoSuchKey", "404", "NotFound") or (status == 404 and not code):
             return NotFound(key)
         if code == "NoSuchBucket":
-            return StoreError(f"bucket {self.bucket!r} does not exist at {self.endpoint}")
+            return NotAStore(f"bucket {self.bucket!r} does not exist at {self.endpoint}")
         if code in ("PreconditionFailed", "ConditionalRequestConflict") or status in (409, 412):
             return PreconditionFailed(f"{key}: {code or status}")
         if code in ("AccessDenied", "InvalidAccessKeyId", "SignatureDoesNotMatch") or status in (
@@ -768,9 +772,31 @@ def s3_client(endpoint_url: str | None = None, *, pool_size: int = S3_POOL_SIZE)
     return boto3.client("s3", endpoint_url=endpoint_url, config=config)
 
 
-def open_store(url: str | os.PathLike[str], endpoint_url: str | None = None) -> Store:
-    """S3Store for `s3://bucket/prefix`, LocalStore for a folder path or `file://` URL."""
-    url = os.fspath(url)
+def require_data(store: Store) -> None:
+    """Raise NotAStore unless `store` exists and holds something under cone_img/ or annotations/.
+
+    A mistyped folder or prefix would otherwise read as an empty store: a validate with no
+    problems, an empty release, a copy of nothing.
+    """
+    if isinstance(store, LocalStore) and not store.root.is_dir():
+        raise NotAStore(f"store folder {store.root} "
+                        + ("is not a folder" if store.root.exists() else "does not exist"))
+    if not any(next(iter(store.list(prefix)), None) for prefix in layout.DATA_PREFIXES):
+        raise NotAStore(f"{store.url} holds neither {' nor '.join(layout.DATA_PREFIXES)}: not a "
+                        "conedata store (a mistyped path or prefix?)")
+
+
+def open_store(url: str | os.PathLike[str], endpoint_url: str | None = None, *,
+               existing: bool = False) -> Store:
+    """S3Store for `s3://bucket/prefix`, LocalStore for a folder path or `file://` URL; with
+    `existing`, one that must already hold a dataset (`require_data`)."""
+    store = _open(os.fspath(url), endpoint_url)
+    if existing:
+        require_data(store)
+    return store
+
+
+def _open(url: str, endpoint_url: str | None) -> Store:
     parsed = urlparse(url)
     if parsed.scheme == "s3":
         if not parsed.netloc:

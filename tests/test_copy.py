@@ -119,12 +119,15 @@ def test_a_save_that_lands_during_the_copy_is_not_overwritten(kind, request, tmp
 def test_a_folder_is_not_copied_into_itself(tmp_path, inner) -> None:
     outer = LocalStore(tmp_path / "data")
     good_store(outer, 2)
-    before = contents(outer)
     nested = str(tmp_path / "data" / "backup")
+    if inner == "src":
+        good_store(LocalStore(nested), 1)  # a source must hold crops to be copied at all
+    before = contents(outer)
     args = [str(tmp_path / "data"), nested] if inner == "dst" else [nested, str(tmp_path / "data")]
     res = CliRunner().invoke(main, ["copy", *args])
     assert res.exit_code == 1 and "one inside the other" in res.output
-    assert contents(outer) == before and not (tmp_path / "data" / "backup").exists()
+    assert contents(outer) == before
+    assert (tmp_path / "data" / "backup").exists() == (inner == "src")
 
 
 def test_cli_copy_between_real_s3_buckets_and_folders(seaweed_endpoint, tmp_path) -> None:
@@ -145,7 +148,8 @@ def test_cli_copy_between_real_s3_buckets_and_folders(seaweed_endpoint, tmp_path
 
 
 def test_cli_copy_from_a_missing_bucket_is_a_clear_error(seaweed_endpoint, tmp_path: Path) -> None:
+    """Bad input: exit 2 and one line naming the bucket."""
     res = CliRunner().invoke(main, ["copy", "s3://no-such-bucket-xyz/p", str(tmp_path / "d"),
                                     "--endpoint-url", seaweed_endpoint])
-    assert res.exit_code == 1 and "Traceback" not in res.output
+    assert res.exit_code == 2 and "Traceback" not in res.output
     assert "no-such-bucket-xyz" in res.output

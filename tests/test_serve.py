@@ -138,8 +138,16 @@ def connections_per_worker(master: int, port: int) -> list[int]:
     return counts
 
 
+def one_crop_store(root: Path) -> Path:
+    """A store holding one crop: `conedata serve` refuses a store that holds nothing."""
+    crop = next(iter(synth.generate(1, seed=3)))
+    LocalStore(root).put(image_key(crop.name), crop.data)
+    return root
+
+
 def test_workers_share_the_connections_and_close_each_after_100_requests(tmp_path: Path) -> None:
     port, pid = _port(), []
+    one_crop_store(tmp_path / "store")
     cmd = [str(BIN / "conedata"), "serve", "--store", str(tmp_path / "store"), "--no-auth",
            "--port", str(port), "--workers", "2", "--threads", "2"]
     with running(cmd, port, {"CONEDATA_SECRET_KEY": "serve-test-secret-0123456789abcdef"},
@@ -171,6 +179,7 @@ def test_workers_share_the_connections_and_close_each_after_100_requests(tmp_pat
 
 def test_idle_connections_do_not_hold_the_threads(tmp_path: Path) -> None:
     port = _port()
+    one_crop_store(tmp_path / "store")
     cmd = [str(BIN / "conedata"), "serve", "--store", str(tmp_path / "store"), "--no-auth",
            "--port", str(port), "--workers", "2", "--threads", "1"]
     with running(cmd, port, {"CONEDATA_SECRET_KEY": "serve-test-secret-0123456789abcdef"}) as url:
