@@ -93,6 +93,7 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
     if served:
         threading.Thread(target=app.extensions["claims"].warm, name="conedata-warm",
                          daemon=True).start()
+        app.extensions["claims"].start_housekeeping()
     app.extensions["index"] = AnnotationIndex(store)
     # Tests build many short-lived apps; only served ones write their last timings at exit.
     app.extensions["stats"] = StatsLog(store, flush_at_exit=served)

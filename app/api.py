@@ -33,7 +33,7 @@ from conedata.storage import NotFound, StoreError, check_key, md5_etag
 
 from . import auth, geom
 from .bodies import json_body
-from .claims import ClaimQueue, iso
+from .claims import ClaimQueue, TooManyClaims, iso
 from .colors import guess_color
 from .errors import error_response, log
 from .index import AnnotationIndex
@@ -205,7 +205,10 @@ def next_crop() -> Any:
     images, store = _images(), _store()
     warm = functools.partial(_warm, current_app._get_current_object(), images, store)  # type: ignore[attr-defined]
     for _ in range(5):
-        claim = queue.next(labeler, exclude=set(exclude[:100]), prefetch=warm)
+        try:
+            claim = queue.next(labeler, exclude=set(exclude[:100]), prefetch=warm)
+        except TooManyClaims as e:
+            return error_response(429, str(e))
         if claim is None:
             return Response(status=204)
         try:

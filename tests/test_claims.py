@@ -18,7 +18,7 @@ from typing import Any
 import pytest
 import requests
 
-from app.claims import Claim, ClaimQueue, claim_key
+from app.claims import Claim, ClaimQueue, TooManyClaims, claim_key
 from conedata.layout import annotation_key
 from conedata.storage import LocalStore, S3Store, Store, s3_client
 from s3servers import stop
@@ -52,7 +52,10 @@ def race_store(request: pytest.FixtureRequest) -> Store:
 
 
 def drain(queues: list[ClaimQueue], threads: int) -> list[tuple[str, str]]:
-    """Every thread claims until nothing is left; return (name, labeler) for each claim."""
+    """Every thread claims until nothing is left; return (name, labeler) for each claim.
+
+    A labeler at the cap of live claims saves the oldest one it holds, as a labeler would.
+    """
     got: list[tuple[str, str]] = []
     lock = threading.Lock()
     start = threading.Barrier(threads)
@@ -61,12 +64,20 @@ def drain(queues: list[ClaimQueue], threads: int) -> list[tuple[str, str]]:
         q = queues[t % len(queues)]
         me = f"labeler{t}"
         held: set[str] = set()
+        order: list[Claim] = []
         start.wait()
         while True:
-            c = q.next(me, exclude=held)
+            try:
+                c = q.next(me, exclude=held)
+            except TooManyClaims:
+                oldest = order.pop(0)
+                q.store.put(annotation_key(oldest.name), b'{"status": "rejected"}')
+                q.saved(oldest.name, oldest)
+                continue
             if c is None:
                 return
             held.add(c.image)
+            order.append(c)
             with lock:
                 got.append((c.name, me))
 
@@ -82,9 +93,11 @@ def test_threads_and_two_queues_never_share_a_crop(race_store: Store) -> None:
     counts = Counter(n for n, _ in got)
     assert counts.most_common(1)[0][1] == 1, counts.most_common(3)
     assert set(counts) == set(names)
-    # What the store holds agrees: one claim file per crop, naming the labeler who got it.
+    # What the store holds agrees: one claim file per unsaved crop, naming its labeler.
     owner = dict(got)
-    for n in names[:10]:
+    unsaved = [n for n in names if race_store.etag(annotation_key(n)) is None]
+    assert 0 < len(unsaved) < len(names)
+    for n in unsaved:
         c = ClaimQueue(race_store).current(n)
         assert c is not None and c.labeler == owner[n] and c.live()
 
@@ -250,6 +263,13 @@ def http_drain(urls: list[str], threads: int) -> list[tuple[str, str]]:
                        headers={"X-CSRF-Token": token}, timeout=30)
             if r.status_code == 204:
                 return
+            if r.status_code == 429:  # at the cap: save the oldest crop held, then go on
+                image = held.pop(0)
+                r = s.put(url + f"/api/annotations/{image}",
+                          json={"status": "rejected", "reject_reason": "blurry"},
+                          headers={"X-CSRF-Token": token, "If-None-Match": "*"}, timeout=30)
+                assert r.status_code == 201, r.text
+                continue
             assert r.status_code == 200, r.text
             held.append(r.json()["image"])
             with lock:
@@ -360,3 +380,145 @@ def test_a_labeler_whose_requests_alternate_between_two_servers_saves_each_crop_
                       headers={"X-CSRF-Token": token, "If-None-Match": "*"}, timeout=30)
             assert r.status_code == 201, (image, r.status_code, r.text)
     assert sorted(handed) == [f"cone_img/{n}" for n in names]
+
+
+# --- skip, release, the cap and the sweep ------------------------------------------------------
+
+
+def test_a_labeler_holds_at_most_max_live_claims(race_store: Store) -> None:
+    from app.claims.protocol import MAX_LIVE
+
+    fill(race_store, MAX_LIVE + 4)
+    q = ClaimQueue(race_store)
+    held = [q.next("ann", exclude={c.image for c in []})]
+    while len(held) < MAX_LIVE:
+        held.append(q.next("ann", exclude={c.image for c in held}))
+    with pytest.raises(TooManyClaims, match=f"holds {MAX_LIVE} crops already"):
+        q.next("ann", exclude={c.image for c in held})
+    # Saved through another process: that claim no longer counts, so one more is allowed.
+    other = ClaimQueue(race_store)
+    race_store.put(annotation_key(held[0].name), b"{}")
+    other.saved(held[0].name, other.current(held[0].name))
+    new = q.next("ann", exclude={c.image for c in held})
+    assert new is not None and new.name not in {c.name for c in held}
+    # Others are not capped by ann's claims.
+    assert q.next("bob") is not None
+
+
+def test_a_release_frees_the_crop_for_everyone_at_once(race_store: Store) -> None:
+    fill(race_store, 6)
+    q = ClaimQueue(race_store)
+    first = q.next("ann")
+    q.next("bob")  # the cursor is past ann's crop now
+    q.release(first.name, first, skipped=True)
+    assert q.current(first.name) is None
+    assert q.next("cid").name == first.name  # offered before the cursor's next name
+    # ...but not handed straight back to the labeler who skipped it.
+    q.release(first.name, q.current(first.name))
+    assert q.next("ann", exclude={first.image.replace(first.name, "x")}).name != first.name
+
+
+def test_the_sweep_deletes_claims_of_saved_crops_and_offers_expired_ones(race_store: Store) -> None:
+    from app.claims.housekeeping import ClaimSweeper
+
+    names = fill(race_store, 8)
+    now = time.time()
+    # Left behind by a process killed before its cleaner ran: saved crops, live claims.
+    for n in names[:3]:
+        race_store.put(claim_key(n), Claim(n, "gone", now, now + 600).to_json())
+        race_store.put(annotation_key(n), b"{}")
+    # A claim about to expire (its process died holding a spare), and one that stays live.
+    race_store.put(claim_key(names[5]), Claim(names[5], "gone", now, now + 100).to_json())
+    race_store.put(claim_key(names[6]), Claim(names[6], "dan", now, now + 600).to_json())
+    q = ClaimQueue(race_store)
+    assert [q.next(f"l{i}").name for i in range(3)] == [names[3], names[4], names[7]]
+    got = ClaimSweeper(race_store, q).sweep(now=now + 200)  # names[5] has expired by then
+    assert sorted(got.saved) == names[:3] and got.expired == [names[5]]
+    left = {k for k in race_store.list("claims/")}
+    assert claim_key(names[5]) not in left and claim_key(names[6]) in left
+    assert not any(claim_key(n) in left for n in names[:3])
+    # The expired crop is handed out at once, though the cursor went past it long ago.
+    assert q.next("eve").name == names[5]
+    # A second sweep has nothing left to do (the live claim is known until it expires).
+    again = ClaimSweeper(race_store, q).sweep(now=now + 200)
+    assert (again.saved, again.expired) == ([], [])
+
+
+def test_the_sweep_finds_claims_released_through_another_process(local_store: LocalStore) -> None:
+    from app.claims.housekeeping import ClaimSweeper
+
+    fill(local_store, 6)
+    a, b = ClaimQueue(local_store), ClaimQueue(local_store)
+    mine = a.next("ann")
+    theirs = b.next("bob")
+    assert a.next("cid", exclude=set()).name not in {mine.name, theirs.name}
+    # ann skips through b; bob's claim is released through a.
+    b.release(mine.name, b.current(mine.name), skipped=True)
+    a.release(theirs.name, a.current(theirs.name))
+    got_a = ClaimSweeper(local_store, a).sweep()
+    assert got_a.lost == [mine.name]
+    got_b = ClaimSweeper(local_store, b).sweep()
+    assert got_b.lost == [theirs.name]
+    # Both are offered at once on a, though its cursor is past them.
+    assert {a.next("dan").name, a.next("eve").name} == {mine.name, theirs.name}
+    # ...and bob, whose claim was let go elsewhere, is not handed it back by b.
+    assert b.next("bob").name not in {mine.name, theirs.name}
+
+
+def _login(s: requests.Session, base: str, name: str) -> str:
+    token = s.get(base + "/api/session", timeout=10).json()["csrf_token"]
+    return s.post(base + "/api/session", json={"labeler": name},
+                  headers={"X-CSRF-Token": token}, timeout=10).json()["csrf_token"]
+
+
+@pytest.mark.parametrize("kind", ["local", pytest.param("seaweedfs", marks=pytest.mark.s3real)])
+def test_skips_through_either_of_two_servers_stick_and_free_the_crop(
+        kind: str, tmp_path: Path, request: pytest.FixtureRequest) -> None:
+    store, url, endpoint = shared_store(kind, tmp_path, request)
+    fill(store, 12)
+    with serve(url, endpoint, workers=1) as a, serve(url, endpoint, workers=1) as b:
+        ann, bob = requests.Session(), requests.Session()
+        t_ann, t_bob = _login(ann, a, "ann"), _login(bob, a, "bob")
+        handed: list[str] = []
+        released: list[int] = []
+        for i in range(10):
+            here, there = (a, b)[i % 2], (b, a)[i % 2]
+            r = ann.post(here + "/api/next", json={}, headers={"X-CSRF-Token": t_ann}, timeout=30)
+            assert r.status_code == 200, r.text
+            image = r.json()["image"]
+            # Every crop handed out is claimed in the store, by the labeler it went to.
+            claim = ClaimQueue(store).current(image.removeprefix("cone_img/"))
+            assert claim is not None and claim.labeler == "ann" and claim.live(), image
+            handed.append(image)
+            # The skip reaches the other process than the one that claimed.
+            released.append(ann.delete(there + f"/api/claims/{image}?skip=1",
+                                       headers={"X-CSRF-Token": t_ann}, timeout=30).status_code)
+        assert released == [204] * 10
+        assert len(set(handed)) == 10, handed  # no skipped crop came back to ann
+        # Skipped crops are offered to the next labeler at once, before the two never claimed.
+        r = bob.post(a + "/api/next", json={}, headers={"X-CSRF-Token": t_bob}, timeout=30)
+        assert r.status_code == 200 and r.json()["image"] in handed, r.text
+
+
+def test_a_labeler_at_the_cap_is_told_so(tmp_path: Path) -> None:
+    from app import create_app
+    from app.claims.protocol import MAX_LIVE
+
+    store = LocalStore(tmp_path / "store")
+    fill(store, MAX_LIVE + 2)
+    app = create_app({"STORE": store, "NO_AUTH": True, "SECRET_KEY": SECRET, "TESTING": True})
+    c = app.test_client()
+    token = c.get("/api/session").json["csrf_token"]
+    token = c.post("/api/session", json={"labeler": "ann"},
+                   headers={"X-CSRF-Token": token}).json["csrf_token"]
+    held: list[str] = []
+    for _ in range(MAX_LIVE):
+        r = c.post("/api/next", json={"exclude": held}, headers={"X-CSRF-Token": token})
+        assert r.status_code == 200
+        held.append(r.json["image"])
+    r = c.post("/api/next", json={"exclude": held}, headers={"X-CSRF-Token": token})
+    assert r.status_code == 429 and "save or skip one first" in r.json["message"]
+    assert c.delete(f"/api/claims/{held[0]}?skip=1",
+                    headers={"X-CSRF-Token": token}).status_code == 204
+    r = c.post("/api/next", json={"exclude": held[1:]}, headers={"X-CSRF-Token": token})
+    assert r.status_code == 200 and r.json["image"] not in held

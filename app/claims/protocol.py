@@ -14,6 +14,7 @@ import logging
 import os
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import replace
@@ -24,11 +25,14 @@ from conedata.layout import annotation_key, claim_key
 from conedata.storage import NotFound, PreconditionFailed, Store, StoreError
 
 from .claim import Claim
-from .housekeeping import ClaimCleaner
+from .housekeeping import ClaimCleaner, ClaimSweeper
 from .listing import CropCursor
 
 # A labeler's cached claims: how many to resume before handing out new ones.
 MAX_HELD = 8
+# Live claims one labeler may hold in one process: the crop on screen, the page's two preloaded
+# ones (label.js AHEAD) and the server's spare. More is a labeler hoarding crops.
+MAX_LIVE = 4
 # No claiming ahead once fewer crops than this may be left: a spare held in one process while
 # the labeler's next request lands in another would otherwise leave one of the last crops
 # unclaimable until it expires, and hand that labeler a 204 with work still waiting.
@@ -37,6 +41,10 @@ log = logging.getLogger("conedata.app")
 
 Names = set[str] | frozenset[str]
 Prefetch = Callable[[str], Any] | None
+
+
+class TooManyClaims(Exception):
+    """The labeler holds `MAX_LIVE` live claims already: save or skip one first."""
 
 
 class ClaimQueue:
@@ -64,6 +72,10 @@ class ClaimQueue:
         self._inflight: set[str] = set()
         self._mine: dict[str, dict[str, Claim]] = {}  # labeler -> name -> claim
         self._skipped: dict[str, set[str]] = {}
+        # Released here or found expired by the sweep: offered before the cursor's next name,
+        # so a crop someone let go is free for everyone at once, not only on the next lap.
+        self._freed: deque[str] = deque(maxlen=10_000)
+        self._sweeper = ClaimSweeper(store, self) if background_release else None
 
     def warm(self) -> None:
         """Read the first page of names now, so the first labeler does not wait for it."""
@@ -79,16 +91,30 @@ class ClaimQueue:
         return self.cursor.has_meta(name)
 
     def _candidates(self, labeler: str, exclude: Names) -> Iterator[str]:
-        """Names worth trying, starting after the last one handed out, one full lap."""
+        """Freed names first, then from the last one handed out on, one full lap."""
         now = time.time()
         skipped = self._skipped.get(labeler, set())
+        mine = self._mine.get(labeler, {})  # resumed by _resume, or let go by this labeler
+        for name in self._freed_names():
+            if name in skipped or name in mine or IMG_PREFIX + name in exclude \
+                    or name in self._inflight or name in self.cursor.done.names:
+                self._freed.append(name)  # someone else may want it
+                continue
+            yield name
         for name in self.cursor.lap():
-            if name in self._inflight or name in skipped or IMG_PREFIX + name in exclude:
+            if name in self._inflight or name in skipped or name in mine \
+                    or IMG_PREFIX + name in exclude:
                 continue
             held = self._held.get(name)
             if (held is not None and held[0] > now) or self.cursor.known_done(name):
                 continue
             yield name
+
+    def _freed_names(self) -> Iterator[str]:
+        for _ in range(len(self._freed)):
+            if not self._freed:
+                return
+            yield self._freed.popleft()
 
     # --- claiming -----------------------------------------------------------------------------
 
@@ -110,6 +136,7 @@ class ClaimQueue:
                     filling.result(timeout=10)
                 claim = self._resume(labeler, exclude)
         if claim is None:
+            self._check_cap(labeler)
             with self._lock:
                 self.cursor.refresh()
             claim = self._claim_new(labeler, exclude, prefetch)
@@ -130,12 +157,50 @@ class ClaimQueue:
                 claim = next((c for c in self._mine.get(labeler, {}).values()
                               if c.image not in exclude and c.expires > now + 30), None)
             # A spare not handed out yet was checked when it was claimed. One handed out before
-            # may have been saved since through another process (each request of a labeler may
-            # land on either): handing it back would only earn a 412.
-            if claim is None or not claim.handed \
-                    or self.store.etag(annotation_key(claim.name)) is None:
+            # may have been saved, skipped or released since through another process (each
+            # request of a labeler may land on either): it is handed back only while its claim
+            # file still names this labeler and the crop is unsaved.
+            if claim is None or not claim.handed:
+                return claim
+            stored = self.current(claim.name)
+            if stored is None or stored.labeler != labeler or not stored.live(now):
+                self._let_go(labeler, claim.name)
+                continue
+            if self.store.etag(annotation_key(claim.name)) is None:
+                claim = replace(claim, etag=stored.etag, expires=stored.expires)
+                with self._lock:
+                    if claim.name in self._mine.get(labeler, {}):
+                        self._mine[labeler][claim.name] = claim
                 return claim
             self._mark_done(claim.name)
+
+    def _let_go(self, labeler: str, name: str) -> None:
+        """`labeler` released (or lost) `name` elsewhere: not theirs, and not again at once."""
+        with self._lock:
+            self._mine.get(labeler, {}).pop(name, None)
+            self._skipped.setdefault(labeler, set()).add(name)
+
+    def _live_count(self, labeler: str) -> int:
+        now = time.time()
+        with self._lock:
+            return sum(c.live(now) for c in self._mine.get(labeler, {}).values())
+
+    def _check_cap(self, labeler: str) -> None:
+        """Raise TooManyClaims if `labeler` holds MAX_LIVE live claims, checked in the store."""
+        if self._live_count(labeler) < MAX_LIVE:
+            return
+        # Some may be gone through another process (saved, released): look before refusing.
+        with self._lock:
+            claims = list(self._mine.get(labeler, {}).values())
+        for c in claims:
+            stored = self.current(c.name)
+            if stored is None or stored.labeler != labeler or not stored.live():
+                self._let_go(labeler, c.name)
+            elif self.store.etag(annotation_key(c.name)) is not None:
+                self._mark_done(c.name)
+        if self._live_count(labeler) >= MAX_LIVE:
+            raise TooManyClaims(f"{labeler} holds {MAX_LIVE} crops already: save or skip one "
+                                "first")
 
     def _fill_later(self, labeler: str, exclude: Names, prefetch: Prefetch) -> None:
         """Claim a spare crop for `labeler` in the background unless one is held or coming."""
@@ -148,6 +213,8 @@ class ClaimQueue:
                 return
             mine = self._mine.get(labeler, {})
             if any(c.image not in exclude and c.expires > now + 30 for c in mine.values()):
+                return
+            if sum(c.live(now) for c in mine.values()) >= MAX_LIVE:
                 return
             if self._ahead_pool is None or self._ahead_pid != os.getpid():
                 self._ahead_pool = ThreadPoolExecutor(16, thread_name_prefix="conedata-ahead")
@@ -290,12 +357,54 @@ class ClaimQueue:
         return claim
 
     def release(self, name: str, claim: Claim, *, skipped: bool = False) -> None:
-        """Delete `claim` (only if unchanged since read)."""
+        """Delete `claim` (only if unchanged since read); the crop is free for others at once.
+
+        A skip keeps it from the same labeler: here, and in the process that handed it out,
+        which finds the claim gone when it would resume it.
+        """
         self._delete_quietly(name, claim.etag)
         with self._lock:
             self._mine.get(claim.labeler, {}).pop(name, None)
+            self._held.pop(name, None)
             if skipped:
                 self._skipped.setdefault(claim.labeler, set()).add(name)
+            if name not in self.cursor.done.names:
+                self._freed.append(name)
+
+    # --- what the sweep asks and tells (app.claims.housekeeping) -------------------------------
+
+    def start_housekeeping(self) -> None:
+        """Start the periodic sweep of `claims/` in this process (served apps)."""
+        if self._sweeper is not None:
+            self._sweeper.start()
+
+    def sweep_view(self) -> tuple[set[str], set[str], dict[str, float]]:
+        """(names this process holds claims on, names known saved, others' claims -> expiry)."""
+        with self._lock:
+            mine = {n for claims in self._mine.values() for n in claims}
+            return mine, set(self.cursor.done.names), {n: e for n, (e, _) in self._held.items()}
+
+    def note_held(self, name: str, expires: float, labeler: str) -> None:
+        with self._lock:
+            self._held[name] = (expires, labeler)
+
+    def offer(self, name: str) -> None:
+        """`name`'s claim is gone (released elsewhere, or expired and deleted): offer it first."""
+        with self._lock:
+            self._held.pop(name, None)
+            if name not in self.cursor.done.names and name not in self._freed:
+                self._freed.append(name)
+
+    def mark_done(self, name: str) -> None:
+        self._mark_done(name)
+
+    def lost(self, name: str) -> None:
+        """Our claim on `name` was released through another process: free it here too."""
+        with self._lock:
+            holders = [who for who, claims in self._mine.items() if name in claims]
+        for who in holders:
+            self._let_go(who, name)
+        self.offer(name)
 
     def saved(self, name: str, claim: Claim | None = None) -> None:
         """The crop now has an annotation: never hand it out again; drop `claim` (ours)."""
