@@ -10,10 +10,11 @@ _REDUCED = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4),
 
 
 def guess_color(data: bytes, size: tuple[int, int] | None = None) -> str | None:
-    """`blue_cone`, `yellow_cone`, `orange_cone` or None when the crop does not say clearly.
+    """`blue_cone`, `yellow_cone`, `orange_cone`, `large_orange_cone` or None when the crop
+    does not say clearly.
 
     Looks at the middle third of the crop (the cone body, mostly) and votes over its saturated
-    pixels by hue. Large orange cones look like orange ones here; the labeler presses C.
+    pixels by hue; an orange cone is told large or small by the height of its white stripe.
     `size` (width, height), when known, lets a JPEG decode at a reduced scale: OpenCV instead
     of Pillow's draft mode cost a third [measured: 600 -> 200 us a crop].
     """
@@ -40,5 +41,26 @@ def guess_color(data: bytes, size: tuple[int, int] | None = None) -> str | None:
     total = sum(votes.values())
     if total < 10 or votes[best] < 0.6 * total:
         return None
+    if best == "orange_cone":
+        return _orange_kind(img)
     return best
+
+
+def _orange_kind(img: np.ndarray) -> str | None:
+    """`large_orange_cone` or `orange_cone` by where the white stripe sits; None if unclear.
+
+    A small cone is white from 0.45 to 0.70 of its height, a large one from 0.27 to 0.43 (and
+    again higher up): compare the whiteness of the centre column in those two bands.
+    """
+    small = cv2.resize(img, (12, 48), interpolation=cv2.INTER_AREA)
+    hsv = cv2.cvtColor(small[:, 4:8].astype(np.float32) / 255, cv2.COLOR_BGR2HSV)
+    white = ((hsv[..., 1] < 0.3) & (hsv[..., 2] > 0.55)).mean(axis=1)  # per row, top first
+    up = 1 - (np.arange(len(white)) + 0.5) / len(white)  # height above the crop bottom
+    large_band = float(white[(up > 0.29) & (up < 0.41)].mean())
+    small_band = float(white[(up > 0.47) & (up < 0.56)].mean())
+    if large_band - small_band > 0.4:
+        return "large_orange_cone"
+    if large_band - small_band < -0.4:
+        return "orange_cone"
+    return None
 

@@ -17,12 +17,13 @@ from conedata.schema import (
     NUM_KEYPOINTS,
     SMALL_CONE_HEIGHTS,
     VISIBLE,
+    point_name,
 )
 
 # Detector boxes jitter by a few percent and labelers click to a pixel or two on 30 px crops;
 # 0.12 of the crop height still separates the base from the stripe bottom (0.27 apart).
 STRIPE_HEIGHT_TOLERANCE = 0.12
-# Point 1 may sit off the line 0-2 by this share of that line's length (the silhouette is a
+# Point 2 may sit off the line 1-3 by this share of that line's length (the silhouette is a
 # straight line; a third of the stripe width is already a mis-click) ...
 SIDE_STRAIGHT_TOLERANCE = 0.1
 # ... or by this many pixels, whichever is larger: on a 20 px crop one pixel is 10 %.
@@ -265,8 +266,8 @@ def _vertical_order(pts: np.ndarray, seen: np.ndarray) -> list[GeometryWarning]:
         for lower, upper in zip(ids, ids[1:], strict=False):
             # Image y grows downward: a point higher up the cone needs a smaller y.
             if pts[upper, 1] >= pts[lower, 1]:
-                a, b = _NAMES[side.index(upper)], _NAMES[side.index(lower)]
-                msg = f"{label} side: the {a} point ({upper}) is not above the {b} point ({lower})"
+                msg = (f"{label} side: point {point_name(upper)} is not above point "
+                       f"{point_name(lower)}")
                 out.append(GeometryWarning("vertical_order", msg, (lower, upper)))
     return out
 
@@ -284,7 +285,8 @@ def _side_not_straight(pts: np.ndarray, seen: np.ndarray) -> list[GeometryWarnin
             abs(float(d[0] * (pts[mid, 1] - pts[a, 1]) - d[1] * (pts[mid, 0] - pts[a, 0]))) / length
         )
         if off > max(SIDE_STRAIGHT_MIN_PX, SIDE_STRAIGHT_TOLERANCE * length):
-            msg = f"{label} side: point {mid} is {off:.1f} px off the line through {a} and {b}"
+            msg = (f"{label} side: point {point_name(mid)} is {off:.1f} px off the line through "
+                   f"{point_name(a)} and {point_name(b)}")
             out.append(GeometryWarning("side_not_straight", msg, (a, mid, b)))
     return out
 
@@ -318,7 +320,7 @@ def _points_too_close(
         for j in ids[n + 1 :]:
             dist = float(np.hypot(*(pts[i] - pts[j])))
             if dist < limit:
-                msg = f"points {i} and {j} are only {dist:.1f} px apart"
+                msg = f"points {point_name(i)} and {point_name(j)} are only {dist:.1f} px apart"
                 out.append(GeometryWarning("points_too_close", msg, (i, j)))
     return out
 
@@ -334,7 +336,7 @@ def _stripe_height(pts: np.ndarray, height: int, color: str | None) -> list[Geom
     if not bad:
         return []
     idx = tuple(sorted(bad))
-    got = ", ".join(f"{i}: {frac[i]:.2f}" for i in idx)
+    got = ", ".join(f"{point_name(i)}: {frac[i]:.2f}" for i in idx)
     msg = (
         f"point height(s) far from the cone template ({got} of the crop height; expected "
         f"base {ref[0]:.2f}, stripe {ref[1]:.2f}-{ref[2]:.2f})"
@@ -343,4 +345,4 @@ def _stripe_height(pts: np.ndarray, height: int, color: str | None) -> list[Geom
 
 
 def _fmt(idx: Sequence[int]) -> str:
-    return ", ".join(str(i) for i in idx)
+    return ", ".join(point_name(i) for i in idx)

@@ -94,6 +94,11 @@ class SchemaError(ValueError):
         self.messages = messages
 
 
+def point_name(i: int) -> str:
+    """Keypoint `i` (0-based) as people see it: numbered 1-6 like the labeling keys, then named."""
+    return f"{i + 1} {KEYPOINT_NAMES[i].replace('_', ' ')}"
+
+
 def _point_label(i: int) -> str:
     name = KEYPOINT_NAMES[i] if 0 <= i < NUM_KEYPOINTS else "?"
     return f"keypoints[{i}] ({name})"

@@ -11,7 +11,9 @@ from conedata import synth
 
 
 @pytest.mark.parametrize(("bgr", "want"), [
-    ((200, 60, 20), "blue_cone"), ((20, 210, 230), "yellow_cone"), ((10, 100, 240), "orange_cone"),
+    ((200, 60, 20), "blue_cone"), ((20, 210, 230), "yellow_cone"),
+    # Orange without a white stripe says neither small nor large: left unset.
+    ((10, 100, 240), None),
     ((128, 128, 128), None), ((200, 60, 200), None)])  # grey and magenta: no cone colour
 @pytest.mark.parametrize("size", [(40, 60), (300, 280)])
 @pytest.mark.parametrize("ext", [".jpg", ".png"])
@@ -23,7 +25,7 @@ def test_guess_of_a_plain_colour(bgr: tuple[int, int, int], want: str | None, si
     assert guess_color(data, size) == want  # the reduced-scale decode of a big JPEG
 
 
-@pytest.mark.parametrize("color", ["blue_cone", "yellow_cone", "orange_cone"])
+@pytest.mark.parametrize("color", ["blue_cone", "yellow_cone", "orange_cone", "large_orange_cone"])
 def test_guess_names_the_synthetic_cone_colour_or_nothing(color: str) -> None:
     crops = [c for c in synth.generate(60, seed=3) if c.color == color]
     guesses = [guess_color(c.data) for c in crops]
