@@ -8,6 +8,7 @@ const AHEAD = 2;               // crops claimed and preloaded ahead, so a dead n
 const OUTBOX_KEY = "conedata.outbox.v1";
 const NUDGE = 0.25;            // arrow keys move the selected point by this many image pixels
 const HIT_PX = 8;              // grab a placed point within this many screen pixels
+const DRAG_PX = 3;             // a press on a point that moves less than this is a click
 const CONFIRM_CODES = new Set(["left_right_swap", "outside_crop", "vertical_order", "points_too_close"]);
 const RENEW_MS = 4 * 60 * 1000;
 
@@ -27,8 +28,16 @@ const S = {
   queue: [],           // claimed crops waiting, preloaded
   filling: false,
   exhausted: false,
-  zoom: null,          // null = fit
+  zoom: null,          // null = fit; every crop opens fitted
   scale: 1,
+  pan: { x: 0, y: 0 }, // where the crop's top-left corner sits in the stage area (CSS px)
+  panning: null,       // {x, y, px, py} while dragging the view (space+drag or middle button)
+  spaceDown: false,
+  mouse: { x: 0, y: 0, over: false },  // the pointer's last position, for the loupe
+  drafts: {},          // image -> {points, color, history}: points placed on a crop left unsaved
+  skipped: [],         // images skipped this session: never asked for again
+  returnTo: null,      // the review page this edit came from, to go back after the save
+  hooks: { cropShown: [] },
   loupe: true,
   drag: null,
   shownAt: 0,
@@ -202,7 +211,8 @@ function resolveConflict(item, body) {
 // --- the crop queue ----------------------------------------------------------------------------
 
 function heldImages() {
-  return [S.crop && S.crop.image, ...S.queue.map((c) => c.image), ...S.outbox.map((i) => i.image)].filter(Boolean);
+  return [S.crop && S.crop.image, ...S.queue.map((c) => c.image), ...S.outbox.map((i) => i.image),
+    ...S.skipped.slice(-40)].filter(Boolean);
 }
 
 function preload(crop) {
@@ -219,6 +229,7 @@ async function fill() {
     while (S.queue.length < AHEAD) {
       const r = await api("POST", "/api/next", { json: { exclude: heldImages() } });
       if (r.status === 204) { S.exhausted = true; break; }
+      if (S.queue.some((c) => c.image === r.body.image) || (S.crop && S.crop.image === r.body.image)) break;
       S.exhausted = false;
       S.queue.push(preload({ ...r.body, mode: "queue", etag: null }));
     }
@@ -253,17 +264,29 @@ function showEmpty() {
   updateInfo();
 }
 
+// Points placed on a crop that is left unsaved (B, a review edit) wait for the labeler's return.
+function stashDraft() {
+  const c = S.crop;
+  if (!c || c.done) return;
+  if (S.points.some(Boolean)) S.drafts[c.image] = { points: S.points, color: S.color, history: S.history };
+  else delete S.drafts[c.image];
+}
+
 async function show(crop, { points = null, color = null } = {}) {
+  if (S.crop !== crop) stashDraft();
+  const draft = points ? null : S.drafts[crop.image];
+  delete S.drafts[crop.image];
   S.crop = crop;
-  S.points = points || [null, null, null, null, null, null];
+  S.points = draft ? draft.points : points || [null, null, null, null, null, null];
   S.selected = null;
   S.lastTouched = null;
-  S.history = [];
+  S.history = draft ? draft.history : [];
   S.future = [];
   S.warnings = [];
   S.confirm = null;
   S.rejectMode = false;
-  S.color = color || crop.color || S.color || "unknown_cone";
+  S.zoom = null;  // each crop opens fitted, whatever the last one was zoomed to
+  S.color = (draft && draft.color) || color || crop.color || "unknown_cone";
   hideBanner();
   const img = $("crop");
   img.src = crop.url;
@@ -275,6 +298,11 @@ async function show(crop, { points = null, color = null } = {}) {
   S.shownAt = performance.now();
   layout();
   render();
+  if (S.points.every(Boolean)) liveCheck();
+  if (S.mouse.over) drawLoupe(S.mouse.x, S.mouse.y);  // the loupe shows this crop, not the last
+  for (const fn of S.hooks.cropShown) {
+    try { fn(crop); } catch (e) { console.error(e); }
+  }
   if (crop.mode === "queue" && crop.claim_expires_at && Date.parse(crop.claim_expires_at) - Date.now() < 120000) renewClaim();
 }
 
@@ -314,7 +342,8 @@ async function openForEdit(image) {
 
 function fitScale() {
   const wrap = $("stage-wrap");
-  const fit = Math.min((wrap.clientWidth - 48) / S.crop.width, (wrap.clientHeight - 48) / S.crop.height);
+  const margin = wrap.clientWidth < 600 ? 8 : 48;  // on a phone the crop fills the width
+  const fit = Math.min((wrap.clientWidth - margin) / S.crop.width, (wrap.clientHeight - margin) / S.crop.height);
   return fit >= 2 ? Math.floor(fit) : Math.max(fit, 0.25);
 }
 
@@ -324,10 +353,21 @@ function layout() {
   const img = $("crop");
   img.style.width = `${S.crop.width * S.scale}px`;
   img.style.height = `${S.crop.height * S.scale}px`;
+  if (!S.zoom) {
+    const wrap = $("stage-wrap");
+    S.pan = { x: (wrap.clientWidth - S.crop.width * S.scale) / 2, y: (wrap.clientHeight - S.crop.height * S.scale) / 2 };
+  }
+  placeStage();
   const svg = $("overlay");
   svg.setAttribute("viewBox", `0 0 ${S.crop.width} ${S.crop.height}`);
   svg.setAttribute("preserveAspectRatio", "none");
   updateInfo();
+}
+
+function placeStage() {
+  const st = $("stage");
+  st.style.left = `${Math.round(S.pan.x)}px`;
+  st.style.top = `${Math.round(S.pan.y)}px`;
 }
 
 function nextIndex() {
@@ -368,6 +408,9 @@ function renderSide(warned) {
   const chip = $("color");
   chip.textContent = prettyName(S.color);
   chip.style.setProperty("--chip", CONE_COLORS[S.color] || "#888");
+  const pick = $("tb-color");
+  if (pick.value !== S.color) pick.value = S.color;
+  $("rule").classList.toggle("active", S.color === "large_orange_cone");
   $("warnings").replaceChildren(...S.warnings.map((w) => el("div", { text: w.message })));
 }
 
@@ -496,22 +539,27 @@ function place(i, x, y, v) {
 }
 
 function onPointerDown(e) {
-  if (!S.crop || e.button !== 0 || !$("conflict").hidden) return;
+  if (!S.crop || e.button !== 0 || !$("conflict").hidden || S.panning) return;
   e.preventDefault();
   const grabbed = S.selected == null ? hit(e.clientX, e.clientY) : null;
   if (grabbed != null) {
-    S.drag = { i: grabbed, moved: false, start: JSON.stringify(S.points) };
+    // A press on a placed point drags it; released where it was pressed, it is a click.
+    S.drag = { i: grabbed, moved: false, start: JSON.stringify(S.points), x: e.clientX, y: e.clientY, shift: e.shiftKey };
     $("overlay").setPointerCapture(e.pointerId);
     $("stage").classList.add("dragging");
     return;
   }
+  clickAt(e.clientX, e.clientY, e.shiftKey);
+}
+
+function clickAt(clientX, clientY, shift) {
   const i = nextIndex();
   if (i == null) {
-    toast("All six points are set: drag one, press 1–6 to re-place, or Enter to save.");
+    toast("All six points are set: drag one to move it, press 1–6 to re-place one, or Enter to save.");
     return;
   }
-  const p = toImage(e.clientX, e.clientY);
-  place(i, p.x, p.y, e.shiftKey ? 1 : 2);
+  const p = toImage(clientX, clientY);
+  place(i, p.x, p.y, shift ? 1 : 2);
 }
 
 function clampToCrop(p) {
@@ -519,9 +567,11 @@ function clampToCrop(p) {
 }
 
 function onPointerMove(e) {
-  if (!S.crop) return;
+  S.mouse = { x: e.clientX, y: e.clientY, over: true };
+  if (!S.crop || S.panning) return;
   drawLoupe(e.clientX, e.clientY);
   if (!S.drag) return;
+  if (!S.drag.moved && Math.hypot(e.clientX - S.drag.x, e.clientY - S.drag.y) < DRAG_PX) return;
   const p = clampToCrop(toImage(e.clientX, e.clientY));
   const q = S.points[S.drag.i];
   S.drag.moved = true;
@@ -531,14 +581,69 @@ function onPointerMove(e) {
 
 function onPointerUp() {
   if (!S.drag) return;
-  $("stage").classList.remove("dragging");
-  if (S.drag.moved) {
-    S.history.push(S.drag.start);
-    S.future = [];
-    S.lastTouched = S.drag.i;
-    liveCheck();
-  }
+  const drag = S.drag;
   S.drag = null;
+  $("stage").classList.remove("dragging");
+  if (drag.moved) {
+    S.history.push(drag.start);
+    S.future = [];
+    S.lastTouched = drag.i;
+    liveCheck();
+  } else {
+    clickAt(drag.x, drag.y, drag.shift);  // a click near a placed point places the next one
+  }
+}
+
+// --- zoom and pan ---------------------------------------------------------------------------
+
+// Zoom by `f` keeping the image point under (clientX, clientY) where it is on screen.
+function zoomAt(f, clientX, clientY) {
+  if (!S.crop) return;
+  const before = toImage(clientX, clientY);
+  let z = S.scale * f;
+  if (z >= 2) z = f > 1 ? Math.max(Math.round(z), Math.floor(S.scale) + 1) : Math.min(Math.round(z), Math.ceil(S.scale) - 1);
+  z = Math.min(Math.max(z, 0.5), 80);
+  const wrap = $("stage-wrap").getBoundingClientRect();
+  S.zoom = z;
+  S.pan = { x: clientX - wrap.left - before.x * z, y: clientY - wrap.top - before.y * z };
+  layout();
+  render();
+  if (S.mouse.over) drawLoupe(S.mouse.x, S.mouse.y);
+}
+
+function zoomBy(f) {
+  const r = $("stage-wrap").getBoundingClientRect();
+  zoomAt(f, r.left + r.width / 2, r.top + r.height / 2);
+}
+
+function refit() {
+  S.zoom = null;
+  layout();
+  render();
+}
+
+function onPanStart(e) {
+  if (!S.crop || !(e.button === 1 || (e.button === 0 && S.spaceDown))) return;
+  e.preventDefault();
+  e.stopPropagation();
+  if (!S.zoom) S.zoom = S.scale;  // a panned view is no longer "fit"
+  S.panning = { x: e.clientX, y: e.clientY, px: S.pan.x, py: S.pan.y };
+  $("stage-wrap").setPointerCapture(e.pointerId);
+  $("stage-wrap").classList.add("panning");
+  $("loupe").hidden = true;
+}
+
+function onPanMove(e) {
+  if (!S.panning) return;
+  S.pan = { x: S.panning.px + e.clientX - S.panning.x, y: S.panning.py + e.clientY - S.panning.y };
+  placeStage();
+}
+
+function onPanEnd() {
+  if (!S.panning) return;
+  S.panning = null;
+  $("stage-wrap").classList.remove("panning");
+  updateInfo();
 }
 
 // --- geometry warnings -------------------------------------------------------------------------
@@ -568,19 +673,28 @@ async function finish() {
   const report = await checkGeometry();
   if (S.crop !== crop) return;
   render();
-  const serious = (report.warnings || []).filter((w) => CONFIRM_CODES.has(w.code));
-  if (serious.length) {
-    S.confirm = serious;
-    const swap = serious.some((w) => w.code === S.tpl.swap_code);
+  // Any warning holds the save for one Enter, so the labeler reads it before the next crop.
+  const warnings = report.warnings || [];
+  if (warnings.length) {
+    const serious = warnings.some((w) => CONFIRM_CODES.has(w.code));
+    S.confirm = warnings;
+    const swap = warnings.some((w) => w.code === S.tpl.swap_code);
     showBanner(
-      `${swap ? "Left and right look swapped." : "This cone looks implausible."} ${serious.map((w) => w.message).join(" ")}`,
+      `${swap ? "Left and right look swapped." : serious ? "This cone looks implausible." : "Check before saving:"} ${warnings.map((w) => w.message).join("; ")}`,
       swap ? "<kbd>F</kbd> flip left/right and save · <kbd>Enter</kbd> save as is · <kbd>Z</kbd> undo · drag to fix"
         : "<kbd>Enter</kbd> save as is · <kbd>Z</kbd> undo · drag or <kbd>1</kbd>–<kbd>6</kbd> to fix",
-      true,
+      serious,
     );
     return;
   }
   save();
+}
+
+function whyNotSave() {
+  const n = S.points.filter(Boolean).length;
+  const i = nextIndex();
+  const next = i == null ? "" : `; next is ${i + 1} ${prettyName(S.tpl.keypoints[i])}`;
+  toast(`Not saved: ${n} of 6 points placed${next}. Press X for a point not in the crop, or R to reject the crop.`, "error");
 }
 
 function flipLeftRight() {
@@ -599,7 +713,7 @@ function elapsed() {
 
 function save() {
   if (!S.crop) return;
-  if (!S.points.every(Boolean)) { toast("Place all six points first (X marks one not in the crop)."); return; }
+  if (!S.points.every(Boolean)) { whyNotSave(); return; }
   const body = {
     status: "labeled",
     keypoints: S.points.map((p) => (p.v === 0 ? [0, 0] : [p.x, p.y])),
@@ -616,20 +730,45 @@ function reject(reason) {
 
 function commit(body) {
   const crop = S.crop;
+  crop.done = true;
+  delete S.drafts[crop.image];
   enqueue(crop.image, body, elapsed());
   S.lastSaved = { ...crop, img: undefined, ready: undefined, etag: S.etags[crop.image] || crop.etag };
   const what = body.status === "rejected" ? `Rejected ${crop.image.split("/").pop()} (${prettyName(body.reject_reason)})` : `Saved ${crop.image.split("/").pop()}`;
   toast($("offline").hidden ? what : `${what}: queued until the server is back`, "ok");
   if (crop.mode === "edit" && new URLSearchParams(location.search).has("image")) {
     history.replaceState(null, "", location.pathname);
+    if (S.returnTo) { backToReview(crop.image); return; }
   }
   nextCrop();
+}
+
+// An edit opened from Review goes back there once the save is on the server.
+async function backToReview(image) {
+  const target = S.returnTo;
+  S.returnTo = null;
+  const deadline = Date.now() + 10000;
+  while (S.outbox.some((it) => it.image === image) && Date.now() < deadline) {
+    await new Promise((r) => setTimeout(r, 50));
+  }
+  if (S.outbox.some((it) => it.image === image)) {
+    toast("Saved on this device; it is sent when the server is back. Back to Review when it is.", "error");
+    nextCrop();
+    return;
+  }
+  location.href = target;
 }
 
 async function skip() {
   const crop = S.crop;
   if (!crop) return;
-  if (crop.mode === "queue") api("DELETE", `/api/claims/${crop.image}?skip=1`).catch(() => {});
+  crop.done = true;
+  delete S.drafts[crop.image];
+  if (crop.mode === "queue") {
+    S.skipped.push(crop.image);
+    api("DELETE", `/api/claims/${crop.image}?skip=1`).catch(() => {});
+  }
+  toast(`Skipped ${crop.image.split("/").pop()}: released for someone else.`);
   nextCrop();
 }
 
@@ -637,6 +776,12 @@ async function back() {
   if (!S.lastSaved || (S.crop && S.crop.image === S.lastSaved.image)) return;
   if (S.crop && S.crop.mode === "queue") S.queue.unshift(S.crop);
   await openForEdit(S.lastSaved.image);
+}
+
+function setColor(color) {
+  S.color = color;
+  render();
+  if (S.points.every(Boolean)) liveCheck();
 }
 
 function undo() {
@@ -699,11 +844,12 @@ function toast(text, kind = "") {
 function startReject() {
   S.rejectMode = true;
   const b = $("banner");
-  b.replaceChildren(el("div", { text: "Reject this crop: press the reason's digit (Esc cancels)" }));
+  b.replaceChildren(el("div", { text: "Reject this crop: press the reason's digit or tap it (Esc cancels)" }));
   const reasons = el("div", { class: "reasons" });
   S.tpl.reject_reasons.forEach((r, i) => {
-    const k = el("span");
+    const k = el("button", { class: "reason", type: "button" });
     k.append(el("kbd", { text: String(i + 1) }), ` ${prettyName(r)}`);
+    k.addEventListener("click", () => { S.rejectMode = false; hideBanner(); reject(r); });
     reasons.append(k);
   });
   b.append(reasons);
@@ -718,6 +864,7 @@ function onKey(e) {
   if (e.ctrlKey || e.metaKey || e.altKey) return;
   const k = e.key;
   if (k === "?") { $("help").hidden = !$("help").hidden; e.preventDefault(); return; }
+  if (k === " ") { S.spaceDown = true; $("stage-wrap").classList.add("can-pan"); e.preventDefault(); return; }
   if (k === "Escape") {
     $("help").hidden = true;
     S.rejectMode = false;
@@ -761,9 +908,7 @@ function onKey(e) {
     case "c": case "C": {
       const all = S.tpl.cone_colors;
       const j = all.indexOf(S.color);
-      S.color = all[(j + (k === "C" ? all.length - 1 : 1)) % all.length];
-      render();
-      if (S.points.every(Boolean)) liveCheck();
+      setColor(all[(j + (k === "C" ? all.length - 1 : 1)) % all.length]);
       break;
     }
     case "s": case "S": skip(); break;
@@ -773,24 +918,67 @@ function onKey(e) {
       break;
     case "Enter":
       if (S.points.every(Boolean)) save();
+      else whyNotSave();
       break;
     case "+": case "=": zoomBy(1.25); break;
     case "-": case "_": zoomBy(0.8); break;
-    case "0": S.zoom = null; layout(); render(); break;
+    case "0": refit(); break;
     case "l": case "L": S.loupe = !S.loupe; if (!S.loupe) $("loupe").hidden = true; break;
     default: return;
   }
   e.preventDefault();
 }
 
-function zoomBy(f) {
-  if (!S.crop) return;
-  let z = S.scale * f;
-  if (z >= 2) z = f > 1 ? Math.max(Math.round(z), Math.floor(S.scale) + 1) : Math.min(Math.round(z), Math.ceil(S.scale) - 1);
-  S.zoom = Math.min(Math.max(z, 0.5), 80);
-  layout();
-  render();
+
+// --- the toolbar: every key as a button, for touch screens ------------------------------------
+
+function setupToolbar() {
+  const pick = $("tb-color");
+  pick.replaceChildren(...S.tpl.cone_colors.map((c) => el("option", { value: c, text: prettyName(c) })));
+  pick.addEventListener("change", () => { setColor(pick.value); pick.blur(); });
+  const actions = {
+    "tb-undo": undo, "tb-redo": redo, "tb-x": () => { const i = nextIndex(); if (i != null) place(i, 0, 0, 0); },
+    "tb-reject": startReject, "tb-skip": skip, "tb-back": back, "tb-fit": refit, "tb-save": () => save(),
+    "tb-help": () => { $("help").hidden = false; },
+  };
+  for (const [id, fn] of Object.entries(actions)) {
+    $(id).addEventListener("click", (e) => { e.currentTarget.blur(); if (S.crop || id === "tb-help") fn(); });
+  }
 }
+
+// --- the interface other scripts hook into (pre-label drafts, say) ---------------------------------
+
+/** The labeling page's state and actions, for scripts that add to it (import from "./label.js"). */
+export const labeler = {
+  /** The crop on screen: {image, url, width, height, color, mode}, or null. */
+  get crop() { return S.crop; },
+  /** The six points: null (not placed) or {x, y, v} in image pixels. */
+  get points() { return S.points.map((p) => (p ? { ...p } : null)); },
+  get color() { return S.color; },
+  /** Replace the draft's points (undoable) and optionally its colour; nothing is saved. */
+  setPoints(points, { color = null } = {}) {
+    snapshot();
+    S.points = points.map((p) => (p ? { x: p.x, y: p.y, v: p.v ?? 2 } : null));
+    if (color) S.color = color;
+    S.selected = null;
+    S.confirm = null;
+    hideBanner();
+    render();
+    if (S.points.every(Boolean)) liveCheck();
+  },
+  /** Select point `i` (0-based): the next click re-places it. */
+  select(i) { S.selected = i; render(); },
+  /** Redraw the crop, its points and the side panel. */
+  draw() { render(); },
+  /** Check the geometry and save, as Enter does. */
+  save() { save(); },
+  /** Call `fn(crop)` each time a crop is shown (after its draft, if any, is restored). */
+  onCropShown(fn) { S.hooks.cropShown.push(fn); },
+  toast,
+  showBanner,
+  hideBanner,
+};
+window.conedataLabeler = labeler;
 
 // --- start ------------------------------------------------------------------------------------
 
@@ -836,12 +1024,27 @@ async function start() {
   overlay.addEventListener("pointerup", onPointerUp);
   overlay.addEventListener("pointercancel", onPointerUp);
   overlay.addEventListener("pointerleave", () => { $("loupe").hidden = true; });
-  $("stage-wrap").addEventListener("wheel", (e) => { if (S.crop) { e.preventDefault(); zoomBy(e.deltaY < 0 ? 1.25 : 0.8); } }, { passive: false });
+  overlay.addEventListener("pointerleave", () => { S.mouse.over = false; });
+  const wrap = $("stage-wrap");
+  wrap.addEventListener("wheel", (e) => { if (S.crop) { e.preventDefault(); zoomAt(e.deltaY < 0 ? 1.25 : 0.8, e.clientX, e.clientY); } }, { passive: false });
+  wrap.addEventListener("pointerdown", onPanStart, true);  // before the overlay places a point
+  wrap.addEventListener("pointermove", onPanMove);
+  wrap.addEventListener("pointerup", onPanEnd);
+  wrap.addEventListener("pointercancel", onPanEnd);
+  wrap.addEventListener("auxclick", (e) => e.preventDefault());
   document.addEventListener("keydown", onKey);
+  document.addEventListener("keyup", (e) => { if (e.key === " ") { S.spaceDown = false; wrap.classList.remove("can-pan"); } });
+  $("help").addEventListener("click", (e) => { if (e.target === $("help")) $("help").hidden = true; });
+  $("help-close").addEventListener("click", () => { $("help").hidden = true; });
+  setupToolbar();
   window.addEventListener("resize", () => { if (!S.zoom) { layout(); render(); } });
   window.addEventListener("online", flush);
   flush();
   const image = new URLSearchParams(location.search).get("image");
+  if (image && document.referrer) {
+    const from = new URL(document.referrer);
+    if (from.origin === location.origin && from.pathname === "/review") S.returnTo = from.pathname + from.search;
+  }
   if (image) {
     await openForEdit(image);
     fill();
