@@ -38,6 +38,7 @@ const S = {
   skipped: [],         // images skipped this session: never asked for again
   returnTo: null,      // the review page this edit came from, to go back after the save
   hooks: { cropShown: [] },
+  refused: new Set(),  // images whose last save the server refused (not a conflict, not offline)
   loupe: true,
   drag: null,
   shownAt: 0,
@@ -136,6 +137,7 @@ async function flush() {
         } else {
           const details = e.body && e.body.details ? `: ${[].concat(e.body.details).join("; ")}` : "";
           toast(`Not saved ${item.image.split("/").pop()}: ${e.message}${details}`, "error");
+          S.refused.add(item.image);
           done = true;
         }
       }
@@ -738,21 +740,23 @@ function commit(body) {
   toast($("offline").hidden ? what : `${what}: queued until the server is back`, "ok");
   if (crop.mode === "edit" && new URLSearchParams(location.search).has("image")) {
     history.replaceState(null, "", location.pathname);
-    if (S.returnTo) { backToReview(crop.image); return; }
   }
+  if (crop.mode === "edit" && S.returnTo) { backToReview(crop.image); return; }
   nextCrop();
 }
 
 // An edit opened from Review goes back there once the save is on the server.
 async function backToReview(image) {
   const target = S.returnTo;
-  S.returnTo = null;
+  S.refused.delete(image);
   const deadline = Date.now() + 10000;
   while (S.outbox.some((it) => it.image === image) && Date.now() < deadline) {
     await new Promise((r) => setTimeout(r, 50));
   }
+  if (S.refused.has(image)) return;  // the error stays on screen, and so does the crop
   if (S.outbox.some((it) => it.image === image)) {
-    toast("Saved on this device; it is sent when the server is back. Back to Review when it is.", "error");
+    toast("Saved on this device; it is sent when the server is back.", "error");
+    S.returnTo = null;
     nextCrop();
     return;
   }
