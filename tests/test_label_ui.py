@@ -21,7 +21,8 @@ from test_browser import (
 
 from app import create_app
 from conedata import synth
-from conedata.schema import annotation_key, image_key, parse_annotation
+from conedata.layout import annotation_key, image_key
+from conedata.schema import parse_annotation
 from conedata.storage import LocalStore
 
 # The page's fixtures are test_browser's (bound here, so they win over conftest's `store`).
