@@ -138,19 +138,15 @@ def validate(store_url: str, endpoint_url: str | None, json_path: str | None, st
 def build(store_url: str, endpoint_url: str | None, out: str, config_file: str | None,
           workers: int, overwrite: bool, license_: str | None, **settings: Any) -> None:
     """Build a release: filter, split by source frame, augment, export."""
-    from conedata.ledger import listed_ahead
+    from conedata.build import BuildConfig, BuildError, build
     from conedata.storage import open_store
 
-    store = open_store(store_url, endpoint_url, existing=True)
-    with listed_ahead(store, out) as listing:  # while the pipeline's modules load, just below
-        from conedata.build import BuildConfig, BuildError, build
-
-        try:
-            cfg = BuildConfig.load(config_file, license=license_, **settings)
-            summary = build(store, out, cfg, workers=workers, overwrite=overwrite, progress=True,
-                            listing=listing)
-        except BuildError as e:
-            raise BadInput(str(e)) from None
+    try:
+        cfg = BuildConfig.load(config_file, license=license_, **settings)
+        summary = build(open_store(store_url, endpoint_url, existing=True), out, cfg,
+                        workers=workers, overwrite=overwrite, progress=True)
+    except BuildError as e:
+        raise BadInput(str(e)) from None
     click.echo(summary.table())
 
 

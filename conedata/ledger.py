@@ -2,18 +2,12 @@
 with the store: the listing of images, annotations and crop records, the image digests seen
 (duplicates), the split groups met and the problems found. `conedata.filters` says what the
 names and problems mean; this module knows only the problems a listing shows.
-
-Light on purpose (SQLite and the store only): `conedata build` lists the store in a child
-process (`ListingChild`) while it loads the rest of the pipeline.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
-import pickle
-import shutil
-import signal
 import sqlite3
 import tempfile
 from collections.abc import Iterable, Iterator, Sequence
@@ -21,7 +15,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 from conedata import layout
-from conedata.storage import LocalStore, Store, write_all
+from conedata.storage import Store
 
 # IF NOT EXISTS: a ledger file another process filled opens as it is.
 _SCHEMA = """
@@ -191,87 +185,3 @@ def scratch_folder(near: str | os.PathLike[str]) -> Path:
     may be memory (tmpfs). The caller deletes it."""
     near = Path(near).resolve()
     return Path(tempfile.mkdtemp(prefix=f".{near.name}.ledger-", dir=near.parent))
-
-
-class ListingChild:
-    """`Ledger.fill` of a folder store in a forked child process, into a ledger file of its
-    own, while this process goes on: `conedata build` loads the pipeline's modules meanwhile,
-    which takes longer than listing 25,000 crops [measured: 0.25 and 0.14 s; the first image
-    of a build is written 0.11 s sooner, median of 12]."""
-
-    def __init__(self, store: LocalStore, near: str | os.PathLike[str]) -> None:
-        """List `store` into a temporary folder beside `near` (whose parent must exist)."""
-        self.folder = scratch_folder(near)
-        self.path = self.folder / "ledger.sqlite"
-        self.pid: int | None = None
-        read, write = os.pipe()
-        try:
-            pid = os.fork()
-        except OSError:
-            os.close(read)
-            os.close(write)
-            shutil.rmtree(self.folder, ignore_errors=True)
-            raise
-        if pid == 0:  # the child: fill the ledger, send back the error if any, and leave
-            try:
-                os.close(read)
-                report = b""
-                try:
-                    ledger = Ledger(self.path)
-                    try:
-                        ledger.fill(store, sizes=False)
-                    finally:
-                        ledger.close()
-                except BaseException as e:  # told to the parent, which raises it
-                    try:
-                        report = pickle.dumps(e)
-                        pickle.loads(report)  # what the parent will do with it
-                    except Exception:
-                        report = pickle.dumps(RuntimeError(f"{type(e).__name__}: {e}"))
-                write_all(write, report)
-            finally:
-                os._exit(0)  # never back into the parent's code, whatever happened
-        os.close(write)
-        self.pid, self._read = pid, read
-
-    def ledger(self) -> Ledger:
-        """Wait for the child and open what it filled; the child's error is raised here."""
-        if self.pid is None:
-            raise RuntimeError("the listing was already taken or cancelled")
-        with os.fdopen(self._read, "rb") as f:
-            report = f.read()
-        _, status = os.waitpid(self.pid, 0)
-        self.pid = None
-        if report:
-            raise pickle.loads(report)
-        if status:
-            raise RuntimeError(f"the listing process ended with status {status}")
-        return Ledger(self.path)
-
-    def close(self) -> None:
-        """Stop the child if it still runs and delete the folder with the ledger."""
-        if self.pid is not None:
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(self.pid, signal.SIGKILL)
-            os.waitpid(self.pid, 0)
-            os.close(self._read)
-            self.pid = None
-        shutil.rmtree(self.folder, ignore_errors=True)
-
-    def __enter__(self) -> ListingChild:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-@contextlib.contextmanager
-def listed_ahead(store: Store, near: str | os.PathLike[str]) -> Iterator[ListingChild | None]:
-    """A `ListingChild` of a folder store whose ledger goes beside `near`; None for an S3 store
-    (a forked child would share the parent's TLS connections) or where `near`'s folder does not
-    exist yet (the build makes it, if its settings hold)."""
-    if not isinstance(store, LocalStore) or not Path(near).resolve().parent.is_dir():
-        yield None
-        return
-    with ListingChild(store, near) as child:
-        yield child

@@ -15,9 +15,8 @@ from click.testing import CliRunner
 from pipeline_data import broken_store, good_store, put_crop
 
 from cli import main
-from conedata import build as build_module
 from conedata import filters, synth
-from conedata.build import CHUNK, BuildConfig, BuildError, build
+from conedata.build import CHUNK, BuildConfig, BuildError, build, staging
 from conedata.layout import annotation_key, image_key
 from conedata.schema import Annotation
 from conedata.storage import LocalStore
@@ -112,11 +111,9 @@ def test_two_builds_are_byte_identical_across_worker_counts(local_store, tmp_pat
     assert (tmp_path / "a.zip").read_bytes() == (tmp_path / "b.zip").read_bytes()
 
 
-def test_chunk_size_and_reused_segment_files_do_not_change_a_byte(local_store, tmp_path,
-                                                                  monkeypatch) -> None:
-    # Chunks of 3 make a dozen chunks through the 4 segment files of 2 workers, each file
-    # overwritten by chunks of other lengths (broken crops add no bytes), with a duplicate
-    # and a broken crop among them.
+def test_the_chunk_size_does_not_change_a_byte(local_store, tmp_path, monkeypatch) -> None:
+    # Chunks of 3 make a dozen chunks of other lengths (broken crops add no bytes) on 2
+    # workers, with duplicates and a broken crop among them.
     crops, _ = broken_store(local_store)
     local_store.put(image_key("zz_copy.jpg"), crops[0].data)
     local_store.put(annotation_key("zz_copy.jpg"), Annotation.model_validate(
@@ -124,12 +121,11 @@ def test_chunk_size_and_reused_segment_files_do_not_change_a_byte(local_store, t
          "image": image_key("zz_copy.jpg")}).to_json())
     cfg = BuildConfig(size=40, mirror=True, formats=("native", "coco", "yolo", "legacy", "npz"))
     whole = build(local_store, tmp_path / "a", cfg, workers=1)
-    monkeypatch.setattr("conedata.build.CHUNK", 3)
+    monkeypatch.setattr("conedata.build.pipeline.CHUNK", 3)
     chunked = build(local_store, tmp_path / "b", cfg, workers=2)
     assert digests(tmp_path / "a") == digests(tmp_path / "b")
     assert chunked.dropped == whole.dropped
     assert whole.dropped["duplicate_image"] == 2  # broken_store's and this one
-    assert not list(tmp_path.glob("*/.segments"))
 
 
 @pytest.mark.parametrize("kind", ["moto", "seaweed"])
@@ -290,7 +286,7 @@ def test_a_failure_while_swapping_puts_the_earlier_release_back(local_store, tmp
     def exchange(a: Path, b: Path) -> None:  # the swap fails, say the disk is gone
         raise OSError(5, "Input/output error")
 
-    monkeypatch.setattr(build_module, "_exchange", exchange)
+    monkeypatch.setattr(staging, "_exchange", exchange)
     with pytest.raises(OSError, match="Input/output"):
         build(local_store, tmp_path / "r", FAST, overwrite=True)
     assert (tmp_path / "r/manifest.json").read_bytes() == before
@@ -515,8 +511,7 @@ def test_cli_build_with_a_config_file_and_flags(tmp_path) -> None:
     assert "--size 32" in man["command"] and "--salt x" in man["command"]
 
 
-def test_the_cli_lists_in_a_child_and_builds_the_release_the_api_builds(local_store,
-                                                                         tmp_path) -> None:
+def test_the_cli_builds_the_release_the_api_builds(local_store, tmp_path) -> None:
     _, expected = broken_store(local_store)
     build(local_store, tmp_path / "api", FAST, workers=2)
     res = CliRunner().invoke(main, ["build", "--store", str(local_store.root), "--out",

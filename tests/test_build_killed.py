@@ -26,9 +26,10 @@ import os, signal, sys
 
 point, pids_file = sys.argv[1], sys.argv[2]
 sys.argv = ["conedata", *sys.argv[3:]]
-from conedata import build, export
+from conedata import export
+from conedata.build import pipeline, staging
 
-build.CHUNK = 4  # several chunks from a small store
+pipeline.CHUNK = 4  # several chunks from a small store
 
 
 def children():
@@ -78,9 +79,9 @@ elif point == "zip":  # half way through writing the archive
 
     export.write_zip = half_zip
 elif point == "before-exchange":
-    wrap(build, "_exchange", lambda n, args: True)
+    wrap(staging, "_exchange", lambda n, args: True)
 elif point == "after-exchange":  # the earlier release at <out>.partial, the new zip not in place
-    wrap(build, "_exchange", lambda n, args: False, after=True)
+    wrap(staging, "_exchange", lambda n, args: False, after=True)
 
 import cli
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import socket
 from collections.abc import Iterator
 from pathlib import Path
@@ -14,7 +13,7 @@ from hypothesis import strategies as st
 from pipeline_data import good_store
 
 from conedata import build, filters
-from conedata.ledger import Ledger, ListingChild, listed_ahead
+from conedata.ledger import Ledger
 from conedata.storage import LocalStore, S3Store, StoreUnavailable, s3_client
 
 
@@ -156,63 +155,3 @@ def _odd_store(root: Path) -> LocalStore:
 def _contents(ledger: Ledger) -> tuple[list[object], ...]:
     return (list(ledger.annotated()), list(ledger.images()), list(ledger.metas()),
             list(ledger.problems()))
-
-
-def test_a_listing_child_fills_the_ledger_the_process_would(tmp_path: Path) -> None:
-    store = _odd_store(tmp_path / "s")
-    here = Ledger()
-    here.fill(store, sizes=False)
-    with ListingChild(store, tmp_path / "rel") as child:
-        [folder] = tmp_path.glob(".rel.ledger-*")
-        there = child.ledger()
-        assert _contents(there) == _contents(here)
-        assert [r[0] for r in here.problems()] == ["stray_file", "unlabelled"]
-        there.close()
-    assert not folder.exists()
-    with pytest.raises(RuntimeError, match="already taken"):
-        child.ledger()
-
-
-class _Unreachable(LocalStore):
-    def list(self, prefix: str = "") -> Iterator[str]:
-        if prefix == "annotations/":
-            raise StoreUnavailable(f"cannot list {prefix} (disk gone)")
-        return super().list(prefix)
-
-
-def test_a_listing_child_raises_the_stores_error_and_leaves_nothing(tmp_path: Path) -> None:
-    store = _Unreachable(tmp_path / "s")
-    good_store(store, 3)
-    with ListingChild(store, tmp_path / "rel") as child, pytest.raises(StoreUnavailable,
-                                                                        match="disk gone"):
-        child.ledger()
-    assert not list(tmp_path.glob(".rel.*"))
-
-
-def test_a_listing_child_left_running_is_stopped(tmp_path: Path) -> None:
-    store = LocalStore(tmp_path / "s")
-    good_store(store, 3)
-    child = ListingChild(store, tmp_path / "rel")
-    pid = child.pid
-    assert pid is not None
-    child.close()
-    with pytest.raises(ChildProcessError):  # reaped: no zombie left behind
-        os.waitpid(pid, 0)
-    assert not list(tmp_path.glob(".rel.*"))
-
-
-def test_only_a_folder_store_with_a_place_for_the_ledger_is_listed_ahead(tmp_path: Path,
-                                                                        moto_store) -> None:
-    local = LocalStore(tmp_path / "s")
-    good_store(local, 2)
-    with listed_ahead(moto_store, tmp_path / "rel") as listing:
-        assert listing is None  # forked, it would share this process's TLS connections
-    with listed_ahead(local, tmp_path / "not yet" / "rel") as listing:
-        assert listing is None and not (tmp_path / "not yet").exists()
-    with listed_ahead(local, tmp_path / "rel") as listing:
-        assert isinstance(listing, ListingChild)
-        ledger = listing.ledger()
-        assert [r.name for r in ledger.annotated()] == sorted(
-            k[len("annotations/"):-len(".json")] for k in local.list("annotations/"))
-        ledger.close()
-    assert not list(tmp_path.glob(".rel.*"))
