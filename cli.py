@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import json
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from functools import wraps
 from typing import Any
 
@@ -245,6 +246,27 @@ def restore_cmd(store_url: str, endpoint_url: str | None, image: str, revision: 
 # ---- end of dataset pipeline ----------------------------------------------------------------
 
 
+@main.command()
+@store_option
+@endpoint_option
+@click.option("--model", "model_dir", required=True, type=click.Path(exists=True, file_okay=False),
+              help="A model folder (model.onnx).")
+@click.option("--only", type=click.Choice(["unlabelled", "all"]), default="unlabelled",
+              show_default=True, help="Which crops to pre-label.")
+@click.option("--batch", type=click.IntRange(1, 4096), default=256, show_default=True)
+@clear_errors
+def predict(store_url: str, endpoint_url: str | None, model_dir: str, only: str, batch: int) -> None:
+    """Pre-label the store's crops with an ONNX model: predictions/<image>.json (resumable)."""
+    from conedata import predict as prediction
+    from conedata.storage import open_store
+
+    with model_errors():
+        model = prediction.load_model(model_dir)
+        summary = prediction.predict_store(open_store(store_url, endpoint_url), model, only=only,
+                                           batch=batch)
+    click.echo(summary.line(model.model_id))
+
+
 # ---- labeling app: serve, users (issue 3) ---------------------------------------------------
 
 
@@ -286,6 +308,77 @@ def serve(store_url: str, endpoint_url: str | None, host: str, port: int,
                f"{'no auth' if no_auth else f'users from {users_file}'})")
     run(config, host=host, port=port, workers=workers, threads=threads, debug=debug,
         access_log=access_log)
+
+
+@contextmanager
+def model_errors() -> Iterator[None]:
+    """A release, model or prediction that does not fit is bad input (exit 2)."""
+    from conedata.dataset import ReleaseError
+    from conedata.predict import ModelError
+
+    try:
+        yield
+    except (ReleaseError, ModelError) as e:
+        raise BadInput(str(e)) from None
+
+
+@main.command()
+@click.option("--release", required=True, type=click.Path(exists=True, file_okay=False),
+              help="A release folder (npz or native).")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Model folder.")
+@click.option("--arch", type=click.Choice(["unet", "resnet"]), help="[unet]")
+@click.option("--width", type=click.IntRange(1, 512),
+              help="Channels of the first block; the paper's 64 is for a GPU. [12]")
+@click.option("--epochs", type=click.IntRange(1, 10_000), help="[12]")
+@click.option("--batch", type=click.IntRange(1, 4096), help="[32]")
+@click.option("--lr", type=click.FloatRange(0, 1, min_open=True), help="AdamW's. [0.003]")
+@click.option("--seed", type=int, help="[0]")
+@click.option("--keypoints", type=click.Choice(["6", "4"]), help="4 = the stripe points only. [6]")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), help="[cpu]")
+@click.option("--mirror/--no-mirror", default=None, help="Mirror half the crops on the fly. [yes]")
+@clear_errors
+def train(release: str, out: str, keypoints: str | None, **options: Any) -> None:
+    """Train the paper's UNet (or the ResNet baseline) on a release; write model.pt, model.onnx,
+    metrics.json and card.md."""
+    from conedata import train as training
+
+    if keypoints:
+        options["keypoints"] = int(keypoints)
+    cfg = training.TrainConfig(**{k: v for k, v in options.items() if v is not None})
+    with model_errors():
+        training.run(release, out, cfg, echo=click.echo)
+
+
+@main.command()
+@click.option("--release", type=click.Path(exists=True, file_okay=False), help="A release folder.")
+@click.option("--model", "model_dir", type=click.Path(exists=True, file_okay=False),
+              help="A model folder (model.onnx).")
+@click.option("--split", type=click.Choice(["train", "val", "test"]), default="test",
+              show_default=True)
+@store_option
+@endpoint_option
+@click.option("--predictions", is_flag=True, help="Score the store's predictions/ against its labels.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Write the figures here.")
+@clear_errors
+def evaluate(release: str | None, model_dir: str | None, split: str, store_url: str,
+             endpoint_url: str | None, predictions: bool, json_path: str | None) -> None:
+    """The paper's metrics for a model on a release split (and rotated), or --predictions in a store."""
+    from conedata import evaluate as evaluation
+
+    with model_errors():
+        if predictions:
+            from conedata.storage import open_store
+
+            result, text = evaluation.evaluate_store(open_store(store_url, endpoint_url))
+        elif release and model_dir:
+            result, text = evaluation.evaluate_release(release, model_dir, split)
+        else:
+            raise BadInput("give --release and --model, or --store with --predictions")
+    click.echo(text)
+    if json_path:
+        with open(json_path, "w") as f:
+            json.dump(result, f, indent=2, allow_nan=False)
+            f.write("\n")
 
 
 @main.group()

@@ -12,6 +12,9 @@ import pytest
 from conedata.storage import LocalStore, S3Store, Store, s3_client
 from s3servers import CREDENTIALS, moto_server, seaweedfs, weed_binary
 
+# Before any test module imports torch: its OpenMP threads sleep while they wait (conedata/train.py).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """Mark every test that starts SeaweedFS as `s3real`, so `make test-fast` can leave it out."""

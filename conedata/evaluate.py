@@ -1,0 +1,92 @@
+"""`conedata evaluate`: a model on a release split (as released and rotated), with conedata.metrics.
+
+Runs model.onnx with onnxruntime, so evaluating needs no torch. The rotated copies are the split's
+crops turned 90, 180 and 270 degrees clockwise with augment.rotate (points keep their identity):
+a model that is right at 0 degrees and wrong at 90 shows it. Pixels are the release's.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from conedata import augment, dataset, layout, metrics, predict
+from conedata.layout import annotation_key
+from conedata.schema import SchemaError, parse_annotation, parse_prediction
+from conedata.storage import NotFound, Store
+
+ROTATED = (90, 180, 270)
+
+
+def _rotated(split: dataset.Split, angle: int) -> tuple[np.ndarray, np.ndarray]:
+    s = split.size
+    images = np.stack([augment.rotate_image(im, angle) for im in split.images])
+    pts = np.stack([augment.rotate_points(p.astype(np.float64), angle, s, s)
+                    for p in split.keypoints])
+    return images, pts
+
+
+def evaluate_release(release: str | Path, model_dir: str | Path, split: str = "test",
+                     keypoints: int | None = None, batch: int = 256
+                     ) -> tuple[dict[str, Any], str]:
+    """(JSON: {"overall", "per_keypoint", "rotated": {"90": {...}, ...}}, the printed tables)."""
+    model = predict.load_model(model_dir)
+    k = keypoints if keypoints is not None else len(model.names)
+    data = dataset.load_split(release, split, k)
+    if len(data.names) != len(model.names):
+        raise predict.ModelError(f"model {model.model_id} gives {len(model.names)} keypoints, "
+                                 f"the release has {len(data.names)}")
+    if data.size != model.size:
+        raise predict.ModelError(f"model {model.model_id} takes {model.size} px crops, the "
+                                 f"release's are {data.size} px")
+    size = (data.size, data.size)
+    found, _ = predict.run_batched(model, data.images, batch)
+    result = metrics.compare(found, data.keypoints, data.visibility, size, names=data.names)
+    out = result.as_json()
+    texts = [f"{split} split, {len(data)} crops, model {model.model_id}, px at "
+             f"{data.size} x {data.size}:", metrics.table(result)]
+    out["rotated"] = {}
+    for angle in ROTATED:
+        images, truth = _rotated(data, angle)
+        found, _ = predict.run_batched(model, images, batch)
+        rot = metrics.compare(found, truth, data.visibility, size, names=data.names)
+        out["rotated"][str(angle)] = rot.as_json()
+        o = rot.overall
+        texts.append(f"rotated {angle:>3}: mean {o.mean:.3f} px, RMSE {o.rmse:.3f}, within 3 px "
+                     f"{o.within_3px:.3f}, OKS AP {o.oks_ap:.3f}")
+    return out, "\n".join(texts)
+
+
+def evaluate_store(store: Store) -> tuple[dict[str, Any], str]:
+    """Predictions against the store's labelled annotations, in each crop's own pixels."""
+    found, truth, vis, sizes, models = [], [], [], [], set()
+    keys = list(store.list(predict.PREDICTIONS))
+    if not keys:
+        raise predict.ModelError(f"{store!r} holds no predictions/: run conedata predict first")
+    for key in keys:
+        name = layout.json_name(layout.PREDICTIONS, key)
+        if name is None:
+            continue
+        try:
+            pred = parse_prediction(store.read(key), key)
+        except SchemaError as e:
+            raise predict.ModelError(str(e)) from None
+        try:
+            ann = parse_annotation(store.read(annotation_key(name)))
+        except NotFound:
+            continue
+        if ann.status != "labeled" or ann.keypoints is None or ann.visibility is None:
+            continue
+        found.append(pred.keypoints)
+        truth.append(ann.keypoints)
+        vis.append(ann.visibility)
+        sizes.append((pred.width, pred.height))
+        models.add(pred.model)
+    if not found:
+        raise predict.ModelError(f"none of the {len(keys)} predictions has a labelled annotation")
+    result = metrics.compare(found, truth, vis, sizes)
+    head = (f"{len(found)} predicted crops with labels ({len(keys)} predictions), model "
+            f"{', '.join(sorted(models))}, px of each crop:")
+    return result.as_json(), head + "\n" + metrics.table(result)

@@ -1,0 +1,248 @@
+"""Running a trained model with onnxruntime (no torch): model.onnx loaded and checked, batches run.
+
+model.onnx takes float32 RGB images (B, 3, S, S) in 0..1 and gives `keypoints` (B, K, 2) in
+pixels of the S x S input and `confidence` (B, K) in 0..1; its metadata names the model, the size
+and the keypoints.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from conedata import layout
+from conedata.layout import image_key, prediction_key
+from conedata.schema import NUM_KEYPOINTS, Prediction, SchemaError, parse_prediction
+from conedata.storage import NotFound, PreconditionFailed, Store
+
+
+class ModelError(ValueError):
+    """A model folder that cannot be used (one line, for the CLI)."""
+
+
+@dataclass
+class OnnxModel:
+    """A loaded model.onnx and what its metadata says about it."""
+
+    session: object
+    model_id: str
+    size: int
+    names: tuple[str, ...]
+    has_confidence: bool
+
+    def run(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(points (N, K, 2) px of the S x S input, confidence (N, K)) of uint8 RGB (N, S, S, 3)."""
+        if images.shape[1:] != (self.size, self.size, 3):
+            raise ModelError(f"model {self.model_id} takes {self.size} x {self.size} RGB images, "
+                             f"got {images.shape[1:]}")
+        x = np.ascontiguousarray(images.transpose(0, 3, 1, 2), dtype=np.float32) / np.float32(255)
+        pts, conf = self.session.run(None, {"images": x})  # type: ignore[attr-defined]
+        return pts, conf
+
+
+def load_model(model_dir: str | Path, threads: int = 0) -> OnnxModel:
+    """model_dir/model.onnx in onnxruntime, refusing a missing, corrupted or unfit file."""
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        raise ModelError("onnxruntime is not installed: pip install 'conedata[predict]'") from None
+    path = Path(model_dir) / "model.onnx"
+    if not path.is_file():
+        raise ModelError(f"{model_dir} holds no model.onnx")
+    opts = ort.SessionOptions()
+    opts.log_severity_level = 3
+    # Waiting threads sleep instead of spinning: the machine is shared.
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    if threads:
+        opts.intra_op_num_threads = threads
+    try:
+        session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime raises its own Fail/InvalidProtobuf types
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ModelError(f"{path} is not a readable ONNX model ({first[:200]})") from None
+    meta = session.get_modelmeta().custom_metadata_map
+    inputs, outputs = session.get_inputs(), session.get_outputs()
+    shape = inputs[0].shape if len(inputs) == 1 else None
+    if (shape is None or len(shape) != 4 or shape[1] != 3 or not isinstance(shape[2], int)
+            or shape[2] != shape[3]):
+        raise ModelError(f"{path} does not take one batch of square RGB images (B, 3, S, S)")
+    if len(outputs) != 2:
+        raise ModelError(f"{path} does not give keypoints (B, K, 2) and confidence (B, K)")
+    size = int(shape[2])
+    try:  # one blank image: the output shapes, whatever the graph declares
+        pts, conf = session.run(None, {inputs[0].name: np.zeros((1, 3, size, size), np.float32)})
+    except Exception as e:
+        raise ModelError(f"{path} does not run on a {size} x {size} image ({str(e)[:200]})") from None
+    k = pts.shape[1] if pts.ndim == 3 and pts.shape[2] == 2 else None
+    if k is None or conf.shape != (1, k):
+        raise ModelError(f"{path} does not give keypoints (B, K, 2) and confidence (B, K)")
+    names = tuple(meta.get("names", "").split(",")) if meta.get("names") else ()
+    if len(names) != k:
+        raise ModelError(f"{path} gives {k} keypoints but its metadata names {len(names)}")
+    return OnnxModel(session=session, model_id=meta.get("model", path.parent.name),
+                     size=size, names=names, has_confidence=meta.get("confidence") == "yes")
+
+
+def run_batched(model: OnnxModel, images: np.ndarray, batch: int = 256
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """`model.run` over `images` in batches of `batch`."""
+    pts, conf = [], []
+    for i in range(0, len(images), batch):
+        p, c = model.run(images[i:i + batch])
+        pts.append(p)
+        conf.append(c)
+    if not pts:
+        k = len(model.names)
+        return np.zeros((0, k, 2), np.float32), np.zeros((0, k), np.float32)
+    return np.concatenate(pts), np.concatenate(conf)
+
+
+# ---- predicting a store's crops -------------------------------------------------------------
+
+PREDICTIONS = layout.PREDICTIONS
+
+
+@dataclass
+class PredictSummary:
+    """What one `predict` run did, for its closing line."""
+
+    written: int = 0
+    replaced: int = 0
+    kept: int = 0  # already predicted by this model (a resumed run)
+    labelled: int = 0  # left out by --only unlabelled
+    unreadable: list[str] = field(default_factory=list)
+    conflicts: list[str] = field(default_factory=list)  # written by someone else meanwhile
+
+    def line(self, model_id: str) -> str:
+        parts = [f"{self.written} predictions written by {model_id}"]
+        if self.replaced:
+            parts.append(f"{self.replaced} of them replacing another model's or unreadable ones")
+        parts.append(f"{self.kept} already done")
+        if self.labelled:
+            parts.append(f"{self.labelled} labelled crops left out")
+        if self.unreadable:
+            parts.append(f"{len(self.unreadable)} unreadable images ({', '.join(self.unreadable[:3])}"
+                         + (", ..." if len(self.unreadable) > 3 else "") + ")")
+        if self.conflicts:
+            parts.append(f"{len(self.conflicts)} changed by another writer meanwhile, left alone")
+        return "; ".join(parts)
+
+
+def prepare(data: bytes, key: str, size: int) -> tuple[np.ndarray, int, int] | str:
+    """(RGB S x S image, W, H) of a crop's bytes, decoded and resized as the build does; or why not."""
+    from conedata import augment, filters
+
+    img = filters.decode(key, data)
+    if isinstance(img, filters.Problem):
+        return f"{key}: {img.reason}"
+    height, width = img.shape[:2]
+    small = augment.resize_image(img, size, size)
+    return cv2.cvtColor(small, cv2.COLOR_BGR2RGB), width, height
+
+
+def to_crop(points: np.ndarray, size: int, width: int, height: int) -> list[tuple[float, float]]:
+    """Points of the S x S input in the crop's own pixels (augment.resize_points)."""
+    from conedata import augment
+
+    back = augment.resize_points(points.astype(np.float64), size, size, width, height)
+    return [(round(float(x), 4), round(float(y), 4)) for x, y in back]
+
+
+def _existing(store: Store, key: str) -> tuple[Prediction | None, str | None]:
+    """(the stored prediction or None if unreadable, its etag); (None, None) when there is none."""
+    try:
+        data, etag = store.get(key)
+    except NotFound:
+        return None, None
+    try:
+        return parse_prediction(data, key), etag
+    except SchemaError:
+        return None, etag
+
+
+def predict_store(store: Store, model: OnnxModel, *, only: str = "unlabelled", batch: int = 256,
+                  progress: bool = True, threads: int = 8) -> PredictSummary:
+    """Write predictions/<image>.json for the store's crops (unlabelled ones, or all).
+
+    Resumable: a crop this model already predicted is skipped; one predicted by another model
+    (or unreadable) is replaced with a conditional write on its ETag, a new one is written only
+    if none exists, so a concurrent writer's file is never overwritten.
+    """
+    if len(model.names) != NUM_KEYPOINTS:
+        raise ModelError(f"model {model.model_id} gives {len(model.names)} keypoints; "
+                         f"pre-labels need all {NUM_KEYPOINTS} (train with --keypoints 6)")
+    summary = PredictSummary()
+    names = [layout.image_name(k) for k in store.list(layout.IMAGES)]
+    if not names:
+        raise ModelError(f"{store!r} holds no crops under {layout.IMAGES}")
+    if only == "unlabelled":
+        labelled = {layout.annotation_name(k) for k in store.list(layout.ANNOTATIONS)}
+        summary.labelled = sum(1 for n in names if n in labelled)
+        names = [n for n in names if n not in labelled]
+    predicted = {layout.json_name(PREDICTIONS, k) for k in store.list(PREDICTIONS)}
+    pool = ThreadPoolExecutor(threads)
+    bar = tqdm(total=len(names), desc="predict", unit="crop", disable=not progress)
+    try:
+        for start in range(0, len(names), batch):
+            chunk = names[start:start + batch]
+            todo = list(pool.map(lambda n: _plan(store, model, n, predicted), chunk))
+            work = [t for t in todo if t is not None]
+            summary.kept += len(todo) - len(work)
+            ready = [(n, etag, prepare(data, image_key(n), model.size)) for n, etag, data in work]
+            for n, _, got in ready:
+                if isinstance(got, str):
+                    summary.unreadable.append(n)
+            ok = [(n, etag, got) for n, etag, got in ready if not isinstance(got, str)]
+            if ok:
+                pts, conf = model.run(np.stack([got[0] for _, _, got in ok]))
+                writes = [(n, etag, _record(model, n, pts[i], conf[i], got[1], got[2]))
+                          for i, (n, etag, got) in enumerate(ok)]
+                for n, etag, outcome in pool.map(lambda w: (w[0], w[1], _write(store, *w)), writes):
+                    if outcome:
+                        summary.written += 1
+                        summary.replaced += etag is not None
+                    else:
+                        summary.conflicts.append(n)
+            bar.update(len(chunk))
+    finally:
+        bar.close()
+        pool.shutdown()
+    return summary
+
+
+def _plan(store: Store, model: OnnxModel, name: str, predicted: set[str]
+          ) -> tuple[str, str | None, bytes] | None:
+    """(name, etag of the prediction to replace, image bytes), or None if this model did it."""
+    etag = None
+    if name in predicted:
+        have, etag = _existing(store, prediction_key(name))
+        if have is not None and have.model == model.model_id:
+            return None
+    return name, etag, store.read(image_key(name))
+
+
+def _record(model: OnnxModel, name: str, pts: np.ndarray, conf: np.ndarray, width: int,
+            height: int) -> bytes:
+    return Prediction(
+        image=image_key(name), width=width, height=height,
+        keypoints=to_crop(pts, model.size, width, height),
+        confidence=[round(float(c), 4) if model.has_confidence else None for c in conf],
+        model=model.model_id, created_at=datetime.now(UTC).replace(microsecond=0),
+    ).to_json()
+
+
+def _write(store: Store, name: str, etag: str | None, data: bytes) -> bool:
+    try:
+        if etag is None:
+            store.put(prediction_key(name), data, if_none_match=True)
+        else:
+            store.put(prediction_key(name), data, if_match=etag)
+    except PreconditionFailed:
+        return False
+    return True

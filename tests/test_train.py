@@ -1,0 +1,193 @@
+"""conedata train / evaluate and the release Dataset: a real tiny model trained for a few steps."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnxruntime
+import pytest
+import torch
+from click.testing import CliRunner
+from pipeline_data import good_store
+from torch.utils.data import DataLoader
+
+import cli
+from conedata import dataset, evaluate, train, train_model
+from conedata.build import BuildConfig, build
+from conedata.schema import KEYPOINT_NAMES, STRIPE_IDX
+from conedata.storage import LocalStore
+from conedata.train_data import ReleaseDataset
+
+SIZE = 32
+TINY = train.TrainConfig(width=4, epochs=2, batch=16, seed=3)
+FIGURE_KEYS = {"mse", "rmse", "norm_me", "std", "within_3px", "pck", "oks_ap", "points"}
+
+
+@pytest.fixture(scope="module")
+def release(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("train")
+    store = LocalStore(root / "store")
+    good_store(store, count=40, seed=5)
+    out = root / "release"
+    build(store, out, BuildConfig(size=SIZE, formats=("native", "npz"), split=(50, 25, 25)),
+          workers=1)
+    return out
+
+
+@pytest.fixture(scope="module")
+def model_dir(release: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("model")
+    train.run(release, out, TINY, progress=False, echo=lambda s: None)
+    return out
+
+
+def test_model_folder_holds_weights_onnx_metrics_and_card(release: Path, model_dir: Path):
+    saved = torch.load(model_dir / "model.pt", weights_only=False)
+    assert saved["config"] == TINY.model_dump()
+    assert saved["release"]["manifest_sha256"] == dataset.manifest(release)["sha256"]
+    assert [r["epoch"] for r in saved["curve"]] == [1, 2]
+    # A few steps do learn: the second epoch's loss is below the first's.
+    assert saved["curve"][1]["loss"] < saved["curve"][0]["loss"]
+    result = json.loads((model_dir / "metrics.json").read_text())
+    assert set(result["overall"]) == FIGURE_KEYS
+    assert list(result["per_keypoint"]) == list(KEYPOINT_NAMES)
+    assert set(result["rotated"]) == {"90", "180", "270"}
+    test_points = int(dataset.load_split(release, "test").visibility.astype(bool).sum())
+    assert result["overall"]["points"] == test_points
+    card = (model_dir / "card.md").read_text()
+    assert dataset.manifest(release)["sha256"] in card
+    assert "| width | `4` |" in card and "| 2 |" in card  # the config and the curve's rows
+    assert "MSE = mean d^2" in card  # the test metrics with their formulas
+    assert (model_dir / "curve.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_onnx_matches_torch_within_1e_4(release: Path, model_dir: Path):
+    saved = torch.load(model_dir / "model.pt", weights_only=False)
+    net = train_model.build("unet", 6, saved["config"]["width"])
+    net.load_state_dict(saved["state_dict"])
+    net.eval()
+    images = dataset.load_split(release, "val").images
+    x = train.to_tensor(images)
+    with torch.no_grad():
+        pts, _, conf = net(x)
+    sess = onnxruntime.InferenceSession(str(model_dir / "model.onnx"))
+    got_pts, got_conf = sess.run(None, {"images": x.numpy()})
+    assert got_pts.shape == (len(images), 6, 2)
+    np.testing.assert_allclose(got_pts, pts.numpy(), atol=1e-4, rtol=0)
+    np.testing.assert_allclose(got_conf, conf.numpy(), atol=1e-4, rtol=0)
+    assert ((got_conf >= 0) & (got_conf <= 1)).all()
+
+
+def test_seeded_training_repeats_exactly(release: Path, model_dir: Path, tmp_path: Path):
+    train.run(release, tmp_path, TINY, progress=False, echo=lambda s: None)
+    a = torch.load(model_dir / "model.pt", weights_only=False)["state_dict"]
+    b = torch.load(tmp_path / "model.pt", weights_only=False)["state_dict"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_resnet_on_four_stripe_points(release: Path, tmp_path: Path):
+    cfg = train.TrainConfig(arch="resnet", width=4, epochs=1, batch=16, keypoints=4)
+    result = train.run(release, tmp_path, cfg, progress=False, echo=lambda s: None)
+    assert list(result["per_keypoint"]) == [KEYPOINT_NAMES[k] for k in STRIPE_IDX]
+    sess = onnxruntime.InferenceSession(str(tmp_path / "model.onnx"))
+    assert sess.get_outputs()[0].shape[1:] == [4, 2]
+
+
+def test_mirroring_uses_flip_idx(release: Path):
+    split = dataset.load_split(release, "train")
+    idx = np.array([0, 1])
+    images, pts, vis = train._mirrored(split, idx, np.array([True, False]))
+    assert (images[0] == split.images[0][:, ::-1]).all() and (images[1] == split.images[1]).all()
+    # The mirrored cone's base_left is the old base_right at W - x.
+    assert pts[0, 0, 0] == pytest.approx(SIZE - split.keypoints[0, 5, 0], abs=1e-5)
+    assert pts[0, 0, 1] == pytest.approx(split.keypoints[0, 5, 1], abs=1e-5)
+    np.testing.assert_allclose(pts[1], split.keypoints[1], atol=1e-6)
+
+
+def test_dataset_items_and_loader(release: Path):
+    ds = ReleaseDataset(release, "train")
+    item = ds[0]
+    assert item["image"].shape == (3, SIZE, SIZE) and item["image"].dtype == torch.float32
+    assert float(item["image"].min()) >= 0 and float(item["image"].max()) <= 1
+    assert item["keypoints"].shape == (6, 2) and item["visibility"].shape == (6,)
+    rotations = {ds[i]["rotation"] for i in range(len(ds))}
+    assert rotations == {0, 90, 180, 270}  # the release's rotated copies, from labels.jsonl
+    batch = next(iter(DataLoader(ds, batch_size=8)))
+    assert batch["image"].shape == (8, 3, SIZE, SIZE) and batch["keypoints"].shape == (8, 6, 2)
+    native = json.loads((release / "native/train/labels.jsonl").read_text().splitlines()[0])
+    assert ds[0]["id"] == native["id"] and ds[0]["color"] >= 0
+    np.testing.assert_allclose(ds[0]["keypoints"].numpy(), native["keypoints"], atol=1e-4)
+
+
+def test_evaluate_cli_json_has_the_issue_keys(release: Path, model_dir: Path, tmp_path: Path):
+    out = tmp_path / "m.json"
+    res = CliRunner().invoke(cli.main, ["evaluate", "--release", str(release), "--model",
+                                        str(model_dir), "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "NormME = mean d / sqrt(W*H)" in res.output and "rotated  90" in res.output
+    got = json.loads(out.read_text())
+    assert {"overall", "per_keypoint"} <= set(got)
+    for figures in [got["overall"], *got["per_keypoint"].values(), got["rotated"]["90"]["overall"]]:
+        assert set(figures) == FIGURE_KEYS
+        assert set(figures["pck"]) == {"1", "2", "3", "5"}
+    # The file holds the same figures as the training run's metrics.json.
+    assert got == json.loads((model_dir / "metrics.json").read_text())
+
+
+def test_rotated_copies_are_scored_against_rotated_points(release: Path, model_dir: Path):
+    # The expected truth of a 90 degree turn, by the project's formula x' = H - y, y' = x.
+    split = dataset.load_split(release, "test")
+    images, pts = evaluate._rotated(split, 90)
+    np.testing.assert_allclose(pts[:, :, 0], SIZE - split.keypoints[:, :, 1], atol=1e-5)
+    assert (images[0] == np.rot90(split.images[0], k=-1)).all()
+
+
+@pytest.mark.parametrize("case", ["no_onnx", "corrupt_onnx", "not_a_release", "other_size"])
+def test_evaluate_bad_input_is_one_line_exit_2(case: str, release: Path, model_dir: Path,
+                                               tmp_path: Path):
+    model, rel = str(model_dir), str(release)
+    if case == "no_onnx":
+        model = str(tmp_path)
+        want = "holds no model.onnx"
+    elif case == "corrupt_onnx":
+        (tmp_path / "model.onnx").write_bytes((model_dir / "model.onnx").read_bytes()[:500])
+        model = str(tmp_path)
+        want = "is not a readable ONNX model"
+    elif case == "not_a_release":
+        rel = str(tmp_path)
+        want = "is not a release"
+    else:
+        other = tmp_path / "rel"
+        store = LocalStore(tmp_path / "store")
+        good_store(store, count=12, seed=1)
+        build(store, other, BuildConfig(size=48, formats=("npz",), split=(34, 33, 33)), workers=1)
+        rel = str(other)
+        want = "takes 32 px crops, the release's are 48 px"
+    res = CliRunner().invoke(cli.main, ["evaluate", "--release", rel, "--model", model])
+    assert res.exit_code == 2, res.output
+    assert want in res.output and len(res.output.strip().splitlines()) == 1
+    assert "Traceback" not in res.output
+
+
+def test_train_cli_refuses_a_folder_that_is_not_a_release(tmp_path: Path):
+    res = CliRunner().invoke(cli.main, ["train", "--release", str(tmp_path), "--out",
+                                        str(tmp_path / "m")])
+    assert res.exit_code == 2 and "is not a release" in res.output
+
+
+def test_readme_dataset_lines_run(release: Path, monkeypatch: pytest.MonkeyPatch):
+    text = (Path(__file__).parent.parent / "README.md").read_text()
+    block = text.split("Bring your own model")[1].split("```python\n")[1].split("```")[0]
+    assert len(block.strip().splitlines()) == 5
+    monkeypatch.chdir(release.parent)
+    seen = []
+
+    def my_model(images: torch.Tensor) -> torch.Tensor:
+        seen.append(images.shape)
+        return torch.zeros(images.shape[0], 6, 2)
+
+    scope = {"my_model": my_model}
+    exec(block.replace('"release/"', repr(str(release))), scope)
+    assert seen and seen[0][1:] == (3, SIZE, SIZE) and float(scope["loss"]) > 0
