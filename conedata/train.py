@@ -155,11 +155,9 @@ def fit(cfg: TrainConfig, train: dataset.Split, val: dataset.Split, progress: bo
         row = EpochRow(epoch=epoch, loss=total / seen, val_mean_px=val_px,
                        seconds=time.perf_counter() - start)
         curve.append(row)
-        bar.set_postfix(loss=f"{row.loss:.3f}", val_px=f"{val_px:.3f}")
-        bar.close()
-        if not progress:
-            echo(f"epoch {epoch}/{cfg.epochs}: loss {row.loss:.3f}, val mean error "
-                 f"{val_px:.3f} px, {row.seconds:.1f} s")
+        # The bar closed with its batches; the epoch's val error gets a line of its own.
+        echo(f"epoch {epoch}/{cfg.epochs}: loss {row.loss:.3f}, val mean error {val_px:.3f} px, "
+             f"{row.seconds:.1f} s")
         if val_px < best:
             best = val_px
             best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}

@@ -1,0 +1,178 @@
+"""Benchmark the model loop: predict crops/s and memory, train s/epoch per 1,000 crops.
+
+    python bench/bench_model.py [--crops 2000] [--train-batches 6] [--converge RELEASE]
+
+predict: a folder store of --crops synthetic crops (native sizes, as labelers see them), the
+default-width UNet exported to ONNX (speed does not depend on the weights). Three figures from
+one run: the floor (decode + resize every crop, what predict cannot skip), the model alone
+(onnxruntime on ready batches), and `predict_store` end to end (list, read, decode, resize, run,
+write JSON). Peak memory is read per child process (os.wait4) for the store and one four times
+its size: flat means the same.
+
+train: seconds per epoch per 1,000 crops at the default width and at --width 64 (80 x 80,
+batch 32, mirroring on), wall and CPU, against a matmul floor measured in the same run.
+
+--converge RELEASE trains the default model on RELEASE (the demo: `conedata demo --count 3000`,
+`conedata build --size 80 --formats native,npz`) and prints minutes and test mean error.
+The machine is shared: each figure prints the load average it was taken under.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path[:0] = [str(ROOT)]
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as conedata.train sets it, before torch
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from conedata import dataset, layout, metrics, predict, synth, train, train_model  # noqa: E402
+from conedata.layout import image_key  # noqa: E402
+from conedata.schema import KEYPOINT_NAMES  # noqa: E402
+from conedata.storage import LocalStore  # noqa: E402
+
+SIZE = 80
+DEFAULT_WIDTH = train.TrainConfig().width
+TARGET_PREDICT = 250.0
+
+
+def _load() -> str:
+    return f"load {os.getloadavg()[0]:.1f}"
+
+
+def _store(root: Path, n: int) -> LocalStore:
+    store = LocalStore(root)
+    for crop in synth.generate(n, seed=7):
+        store.put(image_key(crop.name), crop.data)
+    return store
+
+
+def _model(out: Path, width: int) -> Path:
+    torch.manual_seed(0)
+    net = train_model.UNet(6, width).eval()
+    out.mkdir(parents=True, exist_ok=True)
+    train.export_onnx(net, out / "model.onnx", SIZE, {
+        "model": f"bench-w{width}", "size": str(SIZE), "names": ",".join(KEYPOINT_NAMES),
+        "confidence": "yes"})
+    return out
+
+
+def _child_peak_mb(store_root: Path, model_dir: Path) -> tuple[float, float]:
+    """(seconds, peak RSS MB) of `conedata predict` in a child process."""
+    code = (f"import sys; sys.path.insert(0, {str(ROOT)!r}); import cli; cli.main(['predict', "
+            f"'--store', {str(store_root)!r}, '--model', {str(model_dir)!r}, '--only', 'all'])")
+    start = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    _, status, usage = os.wait4(proc.pid, 0)
+    if status != 0:
+        raise SystemExit(f"predict child failed ({status})")
+    return time.perf_counter() - start, usage.ru_maxrss / 1024
+
+
+def bench_predict(n: int, tmp: Path) -> None:
+    print(f"== predict: {n} crops, UNet width {DEFAULT_WIDTH}, {SIZE} x {SIZE}, 2 cores ({_load()})")
+    store = _store(tmp / "store", n)
+    model_dir = _model(tmp / "model", DEFAULT_WIDTH)
+    model = predict.load_model(model_dir)
+    names = list(store.list(layout.IMAGES))
+    start = time.perf_counter()
+    ready = [predict.prepare(store.read(k), k, SIZE) for k in names]
+    floor = n / (time.perf_counter() - start)
+    images = np.stack([r[0] for r in ready if not isinstance(r, str)])
+    predict.run_batched(model, images[:256])  # warm-up
+    start = time.perf_counter()
+    predict.run_batched(model, images, 256)
+    model_only = n / (time.perf_counter() - start)
+    start = time.perf_counter()
+    summary = predict.predict_store(store, model, only="all", batch=256, progress=False)
+    full = summary.written / (time.perf_counter() - start)
+    print(f"floor (read + decode + resize): {floor:8.0f} crops/s")
+    print(f"model alone (onnxruntime):      {model_only:8.0f} crops/s")
+    print(f"predict end to end:             {full:8.0f} crops/s  "
+          f"(x{full / floor:.2f} of the floor, target {TARGET_PREDICT:.0f}/s: "
+          f"{'met' if full >= TARGET_PREDICT else 'NOT met'}; 25k crops in {25000 / full:.0f} s)")
+    big = _store(tmp / "store4", 4 * n)
+    s1, m1 = _child_peak_mb(tmp / "store", model_dir)
+    s4, m4 = _child_peak_mb(tmp / "store4", model_dir)
+    print(f"peak memory of `conedata predict`: {m1:.0f} MB at {n} crops, {m4:.0f} MB at {4 * n} "
+          f"(x{m4 / m1:.2f}); {n / s1:.0f} and {4 * n / s4:.0f} crops/s with start-up ({_load()})")
+    del big
+
+
+def _matmul_gflops() -> float:
+    a, b = torch.rand(512, 512), torch.rand(512, 512)
+    a @ b
+    start = time.perf_counter()
+    for _ in range(20):
+        a @ b
+    return 20 * 2 * 512**3 / (time.perf_counter() - start) / 1e9
+
+
+def bench_train(batches: int) -> None:
+    floor = _matmul_gflops()
+    print(f"== train: s/epoch per 1,000 crops, {SIZE} x {SIZE}, batch 32 ({_load()}; "
+          f"floor: matmul {floor:.1f} GFLOP/s)")
+    rng = np.random.default_rng(0)
+    images = torch.rand(32, 3, SIZE, SIZE)
+    truth = torch.from_numpy(rng.uniform(10, 70, (32, 6, 2))).float()
+    vis = torch.full((32, 6), 2)
+    for width in (DEFAULT_WIDTH, 64):
+        torch.manual_seed(0)
+        net = train_model.UNet(6, width).train()
+        opt = torch.optim.AdamW(net.parameters(), lr=1e-3)
+        walls, cpus = [], []
+        for i in range(batches + 1):
+            w, c = time.perf_counter(), time.process_time()
+            pred, spread, _ = net(images)
+            loss = train.point_loss(pred, spread, truth, vis)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            if i:  # the first batch allocates
+                walls.append(time.perf_counter() - w)
+                cpus.append(time.process_time() - c)
+        per_k = 1000 / 32
+        wall, cpu = float(np.median(walls)) * per_k, float(np.median(cpus)) * per_k
+        params = sum(p.numel() for p in net.parameters())
+        print(f"width {width:>3} ({params:>9,} parameters): {wall:7.1f} s wall, {cpu:7.1f} s CPU "
+              f"per epoch per 1,000 crops; x{wall * floor:.0f} GFLOP-s of floor ({_load()})")
+
+
+def converge(release: str, tmp: Path) -> None:
+    print(f"== converge: default model on {release} ({_load()})")
+    start = time.perf_counter()
+    train.run(release, tmp / "converge", train.TrainConfig(), progress=False)
+    minutes = (time.perf_counter() - start) / 60
+    test = dataset.load_split(release, "test")
+    found, _ = predict.run_batched(predict.load_model(tmp / "converge"), test.images)
+    o = metrics.compare(found, test.keypoints, test.visibility, (test.size, test.size)).overall
+    print(f"trained in {minutes:.1f} min: test mean error {o.mean:.3f} px (target <= 1 px: "
+          f"{'met' if (o.mean or 99) <= 1 else 'NOT met'}), RMSE {o.rmse:.3f}, within 3 px "
+          f"{o.within_3px:.3f} ({_load()})")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--crops", type=int, default=2000)
+    parser.add_argument("--train-batches", type=int, default=6)
+    parser.add_argument("--converge", metavar="RELEASE")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory(prefix="bench-model-") as t:
+        tmp = Path(t)
+        bench_predict(args.crops, tmp)
+        bench_train(args.train_batches)
+        if args.converge:
+            converge(args.converge, tmp)
+
+
+if __name__ == "__main__":
+    main()
