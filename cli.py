@@ -46,7 +46,7 @@ store_option = click.option(
 )
 endpoint_option = click.option(
     "--endpoint-url",
-    envvar="AWS_ENDPOINT_URL",
+    envvar=["CONEDATA_ENDPOINT_URL", "AWS_ENDPOINT_URL"],
     default=None,
     help="S3 endpoint (SeaweedFS, MinIO, moto); default: AWS.",
 )
@@ -273,12 +273,16 @@ def predict(store_url: str, endpoint_url: str | None, model_dir: str, only: str,
 @main.command()
 @store_option
 @endpoint_option
-@click.option("--host", default="127.0.0.1", show_default=True, help="Address to bind.")
-@click.option("--port", type=click.IntRange(0, 65535), default=5000, show_default=True)
-@click.option("--users", "users_file", type=click.Path(dir_okay=False),
+@click.option("--host", default="127.0.0.1", show_default=True, envvar="CONEDATA_HOST",
+              help="Address to bind.")
+@click.option("--port", type=click.IntRange(0, 65535), default=5000, show_default=True,
+              envvar="CONEDATA_PORT")
+@click.option("--users", "users_file", type=click.Path(dir_okay=False, readable=False),
               envvar="CONEDATA_USERS", help="Users file made by `conedata users add`.")
-@click.option("--no-auth", is_flag=True, help="No logins, labelers type a name (loopback only).")
-@click.option("--workers", type=click.IntRange(1, 64), default=2, show_default=True)
+@click.option("--no-auth", is_flag=True, envvar="CONEDATA_NO_AUTH",
+              help="No logins, labelers type a name (loopback only).")
+@click.option("--workers", type=click.IntRange(1, 64), default=2, show_default=True,
+              envvar="CONEDATA_WORKERS")
 @click.option("--threads", type=click.IntRange(1, 256),
               help="Threads per worker [default: 2 on a folder store, 16 on S3].")
 @click.option("--behind-proxy", is_flag=True, envvar="CONEDATA_BEHIND_PROXY",

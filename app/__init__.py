@@ -15,12 +15,16 @@ from conedata.storage import Store, open_store
 # Big enough for any annotation (about 1 KB), small enough that nobody can stream junk at us.
 MAX_BODY = 64 * 1024
 DEFAULT_CLAIM_TTL = 600.0
+# What a long-running server does and a test's short-lived app does not: claim ahead and release
+# in background threads (warming the crop listing at start), hand crops out in shuffled order,
+# and write the last labeling timings at exit.
+SERVING = {"CLAIM_AHEAD": True, "SHUFFLE": True, "STATS_AT_EXIT": True}
 
 
 def _env_config() -> dict[str, Any]:
     """The configuration `gunicorn 'app:create_app()'` gets: environment variables only."""
     env = os.environ
-    config: dict[str, Any] = {"STORE": env.get("CONEDATA_STORE", "./data"), "SERVED": True}
+    config: dict[str, Any] = {"STORE": env.get("CONEDATA_STORE", "./data"), **SERVING}
     endpoint = env.get("CONEDATA_ENDPOINT_URL") or env.get("AWS_ENDPOINT_URL")
     if endpoint:
         config["ENDPOINT_URL"] = endpoint
@@ -41,7 +45,8 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
     """Create the labeling app.
 
     `config` keys: STORE (folder, s3:// URL or a Store object), ENDPOINT_URL, USERS_FILE,
-    NO_AUTH, SECRET_KEY or SECRET_FILE, CLAIM_TTL (seconds), BEHIND_PROXY (a TLS proxy in
+    NO_AUTH, SECRET_KEY or SECRET_FILE, CLAIM_TTL (seconds), CLAIM_AHEAD, SHUFFLE and
+    STATS_AT_EXIT (see SERVING; off unless given), BODY_TIMEOUT (seconds), BEHIND_PROXY (a TLS proxy in
     front: trust its X-Forwarded-* headers, Secure cookies), SESSION_COOKIE_SECURE. Without `config` everything comes
     from CONEDATA_* environment variables (what the Dockerfile and `conedata serve` use).
     """
@@ -59,8 +64,14 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
         SESSION_COOKIE_NAME="conedata_session",
         SESSION_REFRESH_EACH_REQUEST=False,  # no re-signed cookie on every API call
         BEHIND_PROXY=False,
+        BODY_TIMEOUT=10.0,
+        **dict.fromkeys(SERVING, False),
     )
     app.config.update(_env_config() if config is None else dict(config))
+    from .bodies import BodyDeadline
+
+    app.wsgi_app = BodyDeadline(app.wsgi_app, limit=MAX_BODY,  # type: ignore[method-assign]
+                                timeout=float(app.config["BODY_TIMEOUT"]))
     if app.config["BEHIND_PROXY"]:
         # One proxy in front terminates TLS: trust its X-Forwarded-For (the address logins
         # are throttled by), -Proto and -Host, and send the session cookie over HTTPS only.
@@ -86,20 +97,21 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
     from .index import AnnotationIndex
     from .stats import StatsLog
 
-    served = bool(app.config.get("SERVED"))
+    ahead = bool(app.config["CLAIM_AHEAD"])
     app.extensions["claims"] = ClaimQueue(store, ttl=float(app.config["CLAIM_TTL"]),
-                                          background_release=served, shuffle=served,
-                                          ahead=served)
-    if served:
+                                          background_release=ahead,
+                                          shuffle=bool(app.config["SHUFFLE"]), ahead=ahead)
+    if ahead:
         threading.Thread(target=app.extensions["claims"].warm, name="conedata-warm",
                          daemon=True).start()
         app.extensions["claims"].start_housekeeping()
     app.extensions["index"] = AnnotationIndex(store)
-    # Tests build many short-lived apps; only served ones write their last timings at exit.
-    app.extensions["stats"] = StatsLog(store, flush_at_exit=served)
+    app.extensions["stats"] = StatsLog(store, flush_at_exit=bool(app.config["STATS_AT_EXIT"]))
     app.extensions["users"] = auth.Users(app.config["USERS_FILE"])
 
     from . import api, errors, pages
+
+    app.extensions["image_cache"] = api.ImageCache()
 
     app.register_blueprint(pages.bp)
     app.register_blueprint(api.bp)

@@ -31,7 +31,7 @@ from conedata.schema import (
 )
 from conedata.storage import NotFound, StoreError, check_key, md5_etag
 
-from . import auth, geom
+from . import auth, geom, get_store
 from .bodies import json_body
 from .claims import ClaimQueue, TooManyClaims, iso
 from .colors import guess_color
@@ -53,10 +53,6 @@ def _index() -> AnnotationIndex:
     return current_app.extensions["index"]  # type: ignore[no-any-return]
 
 
-def _store() -> Any:
-    return current_app.extensions["store"]
-
-
 def _name(image: str) -> str:
     """The crop file name of `cone_img/<name>` or `<name>`; 400 for anything else."""
     name = image[len(IMAGES):] if image.startswith(IMAGES) else image
@@ -74,7 +70,9 @@ def _etag_header(etag: str) -> str:
 # --- image bytes and sizes (crops are never rewritten, so both caches are always valid) --------
 
 
-class _ImageCache:
+class ImageCache:
+    """Crop bytes, sizes and colour guesses, kept per process (made by the app factory)."""
+
     def __init__(self, size: int = 512) -> None:
         self._lock = threading.Lock()
         self._bytes: OrderedDict[str, tuple[bytes, str]] = OrderedDict()
@@ -136,11 +134,8 @@ class _ImageCache:
             self.color(store, name)
 
 
-def _images() -> _ImageCache:
-    cache = current_app.extensions.get("image_cache")
-    if cache is None:
-        cache = current_app.extensions["image_cache"] = _ImageCache()
-    return cache  # type: ignore[no-any-return]
+def _images() -> ImageCache:
+    return current_app.extensions["image_cache"]  # type: ignore[no-any-return]
 
 
 # --- session ---------------------------------------------------------------------------------
@@ -202,7 +197,7 @@ def next_crop() -> Any:
         abort(400, "exclude must be a list of image keys")
     labeler, _ = auth.current_user()
     queue = _queue()
-    images, store = _images(), _store()
+    images, store = _images(), get_store()
     warm = functools.partial(_warm, current_app._get_current_object(), images, store)  # type: ignore[attr-defined]
     for _ in range(5):
         try:
@@ -228,7 +223,7 @@ def next_crop() -> Any:
     return Response(status=204)
 
 
-def _warm(app: Any, images: _ImageCache, store: Any, name: str) -> None:
+def _warm(app: Any, images: ImageCache, store: Any, name: str) -> None:
     """The prefetch of a claim (also run in the claim-ahead thread, hence the app context)."""
     with app.app_context():
         images.warm(store, name)
@@ -243,7 +238,7 @@ def _crop_info(name: str) -> CropInfo:
     if not _has_meta(name):
         return CropInfo()
     try:
-        data, _ = _store().get(crop_info_key(name))
+        data, _ = get_store().get(crop_info_key(name))
     except NotFound:
         return CropInfo()
     return parse_crop_info(data) or CropInfo()
@@ -269,7 +264,7 @@ def release_claim(image: str) -> Any:
 def renew_claim(image: str) -> Any:
     name = _name(image)
     labeler, _ = auth.current_user()
-    _images().size(_store(), name)  # 404 for a crop that does not exist
+    _images().size(get_store(), name)  # 404 for a crop that does not exist
     claim = _queue().renew(name, labeler)
     if claim is None:
         current = _queue().current(name)
@@ -288,7 +283,7 @@ def get_image(key: str) -> Any:
     suffix = "." + name.rsplit(".", 1)[-1].lower() if "." in name else ""
     if suffix not in MIME:
         abort(404, f"{key} is not a crop")
-    data, etag = _images().get(_store(), name)
+    data, etag = _images().get(get_store(), name)
     resp = Response(data, mimetype=MIME[suffix])
     resp.set_etag(etag)
     # Crops are never rewritten: cache them for good (private: the API needs a session).
@@ -302,7 +297,7 @@ def get_image(key: str) -> Any:
 
 def _read_annotation(name: str) -> tuple[dict[str, Any], str] | None:
     try:
-        data, etag = _store().get(annotation_key(name))
+        data, etag = get_store().get(annotation_key(name))
     except NotFound:
         return None
     try:
@@ -351,11 +346,11 @@ def put_annotation(image: str) -> Any:
         precondition = Precondition.from_headers(request.headers.get("If-Match"),
                                                  request.headers.get("If-None-Match"))
         try:
-            size = _images().size(_store(), name)
+            size = _images().size(get_store(), name)
         except NotFound:
             abort(404, f"no crop {image_key(name)}")
         claim = _queue().held(name, labeler) or _queue().current(name)
-        saved = save_annotation(_store(), name, body, labeler=labeler, role=role,
+        saved = save_annotation(get_store(), name, body, labeler=labeler, role=role,
                                 precondition=precondition, size=size, claim=claim,
                                 source=lambda: _crop_info(name).source)
     except ClaimedByOther as e:

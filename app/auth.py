@@ -17,10 +17,9 @@ import tempfile
 from collections.abc import Callable, Iterator
 from functools import wraps
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from flask import Flask, abort, current_app, request, session
-from flask.sessions import SecureCookieSessionInterface
 from werkzeug.security import check_password_hash, generate_password_hash
 
 from .errors import ConfigError
@@ -29,9 +28,6 @@ from .throttle import LoginThrottle
 ROLES = ("labeler", "reviewer", "admin")
 NAME_RE = re.compile(r"^[\w][\w.\- ]{0,39}$")
 SAFE_METHODS = {"GET", "HEAD", "OPTIONS"}
-
-if TYPE_CHECKING:
-    from itsdangerous import URLSafeTimedSerializer
 
 log = logging.getLogger("conedata.app")
 
@@ -320,22 +316,7 @@ def login_required(fn: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
-class _Sessions(SecureCookieSessionInterface):
-    """Flask's signed-cookie sessions, the signer made once per key instead of per request
-    [measured: 2% of a busy server's CPU]; the same keys, salt and digest, so the same cookies."""
-
-    _made: tuple[tuple[Any, ...], URLSafeTimedSerializer | None] | None = None
-
-    def get_signing_serializer(self, app: Flask) -> URLSafeTimedSerializer | None:
-        keys = (app.secret_key, self.salt, *(app.config["SECRET_KEY_FALLBACKS"] or ()))
-        made = self._made
-        if made is None or made[0] != keys:
-            made = self._made = (keys, super().get_signing_serializer(app))
-        return made[1]
-
-
 def init_app(app: Flask) -> None:
-    app.session_interface = _Sessions()
     app.before_request(_check_csrf)
     users = app.config["USERS_FILE"]
     app.extensions["login_throttle"] = LoginThrottle(

@@ -161,7 +161,7 @@ def test_cookies_are_secure_behind_a_tls_proxy(tmp_path: Path, users_file: Path,
     monkeypatch.setenv("CONEDATA_SECRET_KEY", SECRET)
     config = app_config(store=str(tmp_path / "store"), endpoint_url=None, users=users_file,
                         no_auth=False, host="127.0.0.1", behind_proxy=behind)
-    app = create_app({**config, "SERVED": False})
+    app = create_app({**config, "CLAIM_AHEAD": False, "STATS_AT_EXIT": False})
     c, r = login(app, "lara", "labeler-pass", REMOTE_ADDR="127.0.0.1",
                  HTTP_X_FORWARDED_FOR="203.0.113.9", **forwarded)
     assert r.status_code == 200
@@ -181,5 +181,5 @@ def test_serve_honours_the_secure_cookie_switch(tmp_path: Path, users_file: Path
     monkeypatch.setenv("CONEDATA_SECURE_COOKIES", "1")
     config = app_config(store=str(tmp_path / "store"), endpoint_url=None, users=users_file,
                         no_auth=False, host="127.0.0.1")
-    _, r = login(create_app({**config, "SERVED": False}), "lara", "labeler-pass")
+    _, r = login(create_app({**config, "CLAIM_AHEAD": False, "STATS_AT_EXIT": False}), "lara", "labeler-pass")
     assert "Secure" in r.headers["Set-Cookie"]
