@@ -158,11 +158,11 @@ def test_each_crop_opens_fitted_and_wheel_zoom_keeps_the_point_under_the_pointer
 # --- 10: the loupe follows the new crop ------------------------------------------------------------
 
 
-LOUPE_VS_CROP = """() => {
+LOUPE_VS_CROP = """([mx, my]) => {
   const S = window.__labeler, img = document.getElementById('crop');
   const r = img.getBoundingClientRect();
-  const x = Math.floor((S.mouse.x - r.left) / r.width * S.crop.width);
-  const y = Math.floor((S.mouse.y - r.top) / r.height * S.crop.height);
+  const x = Math.floor((mx - r.left) / r.width * S.crop.width);
+  const y = Math.floor((my - r.top) / r.height * S.crop.height);
   const c = document.createElement('canvas');
   c.width = S.crop.width; c.height = S.crop.height;
   const cx = c.getContext('2d');
@@ -180,11 +180,12 @@ def test_the_loupe_shows_the_new_crop_after_a_save(browser: Any, server: LiveSer
     page = open_page(browser, server)
     first = wait_crop(page)
     crop = crop_of(crops, first)
+    mouse = screen_point(page, crop, *crop.keypoints[-1])
     label(page, crop)  # the mouse stays where the sixth click left it
     wait_saved(store, first)
     second = wait_crop(page, other_than=first)
     page.wait_for_function("() => !document.getElementById('loupe').hidden")
-    got = page.evaluate(LOUPE_VS_CROP)
+    got = page.evaluate(LOUPE_VS_CROP, list(mouse))
     assert not got["hidden"]
     assert max(abs(a - b) for a, b in zip(got["got"], got["want"], strict=True)) <= 8, (second, got)
     assert not page.errors

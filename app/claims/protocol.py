@@ -31,8 +31,9 @@ from .listing import CropCursor
 # A labeler's cached claims: how many to resume before handing out new ones.
 MAX_HELD = 8
 # Live claims one labeler may hold in one process: the crop on screen, the page's two preloaded
-# ones (label.js AHEAD) and the server's spare. More is a labeler hoarding crops.
-MAX_LIVE = 4
+# ones (label.js AHEAD), the server's spare and one whose save is still on its way. More is a
+# labeler hoarding crops.
+MAX_LIVE = 5
 # No claiming ahead once fewer crops than this may be left: a spare held in one process while
 # the labeler's next request lands in another would otherwise leave one of the last crops
 # unclaimable until it expires, and hand that labeler a 204 with work still waiting.
@@ -162,17 +163,19 @@ class ClaimQueue:
             # file still names this labeler and the crop is unsaved.
             if claim is None or not claim.handed:
                 return claim
+            # Saved elsewhere is the common case (a save lands on either process): look first.
+            if self.store.etag(annotation_key(claim.name)) is not None:
+                self._mark_done(claim.name)
+                continue
             stored = self.current(claim.name)
             if stored is None or stored.labeler != labeler or not stored.live(now):
                 self._let_go(labeler, claim.name)
                 continue
-            if self.store.etag(annotation_key(claim.name)) is None:
-                claim = replace(claim, etag=stored.etag, expires=stored.expires)
-                with self._lock:
-                    if claim.name in self._mine.get(labeler, {}):
-                        self._mine[labeler][claim.name] = claim
-                return claim
-            self._mark_done(claim.name)
+            claim = replace(claim, etag=stored.etag, expires=stored.expires)
+            with self._lock:
+                if claim.name in self._mine.get(labeler, {}):
+                    self._mine[labeler][claim.name] = claim
+            return claim
 
     def _let_go(self, labeler: str, name: str) -> None:
         """`labeler` released (or lost) `name` elsewhere: not theirs, and not again at once."""
