@@ -273,6 +273,24 @@ def test_phone_and_tablet_layout_with_a_toolbar(browser: Any, server: LiveServer
     assert state(page, "color") == "blue_cone"
     page.tap("#tb-x")
     assert state(page, "points[0].v") == 0
+    # Zoom and pan by the toolbar: no wheel, no keys on a phone.
+    fit = state(page, "scale")
+    page.tap("#tb-zoom-in")
+    page.tap("#tb-zoom-in")
+    assert state(page, "scale") > fit
+    page.tap("#tb-pan")
+    before = page.locator("#crop").bounding_box()
+    cx, cy = size[0] / 2, img["y"] + img["height"] / 2
+    page.mouse.move(cx, cy)
+    page.mouse.down()
+    page.mouse.move(cx - 30, cy - 20, steps=3)
+    page.mouse.up()
+    after = page.locator("#crop").bounding_box()
+    assert abs(after["x"] - before["x"] + 30) <= 1 and abs(after["y"] - before["y"] + 20) <= 1
+    assert state(page, "points.filter(Boolean).length") == 1  # the drag placed nothing
+    page.tap("#tb-pan")
+    page.tap("#tb-fit")
+    assert state(page, "zoom") is None
     page.tap("#tb-skip")
     assert "Skipped" in toast_text(page)
     second = wait_crop(page, other_than=image)

@@ -33,6 +33,7 @@ const S = {
   pan: { x: 0, y: 0 }, // where the crop's top-left corner sits in the stage area (CSS px)
   panning: null,       // {x, y, px, py} while dragging the view (space+drag or middle button)
   spaceDown: false,
+  panMode: false,      // the toolbar's Pan: a drag (a finger) moves the view instead of placing
   mouse: { x: 0, y: 0, over: false },  // the pointer's last position, for the loupe
   drafts: {},          // image -> {points, color, history}: points placed on a crop left unsaved
   skipped: [],         // images skipped this session: never asked for again
@@ -625,7 +626,7 @@ function refit() {
 }
 
 function onPanStart(e) {
-  if (!S.crop || !(e.button === 1 || (e.button === 0 && S.spaceDown))) return;
+  if (!S.crop || !(e.button === 1 || (e.button === 0 && (S.spaceDown || S.panMode)))) return;
   e.preventDefault();
   e.stopPropagation();
   if (!S.zoom) S.zoom = S.scale;  // a panned view is no longer "fit"
@@ -943,6 +944,12 @@ function setupToolbar() {
   const actions = {
     "tb-undo": undo, "tb-redo": redo, "tb-x": () => { const i = nextIndex(); if (i != null) place(i, 0, 0, 0); },
     "tb-reject": startReject, "tb-skip": skip, "tb-back": back, "tb-fit": refit, "tb-save": () => save(),
+    "tb-zoom-in": () => zoomBy(1.25), "tb-zoom-out": () => zoomBy(0.8),
+    "tb-pan": () => {
+      S.panMode = !S.panMode;
+      $("tb-pan").classList.toggle("on", S.panMode);
+      $("stage-wrap").classList.toggle("can-pan", S.panMode);
+    },
     "tb-help": () => { $("help").hidden = false; },
   };
   for (const [id, fn] of Object.entries(actions)) {
