@@ -84,20 +84,25 @@ def bench_predict(n: int, tmp: Path) -> None:
     model_dir = _model(tmp / "model", DEFAULT_WIDTH)
     model = predict.load_model(model_dir)
     names = list(store.list(layout.IMAGES))
-    start = time.perf_counter()
+    start, cpu0 = time.perf_counter(), time.process_time()
     ready = [predict.prepare(store.read(k), k, SIZE) for k in names]
     floor = n / (time.perf_counter() - start)
+    floor_cpu = n / (time.process_time() - cpu0)
     images = np.stack([r[0] for r in ready if not isinstance(r, str)])
     predict.run_batched(model, images[:256])  # warm-up
-    start = time.perf_counter()
+    start, cpu0 = time.perf_counter(), time.process_time()
     predict.run_batched(model, images, 256)
     model_only = n / (time.perf_counter() - start)
-    start = time.perf_counter()
+    model_cpu = n / (time.process_time() - cpu0)
+    start, cpu0 = time.perf_counter(), time.process_time()
     summary = predict.predict_store(store, model, only="all", batch=256, progress=False)
     full = summary.written / (time.perf_counter() - start)
-    print(f"floor (read + decode + resize): {floor:8.0f} crops/s")
-    print(f"model alone (onnxruntime):      {model_only:8.0f} crops/s")
-    print(f"predict end to end:             {full:8.0f} crops/s  "
+    full_cpu = summary.written / (time.process_time() - cpu0)
+    # Crops per CPU-second: what two idle cores would give at most twice over, whatever the
+    # other processes on the machine take.
+    print(f"floor (read + decode + resize): {floor:8.0f} crops/s  {floor_cpu:6.0f} per CPU-s")
+    print(f"model alone (onnxruntime):      {model_only:8.0f} crops/s  {model_cpu:6.0f} per CPU-s")
+    print(f"predict end to end:             {full:8.0f} crops/s  {full_cpu:6.0f} per CPU-s  "
           f"(x{full / floor:.2f} of the floor, target {TARGET_PREDICT:.0f}/s: "
           f"{'met' if full >= TARGET_PREDICT else 'NOT met'}; 25k crops in {25000 / full:.0f} s)")
     big = _store(tmp / "store4", 4 * n)
