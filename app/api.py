@@ -13,7 +13,7 @@ from typing import Any
 from flask import Blueprint, Response, abort, current_app, jsonify, request
 from PIL import Image, UnidentifiedImageError
 
-from conedata.layout import IMAGES, annotation_key, crop_info_key, image_key
+from conedata.layout import IMAGES, annotation_key, crop_info_key, image_key, prediction_key
 from conedata.saving import (
     ClaimedByOther,
     Conflict,
@@ -28,6 +28,7 @@ from conedata.schema import (
     load_json,
     parse_annotation,
     parse_crop_info,
+    parse_prediction,
 )
 from conedata.storage import NotFound, StoreError, check_key, md5_etag
 
@@ -321,6 +322,24 @@ def get_annotation(image: str) -> Any:
     body, etag = got
     resp = jsonify(body)
     resp.headers["ETag"] = _etag_header(etag)
+    resp.headers["Cache-Control"] = "no-store"
+    return resp
+
+
+@bp.get("/predictions/<path:image>")
+@auth.login_required
+def get_prediction(image: str) -> Any:
+    """The model's pre-label for a crop (`conedata predict`), shown as a draft; 404 if none."""
+    name = _name(image)
+    try:
+        data, _ = _store().get(prediction_key(name))
+    except NotFound:
+        abort(404, f"no prediction for {image_key(name)}")
+    try:
+        pred = parse_prediction(data, prediction_key(name))
+    except SchemaError as e:
+        return error_response(422, str(e))
+    resp = jsonify(pred.model_dump(mode="json"))
     resp.headers["Cache-Control"] = "no-store"
     return resp
 

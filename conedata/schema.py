@@ -116,6 +116,25 @@ def _finite(v: float) -> bool:
         return False
 
 
+class Prelabel(BaseModel):
+    """Where a label started from a model's prediction: accepted as it was, or corrected."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    model: str = Field(min_length=1, max_length=200)
+    accepted: Literal["as_is", "corrected"]
+    # Distance in crop px from each predicted point to the saved one (None: marked not in crop).
+    corrections_px: list[float | None] = Field(min_length=NUM_KEYPOINTS, max_length=NUM_KEYPOINTS)
+    mean_correction_px: float = Field(ge=0, le=1e6)
+
+    @field_validator("corrections_px")
+    @classmethod
+    def _check_corrections(cls, value: list[float | None]) -> list[float | None]:
+        if not all(c is None or (_finite(c) and 0 <= c <= 1e6) for c in value):
+            raise _fail("prelabel_corrections", "prelabel.corrections_px must be distances >= 0")
+        return value
+
+
 class Annotation(BaseModel):
     """One crop's annotation: six keypoints, or a rejection with a reason."""
 
@@ -134,6 +153,7 @@ class Annotation(BaseModel):
     source: str | None = Field(default=None, max_length=500)
     updated_at: datetime | None = None
     revision: int = Field(default=0, ge=0, le=MAX_INT)
+    prelabel: Prelabel | None = None
 
     @model_validator(mode="before")
     @classmethod
@@ -225,8 +245,9 @@ class Annotation(BaseModel):
         return layout.crop_name(self.image) if self.image else None
 
     def to_json(self) -> bytes:
-        """The bytes stored in `annotations/<image>.json`."""
-        return self.model_dump_json(indent=2, exclude_none=False).encode() + b"\n"
+        """The bytes stored in `annotations/<image>.json` (no `prelabel` key unless it has one)."""
+        skip = {"prelabel"} if self.prelabel is None else None
+        return self.model_dump_json(indent=2, exclude_none=False, exclude=skip).encode() + b"\n"
 
 
 def bounds_problems(
@@ -275,6 +296,7 @@ _OWN_TYPES = {
     "keypoints_missing",
     "visibility_missing",
     "keypoint_bounds",
+    "prelabel_corrections",
 }
 
 

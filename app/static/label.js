@@ -38,7 +38,7 @@ const S = {
   drafts: {},          // image -> {points, color, history}: points placed on a crop left unsaved
   skipped: [],         // images skipped this session: never asked for again
   returnTo: null,      // the review page this edit came from, to go back after the save
-  hooks: { cropShown: [] },
+  hooks: { cropShown: [], beforeSave: [] },
   refused: new Set(),  // images whose last save the server refused (not a conflict, not offline)
   loupe: true,
   drag: null,
@@ -723,6 +723,9 @@ function save() {
     visibility: S.points.map((p) => p.v),
     color: S.color,
   };
+  for (const fn of S.hooks.beforeSave) {
+    try { fn(body, S.crop); } catch (e) { console.error(e); }
+  }
   commit(body);
 }
 
@@ -985,6 +988,8 @@ export const labeler = {
   save() { save(); },
   /** Call `fn(crop)` each time a crop is shown (after its draft, if any, is restored). */
   onCropShown(fn) { S.hooks.cropShown.push(fn); },
+  /** Call `fn(body, crop)` before a labelled crop's body is queued (it may add fields). */
+  onBeforeSave(fn) { S.hooks.beforeSave.push(fn); },
   toast,
   showBanner,
   hideBanner,
