@@ -332,7 +332,7 @@ def get_prediction(image: str) -> Any:
     """The model's pre-label for a crop (`conedata predict`), shown as a draft; 404 if none."""
     name = _name(image)
     try:
-        data, _ = _store().get(prediction_key(name))
+        data, _ = get_store().get(prediction_key(name))
     except NotFound:
         abort(404, f"no prediction for {image_key(name)}")
     try:
