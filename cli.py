@@ -215,8 +215,16 @@ def report_cmd(store_url: str, endpoint_url: str | None, release: str | None, ou
     from conedata import report
     from conedata.storage import open_store
 
-    data = report.from_release(release) if release else report.from_store(
-        open_store(store_url, endpoint_url, existing=True))
+    if release:
+        data = report.from_release(release)
+    else:
+        from conedata.agreement import report as agreement
+        from conedata.agreement import table
+
+        store = open_store(store_url, endpoint_url, existing=True)
+        data = report.from_store(store)
+        data.agreement = agreement(store)
+        click.echo(table(data.agreement))
     click.echo(f"wrote {report.write(data, out)}")
 
 
@@ -235,9 +243,74 @@ def restore_cmd(store_url: str, endpoint_url: str | None, image: str, revision: 
     from conedata.storage import open_store
 
     try:
-        click.echo(restore(open_store(store_url, endpoint_url), image, revision).summary())
+        click.echo(restore(open_store(store_url, endpoint_url, existing=True), image,
+                           revision).summary())
     except HistoryError as e:
         raise BadInput(str(e)) from None
+
+
+@main.group()
+def gold() -> None:
+    """Gold crops: labels known to be right, mixed into the labelers' queues unannounced."""
+
+
+@gold.command("add")
+@store_option
+@endpoint_option
+@click.option("--from-accepted", is_flag=True, help="Every reviewer-accepted labelled crop.")
+@click.option("--from", "from_file", type=click.Path(dir_okay=False),
+              help="A file of crop names (their current label is right) or annotation JSON lines.")
+@clear_errors
+def gold_add(store_url: str, endpoint_url: str | None, from_accepted: bool,
+             from_file: str | None) -> None:
+    """Mark crops as gold (gold/<name>.json); existing gold labels are never replaced."""
+    from conedata.gold import GoldError, add
+    from conedata.storage import open_store
+
+    try:
+        click.echo(add(open_store(store_url, endpoint_url, existing=True), from_accepted=from_accepted,
+                       from_file=from_file).summary())
+    except GoldError as e:
+        raise BadInput(str(e)) from None
+
+
+@main.command("clean")
+@store_option
+@endpoint_option
+@click.option("--rule", "rules", multiple=True,
+              help="geometry, overlap:K, gold:K, model:K, duplicate, labeler:NAME, since:DATE "
+                   "(repeat: a crop must match every rule).")
+@click.option("--requeue", is_flag=True, help="Return each crop to its labeler (with a note).")
+@click.option("--reject", "reject_reason", help="Mark each crop rejected with this reason.")
+@click.option("--accept", is_flag=True, help="Record a review acceptance of each crop.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False),
+              help="Write what was found (and done) as JSON here ('-': stdout).")
+@clear_errors
+def clean_cmd(store_url: str, endpoint_url: str | None, rules: tuple[str, ...], requeue: bool,
+              reject_reason: str | None, accept: bool, json_path: str | None) -> None:
+    """Find annotations by rules; a dry run unless --requeue, --reject REASON or --accept."""
+    from conedata.clean import CleanError, clean
+    from conedata.storage import open_store
+
+    actions = [a for a, on in (("requeue", requeue), ("reject", reject_reason is not None),
+                               ("accept", accept)) if on]
+    if len(actions) > 1:
+        raise BadInput("pass at most one of --requeue, --reject REASON, --accept")
+    try:
+        result = clean(open_store(store_url, endpoint_url, existing=True), rules,
+                       actions[0] if actions else None,
+                       reason=reject_reason)  # type: ignore[arg-type]
+    except CleanError as e:
+        raise BadInput(str(e)) from None
+    click.echo(result.table())
+    if json_path:
+        text = json.dumps(result.as_json(), indent=2)
+        if json_path == "-":
+            click.echo(text)
+        else:
+            with open(json_path, "w") as f:
+                f.write(text + "\n")
+            click.echo(f"JSON: {json_path}")
 
 
 # ---- end of the quality loop ----------------------------------------------------------------
@@ -287,12 +360,17 @@ def predict(store_url: str, endpoint_url: str | None, model_dir: str, only: str,
               help="Threads per worker [default: 2 on a folder store, 16 on S3].")
 @click.option("--behind-proxy", is_flag=True, envvar="CONEDATA_BEHIND_PROXY",
               help="A TLS proxy in front: trust its X-Forwarded-* headers, Secure cookies.")
+@click.option("--overlap", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Fraction of crops (stable, by hash) labelled a second time, blind.")
+@click.option("--gold-rate", type=click.FloatRange(0, 1), default=0.05, show_default=True,
+              help="Share of each labeler's crops that are gold crops (when gold/ has any).")
 @click.option("--access-log", is_flag=True, help="Log every request to stdout.")
 @click.option("--debug", is_flag=True, help="Flask's development server instead of gunicorn.")
 @clear_errors
 def serve(store_url: str, endpoint_url: str | None, host: str, port: int,
           users_file: str | None, no_auth: bool, workers: int, threads: int | None,
-          behind_proxy: bool, access_log: bool, debug: bool) -> None:
+          behind_proxy: bool, overlap: float, gold_rate: float, access_log: bool,
+          debug: bool) -> None:
     """Serve the labeling app on http://HOST:PORT (gunicorn, WORKERS processes)."""
     from pathlib import Path
 
@@ -306,6 +384,7 @@ def serve(store_url: str, endpoint_url: str | None, host: str, port: int,
     except ConfigError as e:
         raise BadInput(str(e)) from None
     open_store(store_url, endpoint_url, existing=True)  # before any worker starts
+    config.update(OVERLAP=overlap, GOLD_RATE=gold_rate)
     threads = threads or default_threads(store_url)
     click.echo(f"serving {store_url} on http://{host}:{port} "
                f"({'debug' if debug else f'{workers} workers x {threads} threads'}, "

@@ -33,6 +33,9 @@ def _env_config() -> dict[str, Any]:
     config["NO_AUTH"] = env.get("CONEDATA_NO_AUTH", "").lower() in ("1", "true", "yes")
     if env.get("CONEDATA_SECRET_FILE"):
         config["SECRET_FILE"] = env["CONEDATA_SECRET_FILE"]
+    for key in ("OVERLAP", "GOLD_RATE"):  # conedata serve --overlap F --gold-rate R
+        if env.get(f"CONEDATA_{key}"):
+            config[key] = float(env[f"CONEDATA_{key}"])
     if env.get("CONEDATA_CLAIM_TTL"):
         config["CLAIM_TTL"] = float(env["CONEDATA_CLAIM_TTL"])
     if env.get("CONEDATA_SECURE_COOKIES", "").lower() in ("1", "true", "yes"):
@@ -106,6 +109,13 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
                          daemon=True).start()
         app.extensions["claims"].start_housekeeping()
     app.extensions["index"] = AnnotationIndex(store)
+    from .tasks import DEFAULT_GOLD_RATE, DEFAULT_RETURN_GRACE, Tasks
+
+    app.extensions["tasks"] = Tasks(
+        app.extensions["claims"], app.extensions["index"],
+        return_grace=float(app.config.get("RETURN_GRACE", DEFAULT_RETURN_GRACE)),
+        overlap=float(app.config.get("OVERLAP", 0.0)),
+        gold_rate=float(app.config.get("GOLD_RATE", DEFAULT_GOLD_RATE)))
     app.extensions["stats"] = StatsLog(store, flush_at_exit=bool(app.config["STATS_AT_EXIT"]))
     app.extensions["users"] = auth.Users(app.config["USERS_FILE"])
 

@@ -14,6 +14,7 @@ from flask import Blueprint, Response, abort, current_app, jsonify, request
 from PIL import Image, UnidentifiedImageError
 
 from conedata.layout import IMAGES, annotation_key, crop_info_key, image_key, prediction_key
+from conedata.review import review_annotation
 from conedata.saving import (
     ClaimedByOther,
     Conflict,
@@ -38,6 +39,7 @@ from .claims import ClaimQueue, TooManyClaims, iso
 from .colors import guess_color
 from .errors import error_response, log
 from .index import AnnotationIndex
+from .tasks import Tasks
 
 bp = Blueprint("api", __name__, url_prefix="/api")
 
@@ -201,8 +203,10 @@ def next_crop() -> Any:
     images, store = _images(), get_store()
     warm = functools.partial(_warm, current_app._get_current_object(), images, store)  # type: ignore[attr-defined]
     for _ in range(5):
+        task = _tasks().next(labeler, exclude[:100])  # returned, gold and overlap crops first
         try:
-            claim = queue.next(labeler, exclude=set(exclude[:100]), prefetch=warm)
+            claim = task.claim if task else queue.next(labeler, exclude=set(exclude[:100]),
+                                                       prefetch=warm)
         except TooManyClaims as e:
             return error_response(429, str(e))
         if claim is None:
@@ -220,8 +224,13 @@ def next_crop() -> Any:
             "width": width,
             "height": height,
             "claim_expires_at": iso(claim.expires),
+            **(task.extra if task else {}),
         })
     return Response(status=204)
+
+
+def _tasks() -> Tasks:
+    return current_app.extensions["tasks"]  # type: ignore[no-any-return]
 
 
 def _warm(app: Any, images: ImageCache, store: Any, name: str) -> None:
@@ -369,9 +378,12 @@ def put_annotation(image: str) -> Any:
         except NotFound:
             abort(404, f"no crop {image_key(name)}")
         claim = _queue().held(name, labeler) or _queue().current(name)
-        saved = save_annotation(get_store(), name, body, labeler=labeler, role=role,
-                                precondition=precondition, size=size, claim=claim,
-                                source=lambda: _crop_info(name).source)
+        held_by_other = claim is not None and claim.live() and claim.labeler != labeler
+        routed = None if held_by_other else _tasks().route(name, body, labeler, precondition,
+                                                           size)  # a gold answer, a second labeling
+        saved = routed or save_annotation(get_store(), name, body, labeler=labeler, role=role,
+                                          precondition=precondition, size=size, claim=claim,
+                                          source=lambda: _crop_info(name).source)
     except ClaimedByOther as e:
         return error_response(e.status, e.message, claimed_by=e.extra["claimed_by"],
                               claim_expires_at=iso(e.extra["expires"]))
@@ -385,7 +397,10 @@ def put_annotation(image: str) -> Any:
         if ann.status == "labeled" else {"warnings": [], "score": None, "swap": False}
     mine = claim if claim is not None and claim.labeler == labeler else None
     seconds = _seconds(mine)
-    _after_save(name, ann, etag, mine, seconds, report["warnings"])
+    if routed is None:
+        _after_save(name, ann, etag, mine, seconds, report["warnings"])
+    elif mine is not None:
+        _queue().saved(name, mine)  # the crop's annotation is not this save: the index stays
     resp = jsonify({"annotation": ann.model_dump(mode="json"), "etag": etag,
                     "warnings": report["warnings"], "score": report["score"]})
     resp.status_code = 201 if saved.created else 200
@@ -412,6 +427,7 @@ def _after_save(name: str, ann: Any, etag: str, claim: Any, seconds: float | Non
                 warnings: list[dict[str, Any]]) -> None:
     """Release the claim and record the time; the save already stands if these fail."""
     _index().update(name, ann, etag, seconds, warnings)
+    _tasks().forget(name)
     if seconds is not None:
         current_app.extensions["stats"].record(image_key(name), ann.labeler, seconds, ann.status)
     try:
@@ -420,14 +436,41 @@ def _after_save(name: str, ann: Any, etag: str, claim: Any, seconds: float | Non
         log.warning("saved %s but could not release its claim: %s", name, e)
 
 
-def _flag(value: str | None) -> bool | None:
+def _flag(value: str | None, name: str = "warnings") -> bool | None:
     if value in (None, ""):
         return None
     if value.lower() in ("1", "true", "yes"):
         return True
     if value.lower() in ("0", "false", "no"):
         return False
-    abort(400, f"warnings must be 1 or 0, not {value!r}")
+    abort(400, f"{name} must be 1 or 0, not {value!r}")
+
+
+@bp.post("/reviews/<path:image>")
+@auth.login_required
+def post_review(image: str) -> Any:
+    """Accept or return a crop: `{"state", "note"}` with `If-Match: <the annotation's ETag>`."""
+    name = _name(image)
+    by, role = auth.current_user()
+    try:
+        saved = review_annotation(get_store(), name, json_body(), by=by, role=role,
+                                  if_match=request.headers.get("If-Match"))
+    except Conflict as e:
+        return _conflict(name, e.message)
+    except SaveRefused as e:
+        abort(e.status, e.message)
+    ann = saved.annotation
+    size = (ann.width, ann.height) if ann.width and ann.height else (None, None)
+    warnings = geom.report(list(ann.keypoints), list(ann.visibility), *size, ann.color)["warnings"] \
+        if ann.status == "labeled" else []
+    _index().update(name, ann, saved.etag, None, warnings)
+    resp = jsonify({"annotation": ann.model_dump(mode="json"), "etag": saved.etag})
+    resp.headers["ETag"] = _etag_header(saved.etag)
+    return resp
+
+
+REVIEW_FILTERS = ("accepted", "returned", "none")
+DISAGREE_PX = 3.0
 
 
 @bp.get("/annotations")
@@ -437,6 +480,14 @@ def list_annotations() -> Any:
     status = args.get("status") or None
     if status not in (None, "labeled", "rejected", "invalid"):
         abort(400, "status must be labeled, rejected or invalid")
+    review = args.get("review") or None
+    if review not in (None, *REVIEW_FILTERS):
+        abort(400, "review must be accepted, returned or none (not reviewed yet)")
+    # Crops whose two labelings, or whose label and a model's prediction, are more than
+    # DISAGREE_PX apart at some point (conedata.agreement).
+    disagree = _flag(args.get("disagreement"), "disagreement")
+    by_model = _flag(args.get("model"), "model")
+    apart = _agreement().disagreements()
     who = args.get("labeler") or None
     color = args.get("color") or None
     warned = _flag(args.get("warnings"))
@@ -462,6 +513,12 @@ def list_annotations() -> Any:
             continue
         if warned is not None and bool(rec.warnings) != warned:
             continue
+        if review is not None and (a is None or (a.review.state if a.review else "none") != review):
+            continue
+        if disagree is not None and (apart["overlap"].get(rec.name, 0) > DISAGREE_PX) != disagree:
+            continue
+        if by_model is not None and (apart["model"].get(rec.name, 0) > DISAGREE_PX) != by_model:
+            continue
         matched += 1
         if rec.name <= after:
             continue
@@ -476,9 +533,27 @@ def list_annotations() -> Any:
             "annotation": a.model_dump(mode="json") if a is not None else None,
             "error": rec.error,
             "warnings": rec.warnings,
+            "disagreement_px": apart["overlap"].get(rec.name),
+            "model_px": apart["model"].get(rec.name),
         })
     return jsonify({"items": items, "matched": matched, "next": more,
-                    "labelers": sorted(labelers)})
+                    "labelers": sorted(labelers), "has_predictions": bool(apart["model"])})
+
+
+@bp.get("/agreement")
+@auth.login_required
+def get_agreement() -> Any:
+    """Gold error and overlap disagreement per labeler and keypoint (conedata.agreement)."""
+    return jsonify(_agreement().get())
+
+
+def _agreement() -> Any:
+    cache = current_app.extensions.get("agreement")
+    if cache is None:
+        from .stats import AgreementCache
+
+        cache = current_app.extensions["agreement"] = AgreementCache(get_store())
+    return cache
 
 
 @bp.get("/progress")

@@ -86,3 +86,39 @@ def read_batch(store: Store, key: str) -> Iterator[tuple[str, str, float]]:
             yield str(r["image"]).rsplit("/", 1)[-1], str(r["labeler"]), float(r["seconds"])
         except (ValueError, KeyError, TypeError):
             continue
+
+
+class AgreementCache:
+    """`conedata.agreement.report` of the store, worked out at most every AGREEMENT_SECONDS."""
+
+    def __init__(self, store: Store) -> None:
+        self.store = store
+        self._lock = threading.Lock()
+        self._at = -AGREEMENT_SECONDS
+        self._data: dict[str, Any] = {}
+        self._crops_at = -AGREEMENT_SECONDS
+        self._crops: dict[str, dict[str, float]] = {}
+
+    def get(self) -> dict[str, Any]:
+        from conedata.agreement import report
+
+        with self._lock:  # one computation at a time; the others wait for its answer
+            if time.monotonic() - self._at >= AGREEMENT_SECONDS:
+                self._data = report(self.store)
+                self._at = time.monotonic()
+            return self._data
+
+
+    def disagreements(self) -> dict[str, dict[str, float]]:
+        """`conedata.agreement.disagreements`, as fresh as `get`."""
+        from conedata.agreement import disagreements
+
+        with self._lock:
+            if time.monotonic() - self._crops_at >= AGREEMENT_SECONDS:
+                self._crops = disagreements(self.store)
+                self._crops_at = time.monotonic()
+            return self._crops
+
+
+# It reads every gold and twice-labelled crop: fresh enough for a page that refreshes itself.
+AGREEMENT_SECONDS = 30.0

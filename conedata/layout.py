@@ -13,6 +13,7 @@ after the crop's file name (`<name>`, e.g. `synth_00001_0.jpg`):
     history/<name>/<version>     every replaced label version
     second/<name>.json           a second, independent labeling (for agreement)
     gold/<name>.json             a reference labeling (for labeler scores)
+    gold-answers/<name>/<labeler>.json  a labeler's answer on a gold crop (never the gold label)
 
 Every module asks this one for a prefix or a key; none spells a prefix out itself.
 """
@@ -29,9 +30,10 @@ PREDICTIONS = "predictions/"
 HISTORY = "history/"
 SECOND = "second/"
 GOLD = "gold/"
+GOLD_ANSWERS = "gold-answers/"
 
 PREFIXES: tuple[str, ...] = (IMAGES, ANNOTATIONS, CROPS, CLAIMS, STATS, INDEX, PREDICTIONS,
-                             HISTORY, SECOND, GOLD)
+                             HISTORY, SECOND, GOLD, GOLD_ANSWERS)
 # What a running app keeps for itself: meaningless in another store, so `copy` leaves it out.
 APP_STATE: tuple[str, ...] = (CLAIMS, INDEX)
 # A store is a conedata store when it holds at least one of these.
@@ -79,6 +81,11 @@ def second_key(image_name: str) -> str:
 def gold_key(image_name: str) -> str:
     """`gold/<image file name>.json`: the reference labeling of the crop."""
     return f"{GOLD}{crop_name(image_name)}{JSON}"
+
+
+def gold_answer_key(image_name: str, labeler: str) -> str:
+    """`gold-answers/<image file name>/<labeler>.json`: one labeler's answer on a gold crop."""
+    return f"{GOLD_ANSWERS}{crop_name(image_name)}/{labeler}{JSON}"
 
 
 def history_prefix(image_name: str) -> str:

@@ -63,6 +63,7 @@ class Data:
     images: list[Entry]  # what the contact sheet samples from (all outputs for a release)
     sizes: list[tuple[int, int]]  # original crop sizes
     notes: list[str] = field(default_factory=list)
+    agreement: dict[str, Any] | None = None  # conedata.agreement.report of a store
 
 
 def from_store(store: Store, *, salt: str = DEFAULT_SALT, ratios: Sequence[int] = (70, 20, 10),
@@ -377,6 +378,12 @@ def render(data: Data, *, seed: int = 0) -> str:
     else:
         parts.append("<section><h2>Worst geometry scores</h2><p>No labelled crop has a geometry "
                      "warning.</p></section>")
+    if data.agreement is not None:
+        from conedata.agreement import table
+
+        parts.append("<section><h2>Labeler precision</h2><p class='note'>Mean distance per "
+                     "keypoint against gold crops and between the two labelings of overlap crops."
+                     f"</p><pre>{html.escape(table(data.agreement))}</pre></section>")
     if data.notes:
         parts.append("<section><h2>Notes</h2><ul>" + "".join(
             f"<li>{html.escape(n)}</li>" for n in data.notes[:50]) + "</ul></section>")

@@ -14,7 +14,8 @@ from .schema import Annotation, SchemaError, parse_annotation
 from .storage import NotFound, PreconditionFailed, Store
 
 # Fields only the server writes; a client's values for them are ignored.
-SERVER_FIELDS = ("labeler", "updated_at", "revision", "width", "height", "image")
+SERVER_FIELDS = ("labeler", "updated_at", "revision", "width", "height", "image",
+                 "review", "edited_by", "edit_px")
 
 
 def iso(ts: datetime) -> str:
@@ -138,7 +139,12 @@ def save_annotation(store: Store, name: str, body: Mapping[str, Any], *, labeler
         elif src := source():
             fields["source"] = src
     width, height = size
-    fields.update(image=key, width=width, height=height, labeler=labeler,
+    # A reviewer's edit of another labeler's crop stays that labeler's work (review.edit_fields);
+    # any save clears the review, which was of the version it replaces.
+    from .review import edit_fields  # review builds on this module's refusals
+
+    fields.update(edit_fields(previous, fields, labeler, role, size))
+    fields.update(image=key, width=width, height=height,
                   updated_at=iso(now or datetime.now(UTC)),
                   revision=(previous.revision if previous else 0) + 1)
     ann = parse_annotation(fields)

@@ -78,6 +78,12 @@ REJECT_REASONS: tuple[str, ...] = (
     "other",
 )
 Status = Literal["labeled", "rejected"]
+ReviewState = Literal["accepted", "returned"]
+REVIEW_STATES: tuple[str, ...] = ("accepted", "returned")
+# A short note for the labeler, not an essay: the label page shows it above the crop.
+REVIEW_NOTE_MAX = 500
+# Fields the server writes on a review or a reviewer's edit; old files have none of them.
+REVIEW_FIELDS: tuple[str, ...] = ("review", "edited_by", "edit_px")
 
 # A click on the outer edge of a border pixel may land a hair outside [0, W]; half a pixel
 # is the most a careful labeler can be off without meaning a point outside the crop.
@@ -135,6 +141,23 @@ class Prelabel(BaseModel):
         return value
 
 
+class Review(BaseModel):
+    """A reviewer's verdict on the version it is stored in: accepted, or returned with a note."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    state: ReviewState
+    by: str = Field(min_length=1, max_length=100)
+    at: datetime
+    note: str | None = Field(default=None, max_length=REVIEW_NOTE_MAX)
+
+    @model_validator(mode="after")
+    def _returned_has_note(self) -> Review:
+        if self.state == "returned" and not (self.note or "").strip():
+            raise _fail("review_note", "a returned crop needs a note saying what to fix")
+        return self
+
+
 class Annotation(BaseModel):
     """One crop's annotation: six keypoints, or a rejection with a reason."""
 
@@ -154,6 +177,11 @@ class Annotation(BaseModel):
     updated_at: datetime | None = None
     revision: int = Field(default=0, ge=0, le=MAX_INT)
     prelabel: Prelabel | None = None
+    review: Review | None = None
+    # A reviewer's edit keeps `labeler` (whose work it is) and names the reviewer here, with how
+    # far each point moved from the version the reviewer replaced, in px (None: not comparable).
+    edited_by: str | None = Field(default=None, max_length=100)
+    edit_px: list[float | None] | None = None
 
     @model_validator(mode="before")
     @classmethod
@@ -245,9 +273,10 @@ class Annotation(BaseModel):
         return layout.crop_name(self.image) if self.image else None
 
     def to_json(self) -> bytes:
-        """The bytes stored in `annotations/<image>.json` (no `prelabel` key unless it has one)."""
-        skip = {"prelabel"} if self.prelabel is None else None
-        return self.model_dump_json(indent=2, exclude_none=False, exclude=skip).encode() + b"\n"
+        """The bytes stored in `annotations/<image>.json` (no `prelabel` or review keys unless set)."""
+        # Files without them stay byte for byte what they were before either existed.
+        unset = {k for k in ("prelabel", *REVIEW_FIELDS) if getattr(self, k) is None}
+        return self.model_dump_json(indent=2, exclude_none=False, exclude=unset).encode() + b"\n"
 
 
 def bounds_problems(
@@ -297,6 +326,7 @@ _OWN_TYPES = {
     "visibility_missing",
     "keypoint_bounds",
     "prelabel_corrections",
+    "review_note",
 }
 
 

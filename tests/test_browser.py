@@ -346,7 +346,8 @@ def test_conflict_dialog_keep_mine_and_take_theirs(browser: Any, server: LiveSer
         page.wait_for_selector("#conflict", state="hidden")
         if choice == "keep":
             ann = wait_saved(store, image, revision=rev + 2)
-            assert ann.status == "labeled" and ann.labeler == "masha"
+            # masha (a reviewer: no-auth users are) edits rita's crop: it stays rita's work.
+            assert ann.status == "labeled" and (ann.labeler, ann.edited_by) == ("rita", "masha")
             assert ann.keypoints[0][0] == pytest.approx(crop.keypoints[0][0] - 0.25)
         else:
             time.sleep(0.5)

@@ -82,7 +82,9 @@ def test_only_reviewers_edit_another_labelers_crop(local_store: Store) -> None:
         save(local_store, labeled(), who="bob", pre=Precondition(if_match=etag))
     assert e.value.status == 403
     got = save(local_store, labeled(), who="rev", role="reviewer", pre=Precondition(if_match=etag))
-    assert got.annotation.labeler == "rev" and got.annotation.revision == 2
+    # A reviewer's edit stays the labeler's work and names the reviewer as its editor.
+    assert (got.annotation.labeler, got.annotation.edited_by) == ("ann", "rev")
+    assert got.annotation.revision == 2 and got.annotation.edit_px == [0.0] * 6
 
 
 def test_a_live_claim_of_someone_else_refuses_and_an_expired_one_does_not(

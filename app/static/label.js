@@ -234,7 +234,7 @@ async function fill() {
       if (r.status === 204) { S.exhausted = true; break; }
       if (S.queue.some((c) => c.image === r.body.image) || (S.crop && S.crop.image === r.body.image)) break;
       S.exhausted = false;
-      S.queue.push(preload({ ...r.body, mode: "queue", etag: null }));
+      S.queue.push(preload({ ...r.body, mode: "queue", etag: r.body.etag || null }));
     }
   } catch (e) {
     if (e instanceof TypeError || (e.status >= 500)) setOffline(true);
@@ -253,7 +253,9 @@ async function nextCrop() {
     setTimeout(() => { if (!S.crop) nextCrop(); }, S.exhausted ? 20000 : 3000);
     return;
   }
-  await show(crop);
+  // A crop a reviewer returned comes with its points (and the note, shown by show()).
+  const a = crop.annotation;
+  await show(crop, a && a.status === "labeled" ? { points: pointsOf(a), color: a.color } : {});
   fill();
 }
 
@@ -291,6 +293,7 @@ async function show(crop, { points = null, color = null } = {}) {
   S.zoom = null;  // each crop opens fitted, whatever the last one was zoomed to
   S.color = (draft && draft.color) || color || crop.color || "unknown_cone";
   hideBanner();
+  showNote(crop);
   const img = $("crop");
   img.src = crop.url;
   try { await img.decode(); } catch { /* shown when it arrives */ }
@@ -337,6 +340,9 @@ async function openForEdit(image) {
     crop.etag = S.etags[image] || null;
   }
   if (ann && ann.invalid) ann = null;
+  crop.annotation = ann;
+  // A labeler may look at another labeler's crop but not change it: the server would refuse.
+  crop.readOnly = Boolean(S.role === "labeler" && ann && ann.labeler && ann.labeler !== S.me);
   await show(crop, { points: ann && ann.status === "labeled" ? pointsOf(ann) : null, color: ann && ann.color });
   if (ann && ann.status === "rejected") toast(`Rejected as ${prettyName(ann.reject_reason)}. Place points to label it instead.`);
 }
@@ -541,8 +547,25 @@ function place(i, x, y, v) {
   }
 }
 
+function readOnly() {
+  if (!S.crop || !S.crop.readOnly) return false;
+  toast(`Read only: ${S.crop.annotation.labeler} labelled this crop; only reviewers may edit it.`, "error");
+  return true;
+}
+
+function showNote(crop) {
+  const note = $("review-note");
+  const a = crop.annotation;
+  const lines = [];
+  if (a && a.review && a.review.state === "returned") lines.push(`Returned by ${a.review.by}: ${a.review.note}`);
+  if (crop.readOnly) lines.push(`Read only: labelled by ${a.labeler}; only reviewers may edit it.`);
+  note.replaceChildren(...lines.map((text) => el("div", { text })));
+  note.hidden = !lines.length;
+}
+
 function onPointerDown(e) {
   if (!S.crop || e.button !== 0 || !$("conflict").hidden || S.panning) return;
+  if (readOnly()) return;
   e.preventDefault();
   const grabbed = S.selected == null ? hit(e.clientX, e.clientY) : null;
   if (grabbed != null) {
@@ -735,6 +758,7 @@ function reject(reason) {
 }
 
 function commit(body) {
+  if (readOnly()) return;
   const crop = S.crop;
   crop.done = true;
   delete S.drafts[crop.image];
@@ -812,6 +836,7 @@ function redo() {
 }
 
 function nudge(dx, dy) {
+  if (readOnly()) return;
   const i = S.selected ?? S.lastTouched;
   if (i == null || !S.points[i] || S.points[i].v === 0) return;
   snapshot();
@@ -1033,6 +1058,7 @@ async function start() {
     session = await askName();
   }
   S.me = session.labeler;
+  S.role = session.role;
   if (!$("who")) $("pending").before(el("span", { class: "who", id: "who", text: S.me }));
   const overlay = $("overlay");
   overlay.addEventListener("pointerdown", onPointerDown);

@@ -1,5 +1,5 @@
 // The progress page: totals, per-labeler counts, reject rate and median time per crop.
-import { api, el, requireLabeler } from "./common.js";
+import { api, el, svgEl, requireLabeler } from "./common.js";
 
 const $ = (id) => document.getElementById(id);
 
@@ -37,8 +37,60 @@ async function load() {
   $("updated").textContent = `Updated ${new Date().toLocaleTimeString()} · refreshes every 10 s`;
 }
 
-requireLabeler().then((s) => {
+let tpl = null;
+
+function px(v) {
+  return v == null ? "–" : v.toFixed(2);
+}
+
+// A small bar per keypoint (its colour), on one scale for every row, so labelers compare at a glance.
+function bars(meanPx, scale) {
+  const w = 120, h = 28, bw = w / 6;
+  const svg = svgEl("svg", { width: w, height: h, viewBox: `0 0 ${w} ${h}`, class: "kp-bars" });
+  tpl.keypoints.forEach((kp, i) => {
+    const v = meanPx[kp];
+    const bh = v == null ? 0 : Math.max(1, (v / scale) * (h - 2));
+    const bar = svgEl("rect", { x: i * bw + 2, y: h - bh, width: bw - 4, height: bh, fill: tpl.keypoint_colors[i] });
+    bar.append(svgEl("title", {}));
+    bar.firstChild.textContent = `${kp}: ${px(v)} px`;
+    svg.append(bar);
+  });
+  return svg;
+}
+
+async function loadAgreement() {
+  let a;
+  try {
+    a = (await api("GET", "/api/agreement")).body;
+  } catch (e) {
+    $("agreement-note").textContent = `Could not load the precision figures: ${e.message}`;
+    return;
+  }
+  $("over-head").textContent = `Over ${a.threshold_px} px`;
+  const rows = [];
+  const all = [...Object.entries(a.gold).map(([w, f]) => [w, "gold", f]), ...Object.entries(a.overlap).map(([w, f]) => [w, "overlap", f])];
+  const scale = Math.max(1, ...all.flatMap(([, , f]) => a.keypoints.map((k) => f.mean_px[k] || 0)));
+  for (const [who, kind, f] of all) {
+    rows.push(el("tr", {},
+      el("td", {}, el("a", { href: `/review?labeler=${encodeURIComponent(who)}`, text: who })),
+      el("td", { text: kind }),
+      el("td", { class: "num", text: String(f.crops) }),
+      ...a.keypoints.map((k) => el("td", { class: "num", text: px(f.mean_px[k]) })),
+      el("td", { class: "num", text: px(f.mean_px.all) }),
+      el("td", { class: "num", text: f.mean_norm.all == null ? "–" : `${(f.mean_norm.all * 100).toFixed(1)} %` }),
+      el("td", { class: "num", text: f.over == null ? "–" : `${(f.over * 100).toFixed(0)} %` }),
+      el("td", {}, bars(f.mean_px, scale))));
+  }
+  const body = $("agreement").tBodies[0];
+  body.replaceChildren(...rows);
+  if (!rows.length) body.append(el("tr", {}, el("td", { colspan: 13, class: "hint", text: "No gold answers or twice-labelled crops yet (conedata gold add, conedata serve --overlap F)." })));
+}
+
+requireLabeler().then(async (s) => {
   if (!s) return;
+  tpl = (await api("GET", "/api/template")).body;
   load();
+  loadAgreement();
   setInterval(load, 10000);
+  setInterval(loadAgreement, 30000);
 });

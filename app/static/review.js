@@ -1,10 +1,13 @@
-// The review page: a grid of labelled crops with their points, filters, click to edit.
-import { api, requireLabeler, el, svgEl, drawCone, pointsOf, prettyName, CONE_COLORS } from "./common.js";
+// The review page: a grid of labelled crops (click to edit), or a queue of one big crop at a time
+// to accept (A), return with a note (R) or edit (E), arrows between crops.
+import { api, requireLabeler, el, svgEl, drawCone, pointsOf, prettyName, CONE_COLORS, HttpError } from "./common.js";
 
 const $ = (id) => document.getElementById(id);
 const form = $("filters");
-let tpl = null;
-let next = null;
+const FILTERS = ["labeler", "status", "review", "color", "warnings", "disagreement", "model"];
+const NOTE_MAX = 500;
+const R = { tpl: null, me: null, role: null, mode: "grid", next: null, items: [], pos: 0, more: null, busy: false };
+window.__review = R;
 
 function query(after) {
   const q = new URLSearchParams();
@@ -12,6 +15,27 @@ function query(after) {
   q.set("limit", "120");
   if (after) q.set("after", after);
   return q;
+}
+
+function pageQuery() {
+  const q = query();
+  q.delete("limit");
+  if (R.mode === "queue") q.set("mode", "queue");
+  return q;
+}
+
+function canReview() {
+  return R.role === "reviewer" || R.role === "admin";
+}
+
+function editUrl(item) {
+  return `/label?image=${encodeURIComponent(item.image)}`;
+}
+
+function reviewPill(a) {
+  if (!a || !a.review) return null;
+  const cls = a.review.state === "accepted" ? "pill ok" : "pill warn";
+  return el("span", { class: cls, text: a.review.state, title: a.review.note || "" });
 }
 
 function card(item) {
@@ -26,10 +50,10 @@ function card(item) {
   if (a && a.status === "labeled") {
     const svg = svgEl("svg", { viewBox: `0 0 ${w} ${h}`, preserveAspectRatio: "none" });
     const warned = new Set(item.warnings.flatMap((x) => x.points));
-    drawCone(svg, tpl, pointsOf(a), { px: s, radius: 2.5, warned });
+    drawCone(svg, R.tpl, pointsOf(a), { px: s, radius: 2.5, warned });
     inner.append(svg);
   }
-  const link = el("a", { class: `card ${a ? a.status : "invalid"}`, href: `/label?image=${encodeURIComponent(item.image)}`, title: item.warnings.map((x) => x.message).join("\n") });
+  const link = el("a", { class: `card ${a ? a.status : "invalid"}`, href: editUrl(item), title: item.warnings.map((x) => x.message).join("\n") });
   const sub = el("div", { class: "sub" });
   if (a) {
     const dot = el("span", { class: "sw" });
@@ -37,6 +61,8 @@ function card(item) {
     dot.style.color = CONE_COLORS[a.color] || "#777";
     sub.append(dot, el("span", { text: a.labeler || "?" }), el("span", { text: `r${a.revision}` }));
     if (a.status === "rejected") sub.append(el("span", { class: "pill rej", text: prettyName(a.reject_reason) }));
+    const pill = reviewPill(a);
+    if (pill) sub.append(pill);
   } else {
     sub.append(el("span", { class: "pill warn", text: "invalid file" }));
   }
@@ -45,37 +71,239 @@ function card(item) {
   return link;
 }
 
-async function load(append = false) {
-  const r = await api("GET", `/api/annotations?${query(append ? next : null)}`);
-  const grid = $("grid");
-  if (!append) grid.replaceChildren();
-  for (const item of r.body.items) grid.append(card(item));
-  next = r.body.next;
-  $("more").hidden = !next;
-  $("count").textContent = `${r.body.matched} crop${r.body.matched === 1 ? "" : "s"}`;
+function addLabelers(names) {
   const sel = form.elements.labeler;
   const have = new Set([...sel.options].map((o) => o.value));
-  for (const name of r.body.labelers) if (!have.has(name)) sel.append(el("option", { value: name, text: name }));
+  for (const name of names) if (!have.has(name)) sel.append(el("option", { value: name, text: name }));
+}
+
+async function fetchPage(after) {
+  const r = await api("GET", `/api/annotations?${query(after)}`);
+  $("count").textContent = `${r.body.matched} crop${r.body.matched === 1 ? "" : "s"}`;
+  addLabelers(r.body.labelers);
+  if (r.body.has_predictions || form.elements.model.value) $("model-filter").hidden = false;
+  return r.body;
+}
+
+async function loadGrid(append = false) {
+  const body = await fetchPage(append ? R.next : null);
+  const grid = $("grid");
+  if (!append) grid.replaceChildren();
+  for (const item of body.items) grid.append(card(item));
+  R.next = body.next;
+  $("more").hidden = !R.next;
+}
+
+// --- queue mode ------------------------------------------------------------------------------
+
+async function loadQueue() {
+  const body = await fetchPage(null);
+  R.items = body.items;
+  R.more = body.next;
+  R.pos = 0;
+  showItem();
+}
+
+async function moreQueue() {
+  if (!R.more) return false;
+  const body = await fetchPage(R.more);
+  R.items.push(...body.items);
+  R.more = body.next;
+  return body.items.length > 0;
+}
+
+function fact(label, value) {
+  return el("div", { class: "fact" }, el("span", { class: "k", text: label }), el("span", { class: "v", text: value }));
+}
+
+function showItem() {
+  const item = R.items[R.pos];
+  const inner = $("rq-inner");
+  inner.replaceChildren();
+  $("rq-empty").hidden = Boolean(item);
+  $("rq-actions").hidden = !item || !canReview();
+  $("rq-readonly").hidden = !item || canReview();
+  closeReturn();
+  if (!item) {
+    $("rq-name").textContent = "–";
+    $("rq-facts").replaceChildren();
+    $("rq-note").hidden = true;
+    $("rq-pos").textContent = "";
+    return;
+  }
+  const a = item.annotation;
+  const w = (a && a.width) || 64, h = (a && a.height) || 64;
+  const stage = $("rq-stage");
+  const fit = Math.min((stage.clientWidth - 32) / w, (stage.clientHeight - 32) / h);
+  const s = fit >= 1 ? Math.floor(fit) : fit;
+  const img = el("img", { src: item.url, width: Math.round(w * s), height: Math.round(h * s), alt: item.name });
+  img.style.imageRendering = "pixelated";
+  inner.append(img);
+  if (a && a.status === "labeled") {
+    const svg = svgEl("svg", { viewBox: `0 0 ${w} ${h}`, preserveAspectRatio: "none" });
+    drawCone(svg, R.tpl, pointsOf(a), { px: s, radius: 5, warned: new Set(item.warnings.flatMap((x) => x.points)) });
+    inner.append(svg);
+  }
+  $("rq-name").textContent = item.name;
+  const facts = [];
+  if (a) {
+    facts.push(fact("labeler", a.labeler || "?"), fact("status", a.status === "rejected" ? `rejected: ${prettyName(a.reject_reason)}` : "labelled"),
+      fact("colour", prettyName(a.color || "unknown_cone")), fact("revision", `r${a.revision}`),
+      fact("review", a.review ? `${a.review.state} by ${a.review.by}` : "not reviewed"));
+    if (a.edited_by) facts.push(fact("edited by", a.edited_by));
+  } else {
+    facts.push(fact("file", "invalid: edit it on the label page"));
+  }
+  if (item.disagreement_px != null) facts.push(fact("second labeling", `${item.disagreement_px.toFixed(2)} px apart`));
+  if (item.model_px != null) facts.push(fact("model", `${item.model_px.toFixed(2)} px away`));
+  for (const warn of item.warnings) facts.push(el("div", { class: "fact warn", text: warn.message }));
+  $("rq-facts").replaceChildren(...facts);
+  const note = $("rq-note");
+  note.hidden = !(a && a.review && a.review.note);
+  if (!note.hidden) note.replaceChildren(el("div", { text: `Note from ${a.review.by}: ${a.review.note}` }));
+  $("rq-pos").textContent = `${R.pos + 1} of ${R.items.length}${R.more ? "+" : ""}`;
+  const next = R.items[R.pos + 1];
+  if (next) new Image().src = next.url;  // the next crop is ready when A is pressed
+}
+
+function toast(text, kind = "") {
+  const t = $("toast");
+  t.textContent = text;
+  t.className = `toast ${kind}`;
+  t.hidden = false;
+  clearTimeout(toast.timer);
+  toast.timer = setTimeout(() => { t.hidden = true; }, kind === "error" ? 8000 : 2500);
+}
+
+async function move(step) {
+  const to = R.pos + step;
+  if (to < 0) return;
+  if (to >= R.items.length && !(await moreQueue())) {
+    R.pos = R.items.length;  // past the end: nothing left with these filters
+    showItem();
+    return;
+  }
+  R.pos = to;
+  showItem();
+}
+
+async function review(state, note = null) {
+  const item = R.items[R.pos];
+  if (!item || R.busy) return;
+  if (!canReview()) { toast("Only reviewers accept or return crops.", "error"); return; }
+  R.busy = true;
+  try {
+    const r = await api("POST", `/api/reviews/${item.image}`, { json: { state, note }, headers: { "If-Match": `"${item.etag}"` } });
+    item.annotation = r.body.annotation;
+    item.etag = r.body.etag;
+    toast(state === "accepted" ? `Accepted ${item.name}` : `Returned ${item.name} to ${item.annotation.labeler}`, "ok");
+    await move(1);
+  } catch (e) {
+    if (e instanceof HttpError && e.status === 412 && e.body) {
+      item.annotation = e.body.current;
+      item.etag = e.body.etag;
+      showItem();
+      toast(`${item.name} changed since it was shown: this is the current version, review it again.`, "error");
+    } else {
+      toast(`Not saved: ${e.message}`, "error");
+    }
+  } finally {
+    R.busy = false;
+  }
+}
+
+function openReturn() {
+  if (!R.items[R.pos] || !canReview()) return;
+  $("rq-return-form").hidden = false;
+  $("rq-note-input").value = "";
+  noteLeft();
+  $("rq-note-input").focus();
+}
+
+function closeReturn() {
+  $("rq-return-form").hidden = true;
+}
+
+function noteLeft() {
+  $("rq-note-left").textContent = `${NOTE_MAX - $("rq-note-input").value.length} left`;
+}
+
+function submitReturn() {
+  const note = $("rq-note-input").value.trim();
+  if (!note) { toast("Say what to fix: a return needs a note.", "error"); return; }
+  closeReturn();
+  review("returned", note);
+}
+
+function edit() {
+  const item = R.items[R.pos];
+  if (item) location.href = editUrl(item);
+}
+
+function onKey(e) {
+  if (R.mode !== "queue" || e.ctrlKey || e.metaKey || e.altKey) return;
+  if (!$("rq-return-form").hidden) {
+    if (e.key === "Escape") { e.preventDefault(); closeReturn(); }
+    else if (e.key === "Enter" && !e.shiftKey) { e.preventDefault(); submitReturn(); }
+    return;
+  }
+  if (e.target.closest && e.target.closest("select, input, textarea")) return;
+  const k = e.key.toLowerCase();
+  if (k === "a") { e.preventDefault(); review("accepted"); }
+  else if (k === "r") { e.preventDefault(); openReturn(); }
+  else if (k === "e") { e.preventDefault(); edit(); }
+  else if (e.key === "ArrowRight") { e.preventDefault(); move(1); }
+  else if (e.key === "ArrowLeft") { e.preventDefault(); move(-1); }
+}
+
+// --- modes and start ---------------------------------------------------------------------------
+
+function setMode(mode) {
+  R.mode = mode;
+  document.body.classList.toggle("review-queue", mode === "queue");
+  $("grid").hidden = mode === "queue";
+  $("more").parentElement.hidden = mode === "queue";
+  $("rq").hidden = mode !== "queue";
+  $("mode-grid").classList.toggle("active", mode === "grid");
+  $("mode-queue").classList.toggle("active", mode === "queue");
+  if (mode === "queue" && !new URLSearchParams(location.search).has("review") && !form.elements.review.value) {
+    form.elements.review.value = "none";  // the queue is of crops nobody reviewed yet
+  }
+  history.replaceState(null, "", `?${pageQuery()}`);
+  return mode === "queue" ? loadQueue() : loadGrid();
 }
 
 async function start() {
-  if (!(await requireLabeler())) return;
-  tpl = (await api("GET", "/api/template")).body;
+  const session = await requireLabeler();
+  if (!session) return;
+  R.me = session.labeler;
+  R.role = session.role;
+  R.tpl = (await api("GET", "/api/template")).body;
   const colors = form.elements.color;
-  for (const c of tpl.cone_colors) colors.append(el("option", { value: c, text: prettyName(c) }));
+  for (const c of R.tpl.cone_colors) colors.append(el("option", { value: c, text: prettyName(c) }));
   const params = new URLSearchParams(location.search);
-  for (const k of ["labeler", "status", "color", "warnings"]) {
+  for (const k of FILTERS) {
     if (params.get(k)) {
-      if (k === "labeler") form.elements.labeler.append(el("option", { value: params.get(k), text: params.get(k) }));
+      if (k === "labeler") addLabelers([params.get(k)]);
       form.elements[k].value = params.get(k);
     }
   }
   form.addEventListener("change", () => {
-    history.replaceState(null, "", `?${query()}`);
-    load();
+    history.replaceState(null, "", `?${pageQuery()}`);
+    if (R.mode === "queue") loadQueue(); else loadGrid();
   });
-  $("more").addEventListener("click", () => load(true));
-  await load();
+  $("more").addEventListener("click", () => loadGrid(true));
+  $("mode-grid").addEventListener("click", () => setMode("grid"));
+  $("mode-queue").addEventListener("click", () => setMode("queue"));
+  $("rq-accept").addEventListener("click", () => review("accepted"));
+  $("rq-return").addEventListener("click", openReturn);
+  $("rq-edit").addEventListener("click", edit);
+  $("rq-return-cancel").addEventListener("click", closeReturn);
+  $("rq-note-input").addEventListener("input", noteLeft);
+  $("rq-return-form").addEventListener("submit", (e) => { e.preventDefault(); submitReturn(); });
+  document.addEventListener("keydown", onKey);
+  window.addEventListener("resize", () => { if (R.mode === "queue") showItem(); });
+  await setMode(params.get("mode") === "queue" ? "queue" : "grid");
 }
 
 start();

@@ -1,0 +1,128 @@
+"""Review states: a reviewer accepts or returns a labelled crop; a reviewer's edit stays the labeler's.
+
+The review is part of the annotation file (`review: {state, by, at, note}`), written like a save:
+the version it replaces is kept in history, and the write is conditional on the ETag the reviewer
+saw. Flask-free: the API view parses the request, calls `review_annotation` and answers.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from datetime import UTC, datetime
+from typing import Any
+
+from . import history, metrics
+from .layout import annotation_key, image_key
+from .saving import Conflict, PreconditionRequired, Saved, SaveRefused, iso
+from .schema import (
+    REVIEW_NOTE_MAX,
+    REVIEW_STATES,
+    Annotation,
+    SchemaError,
+    parse_annotation,
+)
+from .storage import NotFound, PreconditionFailed, Store
+
+REVIEWER_ROLES = ("reviewer", "admin")
+
+
+class NotReviewer(SaveRefused):
+    status = 403
+
+
+class BadReview(SaveRefused):
+    status = 400
+
+
+class NothingToReview(SaveRefused):
+    status = 404
+
+
+class InvalidFile(SaveRefused):
+    """The stored file is not a valid annotation: edit it first."""
+
+    status = 409
+
+
+def moved_px(before: Annotation, after: Mapping[str, Any],
+             size: tuple[int, int]) -> list[float | None] | None:
+    """How far each point of `after` is from `before`'s, in px (None where either has no point)."""
+    points, vis = after.get("keypoints"), after.get("visibility")
+    if before.keypoints is None or before.visibility is None or points is None or vis is None:
+        return None
+    try:
+        got = metrics.compare([points], [before.keypoints], [before.visibility], size,
+                              found_visibility=[vis])
+    except ValueError:  # no point placed in both, or a body the schema will refuse anyway
+        return None
+    return [None if math.isnan(d) else round(float(d), 3) for d in got.distances[0]]
+
+
+def edit_fields(previous: Annotation | None, body: Mapping[str, Any], user: str, role: str,
+                size: tuple[int, int]) -> dict[str, Any]:
+    """The `labeler`, `edited_by` and `edit_px` of a save by `user` replacing `previous`.
+
+    A reviewer saving another labeler's crop is recorded as its editor; the labeler keeps the
+    name (and the crop in their figures). The labeler's own saves clear both edit fields.
+    """
+    if (previous is not None and previous.labeler and previous.labeler != user
+            and role in REVIEWER_ROLES):
+        return {"labeler": previous.labeler, "edited_by": user,
+                "edit_px": moved_px(previous, body, size), "review": None}
+    return {"labeler": user, "edited_by": None, "edit_px": None, "review": None}
+
+
+def parse_request(body: Any) -> tuple[str, str | None]:
+    """`{"state": "accepted" | "returned", "note": "..."}` -> (state, note); BadReview if not."""
+    if not isinstance(body, dict):
+        raise BadReview("send a JSON object: {\"state\": \"accepted\" | \"returned\", \"note\": \"...\"}")
+    state, note = body.get("state"), body.get("note")
+    if state not in REVIEW_STATES:
+        raise BadReview(f"state must be 'accepted' or 'returned', not {state!r}")
+    if note is not None and not isinstance(note, str):
+        raise BadReview("note must be a string")
+    note = (note or "").strip() or None
+    if state == "returned" and note is None:
+        raise BadReview("a return needs a note saying what to fix")
+    if note is not None and len(note) > REVIEW_NOTE_MAX:
+        raise BadReview(f"the note has {len(note)} characters; at most {REVIEW_NOTE_MAX}")
+    return state, note
+
+
+def review_annotation(store: Store, name: str, body: Any, *, by: str, role: str,
+                      if_match: str | None, now: datetime | None = None) -> Saved:
+    """Record `by`'s review of crop `name`'s annotation, on the version whose ETag (an If-Match
+    header's value, quoted or not) is `if_match`.
+
+    Raises NotReviewer (a labeler), BadReview (state or note), PreconditionRequired (no ETag),
+    NothingToReview (no annotation), InvalidFile, or Conflict (it changed since it was shown).
+    """
+    if role not in REVIEWER_ROLES:
+        raise NotReviewer(f"only reviewers may accept or return crops; {by} is a {role}")
+    state, note = parse_request(body)
+    if_match = (if_match or "").strip().removeprefix("W/").strip('"') or None
+    if not if_match:
+        raise PreconditionRequired("send If-Match: <the annotation's ETag> as you saw it")
+    key = annotation_key(name)
+    try:
+        data, etag = store.get(key)
+    except NotFound:
+        raise NothingToReview(f"no annotation for {image_key(name)} to review") from None
+    if etag != if_match:
+        raise Conflict(f"{image_key(name)} changed since you loaded it")
+    try:
+        current = parse_annotation(data)
+    except SchemaError as e:
+        raise InvalidFile(f"{key} is not a valid annotation ({e}); edit it first") from None
+    fields = current.model_dump(mode="json")
+    fields.update(review={"state": state, "by": by, "at": iso(now or datetime.now(UTC)),
+                          "note": note},
+                  revision=current.revision + 1)
+    reviewed = parse_annotation(fields)
+    history.keep(store, name, data)
+    try:
+        new_etag = store.put(key, reviewed.to_json(), if_match=etag)
+    except PreconditionFailed:
+        raise Conflict(f"{image_key(name)} changed while saving the review") from None
+    return Saved(reviewed, new_etag, False, current)

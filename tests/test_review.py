@@ -1,0 +1,224 @@
+"""Review states through the API: accept, return with a note, conflicts, roles, the returned crop's
+way back to its labeler, and a reviewer's edit that keeps the labeler's name."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+from pipeline_data import annotation, good_store, put_crop
+
+from app import create_app
+from app.auth import add_user
+from conedata import history, synth
+from conedata.layout import annotation_key, image_key
+from conedata.schema import REVIEW_NOTE_MAX, parse_annotation
+from conedata.storage import LocalStore, Store
+
+SECRET = "test-secret-key-0123456789abcdef"
+
+
+class User:
+    """A test client logged in with a password (roles come from the users file)."""
+
+    def __init__(self, app: Any, name: str) -> None:
+        self.name = name
+        self.c = app.test_client()
+        token = self.c.get("/api/session").json["csrf_token"]
+        r = self.c.post("/api/session", json={"labeler": name, "password": f"{name}-password"},
+                        headers={"X-CSRF-Token": token})
+        assert r.status_code == 200, r.json
+        self.token = r.json["csrf_token"]
+
+    def h(self, **more: str) -> dict[str, str]:
+        return {"X-CSRF-Token": self.token, **more}
+
+    def get(self, image: str) -> Any:
+        return self.c.get(f"/api/annotations/{image}")
+
+    def review(self, image: str, body: Any, etag: str | None) -> Any:
+        headers = self.h(**({"If-Match": etag} if etag else {}))
+        return self.c.post(f"/api/reviews/{image}", data=json.dumps(body),
+                           content_type="application/json", headers=headers)
+
+    def put(self, image: str, body: dict[str, Any], **headers: str) -> Any:
+        return self.c.put(f"/api/annotations/{image}", data=json.dumps(body),
+                          content_type="application/json", headers=self.h(**headers))
+
+    def next(self, exclude: list[str] | None = None) -> Any:
+        return self.c.post("/api/next", json={"exclude": exclude or []}, headers=self.h())
+
+
+@pytest.fixture(params=["local_store", "moto_store"])
+def review_store(request: pytest.FixtureRequest) -> Store:
+    return request.getfixturevalue(request.param)
+
+
+@pytest.fixture
+def labelled(review_store: Store) -> list[synth.SynthCrop]:
+    """Three crops labelled by lara, one by lena, and one left to label."""
+    crops = list(synth.generate(5, seed=11))
+    for i, c in enumerate(crops[:4]):
+        put_crop(review_store, c, labeler="lena" if i == 3 else "lara", revision=1)
+    review_store.put(image_key(crops[4].name), crops[4].data)
+    return crops
+
+
+@pytest.fixture
+def app(review_store: Store, labelled: Any, tmp_path: Path) -> Any:
+    users = tmp_path / "users.json"
+    for name, role in (("lara", "labeler"), ("lena", "labeler"), ("rita", "reviewer")):
+        add_user(users, name, f"{name}-password", role)
+    return create_app({"TESTING": True, "STORE": review_store, "USERS_FILE": str(users),
+                       "SECRET_KEY": SECRET})
+
+
+def image(crop: synth.SynthCrop) -> str:
+    return image_key(crop.name)
+
+
+def test_accept_keeps_the_labeler_and_answers_with_the_new_etag(app, review_store, labelled) -> None:
+    rita = User(app, "rita")
+    crop = labelled[0]
+    shown = rita.get(image(crop))
+    before = review_store.get(annotation_key(crop.name))[0]
+    r = rita.review(image(crop), {"state": "accepted"}, shown.headers["ETag"])
+    assert r.status_code == 200, r.json
+    assert r.headers["ETag"] == f'"{r.json["etag"]}"' != shown.headers["ETag"]
+    now = rita.get(image(crop))
+    assert now.headers["ETag"] == r.headers["ETag"]
+    got = now.json
+    assert got["labeler"] == "lara" and got["revision"] == 2
+    assert got["review"]["state"] == "accepted" and got["review"]["by"] == "rita"
+    assert got["review"]["note"] is None and got["keypoints"] == shown.json["keypoints"]
+    assert review_store.get(history.history_key(crop.name, 1))[0] == before
+
+
+def test_a_return_needs_a_note_of_bounded_size(app, labelled) -> None:
+    rita = User(app, "rita")
+    crop = labelled[0]
+    etag = rita.get(image(crop)).headers["ETag"]
+    for body, words in (({"state": "returned"}, "needs a note"),
+                        ({"state": "returned", "note": "   "}, "needs a note"),
+                        ({"state": "returned", "note": "x" * (REVIEW_NOTE_MAX + 1)},
+                         f"at most {REVIEW_NOTE_MAX}"),
+                        ({"state": "maybe"}, "state must be"),
+                        (["accepted"], "JSON object")):
+        r = rita.review(image(crop), body, etag)
+        assert r.status_code == 400 and words in r.json["message"], (body, r.json)
+    assert rita.get(image(crop)).headers["ETag"] == etag  # nothing was written
+    r = rita.review(image(crop), {"state": "returned", "note": "x" * REVIEW_NOTE_MAX}, etag)
+    assert r.status_code == 200
+
+
+def test_a_stale_etag_gets_412_with_the_current_version(app, labelled) -> None:
+    rita = User(app, "rita")
+    crop = labelled[1]
+    old = rita.get(image(crop)).headers["ETag"]
+    first = rita.review(image(crop), {"state": "returned", "note": "stripe top too high"}, old)
+    assert first.status_code == 200
+    r = rita.review(image(crop), {"state": "accepted"}, old)
+    assert r.status_code == 412
+    assert r.json["current"]["review"]["note"] == "stripe top too high"
+    assert r.headers["ETag"] == first.headers["ETag"] == f'"{r.json["etag"]}"'
+    assert rita.review(image(crop), {"state": "accepted"}, None).status_code == 428
+    assert rita.review("cone_img/nothing.jpg", {"state": "accepted"}, old).status_code == 404
+
+
+def test_a_labeler_may_not_review(app, labelled) -> None:
+    lara = User(app, "lara")
+    crop = labelled[0]
+    etag = lara.get(image(crop)).headers["ETag"]
+    r = lara.review(image(crop), {"state": "accepted"}, etag)
+    assert r.status_code == 403 and "only reviewers" in r.json["message"]
+    assert lara.get(image(crop)).json.get("review") is None
+
+
+def test_review_filter_lists_by_state(app, labelled) -> None:
+    rita = User(app, "rita")
+    a, b = labelled[0], labelled[1]
+    rita.review(image(a), {"state": "accepted"}, rita.get(image(a)).headers["ETag"])
+    rita.review(image(b), {"state": "returned", "note": "L/R swapped"},
+                rita.get(image(b)).headers["ETag"])
+
+    def names(q: str) -> set[str]:
+        r = rita.c.get(f"/api/annotations?review={q}")
+        assert r.status_code == 200, r.json
+        return {i["name"] for i in r.json["items"]}
+
+    assert names("accepted") == {a.name} and names("returned") == {b.name}
+    assert names("none") == {labelled[2].name, labelled[3].name}
+    assert rita.c.get("/api/annotations?review=later").status_code == 400
+
+
+def test_a_returned_crop_goes_back_to_its_labeler_with_note_and_points(app, labelled) -> None:
+    rita, lara, lena = User(app, "rita"), User(app, "lara"), User(app, "lena")
+    crop = labelled[2]
+    rita.review(image(crop), {"state": "returned", "note": "base_right is off the cone"},
+                rita.get(image(crop)).headers["ETag"])
+    other = lena.next()  # not hers: she gets the unlabelled crop, not the returned one
+    assert other.status_code == 200 and other.json["image"] == image(labelled[4])
+    assert "returned" not in other.json
+    got = lara.next()
+    assert got.status_code == 200 and got.json["image"] == image(crop)
+    assert got.json["returned"]["note"] == "base_right is off the cone"
+    assert got.json["annotation"]["keypoints"] == annotation(crop)["keypoints"]
+    fixed = dict(annotation(crop))
+    fixed["keypoints"][5] = [fixed["keypoints"][5][0] - 1.5, fixed["keypoints"][5][1]]
+    body = {k: fixed[k] for k in ("status", "keypoints", "visibility", "color")}
+    saved = lara.put(image(crop), body, **{"If-Match": f'"{got.json["etag"]}"'})
+    assert saved.status_code == 200, saved.json
+    assert saved.json["annotation"]["review"] is None and saved.json["annotation"]["labeler"] == "lara"
+    assert lara.next().status_code == 204  # fixed: not returned again (lena holds the last crop)
+    r = rita.review(image(crop), {"state": "accepted"}, saved.headers["ETag"])
+    assert r.status_code == 200 and r.json["annotation"]["review"]["state"] == "accepted"
+
+
+def test_after_the_grace_anyone_may_fix_a_returned_crop(review_store, labelled, tmp_path) -> None:
+    users = tmp_path / "u.json"
+    for name, role in (("lara", "labeler"), ("lena", "labeler"), ("rita", "reviewer")):
+        add_user(users, name, f"{name}-password", role)
+    app = create_app({"TESTING": True, "STORE": review_store, "USERS_FILE": str(users),
+                      "SECRET_KEY": SECRET, "RETURN_GRACE": 0.0})
+    rita, lena = User(app, "rita"), User(app, "lena")
+    crop = labelled[0]
+    rita.review(image(crop), {"state": "returned", "note": "redo"}, rita.get(image(crop)).headers["ETag"])
+    assert lena.next().json["image"] == image(crop)
+
+
+def test_a_reviewers_edit_keeps_the_labelers_name(app, labelled, review_store) -> None:
+    rita, lara = User(app, "rita"), User(app, "lara")
+    crop = labelled[0]
+    shown = rita.get(image(crop))
+    body = {k: shown.json[k] for k in ("status", "keypoints", "visibility", "color")}
+    body["keypoints"][1] = [body["keypoints"][1][0] + 3.0, body["keypoints"][1][1] + 4.0]
+    r = rita.put(image(crop), body, **{"If-Match": shown.headers["ETag"]})
+    assert r.status_code == 200, r.json
+    ann = parse_annotation(review_store.get(annotation_key(crop.name))[0])
+    assert ann.labeler == "lara" and ann.edited_by == "rita"
+    assert ann.edit_px == [0.0, 5.0, 0.0, 0.0, 0.0, 0.0]
+    progress = rita.c.get("/api/progress").json
+    assert {row["labeler"] for row in progress["labelers"]} == {"lara", "lena"}
+    # The labeler cannot edit another labeler's crop: a clear 403, and the file is unchanged.
+    other = labelled[3]
+    seen = lara.get(image(other))
+    r = lara.put(image(other), {k: seen.json[k] for k in ("status", "keypoints", "visibility",
+                                                            "color")},
+                 **{"If-Match": seen.headers["ETag"]})
+    assert r.status_code == 403 and "only reviewers may edit" in r.json["message"]
+    # ...and lara's own save of her crop clears the edit fields.
+    mine = lara.get(image(crop))
+    r = lara.put(image(crop), body, **{"If-Match": mine.headers["ETag"]})
+    assert r.status_code == 200 and r.json["annotation"]["edited_by"] is None
+
+
+def test_old_files_load_and_keep_their_bytes(local_store: LocalStore) -> None:
+    crop = good_store(local_store, 1)[0]
+    data = local_store.get(annotation_key(crop.name))[0]
+    ann = parse_annotation(data)
+    assert ann.review is None and ann.edited_by is None and ann.edit_px is None
+    assert ann.to_json() == data and b"review" not in data
+    legacy = parse_annotation({"keypoints": annotation(crop)["keypoints"]})
+    assert legacy.review is None and b"review" not in legacy.to_json()
