@@ -98,11 +98,11 @@ def schema() -> None:
 @clear_errors
 def validate(store_url: str, endpoint_url: str | None, json_path: str | None, strict: bool) -> None:
     """Read every annotation and image; report problems by reason."""
-    from conedata import filters
+    from conedata import validate as checks
     from conedata.storage import open_store
 
-    rep = filters.validate(open_store(store_url, endpoint_url, existing=True), progress=True)
-    click.echo(filters.format_table(rep))
+    rep = checks.validate(open_store(store_url, endpoint_url, existing=True), progress=True)
+    click.echo(checks.format_table(rep))
     if json_path:
         with open(json_path, "w") as f:
             json.dump(rep, f, indent=2)

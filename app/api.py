@@ -90,8 +90,7 @@ class ImageCache:
             if hit is not None:
                 self._bytes.move_to_end(key)
                 return hit
-        # The bytes only, by the store's cheapest path (on SeaweedFS a plain signed GET at less
-        # than half boto3's CPU); the ETag is the MD5 S3 would give, the same in every process.
+        # The bytes only; the ETag is the MD5 S3 would give, the same in every process.
         data = store.read(key)
         etag = md5_etag(data)
         with self._lock:

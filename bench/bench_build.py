@@ -238,7 +238,7 @@ def bench_unlabelled(count: int, labelled: int) -> None:
 
 
 def bench_s3(count: int) -> None:
-    from conedata.filters import bounded_map
+    from conedata.pool import bounded_map
     from conedata.storage import s3_client
     from s3servers import CREDENTIALS, seaweedfs
 

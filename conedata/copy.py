@@ -19,7 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from conedata import history, layout
-from conedata.filters import bounded_map
+from conedata.pool import bounded_map
 from conedata.schema import SchemaError, parse_annotation
 from conedata.storage import Entry, LocalStore, NotFound, PreconditionFailed, Store, StoreError
 

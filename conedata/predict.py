@@ -136,10 +136,10 @@ class PredictSummary:
 
 def prepare(data: bytes, key: str, size: int) -> tuple[np.ndarray, int, int] | str:
     """(RGB S x S image, W, H) of a crop's bytes, decoded and resized as the build does; or why not."""
-    from conedata import augment, filters
+    from conedata import augment, validate
 
-    img = filters.decode(key, data)
-    if isinstance(img, filters.Problem):
+    img = validate.decode(key, data)
+    if isinstance(img, validate.Problem):
         return f"{key}: {img.reason}"
     height, width = img.shape[:2]
     small = augment.resize_image(img, size, size)

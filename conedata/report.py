@@ -23,7 +23,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from conedata import filters, geometry, layout
+from conedata import geometry, layout, pool, validate
 from conedata.schema import CONE_COLORS, KEYPOINT_COLORS, KEYPOINT_NAMES, SKELETON
 from conedata.split import DEFAULT_SALT, SPLITS, assign, group_of
 from conedata.storage import Store, StoreError
@@ -67,12 +67,12 @@ class Data:
 
 
 def from_store(store: Store, *, salt: str = DEFAULT_SALT, ratios: Sequence[int] = (70, 20, 10),
-               threads: int = filters.THREADS) -> Data:
+               threads: int = pool.THREADS) -> Data:
     """Every crop of a store as a build would see it: a labelled crop that the build leaves out
     (undecodable image, wrong size, duplicate...) is counted as dropped, with its reason, so
     this runs validate's full check (every image is read)."""
-    lst = filters.listing(store)
-    dropped = build_errors(filters.validate(store, threads=threads))
+    lst = validate.listing(store)
+    dropped = build_errors(validate.validate(store, threads=threads))
     keys = [layout.annotation_key(n) for n in lst.annotated]
     entries = []
 
@@ -85,10 +85,10 @@ def from_store(store: Store, *, salt: str = DEFAULT_SALT, ratios: Sequence[int] 
         except StoreError as e:  # shown as a problem, the report still renders
             return e
 
-    datas = filters.bounded_map(read, keys, threads)
+    datas = pool.bounded_map(read, keys, threads)
     for name, data in zip(lst.annotated, datas, strict=True):
-        ann = filters.parse(layout.annotation_key(name), data) if isinstance(data, bytes) else None
-        if ann is None or isinstance(ann, filters.Problem):
+        ann = validate.parse(layout.annotation_key(name), data) if isinstance(data, bytes) else None
+        if ann is None or isinstance(ann, validate.Problem):
             entries.append(Entry(name, "-", "invalid", reason=getattr(ann, "reason", "unreadable")))
             continue
         split = assign(group_of(name, ann.source), salt, ratios)
@@ -269,10 +269,10 @@ def draw(e: Entry, tile: int = TILE) -> str | None:
     if e.load is None:
         return None
     try:
-        img = filters.decode(e.name, e.load())
+        img = validate.decode(e.name, e.load())
     except Exception:
         return None
-    if isinstance(img, filters.Problem):
+    if isinstance(img, validate.Problem):
         return None
     h, w = img.shape[:2]
     s = tile / max(w, h)

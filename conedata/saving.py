@@ -121,6 +121,9 @@ def save_annotation(store: Store, name: str, body: Mapping[str, Any], *, labeler
         except NotFound:
             raise Conflict(f"{key} has no annotation to update") from None
         if precondition.if_match != cur_etag:
+            again = _saved_before(store, name, body, labeler, precondition, size, cur_bytes, cur_etag)
+            if again is not None:
+                return again
             raise Conflict(f"{key} changed since you loaded it")
         try:
             previous = parse_annotation(cur_bytes)
@@ -154,6 +157,47 @@ def save_annotation(store: Store, name: str, body: Mapping[str, Any], *, labeler
         etag = store.put(annotation_key(name), ann.to_json(),
                          if_match=cur_etag, if_none_match=precondition.create)
     except PreconditionFailed:
+        if precondition.create:
+            try:
+                again = _saved_before(store, name, body, labeler, precondition, size,
+                                      *store.get(annotation_key(name)))
+            except NotFound:
+                again = None
+            if again is not None:
+                return again
         raise Conflict(f"{key} was saved by someone else meanwhile" if precondition.create
                        else f"{key} changed while saving") from None
     return Saved(ann, etag, precondition.create, previous)
+
+
+def _saved_before(store: Store, name: str, body: Mapping[str, Any], labeler: str,
+                  precondition: Precondition, size: tuple[int, int], cur_bytes: bytes,
+                  cur_etag: str) -> Saved | None:
+    """The stored annotation if it is this very save, made before: the outbox sends a save
+    again when its answer was lost (a 503 after the write, a dropped connection). It is when
+    the stored file holds this labeler's body and replaced exactly what the precondition names
+    (nothing, for a create; for an update, the version history kept with that ETag)."""
+    try:
+        current = parse_annotation(cur_bytes)
+    except SchemaError:
+        return None
+    if current.labeler != labeler:
+        return None
+    fields = {k: v for k, v in body.items() if k not in SERVER_FIELDS}
+    fields.setdefault("schema_version", 1)
+    fields.setdefault("source", current.source)
+    fields.update(image=image_key(name), width=size[0], height=size[1], labeler=labeler,
+                  updated_at=current.updated_at, revision=current.revision)
+    try:
+        if parse_annotation(fields) != current:
+            return None
+    except SchemaError:
+        return None
+    if precondition.create:
+        replaced = current.revision == 1
+    else:
+        before = current.revision - 1
+        replaced = precondition.if_match is not None and (
+            store.etag(history.history_key(name, before)) == precondition.if_match
+            or store.etag(history.history_key(name, before, precondition.if_match)) is not None)
+    return Saved(current, cur_etag, precondition.create) if replaced else None

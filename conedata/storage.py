@@ -2,7 +2,8 @@
 
 Every save and claim in conedata is a conditional write, so this module is the only place that
 knows how concurrency is made safe: S3's `If-Match` / `If-None-Match: *`, or locally an
-exclusive lock file per key around a compare-then-`os.replace`.
+exclusive lock file per key around a compare-then-`os.replace`. Both stores stay in this one
+file (over 400 lines) so that the contract they share is read, and changed, in one place.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import os
 import re
 import threading
 import time
+import uuid
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +34,8 @@ MAX_KEY_LENGTH = 1024
 MAX_SEGMENT_BYTES = 255
 # Enough for the app's worker threads and the pipeline's concurrent copies at once.
 S3_POOL_SIZE = 64
+# User metadata of a conditional PUT: a token per write, so a retried write knows its own object.
+WRITE_TOKEN = "conedata-write"
 
 
 class StoreError(Exception):
@@ -209,8 +213,8 @@ class LocalStore:
     def _folder(self, key: str) -> str:
         """Check the key and that its folder resolves inside the root (once per folder).
 
-        Resolving every path (one lstat per component, in Python) was most of a local save's
-        CPU and a tenth of a build's [measured], so each folder is resolved once and the last
+        Resolving every path (one lstat per component, in Python) costs more than the save it
+        guards, so each folder is resolved once and the last
         component is never followed: reads open it with O_NOFOLLOW (a symlink takes the full
         check), and writes and deletes replace or remove a symlink itself, never its target.
         (A folder swapped for a symlink during a run is the race every path check has.)
@@ -235,7 +239,7 @@ class LocalStore:
     @contextlib.contextmanager
     def _locked(self, key: str) -> Iterator[None]:
         # Keys share 4096 lock files: a new lock file (an inode) for every key ever written
-        # cost more than the write it guarded [measured]; two keys on one file wait briefly.
+        # costs more than the write it guards; two keys on one file wait briefly.
         path = f"{self._locks}/{hashlib.sha1(key.encode()).hexdigest()[:3]}"
         try:
             fd = _open_in(self._locks, path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC)
@@ -263,8 +267,8 @@ class LocalStore:
 
         def walk(folder: str, rel: str) -> Iterator[str]:
             # A folder sorts as "name/", so the walk yields full keys in S3's order. Only the
-            # sort keys are held, not one DirEntry per file: sorting 100,000 DirEntry objects
-            # was the build's peak memory (~70 MB) [measured]. One answer per entry: a
+            # sort keys are held, not one DirEntry per file, which would be a large build's peak
+            # memory. One answer per entry: a
             # symlinked folder is neither walked nor sorted as a folder, it is a file.
             try:
                 with os.scandir(folder) as it:
@@ -574,6 +578,24 @@ class S3Store:
         if_none_match: bool = False,
         durable: bool = True,  # S3 acknowledges a PUT only once it is stored
     ) -> str:
+        # A PUT whose answer was lost is sent again (by boto3 or the signed client), and the
+        # retry then meets the object its first attempt stored and fails its condition. A token
+        # per conditional write, in the object's metadata, tells that object apart.
+        token = uuid.uuid4().hex if if_none_match or if_match is not None else None
+        try:
+            return self._put(key, data, if_match, if_none_match, token)
+        except PreconditionFailed:
+            stored = self._written_by(key, token)
+            if stored == md5_etag(data):
+                return stored
+            if stored is not None:
+                # This write's own object, cut short: SeaweedFS keeps an upload whose connection
+                # dropped after its headers as an empty object. Nobody wrote since: replace it.
+                return self.put(key, data, if_match=stored)
+            raise
+
+    def _put(self, key: str, data: bytes, if_match: str | None, if_none_match: bool,
+             token: str | None) -> str:
         fast = self._fast()
         if fast is not None:
             cond: dict[str, str] = {}
@@ -581,6 +603,8 @@ class S3Store:
                 cond["If-None-Match"] = "*"
             if if_match is not None:
                 cond["If-Match"] = f'"{_norm_etag(if_match)}"'
+            if token is not None:
+                cond[f"x-amz-meta-{WRITE_TOKEN}"] = token
             status, headers, body = fast.send("PUT", key, cond, data)
             if status == 404 and if_match is not None:
                 raise PreconditionFailed(f"{key} does not exist (expected ETag {if_match})")
@@ -591,12 +615,33 @@ class S3Store:
             kwargs["IfNoneMatch"] = "*"
         if if_match is not None:
             kwargs["IfMatch"] = f'"{_norm_etag(if_match)}"'
+        if token is not None:
+            kwargs["Metadata"] = {WRITE_TOKEN: token}
         try:
             resp = self._call(key, self.client.put_object, **kwargs)
         except NotFound:
             # S3 answers If-Match on a missing key with 404; the condition failed all the same.
             raise PreconditionFailed(f"{key} does not exist (expected ETag {if_match})") from None
         return _norm_etag(resp.get("ETag")) or md5_etag(data)
+
+    def _written_by(self, key: str, token: str | None) -> str | None:
+        """The object's ETag if this write (`token`) is what the store holds now, else None."""
+        if token is None:
+            return None
+        fast = self._fast()
+        if fast is not None:
+            status, headers, _ = fast.send("HEAD", key)
+            if status == 404:
+                return None
+            fast.check(key, status, b"")
+            found, etag = headers.get(f"x-amz-meta-{WRITE_TOKEN}"), headers.get("etag")
+        else:
+            try:
+                resp = self._call(key, self.client.head_object, Key=self._key(key))
+            except NotFound:
+                return None
+            found, etag = resp.get("Metadata", {}).get(WRITE_TOKEN), resp.get("ETag")
+        return _norm_etag(etag) if found == token else None
 
     def delete(self, key: str, *, if_match: str | None = None) -> None:
         if if_match is None:

@@ -15,7 +15,7 @@ from click.testing import CliRunner
 from pipeline_data import broken_store, good_store, put_crop
 
 from cli import main
-from conedata import filters, synth
+from conedata import images, synth
 from conedata.build import CHUNK, BuildConfig, BuildError, build, staging
 from conedata.layout import annotation_key, image_key
 from conedata.schema import Annotation
@@ -58,7 +58,7 @@ def test_an_image_over_the_byte_limit_is_reported_not_read(store, tmp_path, monk
     crops = good_store(store, 8)
     limit = sorted(len(c.data) for c in crops)[-3]  # the two largest are over it
     big = {c.name for c in crops if len(c.data) > limit}
-    monkeypatch.setattr(filters, "MAX_BYTES", limit)  # forked workers see it too
+    monkeypatch.setattr(images, "MAX_BYTES", limit)  # forked workers see it too
     summary = build(store, tmp_path / "rel", FAST, workers=2)
     assert {r["crop"] for r in all_rows(tmp_path / "rel")} == {c.name for c in crops} - big
     rep = json.loads((tmp_path / "rel/validation.json").read_text())
@@ -194,7 +194,7 @@ def test_checks_go_by_the_decoded_size_of_an_exif_rotated_jpeg(local_store, tmp_
     import numpy as np
     from PIL import Image
 
-    from conedata.filters import image_size
+    from conedata.images import image_size
 
     crops = good_store(local_store, 6)
     c = next(c for c in crops if c.width != c.height)
@@ -524,8 +524,8 @@ def test_the_cli_builds_the_release_the_api_builds(local_store, tmp_path) -> Non
 
 
 def test_signed_gets_read_what_boto3_reads(seaweed_store) -> None:
-    from conedata.filters import fetch as _fetch
     from conedata.storage import NotFound
+    from conedata.validate import fetch as _fetch
 
     for key in ["cone_img/plain.jpg", 'cone_img/odd name, "q" ü+1~(x).jpg']:
         seaweed_store.put(key, b"bytes of " + key.encode())
@@ -550,7 +550,7 @@ def test_reader_threads_keep_their_s3_connections_across_chunks(seaweed_store, t
 
 
 def test_in_process_moto_keeps_boto3(moto_store) -> None:
-    from conedata.filters import fetch as _fetch
+    from conedata.validate import fetch as _fetch
 
     moto_store.put("cone_img/a.jpg", b"a")
     assert _fetch(moto_store, "cone_img/a.jpg") == b"a"

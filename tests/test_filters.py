@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from pipeline_data import annotation
 
-from conedata import filters, synth
-from conedata.filters import Crop, Duplicates, Problem
+from conedata import images, pool, synth, validate
 from conedata.storage import LocalStore, NotFound
+from conedata.validate import Crop, Duplicates, Problem
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +42,7 @@ def _png(w: int, h: int) -> bytes:
                  "visibility": [2, 2, 2, 2, 2, 3]}).encode(), "bad_visibility"),
 ])
 def test_parse_names_the_reason(data: bytes, reason: str) -> None:
-    got = filters.parse("annotations/x.jpg.json", data)
+    got = validate.parse("annotations/x.jpg.json", data)
     assert isinstance(got, Problem) and got.reason == reason, got
     assert got.key == "annotations/x.jpg.json" and got.message
     assert got.severity == "error"
@@ -50,7 +50,7 @@ def test_parse_names_the_reason(data: bytes, reason: str) -> None:
 
 def test_read_crop_of_a_good_annotation(crop: synth.SynthCrop) -> None:
     data = json.dumps(annotation(crop)).encode()
-    status, got = filters.read_crop(crop.name, data, {crop.name}, {})
+    status, got = validate.read_crop(crop.name, data, {crop.name}, {})
     assert status == "labeled" and isinstance(got, Crop)
     assert got.image_key == f"cone_img/{crop.name}" and got.source == crop.source
     assert len(got.keypoints) == 6 and all(isinstance(x, float) for p in got.keypoints for x in p)
@@ -64,7 +64,7 @@ def test_read_crop_refuses_what_cannot_be_released(crop: synth.SynthCrop, has_im
                                                    collides: bool, reason: str) -> None:
     images = {crop.name} if has_image else set()
     collisions = {crop.name: "other.png"} if collides else {}
-    status, got = filters.read_crop(crop.name, json.dumps(annotation(crop)).encode(), images,
+    status, got = validate.read_crop(crop.name, json.dumps(annotation(crop)).encode(), images,
                                     collisions)
     assert status == "labeled" and isinstance(got, Problem) and got.reason == reason
 
@@ -72,10 +72,10 @@ def test_read_crop_refuses_what_cannot_be_released(crop: synth.SynthCrop, has_im
 def test_read_crop_of_a_reject_and_of_an_unreadable_object(crop: synth.SynthCrop) -> None:
     rejected = json.dumps({"schema_version": 1, "status": "rejected",
                            "reject_reason": "blurry"}).encode()
-    status, got = filters.read_crop(crop.name, rejected, {crop.name}, {})
+    status, got = validate.read_crop(crop.name, rejected, {crop.name}, {})
     assert status == "rejected" and isinstance(got, Problem)
     assert got.reason == "rejected:blurry" and got.severity == "info"
-    status, got = filters.read_crop(crop.name, NotFound("gone"), {crop.name}, {})
+    status, got = validate.read_crop(crop.name, NotFound("gone"), {crop.name}, {})
     assert status is None and isinstance(got, Problem) and got.reason == "unreadable"
 
 
@@ -87,21 +87,21 @@ def test_read_crop_of_a_reject_and_of_an_unreadable_object(crop: synth.SynthCrop
     (b"", None),
 ])
 def test_image_size_from_the_header(data: bytes, size: tuple[int, int] | None) -> None:
-    assert filters.image_size(data) == size
+    assert images.image_size(data) == size
 
 
 def test_decode_refuses_broken_and_oversized_images() -> None:
     good = _jpeg(40, 30)
-    img = filters.decode("cone_img/a.jpg", good)
+    img = validate.decode("cone_img/a.jpg", good)
     assert isinstance(img, np.ndarray) and img.shape == (30, 40, 3)
     cases = {
         "truncated": (good[: len(good) // 2], "undecodable_image"),
         "text named .jpg": (b"this is not an image", "undecodable_image"),
         "huge header": (_png(5000, 10), "image_too_large"),
-        "too many bytes": (b"\xff\xd8" + b"\0" * (filters.MAX_BYTES + 1), "image_too_large"),
+        "too many bytes": (b"\xff\xd8" + b"\0" * (images.MAX_BYTES + 1), "image_too_large"),
     }
     for label, (data, reason) in cases.items():
-        got = filters.decode("cone_img/a.jpg", data)
+        got = validate.decode("cone_img/a.jpg", data)
         assert isinstance(got, Problem) and got.reason == reason, label
 
 
@@ -121,22 +121,22 @@ def _crop(**changes: object) -> Crop:
                       (20.6, 18.0))), (20, 20), "keypoint_outside_image"),
 ])
 def test_check_crop_errors(crop_: Crop, size: tuple[int, int], reason: str) -> None:
-    errors, warnings = filters.check_crop(crop_, *size)
+    errors, warnings = validate.check_crop(crop_, *size)
     assert [e.reason for e in errors] == [reason] and warnings == []
 
 
 def test_check_crop_tolerates_half_a_pixel_and_ignores_points_not_in_crop() -> None:
     on_edge = _crop(keypoints=((2.0, 18.0), (4.0, 12.0), (6.0, 6.0), (14.0, 6.0), (16.0, 12.0),
                                (20.5, 18.0)))
-    assert filters.check_crop(on_edge, 20, 20)[0] == []
+    assert validate.check_crop(on_edge, 20, 20)[0] == []
     hidden = _crop(keypoints=((2.0, 18.0), (4.0, 12.0), (6.0, 6.0), (14.0, 6.0), (16.0, 12.0),
                               (99.0, 99.0)), visibility=(2, 2, 2, 2, 2, 0))
-    assert filters.check_crop(hidden, 20, 20)[0] == []
+    assert validate.check_crop(hidden, 20, 20)[0] == []
 
 
 def test_check_crop_warns_on_swapped_sides() -> None:
     kp = ((18.0, 18.0), (16.0, 12.0), (14.0, 6.0), (6.0, 6.0), (4.0, 12.0), (2.0, 18.0))
-    errors, warnings = filters.check_crop(_crop(keypoints=kp), 20, 20)
+    errors, warnings = validate.check_crop(_crop(keypoints=kp), 20, 20)
     assert errors == [] and "geometry:left_right_swap" in [w.reason for w in warnings]
     assert all(w.severity == "warning" for w in warnings)
 
@@ -158,7 +158,7 @@ def test_listing_names_stray_files_collisions_and_unlabelled(tmp_path: Path) -> 
     for name in ("a.jpg", "a.png", "b.jpg"):
         store.put(f"annotations/{name}.json", b"{}")
     store.put("annotations/notes.txt", b"stray")
-    lst = filters.listing(store)
+    lst = validate.listing(store)
     assert lst.annotated == ["a.jpg", "a.png", "b.jpg"]
     assert lst.collisions == {"a.png": "a.jpg"}
     assert lst.images == {"a.jpg": 1, "a.png": 1, "b.jpg": 1, "c.jpg": 1}
@@ -175,7 +175,7 @@ def test_bounded_map_keeps_order_and_reads_ahead_at_most_a_window() -> None:
             pulled += 1
             yield i
 
-    got = filters.bounded_map(lambda i: i * i, items(), threads=4, window=8)
+    got = pool.bounded_map(lambda i: i * i, items(), threads=4, window=8)
     assert next(got) == 0 and pulled <= 8
     assert list(got) == [i * i for i in range(1, 200)]
 
@@ -193,5 +193,19 @@ def test_the_streamed_report_is_the_report(problems: list[Problem]) -> None:
     counts = {"images": 3}
     ordered = sorted(problems, key=lambda p: (p.key, p.reason))
     out = io.StringIO()
-    filters.write_report(out, filters.summary("s", ordered, counts), ordered)
-    assert out.getvalue() == json.dumps(filters.report("s", problems, counts), indent=1)
+    validate.write_report(out, validate.summary("s", ordered, counts), ordered)
+    assert out.getvalue() == json.dumps(validate.report("s", problems, counts), indent=1)
+
+
+@pytest.mark.parametrize(("reasons", "drop", "kept"), [
+    ([], "errors", True),
+    (["geometry:left_right_swap"], "errors", True),
+    (["geometry:left_right_swap"], "warnings", False),
+    (["size_mismatch"], "errors", False),
+    (["size_mismatch", "geometry:left_right_swap"], "warnings", False),
+])
+def test_the_release_rules(reasons: list[str], drop: str, kept: bool) -> None:
+    from conedata import filters
+
+    assert filters.keeps([Problem(r, "annotations/a.jpg.json", "") for r in reasons], drop) == kept
+    assert filters.drops("info", drop) is False

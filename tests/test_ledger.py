@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pipeline_data import good_store
 
-from conedata import build, filters
+from conedata import build, validate
 from conedata.ledger import Ledger
 from conedata.storage import LocalStore, S3Store, StoreUnavailable, s3_client
 
@@ -67,7 +67,7 @@ def test_the_first_name_keeps_the_digest_across_transactions() -> None:
         assert ledger.first_with([(b"d1", "b.jpg")]) == ["a.jpg"]
     assert ledger.first_with([(b"d1", "c.jpg")]) == ["a.jpg"]
     assert ledger.first_with([("d2", "c.jpg")]) == ["c.jpg"]  # a hex digest as text works too
-    dups = filters.Duplicates(ledger)
+    dups = validate.Duplicates(ledger)
     again = dups.see("d.jpg", b"d1")
     assert again is not None and "cone_img/a.jpg" in again.message
     assert dups.see("a.jpg", b"d1") is None
@@ -75,7 +75,7 @@ def test_the_first_name_keeps_the_digest_across_transactions() -> None:
 
 @pytest.mark.parametrize("with_ledger", [True, False])
 def test_a_batch_keeps_the_first_of_its_own_duplicates_in_order(with_ledger: bool) -> None:
-    dups = filters.Duplicates(Ledger() if with_ledger else None)
+    dups = validate.Duplicates(Ledger() if with_ledger else None)
     assert dups.see("z.jpg", b"old") is None
     # 1,200 crops (more than one lookup's worth of parameters), every third a repeat
     crops = [(f"c{i:04d}.jpg", b"d%d" % (i // 3)) for i in range(1200)] + [("y.jpg", b"old")]

@@ -62,7 +62,7 @@ def test_a_first_save_sets_the_server_fields_and_ignores_the_clients(store: Stor
 def test_an_update_needs_the_current_etag_and_keeps_the_source(store: Store) -> None:
     first = save(store, labeled(source="frame_1.jpg"))
     with pytest.raises(Conflict, match="was saved by someone else meanwhile"):
-        save(store, labeled())
+        save(store, labeled(color="yellow_cone"))  # the same body again is a retry: test_save_retry
     with pytest.raises(Conflict, match="changed since you loaded it"):
         save(store, labeled(), pre=Precondition(if_match="not-the-etag"))
     second = save(store, {"status": "rejected", "reject_reason": "blurry"},

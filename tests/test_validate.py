@@ -9,13 +9,13 @@ from click.testing import CliRunner
 from pipeline_data import broken_store, good_store, put_crop
 
 from cli import main
-from conedata import filters
+from conedata import images, validate
 from conedata.storage import LocalStore
 
 
 def test_broken_store_reports_every_problem_by_reason(store) -> None:
     crops, expected = broken_store(store)
-    rep = filters.validate(store)
+    rep = validate.validate(store)
     found = {(p["key"], p["reason"]) for p in rep["problems"]}
     for key, reason in expected.items():
         assert (key, reason) in found, (key, reason, [p for p in rep["problems"] if p["key"] == key])
@@ -34,7 +34,7 @@ def test_geometry_warnings_are_reported_not_errors(local_store) -> None:
     c = crops[0]
     swapped = [list(p) for p in reversed(c.keypoints)]  # left and right exchanged
     put_crop(local_store, c, keypoints=swapped, visibility=list(reversed(c.visibility)))
-    rep = filters.validate(local_store)
+    rep = validate.validate(local_store)
     warned = [p for p in rep["problems"] if p["key"].endswith(c.name + ".json")]
     assert warned and all(p["severity"] == "warning" for p in warned)
     assert any(p["reason"] == "geometry:left_right_swap" for p in warned)
@@ -47,7 +47,7 @@ def test_legacy_annotation_is_checked_against_the_real_image(local_store) -> Non
     pts = [list(p) for p in c.keypoints]
     pts[0] = [c.width + 3.0, 1.0]
     local_store.put(f"annotations/{c.name}.json", json.dumps({"keypoints": pts}).encode())
-    rep = filters.validate(local_store)
+    rep = validate.validate(local_store)
     assert [p["reason"] for p in rep["problems"]] == ["keypoint_outside_image"]
 
 
@@ -79,7 +79,7 @@ def test_cli_strict_passes_on_a_clean_store(tmp_path) -> None:
     [(b"\xff\xd8\xff\xc0\x00\x11\x08\x00\x20\x00\x30", (48, 32)), (b"GIF89a", None)],
 )
 def test_image_size_from_the_header(data, size) -> None:
-    assert filters.image_size(data + b"\x00" * 16) == size
+    assert images.image_size(data + b"\x00" * 16) == size
 
 
 def test_a_big_folder_is_checked_on_every_core_with_the_same_report(local_store, monkeypatch) -> None:
@@ -94,13 +94,13 @@ def test_a_big_folder_is_checked_on_every_core_with_the_same_report(local_store,
     local_store.put("cone_img/z9999.png", local_store.read("cone_img/z0000.png"))  # same bytes
     pools = []
     monkeypatch.setattr("os.cpu_count", lambda: 2)  # whatever this machine has
-    real = filters.ProcessPoolExecutor
-    monkeypatch.setattr(filters, "ProcessPoolExecutor",
+    real = validate.ProcessPoolExecutor
+    monkeypatch.setattr(validate, "ProcessPoolExecutor",
                         lambda *a, **k: pools.append(1) or real(*a, **k))
-    pooled = filters.validate(local_store)
+    pooled = validate.validate(local_store)
     assert pools == [1]
     monkeypatch.setattr("os.cpu_count", lambda: 1)  # threads only, as for a small store
-    threaded = filters.validate(local_store)
+    threaded = validate.validate(local_store)
     assert json.dumps(pooled) == json.dumps(threaded)
     assert {"cone_img/z9999.png"} == {p["key"] for p in pooled["problems"]
                                       if p["reason"] == "duplicate_image" and "z9" in p["key"]}

@@ -9,8 +9,8 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 from conedata.build.config import BuildConfig
-from conedata.filters import Problem
 from conedata.ledger import Annotated
+from conedata.validate import Problem
 
 CHUNK = 128  # crops per task: part of the release order, so never derived from --workers
 MANIFEST_STAGE = ".manifest-files"  # manifest.json entries of the workers' files, staged

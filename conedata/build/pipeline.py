@@ -14,17 +14,17 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from conedata import export, filters
+from conedata import export, validate
 from conedata.build import datacard, staging
 from conedata.build.chunks import CHUNK, INPUTS, MANIFEST_STAGE, Task
 from conedata.build.config import BuildConfig
 from conedata.build.manifest import write_manifest
 from conedata.build.summary import Summary, tally
 from conedata.build.worker import GC_THRESHOLD, pool_of, run
-from conedata.filters import Problem
 from conedata.ledger import Ledger, scratch_folder
 from conedata.split import SPLITS
 from conedata.storage import S3Store, Store
+from conedata.validate import Problem
 
 
 @contextlib.contextmanager
@@ -108,7 +108,7 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
     tasks = (Task(chunk, cfg, str(stage), threads)
              for chunk in iter(lambda: list(itertools.islice(crops, CHUNK)), []))
     writer = export.Writer(stage, cfg.formats, names, cfg.size, cfg.license)
-    dups = filters.Duplicates(ledger)
+    dups = validate.Duplicates(ledger)
     mean = datacard.MeanShape(len(names))
     writer.stream(MANIFEST_STAGE)
     writer.stream(INPUTS).write((",".join(export.INPUT_COLUMNS) + "\n").encode())
@@ -152,11 +152,11 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
     writer.finish(summary.outputs)
     summary.groups = dict.fromkeys(SPLITS, 0) | ledger.group_counts()
     found = (Problem(*row) for row in ledger.problems())
-    rep = filters.summary("", found, {"crops_in_release": sum(summary.crops.values())})
+    rep = validate.summary("", found, {"crops_in_release": sum(summary.crops.values())})
     rep.pop("store")
     tally(summary, rep["reasons"], cfg)
     with open(stage / "validation.json", "w") as fp:
-        filters.write_report(fp, rep, (Problem(*row) for row in ledger.problems()))
+        validate.write_report(fp, rep, (Problem(*row) for row in ledger.problems()))
         fp.write("\n")
     (stage / "keypoints.png").write_bytes(mean.picture(names))
     summary.placeholder_id = cfg.placeholder_id

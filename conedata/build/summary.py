@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from conedata import filters
 from conedata.build.config import PLACEHOLDER_KAGGLE_ID, BuildConfig
 from conedata.split import SPLITS
 
@@ -64,8 +65,9 @@ def tally(summary: Summary, reasons: dict[str, dict[str, Any]], cfg: BuildConfig
             summary.dropped[reason] = summary.dropped.get(reason, 0) + n
             summary.errors += n
         elif sev == "warning":
-            bucket_ = summary.dropped if cfg.drop == "warnings" and reason.startswith("geometry:") else summary.warnings
-            bucket_[reason] = bucket_.get(reason, 0) + n
+            dropped = reason.startswith("geometry:") and filters.drops(sev, cfg.drop)
+            counts = summary.dropped if dropped else summary.warnings
+            counts[reason] = counts.get(reason, 0) + n
         else:
             key = reason.split(":")[0]
             summary.excluded[key] = summary.excluded.get(key, 0) + n

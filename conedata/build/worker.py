@@ -21,16 +21,16 @@ from typing import Any
 import cv2
 import numpy as np
 
-from conedata import augment, export, filters, layout, synth
+from conedata import augment, export, filters, images, layout, pool, synth, validate
 from conedata.build.chunks import INPUTS, MANIFEST_STAGE, ChunkResult, Done, Task
 from conedata.build.config import BuildConfig
 from conedata.build.manifest import entry_text
-from conedata.filters import Crop, Problem
 from conedata.ledger import Annotated
 from conedata.ledger import stem as name_stem
 from conedata.schema import CropInfo, parse_crop_info
 from conedata.split import SPLITS, bucket, group_of, split_of_bucket
 from conedata.storage import LocalStore, S3Store, Store, TooLarge, s3_client, write_all
+from conedata.validate import Crop, Problem
 
 
 def store_spec(store: Store) -> tuple[Any, ...]:
@@ -112,10 +112,10 @@ def _init_worker(spec: tuple[Any, ...], parent: int) -> None:
 def _load(store: Store, item: Annotated, cfg: BuildConfig) -> tuple[CropResult, bytes | None]:
     """Read and check the annotation, then (if it is usable) read the image: I/O only."""
     res = CropResult()
-    images = {item.name} if item.has_image else set()
+    present = {item.name} if item.has_image else set()
     collisions = {item.name: item.collides_with} if item.collides_with else {}
-    res.status, got = filters.read_crop(item.name, filters.fetch(store, layout.annotation_key(item.name)),
-                                        images, collisions)
+    res.status, got = validate.read_crop(item.name, validate.fetch(store, layout.annotation_key(item.name)),
+                                         present, collisions)
     if isinstance(got, Problem):
         res.problems.append(got)
         return res, None
@@ -125,7 +125,7 @@ def _load(store: Store, item: Annotated, cfg: BuildConfig) -> tuple[CropResult, 
     res.group = group_of(got.name, got.source)
     res.bucket = bucket(res.group, cfg.salt)
     res.split = split_of_bucket(res.bucket, cfg.split)
-    data = filters.fetch(store, got.image_key, filters.MAX_BYTES)  # refused before it is read
+    data = validate.fetch(store, got.image_key, images.MAX_BYTES)  # refused before it is read
     if isinstance(data, TooLarge):
         res.problems.append(Problem("image_too_large", got.image_key, f"{data.size} bytes"))
         return res, None
@@ -137,7 +137,7 @@ def _load(store: Store, item: Annotated, cfg: BuildConfig) -> tuple[CropResult, 
 
 def _with_crop_meta(store: Store, crop: Crop) -> Crop:
     """Fill a crop's missing source/colour from the record `conedata crop` left beside it."""
-    data = filters.fetch(store, layout.crop_info_key(crop.name))
+    data = validate.fetch(store, layout.crop_info_key(crop.name))
     info = parse_crop_info(data if isinstance(data, bytes) else None) or CropInfo()
     return replace(crop, source=crop.source or info.source, color=crop.color or info.color)
 
@@ -149,7 +149,7 @@ def process_chunk(task: Task, store: Store | None = None) -> ChunkResult:
     cfg = task.config
     plan = _Plan.of(cfg, task.root)
     if task.threads:
-        loaded: Iterable[tuple[CropResult, bytes | None]] = filters.bounded_map(
+        loaded: Iterable[tuple[CropResult, bytes | None]] = pool.bounded_map(
             lambda it: _load(store, it, cfg), task.items, task.threads,
             pool=_io_pool(task.threads))
     else:
@@ -158,8 +158,8 @@ def process_chunk(task: Task, store: Store | None = None) -> ChunkResult:
     # yet pushed the interpreter out of the CPU caches (as the text pass below) [measured:
     # 30 -> 15 us a crop]; kept only if the decoded image has that size.
     checked = {} if task.threads else {
-        i: (size, filters.check_crop(res.crop, *size)) for i, (res, data) in enumerate(loaded)
-        if data is not None and res.crop is not None and (size := filters.image_size(data))}
+        i: (size, validate.check_crop(res.crop, *size)) for i, (res, data) in enumerate(loaded)
+        if data is not None and res.crop is not None and (size := images.image_size(data))}
     results = []
     for i, (res, data) in enumerate(loaded):
         results.append(res)
@@ -167,16 +167,16 @@ def process_chunk(task: Task, store: Store | None = None) -> ChunkResult:
         if data is None or crop is None:
             continue
         res.digest = hashlib.sha256(data).hexdigest()
-        img = filters.decode(crop.image_key, data)
+        img = validate.decode(crop.image_key, data)
         if isinstance(img, Problem):
             res.problems.append(img)
             continue
         h, w = img.shape[:2]
         res.size = (w, h)
         early = checked.get(i)
-        errors, warnings = early[1] if early and early[0] == (w, h) else filters.check_crop(crop, w, h)
+        errors, warnings = early[1] if early and early[0] == (w, h) else validate.check_crop(crop, w, h)
         res.problems += errors + warnings
-        if errors or (warnings and cfg.drop == "warnings"):
+        if not filters.keeps(errors + warnings, cfg.drop):
             continue
         _render(crop, res.split, img, plan, res)
     # The text of the whole chunk in a second pass, after its images: the codecs' pixel

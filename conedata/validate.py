@@ -1,0 +1,418 @@
+"""Validate a store: every annotation and image, each problem under a named reason.
+
+Reasons have a severity: `error` (the crop cannot go into a release), `warning` (implausible
+geometry: kept unless the build says `--drop warnings`) and `info` (rejected or unlabelled crops,
+left out by design). The scan is the first step of `conedata build` and the whole of
+`conedata validate`; its report is machine-readable JSON in the manner of Datumaro's `validate`.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import multiprocessing
+import os
+from collections import Counter
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from typing import IO, Any
+
+import numpy as np
+from pydantic import ValidationError
+
+from conedata import geometry, images, layout
+from conedata.images import MAX_BYTES, MAX_SIDE, MIN_SIDE
+from conedata.ledger import Ledger
+from conedata.pool import THREADS, bounded_map
+from conedata.schema import Annotation, bounds_problems, format_errors, load_json
+from conedata.storage import LocalStore, Store, StoreError
+
+EXAMPLES = 5
+
+
+REASONS: dict[str, tuple[str, str]] = {
+    "invalid_json": ("error", "annotation file is not valid JSON"),
+    "keypoint_count": ("error", "annotation does not hold exactly six keypoints"),
+    "keypoint_not_finite": ("error", "a keypoint coordinate is NaN or infinite"),
+    "keypoint_outside_image": ("error", "a keypoint lies outside the image"),
+    "bad_visibility": ("error", "visibility missing or not 0/1/2 for each point"),
+    "schema_error": ("error", "annotation does not follow the schema"),
+    "missing_image": ("error", "annotation without an image"),
+    "unreadable": ("error", "the store could not return the object"),
+    "undecodable_image": ("error", "image bytes do not decode (truncated, not an image)"),
+    "image_too_large": ("error", f"image over {MAX_SIDE} px a side or {MAX_BYTES >> 20} MB"),
+    "size_mismatch": ("error", "image size differs from the annotation's width/height"),
+    "too_small": ("error", f"crop under {MIN_SIDE} px a side"),
+    "duplicate_image": ("error", "the same image bytes under another name (kept: the first)"),
+    "name_collision": ("error", "two crops with the same name stem (kept: the first)"),
+    "stray_file": ("warning", "a file under annotations/ that is not <image>.json"),
+    "unlabelled": ("info", "image without annotation"),
+}
+_SCHEMA_REASONS = {
+    "keypoints_count": "keypoint_count",
+    "keypoint_finite": "keypoint_not_finite",
+    "keypoint_bounds": "keypoint_outside_image",
+    "visibility_count": "bad_visibility",
+    "visibility_value": "bad_visibility",
+    "visibility_missing": "bad_visibility",
+}
+
+
+def reason_info(reason: str) -> tuple[str, str]:
+    """(severity, description) of a reason, including `rejected:<why>` and `geometry:<code>`."""
+    if reason.startswith("rejected:"):
+        return "info", f"rejected by a labeler as {reason.split(':', 1)[1]}"
+    if reason.startswith("geometry:"):
+        return "warning", f"implausible cone geometry ({reason.split(':', 1)[1]})"
+    return REASONS[reason]
+
+
+@dataclass(frozen=True, slots=True)
+class Problem:
+    """One finding: which reason, which object, what exactly."""
+
+    reason: str
+    key: str
+    message: str
+
+    @property
+    def severity(self) -> str:
+        return reason_info(self.reason)[0]
+
+    def to_dict(self) -> dict[str, str]:
+        return {"reason": self.reason, "severity": self.severity, "key": self.key,
+                "message": self.message}
+
+
+@dataclass(frozen=True, slots=True)
+class Crop:
+    """A labelled crop whose annotation passed the schema; small and picklable."""
+
+    name: str
+    source: str | None
+    color: str | None
+    labeler: str | None
+    keypoints: tuple[tuple[float, float], ...]
+    visibility: tuple[int, ...]
+    width: int | None
+    height: int | None
+    annotation_sha256: str
+
+    @property
+    def image_key(self) -> str:
+        return layout.image_key(self.name)
+
+    @property
+    def annotation_key(self) -> str:
+        return layout.annotation_key(self.name)
+
+
+@dataclass
+class Scan:
+    """The annotation pass: usable crops, problems so far, and everything counted."""
+
+    crops: list[Crop] = field(default_factory=list)
+    problems: list[Problem] = field(default_factory=list)
+    images: dict[str, int] = field(default_factory=dict)  # name -> size in bytes
+    annotations: int = 0
+    statuses: Counter[str] = field(default_factory=Counter)
+    unlabelled: list[str] = field(default_factory=list)
+
+
+def fetch(store: Store, key: str, limit: int | None = None) -> bytes | Exception:
+    """The object's bytes, or the exception that says why not (never raised: one unreadable
+    object is that crop's problem, not the run's); TooLarge over `limit` bytes."""
+    try:
+        return store.read(key, limit=limit)
+    except StoreError as e:  # one unreadable object is that crop's problem, not the run's
+        return e
+
+
+def parse(key: str, data: bytes) -> Annotation | Problem:
+    """The annotation, or the problem that names why it is not one."""
+    try:  # pydantic's own JSON parser is a quarter cheaper; a refusal is retold below
+        return Annotation.model_validate_json(data)
+    except (ValidationError, OverflowError):  # OverflowError: an integer no float can hold
+        pass
+    try:
+        raw = load_json(data)
+    except (ValueError, UnicodeDecodeError) as e:
+        return Problem("invalid_json", key, f"not valid JSON: {e}")
+    if not isinstance(raw, dict):
+        return Problem("invalid_json", key, f"a JSON {type(raw).__name__}, not an object")
+    try:
+        return Annotation.model_validate(raw)
+    except ValidationError as e:
+        types = [err["type"] for err in e.errors(include_url=False)]
+        reason = next((_SCHEMA_REASONS[t] for t in types if t in _SCHEMA_REASONS), "schema_error")
+        return Problem(reason, key, "; ".join(format_errors(e)))
+
+
+@dataclass
+class Listing:
+    """What listing alone tells: images and their sizes, annotated names, name-level problems."""
+
+    images: dict[str, int] = field(default_factory=dict)  # name -> size in bytes
+    annotated: list[str] = field(default_factory=list)  # names with annotations/<name>.json
+    collisions: dict[str, str] = field(default_factory=dict)  # name -> the name it collides with
+    crop_meta: set[str] = field(default_factory=set)  # names with crops/<name>.json (conedata crop)
+    unlabelled: list[str] = field(default_factory=list)  # images without an annotation, in order
+    problems: list[Problem] = field(default_factory=list)
+
+
+def listing(store: Store) -> Listing:
+    """List cone_img/ and annotations/ (no object is read), held in memory."""
+    ledger = Ledger()
+    try:
+        ledger.fill(store)
+        out = Listing(images=dict(ledger.images()), crop_meta=set(ledger.metas()),
+                      unlabelled=list(ledger.unlabelled()),
+                      problems=[Problem(*row) for row in ledger.problems()])
+        for crop in ledger.annotated():
+            out.annotated.append(crop.name)
+            if crop.collides_with:
+                out.collisions[crop.name] = crop.collides_with
+    finally:
+        ledger.close()
+    return out
+
+
+def read_crop(name: str, data: bytes | Exception, images: dict[str, int] | set[str],
+              collisions: dict[str, str]) -> tuple[str | None, Crop | Problem]:
+    """(status, crop or the problem that keeps it out) for annotations/<name>.json."""
+    key = layout.annotation_key(name)
+    if isinstance(data, Exception):
+        return None, Problem("unreadable", key, str(data))
+    ann = parse(key, data)
+    if isinstance(ann, Problem):
+        return None, ann
+    if ann.status == "rejected":
+        return "rejected", Problem(f"rejected:{ann.reject_reason}", key, ann.reject_reason or "")
+    if name not in images:
+        return ann.status, Problem("missing_image", key, f"no {layout.image_key(name)} in the store")
+    if name in collisions:
+        return ann.status, Problem("name_collision", key,
+                                   f"{name} and {collisions[name]} would share release names")
+    return ann.status, Crop(
+        name=name,
+        source=ann.source,
+        color=ann.color,
+        labeler=ann.labeler,
+        keypoints=tuple((float(x), float(y)) for x, y in ann.keypoints or ()),
+        visibility=tuple(int(v) for v in ann.visibility or ()),
+        width=ann.width,
+        height=ann.height,
+        annotation_sha256=hashlib.sha256(data).hexdigest(),
+    )
+
+
+def scan(store: Store, *, threads: int = THREADS, progress: Callable[[int], None] | None = None) -> Scan:
+    """List the store and read every annotation (concurrently); no image is read yet."""
+    lst = listing(store)
+    out = Scan(images=lst.images, problems=list(lst.problems), annotations=len(lst.annotated))
+    out.unlabelled = lst.unlabelled
+    keys = [layout.annotation_key(n) for n in lst.annotated]
+    for name, data in zip(lst.annotated, bounded_map(lambda k: fetch(store, k), keys, threads),
+                          strict=True):
+        if progress:
+            progress(1)
+        status, item = read_crop(name, data, lst.images, lst.collisions)
+        if status:
+            out.statuses[status] += 1
+        if isinstance(item, Problem):
+            out.problems.append(item)
+        else:
+            out.crops.append(item)
+    return out
+
+
+def decode(key: str, data: bytes) -> np.ndarray | Problem:
+    """Decode `key`'s bytes to a BGR uint8 array, or the problem that says why not."""
+    try:
+        return images.decode(data)
+    except images.BadImage as e:
+        return Problem(e.reason, key, str(e))
+
+
+def check_crop(crop: Crop, width: int, height: int) -> tuple[list[Problem], list[Problem]]:
+    """(errors, warnings) of a labelled crop against its real image size."""
+    key = crop.annotation_key
+    if min(width, height) < MIN_SIDE:
+        return [Problem("too_small", crop.image_key, f"{width}x{height} px")], []
+    if crop.width is not None and crop.height is not None and (crop.width, crop.height) != (width, height):
+        return [Problem("size_mismatch", key,
+                        f"annotation says {crop.width}x{crop.height}, image is {width}x{height}")], []
+    outside = bounds_problems(list(crop.keypoints), list(crop.visibility), width, height)
+    if outside:
+        return [Problem("keypoint_outside_image", key, "; ".join(outside))], []
+    warnings = [
+        Problem(f"geometry:{w.code}", key, w.message)
+        for w in geometry.check(list(crop.keypoints), list(crop.visibility), width, height, crop.color)
+    ]
+    return [], warnings
+
+
+class Duplicates:
+    """Remembers image digests in the order crops are seen; the first name keeps the bytes."""
+
+    def __init__(self, ledger: Ledger | None = None) -> None:
+        self.first: dict[str | bytes, str] = {}
+        self.ledger = ledger  # kept there instead of in memory
+
+    def see(self, name: str, digest: str | bytes) -> Problem | None:
+        return self.see_all([(name, digest)])[0]
+
+    def see_all(self, crops: Sequence[tuple[str, str | bytes]]) -> list[Problem | None]:
+        """For each (name, digest) in order: the duplicate problem, or None for the first."""
+        if self.ledger is not None:
+            kept = self.ledger.first_with([(d, n) for n, d in crops])
+        else:
+            kept = [self.first.setdefault(d, n) for n, d in crops]
+        return [None if k == n else
+                Problem("duplicate_image", layout.image_key(n), f"same bytes as {layout.image_key(k)}")
+                for (n, _), k in zip(crops, kept, strict=True)]
+
+
+def _image_check(store: Store, name: str) -> tuple[str, str | None, tuple[int, int] | None, Problem | None]:
+    key = layout.image_key(name)
+    data = fetch(store, key)
+    if isinstance(data, Exception):
+        return name, None, None, Problem("unreadable", key, str(data))
+    digest = hashlib.sha256(data).hexdigest()
+    img = decode(key, data)
+    if isinstance(img, Problem):
+        return name, digest, None, img
+    return name, digest, (img.shape[1], img.shape[0]), None
+
+
+def _image_chunk(store: Store, names: list[str]) -> list[tuple[str, str | None, tuple[int, int] | None, Problem | None]]:
+    return [_image_check(store, n) for n in names]
+
+
+def _image_checks(store: Store, names: list[str], threads: int) -> Iterator[
+        tuple[str, str | None, tuple[int, int] | None, Problem | None]]:
+    """`_image_check` of each name, in order: on every core for a folder (decoding is CPU work
+    that threads share under the GIL), on threads for S3 (network waits)."""
+    workers = os.cpu_count() or 1
+    if not isinstance(store, LocalStore) or workers < 2 or len(names) < 1000:
+        yield from bounded_map(lambda n: _image_check(store, n), names, threads)
+        return
+    chunks = (names[i:i + 256] for i in range(0, len(names), 256))
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+        for part in bounded_map(functools.partial(_image_chunk, store), chunks,
+                                window=2 * workers, pool=pool):
+            yield from part
+
+
+def validate(store: Store, *, threads: int = THREADS, progress: bool = False) -> dict[str, Any]:
+    """Read every annotation and every image; the full report as a JSON-able dict."""
+    from tqdm import tqdm
+
+    bar = tqdm(desc="annotations", unit="file", disable=not progress, leave=False)
+    result = scan(store, threads=threads, progress=bar.update)
+    bar.close()
+    problems = list(result.problems)
+    crops = {c.name: c for c in result.crops}
+    dups = Duplicates()
+    too_big = {n for n, size in result.images.items() if size > MAX_BYTES}
+    problems += [Problem("image_too_large", layout.image_key(n), f"{result.images[n]} bytes")
+                 for n in sorted(too_big)]
+    names = [n for n in result.images if n not in too_big]
+    usable = warned = 0
+    for name, digest, size, problem in tqdm(_image_checks(store, names, threads), total=len(names),
+                                            desc="images", unit="img", disable=not progress,
+                                            leave=False):
+        found = [problem] if problem else []
+        dup = dups.see(name, digest) if digest else None
+        if dup and not problem:
+            found.append(dup)
+        crop = crops.get(name)
+        if crop is not None and not found and size is not None:
+            errors, warnings = check_crop(crop, *size)
+            found += errors + warnings
+            if not errors:
+                usable += 1
+                warned += bool(warnings)
+        problems += found
+    return report(store.url, problems, {
+        "images": len(result.images),
+        "annotations": result.annotations,
+        "labeled": result.statuses["labeled"],
+        "rejected": result.statuses["rejected"],
+        "unlabelled": len(result.unlabelled),
+        "usable": usable,
+        "usable_with_warnings": warned,
+    })
+
+
+def report(store_url: str, problems: list[Problem], counts: dict[str, int]) -> dict[str, Any]:
+    """The JSON report: counts, one entry per reason (count + examples), every problem."""
+    problems = sorted(problems, key=lambda p: (p.key, p.reason))
+    rep = summary(store_url, problems, counts)
+    rep["problems"] = [p.to_dict() for p in problems]
+    return rep
+
+
+def summary(store_url: str, problems: Iterable[Problem], counts: dict[str, int]) -> dict[str, Any]:
+    """The report without its list of every problem, from problems sorted by key and reason
+    (one pass, memory bounded by the number of reasons)."""
+    by_reason: dict[str, dict[str, Any]] = {}
+    severities: Counter[str] = Counter()
+    for p in problems:
+        got = by_reason.setdefault(p.reason, {"count": 0, "examples": []})
+        got["count"] += 1
+        if len(got["examples"]) < EXAMPLES:
+            got["examples"].append({"key": p.key, "message": p.message})
+        severities[p.severity] += 1
+    order = {"error": 0, "warning": 1, "info": 2}
+    reasons = {}
+    for reason in sorted(by_reason, key=lambda r: (order[reason_info(r)[0]], r)):
+        severity, description = reason_info(reason)
+        reasons[reason] = {"severity": severity, "description": description, **by_reason[reason]}
+    return {
+        "store": store_url,
+        "counts": counts,
+        "errors": severities["error"],
+        "warnings": severities["warning"],
+        "reasons": reasons,
+    }
+
+
+def write_report(fp: IO[str], rep: dict[str, Any], problems: Iterable[Problem]) -> None:
+    """`json.dump({**rep, "problems": [...]}, fp, indent=1)`, the problems streamed one by one
+    (sorted as for `summary`): a store of a million unlabelled crops is a million problems.
+    Each problem's text values are encoded by json's C encoder; `indent` would use its much
+    slower Python one."""
+    head = json.dumps({**rep, "problems": []}, indent=1)
+    fp.write(head.removesuffix("]\n}"))
+    sep = "\n"
+    for p in problems:
+        fields = ",\n".join([f"   {json.dumps(k)}: {json.dumps(v)}" for k, v in p.to_dict().items()])
+        fp.write(f"{sep}  {{\n{fields}\n  }}")
+        sep = ",\n"
+    fp.write("]\n}" if sep == "\n" else "\n ]\n}")
+
+
+def format_table(rep: dict[str, Any], width: int | None = None) -> str:
+    """The report as a plain-text table for the terminal."""
+    import shutil
+
+    width = width or max(100, shutil.get_terminal_size((120, 24)).columns)
+    lines = [f"store {rep['store']}"]
+    lines.append("  " + "  ".join(f"{k} {v}" for k, v in rep["counts"].items()))
+    if not rep["reasons"]:
+        lines.append("no problems found")
+        return "\n".join(lines)
+    lines.append(f"{'severity':<8} {'reason':<28} {'count':>6}  example")
+    for reason, info in rep["reasons"].items():
+        ex = info["examples"][0]
+        text = f"{ex['key']}: {ex['message']}"
+        room = max(20, width - 46)
+        if len(text) > room:
+            text = text[: room - 1] + "…"
+        lines.append(f"{info['severity']:<8} {reason:<28} {info['count']:>6}  {text}")
+    lines.append(f"{rep['errors']} errors, {rep['warnings']} warnings")
+    return "\n".join(lines)
+
