@@ -496,9 +496,9 @@ class S3Store:
         from botocore.exceptions import BotoCoreError, ClientError
 
         n = len(self.prefix)
-        fast = self._fast()
-        if fast is not None:
-            for key, size, etag in fast.entries(self.prefix + _check_prefix(prefix),
+        signed = self._signed_client()
+        if signed is not None:
+            for key, size, etag in signed.entries(self.prefix + _check_prefix(prefix),
                                                 start_after and self.prefix + start_after):
                 yield Entry(key[n:], size, _norm_etag(etag))
             return
@@ -524,13 +524,13 @@ class S3Store:
         """The object's bytes and the ETag its answer gave; TooLarge, unread, over `limit`."""
         from botocore.exceptions import BotoCoreError
 
-        fast = self._fast()
-        if fast is not None:
+        signed = self._signed_client()
+        if signed is not None:
             try:
-                status, headers, data = fast.send("GET", key, limit=limit)
+                status, headers, data = signed.send("GET", key, limit=limit)
             except http11.BodyTooLarge as e:
                 raise TooLarge(key, e.size) from None
-            fast.check(key, status, data)
+            signed.check(key, status, data)
             return data, _norm_etag(headers.get("etag"))
         resp = self._call(key, self.client.get_object, Key=self._key(key))
         if limit is not None and resp["ContentLength"] > limit:
@@ -542,7 +542,7 @@ class S3Store:
             raise self._error(e, key) from e
         return data, _norm_etag(resp["ETag"])
 
-    def _fast(self) -> _SignedClient | None:
+    def _signed_client(self) -> _SignedClient | None:
         """The plain signed-request client off AWS (one per process); None on AWS and moto."""
         if not self.endpoint or "amazonaws.com" in self.endpoint:
             return None
@@ -556,12 +556,12 @@ class S3Store:
         return signed
 
     def etag(self, key: str) -> str | None:
-        fast = self._fast()
-        if fast is not None:
-            status, headers, _ = fast.send("HEAD", key)
+        signed = self._signed_client()
+        if signed is not None:
+            status, headers, _ = signed.send("HEAD", key)
             if status == 404:
                 return None
-            fast.check(key, status, b"")
+            signed.check(key, status, b"")
             return _norm_etag(headers.get("etag"))
         try:
             resp = self._call(key, self.client.head_object, Key=self._key(key))
@@ -596,8 +596,8 @@ class S3Store:
 
     def _put(self, key: str, data: bytes, if_match: str | None, if_none_match: bool,
              token: str | None) -> str:
-        fast = self._fast()
-        if fast is not None:
+        signed = self._signed_client()
+        if signed is not None:
             cond: dict[str, str] = {}
             if if_none_match:
                 cond["If-None-Match"] = "*"
@@ -605,10 +605,10 @@ class S3Store:
                 cond["If-Match"] = f'"{_norm_etag(if_match)}"'
             if token is not None:
                 cond[f"x-amz-meta-{WRITE_TOKEN}"] = token
-            status, headers, body = fast.send("PUT", key, cond, data)
+            status, headers, body = signed.send("PUT", key, cond, data)
             if status == 404 and if_match is not None:
                 raise PreconditionFailed(f"{key} does not exist (expected ETag {if_match})")
-            fast.check(key, status, body)
+            signed.check(key, status, body)
             return _norm_etag(headers.get("etag")) or md5_etag(data)
         kwargs: dict[str, Any] = {"Key": self._key(key), "Body": data}
         if if_none_match:
@@ -628,12 +628,12 @@ class S3Store:
         """The object's ETag if this write (`token`) is what the store holds now, else None."""
         if token is None:
             return None
-        fast = self._fast()
-        if fast is not None:
-            status, headers, _ = fast.send("HEAD", key)
+        signed = self._signed_client()
+        if signed is not None:
+            status, headers, _ = signed.send("HEAD", key)
             if status == 404:
                 return None
-            fast.check(key, status, b"")
+            signed.check(key, status, b"")
             found, etag = headers.get(f"x-amz-meta-{WRITE_TOKEN}"), headers.get("etag")
         else:
             try:
@@ -651,14 +651,14 @@ class S3Store:
             self._call(key, self.client.delete_object, Key=self._key(key))
             return
         try:
-            fast = self._fast()
-            if fast is None:
+            signed = self._signed_client()
+            if signed is None:
                 self._call(key, self.client.delete_object, Key=self._key(key),
                            IfMatch=f'"{_norm_etag(if_match)}"')
             else:
-                status, _, body = fast.send("DELETE", key,
+                status, _, body = signed.send("DELETE", key,
                                             {"If-Match": f'"{_norm_etag(if_match)}"'})
-                fast.check(key, status, body)
+                signed.check(key, status, body)
         except PreconditionFailed:
             # Some servers answer a missing key with 412 too; tell the two apart as locally.
             if self.etag(key) is None:

@@ -187,7 +187,7 @@ def test_signed_listing_lists_what_boto3_lists(seaweed_store: S3Store, monkeypat
         after = list(seaweed_store.list("cone_img/", start_after=sorted(ODD_KEYS)[2]))
     assert sorted(e.key for e in fast) == sorted(ODD_KEYS)
     assert {e.key: e.size for e in fast} == {k: i for i, k in enumerate(ODD_KEYS)}
-    monkeypatch.setattr(S3Store, "_fast", lambda self: None)  # boto3's paginator, as on AWS
+    monkeypatch.setattr(S3Store, "_signed_client", lambda self: None)  # boto3's paginator, as on AWS
     assert list(seaweed_store.entries("cone_img/")) == fast
     assert list(seaweed_store.list("cone_img/", start_after=sorted(ODD_KEYS)[2])) == after
 
@@ -197,7 +197,7 @@ def test_signed_listing_lists_what_boto3_lists(seaweed_store: S3Store, monkeypat
 def test_signed_listing_decodes_keys_only_when_told(seaweed_store: S3Store, monkeypatch,
                                                     encoding: str, listed: str) -> None:
     """A server that ignores encoding-type=url sends keys as they are: nothing to decode."""
-    signed = seaweed_store._fast()
+    signed = seaweed_store._signed_client()
     assert signed is not None
     page = (f'<ListBucketResult xmlns="http://s3.amazonaws.com/doc/2006-03-01/">{encoding}'
             f"<IsTruncated>false</IsTruncated><Contents><Key>ds/cone_img/a+b%2Bc%25.jpg</Key>"
@@ -208,7 +208,7 @@ def test_signed_listing_decodes_keys_only_when_told(seaweed_store: S3Store, monk
 
 
 def test_signed_listing_of_garbage_is_a_store_error(seaweed_store: S3Store, monkeypatch) -> None:
-    signed = seaweed_store._fast()
+    signed = seaweed_store._signed_client()
     assert signed is not None
     monkeypatch.setattr(signed, "send", lambda *a, **k: (200, {}, b"<html>not a listing"))
     with pytest.raises(StoreUnavailable, match="not XML"):
