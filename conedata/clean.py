@@ -27,10 +27,11 @@ from datetime import UTC, datetime
 from typing import Any, Literal
 
 from . import agreement, geometry, history, layout
-from .filters import Duplicates, bounded_map
+from .pool import bounded_map
 from .saving import iso
 from .schema import REJECT_REASONS, Annotation, SchemaError, parse_annotation
 from .storage import NotFound, PreconditionFailed, Store, StoreError, md5_etag
+from .validate import Duplicates
 
 BY = "conedata-clean"
 Action = Literal["requeue", "reject", "accept"]
