@@ -366,11 +366,13 @@ def predict(store_url: str, endpoint_url: str | None, model_dir: str, only: str,
               help="Share of each labeler's crops that are gold crops (when gold/ has any).")
 @click.option("--access-log", is_flag=True, help="Log every request to stdout.")
 @click.option("--debug", is_flag=True, help="Flask's development server instead of gunicorn.")
+@click.option("--order", type=click.Choice(["name", "uncertain"]), default="name",
+              show_default=True, help="uncertain: crops with the least confident predictions first.")
 @clear_errors
 def serve(store_url: str, endpoint_url: str | None, host: str, port: int,
           users_file: str | None, no_auth: bool, workers: int, threads: int | None,
           behind_proxy: bool, overlap: float, gold_rate: float, access_log: bool,
-          debug: bool) -> None:
+          debug: bool, order: str) -> None:
     """Serve the labeling app on http://HOST:PORT (gunicorn, WORKERS processes)."""
     from pathlib import Path
 
@@ -384,7 +386,7 @@ def serve(store_url: str, endpoint_url: str | None, host: str, port: int,
     except ConfigError as e:
         raise BadInput(str(e)) from None
     open_store(store_url, endpoint_url, existing=True)  # before any worker starts
-    config.update(OVERLAP=overlap, GOLD_RATE=gold_rate)
+    config.update(OVERLAP=overlap, GOLD_RATE=gold_rate, ORDER=order)
     threads = threads or default_threads(store_url)
     click.echo(f"serving {store_url} on http://{host}:{port} "
                f"({'debug' if debug else f'{workers} workers x {threads} threads'}, "

@@ -48,7 +48,7 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
     """Create the labeling app.
 
     `config` keys: STORE (folder, s3:// URL or a Store object), ENDPOINT_URL, USERS_FILE,
-    NO_AUTH, SECRET_KEY or SECRET_FILE, CLAIM_TTL (seconds), CLAIM_AHEAD, SHUFFLE and
+    NO_AUTH, SECRET_KEY or SECRET_FILE, CLAIM_TTL (seconds), CLAIM_AHEAD, SHUFFLE, ORDER ("name", or "uncertain": least confident predictions first) and
     STATS_AT_EXIT (see SERVING; off unless given), BODY_TIMEOUT (seconds), BEHIND_PROXY (a TLS proxy in
     front: trust its X-Forwarded-* headers, Secure cookies), SESSION_COOKIE_SECURE. Without `config` everything comes
     from CONEDATA_* environment variables (what the Dockerfile and `conedata serve` use).
@@ -103,7 +103,8 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
     ahead = bool(app.config["CLAIM_AHEAD"])
     app.extensions["claims"] = ClaimQueue(store, ttl=float(app.config["CLAIM_TTL"]),
                                           background_release=ahead,
-                                          shuffle=bool(app.config["SHUFFLE"]), ahead=ahead)
+                                          shuffle=bool(app.config["SHUFFLE"]), ahead=ahead,
+                                          order=app.config.get("ORDER") or "name")
     if ahead:
         threading.Thread(target=app.extensions["claims"].warm, name="conedata-warm",
                          daemon=True).start()

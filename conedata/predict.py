@@ -246,3 +246,25 @@ def _write(store: Store, name: str, etag: str | None, data: bytes) -> bool:
     except PreconditionFailed:
         return False
     return True
+
+
+def uncertain_order(store: Store, names: list[str], threads: int = 16) -> list[str]:
+    """`names` with the least confident predictions first (a prediction's lowest point
+    confidence), then crops without a readable prediction, each group in name order."""
+    predicted = {n for k in store.list(PREDICTIONS) if (n := layout.json_name(PREDICTIONS, k))}
+
+    def score(name: str) -> float | None:
+        try:
+            pred = parse_prediction(store.read(prediction_key(name)), prediction_key(name))
+        except (NotFound, SchemaError):
+            return None
+        known = [c for c in pred.confidence if c is not None]
+        return min(known) if known else None
+
+    wanted = [n for n in names if n in predicted]
+    with ThreadPoolExecutor(threads) as pool:
+        scores = dict(zip(wanted, pool.map(score, wanted), strict=True))
+    scored = sorted((s, n) for n, s in scores.items() if s is not None)
+    first = [n for _, n in scored]
+    seen = set(first)
+    return first + sorted(n for n in names if n not in seen)

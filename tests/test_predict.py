@@ -13,10 +13,10 @@ from click.testing import CliRunner
 from pipeline_data import good_store
 
 import cli
-from conedata import augment, dataset, layout, predict, train
+from conedata import augment, dataset, layout, predict, synth, train
 from conedata.build import BuildConfig, build
 from conedata.layout import annotation_key, image_key, prediction_key
-from conedata.schema import parse_prediction
+from conedata.schema import Prediction, parse_prediction
 from conedata.storage import LocalStore, Store
 
 SIZE = 32
@@ -162,3 +162,35 @@ def test_bad_input_is_one_line_exit_2(case: str, model_dir: Path, tmp_path: Path
     res = CliRunner().invoke(cli.main, args)
     assert res.exit_code == 2, res.output
     assert want in res.output and len(res.output.strip().splitlines()) == 1, res.output
+
+
+def test_serve_order_uncertain_hands_out_the_least_confident_first(tmp_path: Path):
+    from app import create_app
+
+    store = LocalStore(tmp_path / "s")
+    crops = list(synth.generate(5, seed=6))
+    for c in crops:
+        store.put(image_key(c.name), c.data)
+    lowest = {crops[0].name: 0.9, crops[1].name: 0.2, crops[2].name: 0.6}  # 3 and 4: none
+    for name, low in lowest.items():
+        pred = Prediction(image=name, width=10, height=10, keypoints=[(1.0, 1.0)] * 6,
+                          confidence=[0.95, low, 0.99, 0.97, 0.99, 0.98], model="m")
+        store.put(prediction_key(name), pred.to_json())
+    order = []
+    for mode in ("uncertain", "name"):
+        app = create_app({"STORE": store, "NO_AUTH": True, "ORDER": mode,
+                          "SECRET_KEY": "order-test-key-0123456789abcdef"})
+        got = []
+        for i in range(5):  # a labeler each: one claim each, handed in the cursor's order
+            c = app.test_client()
+            token = c.get("/api/session").json["csrf_token"]
+            token = c.post("/api/session", json={"labeler": f"l{i}"},
+                           headers={"X-CSRF-Token": token}).json["csrf_token"]
+            got.append(c.post("/api/next", headers={"X-CSRF-Token": token}).json["image"])
+        order.append(got)
+        for key in list(store.list(layout.CLAIMS)):
+            store.delete(key)
+    names = [c.name for c in crops]
+    assert order[0][:3] == [image_key(names[1]), image_key(names[2]), image_key(names[0])]
+    assert sorted(order[0][3:]) == sorted(image_key(n) for n in names[3:])
+    assert order[1][0] == image_key(sorted(names)[0])  # the default order stays by name

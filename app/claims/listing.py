@@ -71,8 +71,10 @@ class CropCursor:
     Not thread-safe: the claim queue calls it under its own lock. `has_meta` locks for itself.
     """
 
-    def __init__(self, store: Store, *, shuffle: bool = False) -> None:
+    def __init__(self, store: Store, *, shuffle: bool = False, order: str = "name") -> None:
         self.store = store
+        # "uncertain": the whole listing at once, least confident predictions first.
+        self.order = order
         # Served processes visit each page of names in their own random order, so two of them
         # rarely race for the same crop (a lost race costs two requests); tests keep the order.
         self._rng = random.Random() if shuffle else None
@@ -95,6 +97,8 @@ class CropCursor:
         """Read up to `n` more crop names behind the cursor; False when the listing is done."""
         if self.complete:
             return False
+        if self.order == "uncertain" and not self.names:
+            return self._uncertain()
         if self._listing is None:
             last = IMG_PREFIX + self._last_listed if self._last_listed else None
             self._listing = self.store.list(IMG_PREFIX, start_after=last)
@@ -119,6 +123,17 @@ class CropCursor:
             page = [name for block in blocks for name in block]
         self.names += page
         return bool(page)
+
+    def _uncertain(self) -> bool:
+        from conedata.predict import uncertain_order
+
+        names = [key[len(IMG_PREFIX):] for key in self.store.list(IMG_PREFIX)]
+        names = [n for n in names if "/" not in n and n.lower().endswith(IMAGE_SUFFIXES)]
+        self.names = uncertain_order(self.store, names)
+        self._last_listed = max(names, default=None)
+        self.complete = True
+        self._last_refresh = time.monotonic()
+        return bool(self.names)
 
     def refresh(self) -> None:
         """After a complete pass, look for crops added after the last known name."""

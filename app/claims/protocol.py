@@ -52,10 +52,10 @@ class ClaimQueue:
     """Claims crops for labelers; one per process, shared by its threads."""
 
     def __init__(self, store: Store, ttl: float = 600.0, *, background_release: bool = False,
-                 shuffle: bool = False, ahead: bool = False) -> None:
+                 shuffle: bool = False, ahead: bool = False, order: str = "name") -> None:
         self.store = store
         self.ttl = ttl
-        self.cursor = CropCursor(store, shuffle=shuffle)
+        self.cursor = CropCursor(store, shuffle=shuffle and order == "name", order=order)
         # Served apps claim each labeler's next crop in the background as soon as one is handed
         # out, so `next` usually answers from memory. The spare is a real claim in the store
         # (exclusive, with the same expiry), only made earlier.
