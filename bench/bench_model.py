@@ -12,6 +12,11 @@ its size: flat means the same.
 train: seconds per epoch per 1,000 crops at the default width and at --width 64 (80 x 80,
 batch 32, mirroring on), wall and CPU, against a matmul floor measured in the same run.
 
+events: the label page in Chromium (Playwright) on crops whose predictions are within 1 px of
+the truth: input events (key presses and pointer presses, counted in the page) and seconds per
+cone with pre-labels (Enter) against six clicks from scratch. The seconds are the page's and the
+server's, not a person's: a person adds the time to look.
+
 --converge RELEASE trains the default model on RELEASE (the demo: `conedata demo --count 3000`,
 `conedata build --size 80 --formats native,npz`) and prints minutes and test mean error.
 The machine is shared: each figure prints the load average it was taken under.
@@ -20,6 +25,7 @@ The machine is shared: each figure prints the load average it was taken under.
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import subprocess
 import sys
@@ -36,7 +42,7 @@ import torch  # noqa: E402
 
 from conedata import dataset, layout, metrics, predict, synth, train, train_model  # noqa: E402
 from conedata.layout import image_key  # noqa: E402
-from conedata.schema import KEYPOINT_NAMES  # noqa: E402
+from conedata.schema import KEYPOINT_NAMES, Prediction  # noqa: E402
 from conedata.storage import LocalStore  # noqa: E402
 
 SIZE = 80
@@ -165,16 +171,84 @@ def converge(release: str, tmp: Path) -> None:
           f"{o.within_3px:.3f} ({_load()})")
 
 
+def _label_run(store: LocalStore, crops: list, prelabel: bool) -> tuple[float, float]:
+    """(input events per cone, seconds per cone) of labelling every crop on the page."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    from playwright.sync_api import sync_playwright
+    from test_browser import ARGS, CHROMIUM, LiveServer, crop_of, screen_point, wait_crop
+
+    from app import create_app
+
+    logging.getLogger("werkzeug").setLevel(logging.ERROR)  # a line per request otherwise
+    app = create_app({"STORE": store, "NO_AUTH": True, "SECRET_KEY": "bench-model-0123456789abcdef"})
+    srv = LiveServer(app)
+    srv.start()
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+            page = browser.new_context(viewport={"width": 1366, "height": 768}).new_page()
+            page.add_init_script("window.__inputs = 0; for (const t of ['keydown', 'pointerdown'])"
+                                 " window.addEventListener(t, () => window.__inputs++, true);")
+            page.goto(srv.url + "/label")
+            page.fill("#name-input", "bench")
+            page.click("#name-form button")
+            image = wait_crop(page)
+            start_inputs = page.evaluate("() => window.__inputs")
+            start = time.perf_counter()
+            for _ in range(len(crops)):
+                crop = crop_of(crops, image)
+                if prelabel:
+                    page.wait_for_function("() => window.__prelabel && window.__prelabel.prediction",
+                                           timeout=10000)
+                    page.keyboard.press("Enter")
+                else:
+                    for x, y in crop.keypoints:
+                        page.mouse.click(*screen_point(page, crop, x, y))
+                if _ < len(crops) - 1:
+                    image = wait_crop(page, other_than=image)
+            seconds = time.perf_counter() - start
+            inputs = page.evaluate("() => window.__inputs") - start_inputs
+            browser.close()
+    finally:
+        srv.stop()
+    return inputs / len(crops), seconds / len(crops)
+
+
+def bench_events(n: int, tmp: Path) -> None:
+    print(f"== label page: input events and seconds per cone, {n} crops, Chromium ({_load()})")
+    crops = list(synth.generate(n, seed=12))
+    runs = {}
+    for prelabel in (True, False):
+        store = LocalStore(tmp / f"label-{prelabel}")
+        rng = np.random.default_rng(1)
+        for c in crops:
+            store.put(image_key(c.name), c.data)
+            if prelabel:  # a model within 1 px: each point off by up to 0.7 px on each axis
+                pts = [(x + float(rng.uniform(-0.7, 0.7)), y + float(rng.uniform(-0.7, 0.7)))
+                       for x, y in c.keypoints]
+                store.put(layout.prediction_key(c.name), Prediction(
+                    image=c.name, width=c.width, height=c.height, keypoints=pts,
+                    confidence=[0.9] * 6, model="bench").to_json())
+        runs[prelabel] = _label_run(store, crops, prelabel)
+    (e1, s1), (e0, s0) = runs[True], runs[False]
+    print(f"with pre-labels (Enter): {e1:.2f} input events per cone (target <= 1.5), "
+          f"{s1:.2f} s per cone")
+    print(f"from scratch (6 clicks): {e0:.2f} input events per cone, {s0:.2f} s per cone "
+          f"(pre-labels x{s1 / s0:.2f} of the time, x{e1 / e0:.2f} of the events)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--crops", type=int, default=2000)
     parser.add_argument("--train-batches", type=int, default=6)
     parser.add_argument("--converge", metavar="RELEASE")
+    parser.add_argument("--label-crops", type=int, default=12)
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-model-") as t:
         tmp = Path(t)
         bench_predict(args.crops, tmp)
         bench_train(args.train_batches)
+        bench_events(args.label_crops, tmp)
         if args.converge:
             converge(args.converge, tmp)
 
