@@ -32,7 +32,7 @@ from conedata.layout import ANNOTATIONS as ANN_PREFIX
 from conedata.layout import IMAGES
 from conedata.layout import INDEX_SNAPSHOT as SNAPSHOT_KEY
 from conedata.layout import STATS as STATS_PREFIX
-from conedata.schema import Annotation, SchemaError, parse_annotation
+from conedata.schema import KEYPOINT_NAMES, Annotation, Prelabel, SchemaError, parse_annotation
 from conedata.storage import InvalidKey, NotFound, Store, StoreError, check_key, md5_etag
 
 from .geom import warnings_for
@@ -318,7 +318,10 @@ class AnnotationIndex:
                 continue
             a = r.annotation
             who = a.labeler or "(unknown)"
-            p = per.setdefault(who, {"labeler": who, "labeled": 0, "rejected": 0, "_s": []})
+            p = per.setdefault(who, {"labeler": who, "labeled": 0, "rejected": 0, "_s": [],
+                                     "_pre": []})
+            if a.prelabel is not None:
+                p["_pre"].append(a.prelabel)
             if a.status == "rejected":
                 rejected += 1
                 p["rejected"] += 1
@@ -334,6 +337,7 @@ class AnnotationIndex:
         for p in sorted(per.values(), key=lambda p: -(p["labeled"] + p["rejected"])):
             done = p["labeled"] + p["rejected"]
             times = p.pop("_s")
+            p["prelabels"] = prelabel_figures(p.pop("_pre"))
             p["total"] = done
             p["reject_rate"] = round(p["rejected"] / done, 4) if done else 0.0
             p["median_seconds"] = round(statistics.median(times), 2) if times else None
@@ -350,4 +354,22 @@ class AnnotationIndex:
             "reject_rate": round(rejected / done, 4) if done else 0.0,
             "median_seconds": round(statistics.median(all_times), 2) if all_times else None,
             "labelers": labelers,
+            "prelabels": prelabel_figures([r.annotation.prelabel for r in recs if r.annotation
+                                           is not None and r.annotation.prelabel is not None]),
         }
+
+
+def prelabel_figures(prelabels: list[Prelabel]) -> dict[str, Any]:
+    """Labels that started from a model's draft: accepted as is, corrected, and the mean
+    correction per keypoint in crop px (the model's real error on real labels)."""
+    per_point: list[list[float]] = [[] for _ in KEYPOINT_NAMES]
+    for p in prelabels:
+        for i, c in enumerate(p.corrections_px):
+            if c is not None:
+                per_point[i].append(c)
+    return {
+        "as_is": sum(p.accepted == "as_is" for p in prelabels),
+        "corrected": sum(p.accepted == "corrected" for p in prelabels),
+        "mean_correction_px": {name: round(statistics.fmean(v), 3) if v else None
+                               for name, v in zip(KEYPOINT_NAMES, per_point, strict=True)},
+    }

@@ -3,7 +3,8 @@
 Reads only the release (train split to fit, val to pick the best epoch, test for the card), never
 the store. Writes model.pt (weights + config), model.onnx (checked against torch), metrics.json
 (`evaluate`'s JSON on the test split) and card.md. Choices the paper leaves open are named in
-the card: AdamW with the paper's exponential decay per epoch after a one-epoch linear warm-up,
+the card: AdamW with a one-epoch linear warm-up, then a cosine decay to zero over the run (or,
+with `schedule="exponential"`, the paper's x0.99 per epoch),
 MSE on the soft-argmax points plus a small heatmap-spread term (the paper's "heatmap-based and
 position-based losses"), batch norm, mirroring with flip_idx on the fly.
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
 import os
 import random
 import time
@@ -47,7 +49,11 @@ class TrainConfig(BaseModel):
     epochs: int = Field(12, ge=1, le=10_000)
     batch: int = Field(32, ge=1, le=4096)
     lr: float = Field(3e-3, gt=0, le=1)
-    lr_decay: float = Field(0.99, gt=0, le=1)  # per epoch, the paper's ExponentialLR gamma
+    # cosine: to zero over the run, for runs of minutes; exponential: the paper's x lr_decay
+    # per epoch, for its long runs [measured on the demo, 10 epochs at width 12: exponential
+    # stalled at 1.0-1.3 px val error from the 4th epoch on, its learning rate still high].
+    schedule: Literal["cosine", "exponential"] = "cosine"
+    lr_decay: float = Field(0.99, gt=0, le=1)
     weight_decay: float = Field(1e-4, ge=0)
     seed: int = 0
     keypoints: Literal[6, 4] = 6
@@ -129,8 +135,15 @@ def fit(cfg: TrainConfig, train: dataset.Split, val: dataset.Split, progress: bo
     steps = -(-len(train) // cfg.batch)
     # A linear warm-up over the first epoch keeps batch norm's early statistics from blowing up
     # the soft-argmax; then the paper's decay per epoch.
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / steps) * cfg.lr_decay ** (s // steps))
+    run_steps = steps * cfg.epochs
+
+    def factor(s: int) -> float:
+        warm = min(1.0, (s + 1) / steps)
+        if cfg.schedule == "exponential":
+            return warm * cfg.lr_decay ** (s // steps)
+        return warm * 0.5 * (1 + math.cos(math.pi * min(s, run_steps) / run_steps))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
     best, best_state, curve = float("inf"), None, []
     for epoch in range(1, cfg.epochs + 1):
         start = time.perf_counter()
@@ -281,6 +294,8 @@ def card(info: dict, table: str, onnx_diff: float) -> str:  # type: ignore[type-
     rows = "\n".join(f"| {k} | `{v}` |" for k, v in cfg.items())
     curve = "\n".join(f"| {r['epoch']} | {r['loss']:.4f} | {r['val_mean_px']:.4f} | "
                       f"{r['seconds']:.1f} |" for r in info["curve"])
+    schedule = ("a cosine decay to zero" if cfg.get("schedule", "cosine") == "cosine"
+                else f"x{cfg['lr_decay']} per epoch (the paper's)")
     arch = ("the paper's UNet (heatmap per keypoint, soft-argmax)" if cfg["arch"] == "unet"
             else "the authors' ResNet regression baseline (kpr_nn)")
     return f"""# Model `{info['model']}`
@@ -300,10 +315,16 @@ keypoints {', '.join(info['names'])}.
 |---|---|
 {rows}
 
-Choices where the paper is vague: {train_model.__doc__.split("ResNet (")[0].split(":", 1)[1].strip()}
+Choices where the paper is vague: every encoder block opens with a stride-2 convolution (the
+first too: 80 -> 40 px), the decoder upsamples bilinearly and concatenates the encoder's block of
+the same size, dropout {0.3} is channel dropout on the bottleneck, and the "linear prediction
+layer" is a 1x1 convolution to one heatmap per keypoint, softmax-normalised, each point its
+expectation over pixel centres (soft-argmax); confidence = the heatmap's mass within
+{train_model.CONFIDENCE_RADIUS} px of the point. (ResNet: the authors' 6x6 stem, four residual
+blocks, average pooling, a linear layer to 2K pixels; no confidence.)
 Loss: mean over points with v > 0 of the squared pixel distance between the soft-argmax point and
 the label, plus {SPREAD_WEIGHT} x the heatmap's spread (px^2). AdamW (weight decay
-{cfg['weight_decay']}), a linear warm-up over the first epoch, then x{cfg['lr_decay']} per epoch;
+{cfg['weight_decay']}), a linear warm-up over the first epoch, then {schedule};
 horizontal mirroring with flip_idx {info['flip_idx']} on a random half of the crops
 {'(on)' if cfg['mirror'] else '(off)'}; rotations are the release's. The epoch with the lowest
 val mean error is kept. Trained in {info['train_seconds']:.0f} s with torch {info['torch']}.

@@ -78,6 +78,13 @@ def test_draft_style_and_enter_accepts(browser: Any, server: LiveServer, store: 
     assert ann.prelabel.accepted == "as_is" and ann.prelabel.mean_correction_px == 0
     assert wait_crop(page, other_than=image) != image  # one key: saved and the next crop is up
     assert page.errors == []
+    # The progress page counts it: one label accepted as is, no point moved.
+    page.goto(server.url + "/progress")
+    page.wait_for_function("() => document.querySelectorAll('#prelabels tbody tr').length >= 2")
+    rows = page.eval_on_selector_all("#prelabels tbody tr", "rs => rs.map(r => r.innerText)")
+    assert rows[0].split("\t")[:3] == ["masha", "1", "0"] and rows[-1].startswith("all")
+    assert "0.00 px" in rows[0]
+    _shoot(page, f"prelabel-progress-{viewport[0]}x{viewport[1]}.png")
 
 
 def test_drag_corrects_and_backspace_clears(browser: Any, server: LiveServer, store: LocalStore,

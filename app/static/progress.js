@@ -34,6 +34,7 @@ async function load() {
       el("td", { class: "num", text: fmt("median_seconds", l.median_seconds) }));
   }));
   if (!p.labelers.length) body.append(el("tr", {}, el("td", { colspan: 6, class: "hint", text: "Nobody has labelled anything yet." })));
+  renderPrelabels(p);
   $("updated").textContent = `Updated ${new Date().toLocaleTimeString()} · refreshes every 10 s`;
 }
 
@@ -84,6 +85,22 @@ async function loadAgreement() {
   const body = $("agreement").tBodies[0];
   body.replaceChildren(...rows);
   if (!rows.length) body.append(el("tr", {}, el("td", { colspan: 13, class: "hint", text: "No gold answers or twice-labelled crops yet (conedata gold add, conedata serve --overlap F)." })));
+}
+
+// Pre-labels (prelabel.js): per labeler and overall, accepted as is / corrected / mean px moved.
+function renderPrelabels(p) {
+  const row = (who, f) => el("tr", {},
+    el("td", { text: who }),
+    el("td", { class: "num", text: fmt("n", f.as_is) }),
+    el("td", { class: "num", text: fmt("n", f.corrected) }),
+    ...Object.entries(f.mean_correction_px).map(([name, v]) =>
+      el("td", { class: "num", title: name, text: v == null ? "–" : `${v.toFixed(2)} px` })));
+  const body = $("prelabels").tBodies[0];
+  const rows = p.labelers.filter((l) => l.prelabels && l.prelabels.as_is + l.prelabels.corrected)
+    .map((l) => row(l.labeler, l.prelabels));
+  if (p.prelabels && p.prelabels.as_is + p.prelabels.corrected) rows.push(row("all", p.prelabels));
+  else rows.push(el("tr", {}, el("td", { colspan: 9, class: "hint", text: "No label started from a model's draft yet." })));
+  body.replaceChildren(...rows);
 }
 
 requireLabeler().then(async (s) => {
