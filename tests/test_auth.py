@@ -183,7 +183,9 @@ def test_labeler_cannot_edit_others_reviewer_can(app: Any, local_store: LocalSto
     c, token = login(app, "rita", "reviewer-pass")
     r = c.put(f"/api/annotations/{image}", json=body,
               headers={"X-CSRF-Token": token, "If-Match": f'"{etag}"'})
-    assert r.status_code == 200 and r.json["annotation"]["labeler"] == "rita"
+    # The reviewer's edit stays lena's work, recorded as edited by rita (issue 19).
+    assert r.status_code == 200 and r.json["annotation"]["labeler"] == "lena"
+    assert r.json["annotation"]["edited_by"] == "rita"
 
 
 def test_claims_of_others_block_even_reviewers(app: Any, crops: list[synth.SynthCrop]) -> None:
