@@ -6,8 +6,8 @@ predict: a folder store of --crops synthetic crops (native sizes, as labelers se
 default-width UNet exported to ONNX (speed does not depend on the weights). Three figures from
 one run: the floor (decode + resize every crop, what predict cannot skip), the model alone
 (onnxruntime on ready batches), and `predict_store` end to end (list, read, decode, resize, run,
-write JSON). Peak memory is read per child process (os.wait4) for the store and one four times
-its size: flat means the same.
+write JSON). Peak memory is read per child process for a fresh store and one four times
+its size (each child's own VmHWM): flat means the same.
 
 train: seconds per epoch per 1,000 crops at the default width and at --width 64 (80 x 80,
 batch 32, mirroring on), wall and CPU, against a matmul floor measured in the same run.
@@ -72,16 +72,20 @@ def _model(out: Path, width: int) -> Path:
 
 
 def _child_peak_mb(store_root: Path, model_dir: Path) -> tuple[float, float]:
-    """(seconds, peak RSS MB) of `conedata predict` in a child process."""
-    code = (f"import sys; sys.path.insert(0, {str(ROOT)!r}); import cli; cli.main(['predict', "
-            f"'--store', {str(store_root)!r}, '--model', {str(model_dir)!r}, '--only', 'all'])")
+    """(seconds, peak RSS MB) of `conedata predict` in a child process; the peak is the child's
+    own VmHWM (rusage's maxrss counts the forking parent's pages too)."""
+    code = (f"import sys; sys.path.insert(0, {str(ROOT)!r}); import cli\n"
+            "try:\n"
+            f"    cli.main(['predict', '--store', {str(store_root)!r}, '--model', "
+            f"{str(model_dir)!r}, '--only', 'all'])\n"
+            "finally:\n"
+            "    print([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0])")
     start = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    _, status, usage = os.wait4(proc.pid, 0)
-    if status != 0:
-        raise SystemExit(f"predict child failed ({status})")
-    return time.perf_counter() - start, usage.ru_maxrss / 1024
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    if "VmHWM" not in done.stdout:
+        raise SystemExit(f"predict child failed: {done.stderr[-300:]}")
+    kb = int(done.stdout.split("VmHWM:")[1].split()[0])
+    return time.perf_counter() - start, kb / 1024
 
 
 def bench_predict(n: int, tmp: Path) -> None:
@@ -111,12 +115,13 @@ def bench_predict(n: int, tmp: Path) -> None:
     print(f"predict end to end:             {full:8.0f} crops/s  {full_cpu:6.0f} per CPU-s  "
           f"(x{full / floor:.2f} of the floor, target {TARGET_PREDICT:.0f}/s: "
           f"{'met' if full >= TARGET_PREDICT else 'NOT met'}; 25k crops in {25000 / full:.0f} s)")
-    big = _store(tmp / "store4", 4 * n)
-    s1, m1 = _child_peak_mb(tmp / "store", model_dir)
+    # Fresh stores (the one above is predicted already: a child would only resume).
+    _store(tmp / "store1", n)
+    _store(tmp / "store4", 4 * n)
+    s1, m1 = _child_peak_mb(tmp / "store1", model_dir)
     s4, m4 = _child_peak_mb(tmp / "store4", model_dir)
     print(f"peak memory of `conedata predict`: {m1:.0f} MB at {n} crops, {m4:.0f} MB at {4 * n} "
           f"(x{m4 / m1:.2f}); {n / s1:.0f} and {4 * n / s4:.0f} crops/s with start-up ({_load()})")
-    del big
 
 
 def _matmul_gflops() -> float:

@@ -59,6 +59,9 @@ def load_model(model_dir: str | Path, threads: int = 0) -> OnnxModel:
     opts.log_severity_level = 3
     # Waiting threads sleep instead of spinning: the machine is shared.
     opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    # The arena keeps a block per batch shape it has seen and never returns it: the last,
+    # shorter batch of a run doubled the peak [measured: 352 MB at 250 crops, 648 at 1,000].
+    opts.enable_cpu_mem_arena = False
     if threads:
         opts.intra_op_num_threads = threads
     try:
