@@ -26,6 +26,7 @@ demo: $(STAMP) data
 
 test: $(STAMP) /usr/bin/chromium
 	$(BIN)/ruff check .
+	$(BIN)/mypy
 	$(BIN)/pytest -q
 
 # A quick loop for contributors: no Chromium, no SeaweedFS. CI runs `make test`.
@@ -38,6 +39,7 @@ bench: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/mypy
 
 clean:
 	rm -rf $(VENV) data .pytest_cache

@@ -7,7 +7,7 @@ import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from functools import wraps
-from typing import Any
+from typing import Any, cast
 
 import click
 
@@ -289,7 +289,7 @@ def gold_add(store_url: str, endpoint_url: str | None, from_accepted: bool,
 def clean_cmd(store_url: str, endpoint_url: str | None, rules: tuple[str, ...], requeue: bool,
               reject_reason: str | None, accept: bool, json_path: str | None) -> None:
     """Find annotations by rules; a dry run unless --requeue, --reject REASON or --accept."""
-    from conedata.clean import CleanError, clean
+    from conedata.clean import Action, CleanError, clean
     from conedata.storage import open_store
 
     actions = [a for a, on in (("requeue", requeue), ("reject", reject_reason is not None),
@@ -298,8 +298,8 @@ def clean_cmd(store_url: str, endpoint_url: str | None, rules: tuple[str, ...], 
         raise BadInput("pass at most one of --requeue, --reject REASON, --accept")
     try:
         result = clean(open_store(store_url, endpoint_url, existing=True), rules,
-                       actions[0] if actions else None,
-                       reason=reject_reason)  # type: ignore[arg-type]
+                       cast("Action | None", actions[0] if actions else None),
+                       reason=reject_reason)
     except CleanError as e:
         raise BadInput(str(e)) from None
     click.echo(result.table())
@@ -381,7 +381,7 @@ def serve(store_url: str, endpoint_url: str | None, host: str, port: int,
     from conedata.storage import open_store
 
     try:
-        config = app_config(store=store_url, endpoint_url=endpoint_url, users=users_file and Path(users_file),
+        config = app_config(store=store_url, endpoint_url=endpoint_url, users=Path(users_file) if users_file else None,
                             no_auth=no_auth, host=host, behind_proxy=behind_proxy)
     except ConfigError as e:
         raise BadInput(str(e)) from None

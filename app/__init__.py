@@ -68,8 +68,8 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
         SESSION_REFRESH_EACH_REQUEST=False,  # no re-signed cookie on every API call
         BEHIND_PROXY=False,
         BODY_TIMEOUT=10.0,
-        **dict.fromkeys(SERVING, False),
     )
+    app.config.from_mapping(dict.fromkeys(SERVING, False))
     app.config.update(_env_config() if config is None else dict(config))
     from .bodies import BodyDeadline
 
@@ -133,4 +133,4 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
 
 def get_store() -> Store:
     """The store of the running app."""
-    return current_app.extensions["store"]  # type: ignore[no-any-return]
+    return current_app.extensions["store"]

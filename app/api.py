@@ -49,11 +49,11 @@ MAX_LIST = 500
 
 
 def _queue() -> ClaimQueue:
-    return current_app.extensions["claims"]  # type: ignore[no-any-return]
+    return current_app.extensions["claims"]
 
 
 def _index() -> AnnotationIndex:
-    return current_app.extensions["index"]  # type: ignore[no-any-return]
+    return current_app.extensions["index"]
 
 
 def _name(image: str) -> str:
@@ -137,7 +137,7 @@ class ImageCache:
 
 
 def _images() -> ImageCache:
-    return current_app.extensions["image_cache"]  # type: ignore[no-any-return]
+    return current_app.extensions["image_cache"]
 
 
 # --- session ---------------------------------------------------------------------------------
@@ -161,7 +161,7 @@ def post_session() -> Any:
     if not isinstance(body, dict):
         abort(400, "send a JSON object")
     name = body.get("labeler")
-    if not auth.valid_name(name):
+    if not isinstance(name, str) or not auth.valid_name(name):
         abort(400, "labeler must be 1-40 letters, digits, '_', '.', '-' or spaces")
     if current_app.config["NO_AUTH"]:
         auth.log_in(name, "reviewer")
@@ -197,7 +197,7 @@ def next_crop() -> Any:
     exclude = body.get("exclude", []) if isinstance(body, dict) else []
     if not isinstance(exclude, list) or not all(isinstance(x, str) for x in exclude):
         abort(400, "exclude must be a list of image keys")
-    labeler, _ = auth.current_user()
+    labeler, _ = auth.logged_in()
     queue = _queue()
     images, store = _images(), get_store()
     warm = functools.partial(_warm, current_app._get_current_object(), images, store)  # type: ignore[attr-defined]
@@ -229,7 +229,7 @@ def next_crop() -> Any:
 
 
 def _tasks() -> Tasks:
-    return current_app.extensions["tasks"]  # type: ignore[no-any-return]
+    return current_app.extensions["tasks"]
 
 
 def _warm(app: Any, images: ImageCache, store: Any, name: str) -> None:
@@ -257,7 +257,7 @@ def _crop_info(name: str) -> CropInfo:
 @auth.login_required
 def release_claim(image: str) -> Any:
     name = _name(image)
-    labeler, role = auth.current_user()
+    labeler, role = auth.logged_in()
     claim = _queue().current(name)
     if claim is None:
         abort(404, f"no claim on {image_key(name)}")
@@ -272,7 +272,7 @@ def release_claim(image: str) -> Any:
 @auth.login_required
 def renew_claim(image: str) -> Any:
     name = _name(image)
-    labeler, _ = auth.current_user()
+    labeler, _ = auth.logged_in()
     _images().size(get_store(), name)  # 404 for a crop that does not exist
     claim = _queue().renew(name, labeler)
     if claim is None:
@@ -365,7 +365,7 @@ def _conflict(name: str, message: str) -> Response:
 @auth.login_required
 def put_annotation(image: str) -> Any:
     name = _name(image)
-    labeler, role = auth.current_user()
+    labeler, role = auth.logged_in()
     body = json_body()
     if not isinstance(body, dict):
         abort(400, "an annotation must be a JSON object")
@@ -392,7 +392,7 @@ def put_annotation(image: str) -> Any:
         abort(e.status, e.message)
     ann, etag = saved.annotation, saved.etag
     width, height = size
-    report = geom.report(list(ann.keypoints), list(ann.visibility), width, height, ann.color) \
+    report = geom.report(ann.keypoints or [], ann.visibility or [], width, height, ann.color) \
         if ann.status == "labeled" else {"warnings": [], "score": None, "swap": False}
     mine = claim if claim is not None and claim.labeler == labeler else None
     seconds = _seconds(mine)
@@ -450,7 +450,7 @@ def _flag(value: str | None, name: str = "warnings") -> bool | None:
 def post_review(image: str) -> Any:
     """Accept or return a crop: `{"state", "note"}` with `If-Match: <the annotation's ETag>`."""
     name = _name(image)
-    by, role = auth.current_user()
+    by, role = auth.logged_in()
     try:
         saved = review_annotation(get_store(), name, json_body(), by=by, role=role,
                                   if_match=request.headers.get("If-Match"))
@@ -459,8 +459,8 @@ def post_review(image: str) -> Any:
     except SaveRefused as e:
         abort(e.status, e.message)
     ann = saved.annotation
-    size = (ann.width, ann.height) if ann.width and ann.height else (None, None)
-    warnings = geom.report(list(ann.keypoints), list(ann.visibility), *size, ann.color)["warnings"] \
+    w, h = (ann.width, ann.height) if ann.width and ann.height else (None, None)
+    warnings = geom.report(ann.keypoints or [], ann.visibility or [], w, h, ann.color)["warnings"] \
         if ann.status == "labeled" else []
     _index().update(name, ann, saved.etag, None, warnings)
     resp = jsonify({"annotation": ann.model_dump(mode="json"), "etag": saved.etag})
@@ -581,5 +581,5 @@ def geometry() -> Any:
             raise SchemaError(["width and height must be positive integers"])
     except SchemaError as e:
         return error_response(400, "invalid points", e.messages)
-    return jsonify(geom.report(list(ann.keypoints), list(ann.visibility), width, height,
+    return jsonify(geom.report(ann.keypoints or [], ann.visibility or [], width, height,
                                ann.color))

@@ -302,6 +302,14 @@ def _check_csrf() -> None:
         abort(403, "missing or wrong CSRF token: send the X-CSRF-Token from GET /api/session")
 
 
+def logged_in() -> tuple[str, str]:
+    """(labeler, role) in a view behind `login_required`; 401 if the session ended meanwhile."""
+    name, role = current_user()
+    if name is None or role is None:
+        abort(401, "log in first")
+    return name, role
+
+
 def login_required(fn: Callable[..., Any]) -> Callable[..., Any]:
     """Views that need a labeler: 401 JSON for the API (pages redirect, see pages.py)."""
 

@@ -15,8 +15,8 @@ def guess_color(data: bytes, size: tuple[int, int] | None = None) -> str | None:
 
     Looks at the middle third of the crop (the cone body, mostly) and votes over its saturated
     pixels by hue; an orange cone is told large or small by the height of its white stripe.
-    `size` (width, height), when known, lets a JPEG decode at a reduced scale: OpenCV instead
-    of Pillow's draft mode cost a third [measured: 600 -> 200 us a crop].
+    `size` (width, height), when known, lets a JPEG decode at a reduced scale: OpenCV, cheaper
+    than Pillow's draft mode.
     """
     flag = cv2.IMREAD_COLOR
     if size is not None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 from conedata import geometry
@@ -11,8 +12,8 @@ SWAP_CODE = "left_right_swap"
 
 
 def report(
-    keypoints: list[tuple[float, float]],
-    visibility: list[int],
+    keypoints: Sequence[tuple[float, float]],
+    visibility: Sequence[int],
     width: int | None,
     height: int | None,
     color: str | None = None,

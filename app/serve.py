@@ -27,7 +27,7 @@ def default_threads(store_url: str) -> int:
 KEEPALIVE = 5
 
 
-class _Gunicorn(BaseApplication):  # type: ignore[misc]
+class _Gunicorn(BaseApplication):
     def __init__(self, config: dict[str, Any], options: dict[str, Any]) -> None:
         self.app_config = config
         self.options = options

@@ -100,7 +100,7 @@ class _Shares:
         return not live or count * len(live) <= sum(live)
 
 
-class Worker(ThreadWorker):  # type: ignore[misc]
+class Worker(ThreadWorker):
     """gunicorn's gthread worker that reads requests without blocking a thread and takes only
     its share of the connections (`gunicorn --worker-class app.worker.Worker`)."""
 

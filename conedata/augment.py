@@ -19,7 +19,7 @@ a new upright-looking cone whose left side was the old right side, so points are
 flip_idx and index k keeps its *name* (base_left stays the left base).
 
 albumentations and torchvision mix the pixel-index (W - 1 - x) and continuous (x * s) formulas
-(toolkit-anchors.md §2.4); we never delegate the points to them.
+in their keypoint transforms; we never delegate the points to them.
 """
 
 from __future__ import annotations
@@ -135,8 +135,8 @@ def resize_image(image: np.ndarray, new_w: int, new_h: int) -> np.ndarray:
         return image
     # Both filters are half-pixel aligned (pixel centres map to pixel centres), which is what
     # makes x * W2 / W exact for the continuous convention. OpenCV's area filter moves a blob's
-    # centroid by up to 0.37 px when the scale is below 2 on an axis or enlarges one axis
-    # [measured]; bilinear stays within 0.02 px, so area is used only for a 2x+ shrink.
+    # centroid by up to 0.37 px when the scale is below 2 on an axis or enlarges one axis;
+    # bilinear stays within 0.02 px, so area is used only for a 2x+ shrink.
     shrink = width >= 2 * new_w and height >= 2 * new_h
     interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
     return cv2.resize(image, (new_w, new_h), interpolation=interp)
@@ -272,8 +272,8 @@ def apply_xy(
     mirrored: bool = False,
 ) -> tuple[np.ndarray, list[tuple[float, float]], list[int]]:
     """`apply` without rotation, with points as plain floats: the build's per-crop step. The
-    common case (no boundary crop, no mirror) skips numpy, whose overhead on six points cost
-    more than the maths [measured]; the result is the same either way."""
+    common case (no boundary crop, no mirror) skips numpy, whose overhead on six points costs
+    more than the maths; the result is the same either way."""
     if box is None and not mirrored:
         height, width = image.shape[:2]
         if not size:

@@ -189,7 +189,7 @@ def _matcher(store: Store, rule: Rule, items: list[Item],
         k = float(rule.arg or 0)
         errors = {who: f.mean_px.get("all") for who, f in
                   agreement.by_labeler(agreement.gold_pairs(store), agreement.DEFAULT_THRESHOLD).items()}
-        return lambda i: (f"gold: {i.annotation.labeler} is {errors[i.annotation.labeler]:.2f} px off gold"
+        return lambda i: (f"gold: {i.annotation.labeler} is {e:.2f} px off gold"
                           if (e := errors.get(i.annotation.labeler or "")) is not None and e > k else None)
     if rule.name == "duplicate":
         names = sorted(n for key in store.list(layout.IMAGES) if (n := layout.image_name(key)))

@@ -82,7 +82,7 @@ def read_yolo(text: str, width: int, height: int, classes: Sequence[str] = FSOCO
                   (cy + h / 2) * height, color if color in CONE_COLORS else "unknown_cone")
 
 
-def read_supervisely(data: dict) -> tuple[int | None, int | None, list[Box]]:  # type: ignore[type-arg]
+def read_supervisely(data: dict) -> tuple[int | None, int | None, list[Box]]:
     """(width, height, rectangle boxes) of a Supervisely annotation; bitmaps are skipped."""
     size = data.get("size") or {}
     boxes = []
@@ -194,8 +194,9 @@ def crop_frames(root: str | Path, labels: str, store: Store, *, pad: float = 0.1
                         f"--pad, frame or box order?): left as it was; delete it to crop it again")
                     continue
                 stats.unchanged += 1
-            info = CropInfo(source=frame.stem, color=box.color, frame=frame.name,
-                            box=(x0, y0, x1, y1), frame_size=(width, height),
-                            truncated=box.truncated or bool(clipped))
+            info = CropInfo.model_validate(
+                {"source": frame.stem, "color": box.color, "frame": frame.name,
+                 "box": (x0, y0, x1, y1), "frame_size": (width, height),
+                 "truncated": box.truncated or bool(clipped)})
             store.put(crop_info_key(name), info.to_json())
     return stats

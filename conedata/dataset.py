@@ -49,7 +49,7 @@ class Split:
         return len(self.ids)
 
 
-def manifest(release: str | Path) -> dict:  # type: ignore[type-arg]
+def manifest(release: str | Path) -> dict:
     """The release's manifest.json, with `sha256` of its bytes added (the release's identity)."""
     path = Path(release) / "manifest.json"
     try:
@@ -58,10 +58,10 @@ def manifest(release: str | Path) -> dict:  # type: ignore[type-arg]
         raise ReleaseError(f"{release} is not a release: no manifest.json") from None
     meta = json.loads(data)
     meta["sha256"] = hashlib.sha256(data).hexdigest()
-    return meta  # type: ignore[no-any-return]
+    return meta
 
 
-def _labels(root: Path, split: str) -> dict[str, dict]:  # type: ignore[type-arg]
+def _labels(root: Path, split: str) -> dict[str, dict]:
     path = root / "native" / split / "labels.jsonl"
     if not path.exists():
         return {}

@@ -170,7 +170,7 @@ _FIXED = f"%.{DECIMALS}f"
 
 def _number_texts(values: Iterable[float]) -> dict[float, str]:
     """`_num` of each distinct value: the rotations of a crop share their values (x, y, W - x,
-    H - y). One % formats them all, which costs a third less than one % per value [measured]."""
+    H - y). One % formats them all, cheaper than one % per value."""
     uniq = list(dict.fromkeys(values))
     texts = dict(zip(uniq, [t.rstrip("0").rstrip(".")
                             for t in ((_FIXED + " ") * len(uniq) % tuple(uniq)).split()], strict=True))
@@ -207,8 +207,8 @@ def crop_records(outs: Sequence[Output], formats: Sequence[str],
 
     Pure, so worker processes build them and the main process only appends bytes. COCO lines
     are staged without their ids: the writer numbers them in release order when assembling.
-    Text is written by hand, numbers once per crop: this runs for every output image and
-    json/csv machinery was a fifth of the per-crop cost [measured].
+    Text is written by hand, numbers once per crop: this runs for every output image, where
+    the json/csv machinery was a large part of the per-crop cost.
     """
     texts = _number_texts([v for out in outs for p in out.keypoints for v in p])
     lines: dict[str, list[str]] = {}
@@ -301,8 +301,8 @@ class Writer:
             if "native" in self.formats and not self.counts[s]:
                 # An empty split still gets its (header-only) files, so loaders need no special case.
                 (self.root / f"native/{s}/images").mkdir(parents=True, exist_ok=True)
-                with open(self.root / f"native/{s}/labels.csv", "w", newline="") as f:
-                    csv.writer(f, lineterminator="\n").writerow(csv_columns(len(self.names)))
+                with open(self.root / f"native/{s}/labels.csv", "w", newline="") as header:
+                    csv.writer(header, lineterminator="\n").writerow(csv_columns(len(self.names)))
                 (self.root / f"native/{s}/labels.jsonl").write_bytes(b"")
             if "legacy" in self.formats and not self.counts[s]:
                 (self.root / f"legacy/splits/{s}.txt").parent.mkdir(parents=True, exist_ok=True)
@@ -342,7 +342,7 @@ class Writer:
         stage = self.root / ".stage"
         ids_path = stage / f"npz-{s}-ids"
         ids = ids_path.read_text().split("\n")[:-1] if ids_path.exists() else []
-        arrays = [
+        arrays: list[tuple[str, tuple[int, ...], np.dtype[Any], Path]] = [
             ("images", (n, size, size, 3), np.dtype("u1"), stage / f"npz-{s}-images"),
             ("keypoints", (n, k, 2), np.dtype("<f4"), stage / f"npz-{s}-keypoints"),
             ("visibility", (n, k), np.dtype("u1"), stage / f"npz-{s}-visibility"),

@@ -123,7 +123,7 @@ def _surely_plausible(
     keypoints: Any, visibility: Any, width: int | None, height: int | None, color: str | None
 ) -> bool:
     """True only if `check` would find nothing: the same tests on plain floats, for the common
-    case of a good label (the numpy checks cost ~10x more on six points [measured]). Anything
+    case of a good label (numpy's overhead dwarfs the maths on six points). Anything
     unusual (arrays, wrong shapes, NaN, a value near a limit) answers False and is left to them.
     """
     if isinstance(keypoints, np.ndarray) or len(keypoints) != NUM_KEYPOINTS:
@@ -143,10 +143,9 @@ def _surely_plausible(
                 return False
     except (TypeError, ValueError, IndexError):
         return False
-    sized = width is not None and height is not None
-    if sized:
+    if width is not None and height is not None:
         tol = BOUNDS_TOLERANCE
-        hi_x, hi_y = width + tol, height + tol  # type: ignore[operator]
+        hi_x, hi_y = width + tol, height + tol
         for x, y, s in zip(xs, ys, seen, strict=True):
             if s and not (-tol <= x <= hi_x and -tol <= y <= hi_y):
                 return False
@@ -175,8 +174,8 @@ def _surely_plausible(
         ):
             return False
     limit = TOO_CLOSE_MIN_PX  # points_too_close
-    if sized:
-        limit = max(limit, TOO_CLOSE_FRACTION * min(width, height))  # type: ignore[type-var]
+    if width is not None and height is not None:
+        limit = max(limit, TOO_CLOSE_FRACTION * min(width, height))
     limit *= 1 + _MARGIN
     ids = [i for i in range(NUM_KEYPOINTS) if seen[i]]
     for n, i in enumerate(ids):

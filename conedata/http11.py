@@ -1,8 +1,8 @@
 """One keep-alive HTTP/1.1 client connection, for the signed S3 requests of `conedata.storage`.
 
-http.client spent 190 us of CPU on each small S3 request beyond the socket's own 60 us (a
-buffered file object per response, headers through the email parser), this 55 us [measured on
-SeaweedFS]; the request as a whole costs 0.39 ms instead of 0.45 ms. This speaks just what
+http.client spends most of a small S3 request's client CPU beyond the socket's own (a buffered
+file object per response, headers through the email parser); this client does not
+(bench/ab_s3_store.py compares them). This speaks just what
 those requests need: a request with a body of known length, and answers with
 Content-Length, chunked or read-to-close bodies, HEAD and 1xx/204/304 without one.
 """
@@ -132,19 +132,19 @@ class Connection:
             out = bytes(self._buf[:n])
             del self._buf[:n]
             return out
-        out = bytearray(n)  # the rest straight into place: no growing buffer for a large body
-        view, have = memoryview(out), len(self._buf)
+        body = bytearray(n)  # the rest straight into place: no growing buffer for a large body
+        view, have = memoryview(body), len(self._buf)
         view[:have] = self._buf
         self._buf.clear()
         while have < n:
             got = self.sock.recv_into(view[have:])
             if not got:
-                raise http.client.IncompleteRead(bytes(out[:have]), n - have)
+                raise http.client.IncompleteRead(bytes(body[:have]), n - have)
             have += got
-        return bytes(out)
+        return bytes(body)
 
     def _chunked(self) -> bytes:
-        parts = []
+        parts: list[bytes] = []
         while True:
             size_text = self._line().split(b";", 1)[0].strip()
             try:

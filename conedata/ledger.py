@@ -70,7 +70,7 @@ class Ledger:
         """List cone_img/, annotations/ and crops/ of `store` into the ledger (no object is
         read), with the problems names alone show: stray files under annotations/, then each
         image without an annotation. Without `sizes`, images are listed by name only (a
-        folder store stats each file for its size: a third of a build's listing [measured])."""
+        folder store would stat each file for its size, a large share of the listing)."""
         strays = []
 
         def annotated() -> Iterator[str]:
@@ -97,7 +97,7 @@ class Ledger:
     @contextlib.contextmanager
     def transaction(self) -> Iterator[None]:
         """One transaction for what runs inside (nested: the outer one): a commit per crop
-        cost more than the crop's bookkeeping [measured: 15 us]."""
+        costs more than the crop's bookkeeping."""
         if self.db.in_transaction:
             yield
             return
@@ -149,7 +149,7 @@ class Ledger:
     def first_with(self, pairs: Sequence[tuple[bytes | str, str]]) -> list[str]:
         """For each (digest, name) in order, the first name seen with those image bytes: the
         name itself if they are new. One insert and one lookup per batch: a statement per crop
-        was a tenth of the build's main-process CPU [measured]."""
+        weighed on the build's main process."""
         rows = [(d if isinstance(d, bytes) else d.encode(), n) for d, n in pairs]
         before = self.db.total_changes
         self.db.executemany("INSERT OR IGNORE INTO digest VALUES (?, ?)", rows)

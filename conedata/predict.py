@@ -60,7 +60,7 @@ def load_model(model_dir: str | Path, threads: int = 0) -> OnnxModel:
     # Waiting threads sleep instead of spinning: the machine is shared.
     opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     # The arena keeps a block per batch shape it has seen and never returns it: the last,
-    # shorter batch of a run doubled the peak [measured: 352 MB at 250 crops, 648 at 1,000].
+    # shorter batch of a run raised the peak.
     opts.enable_cpu_mem_arena = False
     if threads:
         opts.intra_op_num_threads = threads
@@ -188,7 +188,7 @@ def predict_store(store: Store, model: OnnxModel, *, only: str = "unlabelled", b
         labelled = {layout.annotation_name(k) for k in store.list(layout.ANNOTATIONS)}
         summary.labelled = sum(1 for n in names if n in labelled)
         names = [n for n in names if n not in labelled]
-    predicted = {layout.json_name(PREDICTIONS, k) for k in store.list(PREDICTIONS)}
+    predicted = {n for k in store.list(PREDICTIONS) if (n := layout.json_name(PREDICTIONS, k))}
     pool = ThreadPoolExecutor(threads)
     bar = tqdm(total=len(names), desc="predict", unit="crop", disable=not progress)
     try:

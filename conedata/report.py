@@ -92,7 +92,8 @@ def from_store(store: Store, *, salt: str = DEFAULT_SALT, ratios: Sequence[int] 
             entries.append(Entry(name, "-", "invalid", reason=getattr(ann, "reason", "unreadable")))
             continue
         split = assign(group_of(name, ann.source), salt, ratios)
-        status, reason = ann.status, ann.reject_reason
+        status: str = ann.status
+        reason: str | None = ann.reject_reason
         if status == "labeled" and name in dropped:
             status, reason = "dropped", dropped[name]
         e = Entry(name, split, status, reason=reason, color=ann.color,
@@ -294,7 +295,7 @@ def draw(e: Entry, tile: int = TILE) -> str | None:
     canvas = np.full((tile, tile, 3), 40, np.uint8)
     y0, x0 = (tile - big.shape[0]) // 2, (tile - big.shape[1]) // 2
     canvas[y0:y0 + big.shape[0], x0:x0 + big.shape[1]] = big
-    return base64.b64encode(cv2.imencode(".jpg", canvas, [cv2.IMWRITE_JPEG_QUALITY, 90])[1]).decode()
+    return base64.b64encode(cv2.imencode(".jpg", canvas, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()).decode()
 
 
 def _tile(e: Entry, caption: str) -> str:

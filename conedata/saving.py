@@ -56,8 +56,11 @@ class Conflict(SaveRefused):
 class HeldClaim(Protocol):
     """What the rules need of a claim (app.claims.Claim has it)."""
 
-    labeler: str
-    expires: float
+    @property
+    def labeler(self) -> str: ...
+
+    @property
+    def expires(self) -> float: ...
 
     def live(self, now: float | None = None) -> bool: ...
 

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from datetime import datetime
-from typing import Any, Literal
+from typing import Any, Final, Literal
 
 from pydantic import (
     BaseModel,
@@ -19,7 +20,7 @@ from pydantic_core import PydanticCustomError
 
 from conedata import layout
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION: Final = 1
 # An annotation nests three levels ({"keypoints": [[x, y], ...]}) and its numbers have a few
 # digits; a stored file may hold anything, and a recursing parser or a float() of a 400-digit
 # integer must fail here, as the file's problem, not deep in whatever reads it next.
@@ -27,7 +28,7 @@ MAX_JSON_DEPTH = 8
 MAX_INT_DIGITS = 18
 MAX_INT = 10**MAX_INT_DIGITS - 1  # also fits the 64-bit integers of SQLite and NumPy
 
-# The authors' order: up the left silhouette, then down the right one (seed-world.md §1.3).
+# The authors' order (their public loader's): up the left silhouette, then down the right one.
 KEYPOINT_NAMES: tuple[str, ...] = (
     "base_left",
     "stripe_bottom_left",
@@ -52,7 +53,7 @@ KEYPOINT_COLORS: tuple[str, ...] = (
 STRIPE_IDX: tuple[int, ...] = (1, 2, 3, 4)
 
 # Keypoint heights as fractions of the crop height, measured up from the crop bottom
-# (seed-world.md §3.2: medians over ~88k small and ~4.8k large labelled cones), in the order
+# (medians over the authors' ~88k small and ~4.8k large labelled cones), in the order
 # (base, stripe bottom, stripe top). Large orange cones are labelled on their LOWER stripe;
 # their base height is ours, scaled from the small cone's plate.
 SMALL_CONE_HEIGHTS: tuple[float, float, float] = (0.178, 0.451, 0.703)
@@ -280,8 +281,8 @@ class Annotation(BaseModel):
 
 
 def bounds_problems(
-    keypoints: list[tuple[float, float]],
-    visibility: list[int],
+    keypoints: Sequence[tuple[float, float]],
+    visibility: Sequence[int],
     width: int,
     height: int,
     tolerance: float = BOUNDS_TOLERANCE,

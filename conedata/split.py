@@ -3,8 +3,7 @@
 `bucket = int.from_bytes(sha256(f"{salt}:{group}").digest()[:8], "big") % 100`; buckets
 [0, train) go to train, [train, train + val) to val, the rest to test. Adding crops never moves
 an old one, deleting one moves no other, and all crops of one source frame (and every augmented
-copy of them) share a split, because the split is assigned per group before augmentation
-(toolkit-anchors.md §4).
+copy of them) share a split, because the split is assigned per group before augmentation.
 """
 
 from __future__ import annotations

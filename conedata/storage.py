@@ -683,10 +683,8 @@ class _SignedClient:
     """Plain SigV4-signed requests against an S3-compatible server (SeaweedFS, MinIO, moto's
     server), over one keep-alive `http11.Connection` per thread.
 
-    The same requests boto3 sends, at a fraction of its client CPU per call: boto3 1.3 ms,
-    botocore's signer over urllib3 0.58 ms, over http.client 0.45 ms, over http11 0.39 ms
-    (user + system CPU of a small GET) [measured on SeaweedFS], which is what the app and a
-    build from S3 are bound by on a small machine. AWS itself, and moto's in-process mock,
+    The same requests boto3 sends, at a fraction of its client CPU per call (bench/ab_s3_store.py
+    compares them), which is what the app and a build from S3 are bound by on a small machine. AWS itself, and moto's in-process mock,
     keep going through boto3.
     """
 
@@ -764,8 +762,8 @@ class _SignedClient:
     def entries(self, prefix: str, start_after: str | None) -> Iterator[tuple[str, int, str | None]]:
         """(full key, size, ETag) under `prefix` in key order, a ListObjectsV2 page at a time.
 
-        botocore's parser took 80 us of CPU per key listed (dateutil on every timestamp): 4 s
-        of a build's start on 50,000 keys [measured]; ElementTree's takes a few.
+        botocore's parser runs dateutil on every timestamp, which made the listing a large part
+        of a build's start on a big store; ElementTree's does not.
         """
         params = {"list-type": "2", "prefix": prefix, "encoding-type": "url"}
         if start_after:

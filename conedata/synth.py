@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Iterator
+from collections.abc import Generator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -146,7 +146,8 @@ def _build_cone(rng: np.random.Generator, color: str) -> _Cone:
     hb, sb, st = (h + rng.uniform(-0.015, 0.015) for h in ref)
     stripes = [(sb, st)]
     if large:
-        stripes.append(tuple(h + rng.uniform(-0.012, 0.012) for h in LARGE_CONE_UPPER_STRIPE))
+        lo, hi = (h + rng.uniform(-0.012, 0.012) for h in LARGE_CONE_UPPER_STRIPE)
+        stripes.append((lo, hi))
     r0 = rng.uniform(0.14, 0.16) if large else rng.uniform(0.18, 0.21)
     rt = rng.uniform(0.025, 0.035) if large else rng.uniform(0.035, 0.05)
     # How flat ground circles look: the sine of the camera's elevation over the cone.
@@ -437,7 +438,7 @@ def _make_chunk(args: tuple[int, list[tuple[int, int, int]], bool]) -> list[Synt
 
 def generate(
     count: int, seed: int, *, clean: bool = False, workers: int = 1
-) -> Iterator[SynthCrop]:
+) -> Generator[SynthCrop, None, None]:
     """`count` crops, the same bytes for the same seed; `workers` > 1 renders in processes."""
     items = [(i, f, j) for i, (f, j) in enumerate(frame_plan(count, seed))]
     if workers <= 1:
@@ -465,19 +466,15 @@ def demo_annotation(
     }
     if kind == "labeled":
         points = [(round(x, 3), round(y, 3)) for x, y in crop.keypoints]
-        return Annotation(
-            status="labeled",
-            keypoints=points,
-            visibility=crop.visibility,
-            color=crop.color,
-            **common,
-        )
+        return Annotation.model_validate(
+            {"status": "labeled", "keypoints": points, "visibility": crop.visibility,
+             "color": crop.color, **common})
     if kind == "rejected":
         cut = NOT_IN_CROP in crop.visibility
         reason = (
             "truncated" if cut else str(rng.choice([r for r in REJECT_REASONS if r != "truncated"]))
         )
-        return Annotation(status="rejected", reject_reason=reason, **common)
+        return Annotation.model_validate({"status": "rejected", "reject_reason": reason, **common})
     return None
 
 

@@ -24,8 +24,8 @@ from pathlib import Path
 from typing import Literal
 
 # OpenMP threads that spin while they wait burn the cores a shared machine's other processes
-# need, and stall each other when one is descheduled [measured: a batch took 7x as long
-# with spinning under load]. libgomp reads this once, when torch is first imported.
+# need, and stall each other when one is descheduled (batches ran several times slower
+# with spinning under load). libgomp reads this once, when torch is first imported.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
@@ -50,8 +50,8 @@ class TrainConfig(BaseModel):
     batch: int = Field(32, ge=1, le=4096)
     lr: float = Field(3e-3, gt=0, le=1)
     # cosine: to zero over the run, for runs of minutes; exponential: the paper's x lr_decay
-    # per epoch, for its long runs [measured on the demo, 10 epochs at width 12: exponential
-    # stalled at 1.0-1.3 px val error from the 4th epoch on, its learning rate still high].
+    # per epoch, for its long runs (on the demo, the exponential
+    # schedule stalled after a few epochs, its learning rate still high).
     schedule: Literal["cosine", "exponential"] = "cosine"
     lr_decay: float = Field(0.99, gt=0, le=1)
     weight_decay: float = Field(1e-4, ge=0)
@@ -188,10 +188,12 @@ def export_onnx(net: torch.nn.Module, path: Path, size: int, meta: dict[str, str
     dummy = torch.zeros(1, 3, size, size)
     buf = io.BytesIO()
     # The TorchScript exporter: the torch.export one took minutes for this small graph and
-    # needs onnxscript; its deprecation notice is not the user's business.
+    # needs onnxscript; its deprecation notice is not the user's business. torch's hint names
+    # only paths for `f`, though a file object is documented and works.
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
-        torch.onnx.export(train_model.Exported(net), (dummy,), buf, input_names=["images"],
+        torch.onnx.export(train_model.Exported(net), (dummy,), buf,  # type: ignore[arg-type]
+                          input_names=["images"],
                           output_names=["keypoints", "confidence"],
                           dynamic_axes={"images": {0: "batch"}, "keypoints": {0: "batch"},
                                         "confidence": {0: "batch"}},
@@ -214,7 +216,7 @@ def check_onnx(net: torch.nn.Module, path: Path, images: np.ndarray) -> float:
 
 
 def run(release: str | Path, out: str | Path, cfg: TrainConfig, progress: bool = True,
-        echo: Callable[[str], None] = print) -> dict:  # type: ignore[type-arg]
+        echo: Callable[[str], None] = print) -> dict:
     """Train on `release`, write the model folder `out`; returns evaluate's JSON on test."""
     release, out = Path(release), Path(out)
     manifest = dataset.manifest(release)
@@ -287,7 +289,7 @@ def _curve_png(curve: list[EpochRow], path: Path) -> None:
     plt.close(fig)
 
 
-def card(info: dict, table: str, onnx_diff: float) -> str:  # type: ignore[type-arg]
+def card(info: dict, table: str, onnx_diff: float) -> str:
     """card.md: where the model came from, how it was trained, how it scores."""
     cfg = info["config"]
     rel = info["release"]

@@ -22,7 +22,7 @@ from conedata import augment, dataset
 from conedata.schema import CONE_COLORS
 
 
-class ReleaseDataset(Dataset):  # type: ignore[type-arg]
+class ReleaseDataset(Dataset):
     """Items of one split: `image` float32 (3, S, S) RGB in 0..1, `keypoints` float32 (K, 2) px,
     `visibility` int64 (K,), `color` (index into schema.CONE_COLORS), `rotation` (degrees), `id`.
 

@@ -115,7 +115,7 @@ class Scan:
 
     crops: list[Crop] = field(default_factory=list)
     problems: list[Problem] = field(default_factory=list)
-    images: dict[str, int] = field(default_factory=dict)  # name -> size in bytes
+    images: dict[str, int | None] = field(default_factory=dict)  # name -> size in bytes, if listed
     annotations: int = 0
     statuses: Counter[str] = field(default_factory=Counter)
     unlabelled: list[str] = field(default_factory=list)
@@ -154,7 +154,7 @@ def parse(key: str, data: bytes) -> Annotation | Problem:
 class Listing:
     """What listing alone tells: images and their sizes, annotated names, name-level problems."""
 
-    images: dict[str, int] = field(default_factory=dict)  # name -> size in bytes
+    images: dict[str, int | None] = field(default_factory=dict)  # name -> size in bytes, if listed
     annotated: list[str] = field(default_factory=list)  # names with annotations/<name>.json
     collisions: dict[str, str] = field(default_factory=dict)  # name -> the name it collides with
     crop_meta: set[str] = field(default_factory=set)  # names with crops/<name>.json (conedata crop)
@@ -179,7 +179,7 @@ def listing(store: Store) -> Listing:
     return out
 
 
-def read_crop(name: str, data: bytes | Exception, images: dict[str, int] | set[str],
+def read_crop(name: str, data: bytes | Exception, images: dict[str, int | None] | set[str],
               collisions: dict[str, str]) -> tuple[str | None, Crop | Problem]:
     """(status, crop or the problem that keeps it out) for annotations/<name>.json."""
     key = layout.annotation_key(name)
@@ -316,7 +316,7 @@ def validate(store: Store, *, threads: int = THREADS, progress: bool = False) ->
     problems = list(result.problems)
     crops = {c.name: c for c in result.crops}
     dups = Duplicates()
-    too_big = {n for n, size in result.images.items() if size > MAX_BYTES}
+    too_big = {n for n, size in result.images.items() if size is not None and size > MAX_BYTES}
     problems += [Problem("image_too_large", layout.image_key(n), f"{result.images[n]} bytes")
                  for n in sorted(too_big)]
     names = [n for n in result.images if n not in too_big]

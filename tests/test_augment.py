@@ -59,7 +59,7 @@ def test_pixel_centre_stays_on_its_pixel_after_rotation(case, angle) -> None:
 
 
 def test_rotation_formulas_on_a_non_square_image() -> None:
-    # A 7 wide x 5 tall image, the pixel at column 1, row 0 (toolkit-anchors.md §2.2).
+    # A 7 wide x 5 tall image, the pixel at column 1, row 0.
     img = marked(7, 5, 1, 0)
     expected = {90: (4, 1), 180: (5, 4), 270: (0, 5)}
     for angle, pixel in expected.items():

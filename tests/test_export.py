@@ -130,7 +130,7 @@ def test_yolo_pose_layout(release) -> None:
 
 
 class AuthorsConeDataset:
-    """The authors' loader as seed-world.md §1.2 describes it, unchanged in behaviour."""
+    """The authors' public `ConeDataset` loader, unchanged in behaviour."""
 
     def __init__(self, root: Path) -> None:
         self.img_dir, self.ann_dir = root / "cone_img", root / "annotations"

@@ -18,8 +18,8 @@ class MeanShape:
     """Mean normalised point positions of the unrotated outputs (for the datacard picture)."""
 
     def __init__(self, k: int) -> None:
-        # Plain floats, summed in the same order as numpy would: the same IEEE sums, at a
-        # tenth of the cost of twelve numpy scalar updates per crop [measured].
+        # Plain floats, summed in the same order as numpy would: the same IEEE sums, far
+        # cheaper than twelve numpy scalar updates per crop.
         self.sx, self.sy, self.count = [0.0] * k, [0.0] * k, [0] * k
 
     def add(self, shape: tuple[float, ...]) -> None:

@@ -77,8 +77,8 @@ def write_manifest(stage: Path, cfg: BuildConfig, summary: Summary, names: Seque
         "inputs": {"file": INPUTS, "crops": sum(summary.crops.values()),
                    "sha256": export.sha256_file(stage / INPUTS)},
     }
-    # In bytes: the staged entries are copied without decoding them [measured: 14 MB of a
-    # 25k release, 44 -> 17 ms].
+    # In bytes: the staged entries are copied without decoding them (megabytes for a
+    # large release).
     with open(stage / "manifest.json", "wb") as dst:
         dst.write((json.dumps(head, indent=2)[:-2] + ',\n  "files": {').encode())
         with open(staged, "rb") as src:

@@ -114,8 +114,7 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
     writer.stream(INPUTS).write((",".join(export.INPUT_COLUMNS) + "\n").encode())
     bar = tqdm(total=ledger.count_annotated(), desc="build", unit="crop", disable=not progress)
     # One transaction for the whole run: a commit per chunk wrote out the pages it dirtied
-    # each time, and the pages it adds are new, so not journaled [measured at 25k: commits
-    # 0.07 -> 0.003 s of the main process's CPU].
+    # each time, and the pages it adds are new, so not journaled.
     with ledger.transaction():
         for task, chunk in run(tasks, store, pool, workers):
             bar.update(len(chunk.crops))
@@ -124,7 +123,7 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
             hashed = [i for i, done in enumerate(chunk.crops) if done.digest and not any(
                 p.severity == "error" for p in done.problems)]
             dup_of = dict(zip(hashed, dups.see_all(
-                [(task.items[i].name, chunk.crops[i].digest) for i in hashed]), strict=True))
+                [(task.items[i].name, d) for i in hashed if (d := chunk.crops[i].digest)]), strict=True))
             for i, done in enumerate(chunk.crops):
                 if done.status:
                     summary.statuses[done.status] = summary.statuses.get(done.status, 0) + 1

@@ -239,8 +239,7 @@ def is_release_zip(path: Path) -> bool:
 def remove_tree(root: Path, threads: int = 8) -> None:
     """Delete a folder like `shutil.rmtree` (symlinks are removed, never followed), unlinking
     each folder's files on threads: where the disk is mounted with `discard`, as here, an
-    unlink waits ~0.1 ms for the device [measured: 115 us a file alone, 55 on threads], 12 s
-    for a release of 100,000 crops."""
+    unlink waits for the device, so a large release takes seconds to delete serially."""
     if os.path.islink(root):
         os.unlink(root)  # the link, never what it points to
         return

@@ -76,7 +76,7 @@ _IO_THREADS: dict[int, ThreadPoolExecutor] = {}  # by process: a forked child st
 
 def _io_pool(threads: int) -> ThreadPoolExecutor:
     """This process's reader threads, kept across chunks: a pool per chunk meant new threads
-    and so a new S3 connection per thread for every 64 crops [measured: 6,000 per 25k]."""
+    and so a new S3 connection per thread for every chunk."""
     pool = _IO_THREADS.get(os.getpid())
     if pool is None:
         pool = _IO_THREADS[os.getpid()] = ThreadPoolExecutor(threads, thread_name_prefix="build-io")
@@ -84,7 +84,7 @@ def _io_pool(threads: int) -> ThreadPoolExecutor:
 
 
 # A crop makes thousands of short-lived objects and few cycles: the default young-generation
-# collection every 700 allocations cost 30 us a crop, 5% of the build [measured].
+# collection every 700 allocations is a visible share of the build.
 GC_THRESHOLD = (10_000, 10, 10)
 
 
@@ -155,8 +155,7 @@ def process_chunk(task: Task, store: Store | None = None) -> ChunkResult:
     else:
         loaded = [_load(store, it, cfg) for it in task.items]  # parse a chunk in one go
     # Checks by the header's size first, the chunk's crops in a row, where the decoder has not
-    # yet pushed the interpreter out of the CPU caches (as the text pass below) [measured:
-    # 30 -> 15 us a crop]; kept only if the decoded image has that size.
+    # yet pushed the interpreter out of the CPU caches (as the text pass below); kept only if the decoded image has that size.
     checked = {} if task.threads else {
         i: (size, validate.check_crop(res.crop, *size)) for i, (res, data) in enumerate(loaded)
         if data is not None and res.crop is not None and (size := images.image_size(data))}
@@ -254,7 +253,7 @@ def _render(crop: Crop, split: str, img: np.ndarray, plan: _Plan, res: CropResul
         ok, enc = cv2.imencode(".jpg", out_img, plan.params)
         if not ok:
             raise RuntimeError(f"JPEG encoding failed for {oid}")
-        jpeg = memoryview(enc).cast("B")  # hashed and written without a copy
+        jpeg = enc.data.cast("B")  # hashed and written without a copy
         digest, size = hashlib.sha256(jpeg).hexdigest(), len(jpeg)
         out = export.Output(
             id=oid, file=f"{oid}.jpg", split=split, crop=crop.name, source=source, color=color,
