@@ -11,12 +11,12 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
 from . import layout
-from .saving import Conflict, Saved, iso
+from .saving import Saved, create_labeling
 from .schema import Annotation, SchemaError, parse_annotation
 from .storage import NotFound, PreconditionFailed, Store
 
@@ -127,18 +127,11 @@ def add(store: Store, *, from_accepted: bool = False, from_file: str | Path | No
 def record_answer(store: Store, name: str, body: Mapping[str, Any], *, labeler: str,
                   size: tuple[int, int], now: datetime | None = None) -> Saved:
     """Store `labeler`'s answer on gold crop `name`: one per labeler, never over the gold label."""
-    fields = {k: v for k, v in body.items() if k in ANSWER_FIELDS}
-    fields.update(schema_version=1, image=layout.image_key(name), width=size[0], height=size[1],
-                  labeler=labeler, updated_at=iso(now or datetime.now(UTC)), revision=1)
-    ann = parse_annotation(fields)
-    try:
-        etag = store.put(layout.gold_answer_key(name, labeler), ann.to_json(), if_none_match=True)
-    except PreconditionFailed:
-        raise Conflict(f"{layout.image_key(name)} was saved by {labeler} already") from None
-    return Saved(ann, etag, True)
+    return create_labeling(store, layout.gold_answer_key(name, labeler), name, body,
+                           labeler=labeler, size=size, now=now,
+                           taken=f"was saved by {labeler} already")
 
 
-ANSWER_FIELDS = ("status", "keypoints", "visibility", "color", "reject_reason")
 
 
 def answers(store: Store, name: str) -> dict[str, Annotation]:

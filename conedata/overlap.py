@@ -9,16 +9,14 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Mapping
-from datetime import UTC, datetime
+from datetime import datetime
 from typing import Any
 
 from . import layout
-from .saving import Conflict, Saved, iso
-from .schema import parse_annotation
-from .storage import PreconditionFailed, Store
+from .saving import Saved, create_labeling
+from .storage import Store
 
 SALT = b"conedata-overlap-v1"
-FIELDS = ("status", "keypoints", "visibility", "color", "reject_reason")
 
 
 def in_overlap(name: str, fraction: float) -> bool:
@@ -32,12 +30,5 @@ def in_overlap(name: str, fraction: float) -> bool:
 def record_second(store: Store, name: str, body: Mapping[str, Any], *, labeler: str,
                   size: tuple[int, int], now: datetime | None = None) -> Saved:
     """Store `labeler`'s second labeling of crop `name` (once: a second save is a Conflict)."""
-    fields = {k: v for k, v in body.items() if k in FIELDS}
-    fields.update(schema_version=1, image=layout.image_key(name), width=size[0], height=size[1],
-                  labeler=labeler, updated_at=iso(now or datetime.now(UTC)), revision=1)
-    ann = parse_annotation(fields)
-    try:
-        etag = store.put(layout.second_key(name), ann.to_json(), if_none_match=True)
-    except PreconditionFailed:
-        raise Conflict(f"{layout.image_key(name)} has its second labeling already") from None
-    return Saved(ann, etag, True)
+    return create_labeling(store, layout.second_key(name), name, body, labeler=labeler,
+                           size=size, now=now, taken="has its second labeling already")

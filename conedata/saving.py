@@ -204,3 +204,22 @@ def _saved_before(store: Store, name: str, body: Mapping[str, Any], labeler: str
             store.etag(history.history_key(name, before)) == precondition.if_match
             or store.etag(history.history_key(name, before, precondition.if_match)) is not None)
     return Saved(current, cur_etag, precondition.create) if replaced else None
+
+
+# What a labeler's answer holds; the server sets the rest.
+LABELING_FIELDS = ("status", "keypoints", "visibility", "color", "reject_reason")
+
+
+def create_labeling(store: Store, key: str, name: str, body: Mapping[str, Any], *, labeler: str,
+                    size: tuple[int, int], taken: str, now: datetime | None = None) -> Saved:
+    """Store a labeling of crop `name` at `key` once (a second labeling, a gold answer); a
+    Conflict saying `taken` if one is there already. Never touches `annotations/`."""
+    fields = {k: v for k, v in body.items() if k in LABELING_FIELDS}
+    fields.update(schema_version=1, image=image_key(name), width=size[0], height=size[1],
+                  labeler=labeler, updated_at=iso(now or datetime.now(UTC)), revision=1)
+    ann = parse_annotation(fields)
+    try:
+        etag = store.put(key, ann.to_json(), if_none_match=True)
+    except PreconditionFailed:
+        raise Conflict(f"{image_key(name)} {taken}") from None
+    return Saved(ann, etag, True)
