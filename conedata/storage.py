@@ -555,19 +555,24 @@ class S3Store:
                 signed = self._signed
         return signed
 
-    def etag(self, key: str) -> str | None:
+    def _head(self, key: str) -> tuple[str | None, str | None] | None:
+        """(ETag, write token) of the object at `key` from one HEAD; None if there is none."""
         signed = self._signed_client()
         if signed is not None:
             status, headers, _ = signed.send("HEAD", key)
             if status == 404:
                 return None
             signed.check(key, status, b"")
-            return _norm_etag(headers.get("etag"))
+            return _norm_etag(headers.get("etag")), headers.get(f"x-amz-meta-{WRITE_TOKEN}")
         try:
             resp = self._call(key, self.client.head_object, Key=self._key(key))
         except NotFound:
             return None
-        return _norm_etag(resp["ETag"])
+        return _norm_etag(resp.get("ETag")), resp.get("Metadata", {}).get(WRITE_TOKEN)
+
+    def etag(self, key: str) -> str | None:
+        head = self._head(key)
+        return head[0] if head else None
 
     def put(
         self,
@@ -628,20 +633,8 @@ class S3Store:
         """The object's ETag if this write (`token`) is what the store holds now, else None."""
         if token is None:
             return None
-        signed = self._signed_client()
-        if signed is not None:
-            status, headers, _ = signed.send("HEAD", key)
-            if status == 404:
-                return None
-            signed.check(key, status, b"")
-            found, etag = headers.get(f"x-amz-meta-{WRITE_TOKEN}"), headers.get("etag")
-        else:
-            try:
-                resp = self._call(key, self.client.head_object, Key=self._key(key))
-            except NotFound:
-                return None
-            found, etag = resp.get("Metadata", {}).get(WRITE_TOKEN), resp.get("ETag")
-        return _norm_etag(etag) if found == token else None
+        head = self._head(key)
+        return head[0] if head and head[1] == token else None
 
     def delete(self, key: str, *, if_match: str | None = None) -> None:
         if if_match is None:
