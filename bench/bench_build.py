@@ -32,7 +32,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE.parent / "tests"))
 
-from bench_app import s3_server_pids, tree_cpu  # noqa: E402
+from appserver import s3_server_pids, tree_cpu  # noqa: E402
 from floor import folder_chunk  # noqa: E402
 
 from conedata import synth  # noqa: E402
