@@ -1,0 +1,146 @@
+"""Review: the filtered list of annotations, accepting or returning a crop, labeler agreement
+and progress."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from flask import Blueprint, abort, current_app, jsonify, request
+
+from conedata.layout import image_key
+from conedata.review import review_annotation
+from conedata.saving import Conflict, SaveRefused
+
+from .. import auth, geom, get_store
+from ..bodies import json_body
+from . import context
+
+bp = Blueprint("reviewing", __name__)
+
+MAX_LIST = 500
+REVIEW_FILTERS = ("accepted", "returned", "none")
+DISAGREE_PX = 3.0
+
+
+def _flag(value: str | None, name: str = "warnings") -> bool | None:
+    if value in (None, ""):
+        return None
+    if value.lower() in ("1", "true", "yes"):
+        return True
+    if value.lower() in ("0", "false", "no"):
+        return False
+    abort(400, f"{name} must be 1 or 0, not {value!r}")
+
+
+@bp.post("/reviews/<path:image>")
+@auth.login_required
+def post_review(image: str) -> Any:
+    """Accept or return a crop: `{"state", "note"}` with `If-Match: <the annotation's ETag>`."""
+    name = context.crop_name(image)
+    by, role = auth.logged_in()
+    try:
+        saved = review_annotation(get_store(), name, json_body(), by=by, role=role,
+                                  if_match=request.headers.get("If-Match"))
+    except Conflict as e:
+        return context.conflict(name, e.message)
+    except SaveRefused as e:
+        abort(e.status, e.message)
+    ann = saved.annotation
+    w, h = (ann.width, ann.height) if ann.width and ann.height else (None, None)
+    warnings = geom.report(ann.keypoints or [], ann.visibility or [], w, h, ann.color)["warnings"] \
+        if ann.status == "labeled" else []
+    context.index().update(name, ann, saved.etag, None, warnings)
+    resp = jsonify({"annotation": ann.model_dump(mode="json"), "etag": saved.etag})
+    resp.headers["ETag"] = context.etag_header(saved.etag)
+    return resp
+
+
+@bp.get("/annotations")
+@auth.login_required
+def list_annotations() -> Any:
+    args = request.args
+    status = args.get("status") or None
+    if status not in (None, "labeled", "rejected", "invalid"):
+        abort(400, "status must be labeled, rejected or invalid")
+    review = args.get("review") or None
+    if review not in (None, *REVIEW_FILTERS):
+        abort(400, "review must be accepted, returned or none (not reviewed yet)")
+    # Crops whose two labelings, or whose label and a model's prediction, are more than
+    # DISAGREE_PX apart at some point (conedata.agreement).
+    disagree = _flag(args.get("disagreement"), "disagreement")
+    by_model = _flag(args.get("model"), "model")
+    apart = _agreement().disagreements()
+    who = args.get("labeler") or None
+    color = args.get("color") or None
+    warned = _flag(args.get("warnings"))
+    after = args.get("after") or ""
+    try:
+        limit = min(max(int(args.get("limit", 100)), 1), MAX_LIST)
+    except ValueError:
+        abort(400, "limit must be an integer")
+    items: list[dict[str, Any]] = []
+    matched = 0
+    labelers: set[str] = set()
+    more = None
+    for rec in context.index().records():
+        a = rec.annotation
+        if a is not None and a.labeler:
+            labelers.add(a.labeler)
+        if status == "invalid":
+            if a is not None:
+                continue
+        elif a is None or (status and a.status != status):
+            continue
+        if a is not None and ((who and a.labeler != who) or (color and a.color != color)):
+            continue
+        if warned is not None and bool(rec.warnings) != warned:
+            continue
+        if review is not None and (a is None or (a.review.state if a.review else "none") != review):
+            continue
+        if disagree is not None and (apart["overlap"].get(rec.name, 0) > DISAGREE_PX) != disagree:
+            continue
+        if by_model is not None and (apart["model"].get(rec.name, 0) > DISAGREE_PX) != by_model:
+            continue
+        matched += 1
+        if rec.name <= after:
+            continue
+        if len(items) >= limit:
+            more = more or items[-1]["name"]
+            continue
+        items.append({
+            "name": rec.name,
+            "image": image_key(rec.name),
+            "url": f"/api/images/{image_key(rec.name)}",
+            "etag": rec.etag,
+            "annotation": a.model_dump(mode="json") if a is not None else None,
+            "error": rec.error,
+            "warnings": rec.warnings,
+            "disagreement_px": apart["overlap"].get(rec.name),
+            "model_px": apart["model"].get(rec.name),
+        })
+    return jsonify({"items": items, "matched": matched, "next": more,
+                    "labelers": sorted(labelers), "has_predictions": bool(apart["model"])})
+
+
+@bp.get("/agreement")
+@auth.login_required
+def get_agreement() -> Any:
+    """Gold error and overlap disagreement per labeler and keypoint (conedata.agreement)."""
+    return jsonify(_agreement().get())
+
+
+def _agreement() -> Any:
+    cache = current_app.extensions.get("agreement")
+    if cache is None:
+        from ..stats import AgreementCache
+
+        cache = current_app.extensions["agreement"] = AgreementCache(get_store())
+    return cache
+
+
+@bp.get("/progress")
+@auth.login_required
+def progress() -> Any:
+    current_app.extensions["stats"].flush()  # this process's latest timings count too
+    total = context.index().total_images()
+    return jsonify(context.index().progress(total))
