@@ -18,6 +18,7 @@ from pipeline_data import good_store
 
 from conedata import augment, export
 from conedata.build import BuildConfig, BuildError, build
+from conedata.export import text as export_text
 from conedata.schema import CONE_COLORS, KEYPOINT_NAMES, SKELETON
 from conedata.storage import LocalStore
 
@@ -347,7 +348,7 @@ def test_json_str_is_json_dumps(text: str) -> None:
 
 @given(st.lists(st.floats(-1e4, 1e4, allow_nan=False), min_size=1, max_size=30))
 def test_number_texts_are_four_places_without_trailing_zeros(values: list[float]) -> None:
-    texts = export._number_texts(values + [-0.0, -0.00001, 20.0])
+    texts = export_text.number_texts(values + [-0.0, -0.00001, 20.0])
     for v, t in texts.items():
         assert float(t) == round(v, 4) + 0.0  # the value, correctly rounded to 1/10000 px
         assert not t.startswith("-0") or float(t) != 0  # never "-0"
