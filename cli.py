@@ -99,10 +99,11 @@ def schema() -> None:
 def validate(store_url: str, endpoint_url: str | None, json_path: str | None, strict: bool) -> None:
     """Read every annotation and image; report problems by reason."""
     from conedata import validate as checks
+    from conedata.problems import format_table
     from conedata.storage import open_store
 
     rep = checks.validate(open_store(store_url, endpoint_url, existing=True), progress=True)
-    click.echo(checks.format_table(rep))
+    click.echo(format_table(rep))
     if json_path:
         with open(json_path, "w") as f:
             json.dump(rep, f, indent=2)

@@ -12,6 +12,7 @@ import pytest
 from pipeline_data import annotation
 
 from conedata import images, pool, synth, validate
+from conedata import problems as problem_report
 from conedata.storage import LocalStore, NotFound
 from conedata.validate import Crop, Duplicates, Problem
 
@@ -193,8 +194,8 @@ def test_the_streamed_report_is_the_report(problems: list[Problem]) -> None:
     counts = {"images": 3}
     ordered = sorted(problems, key=lambda p: (p.key, p.reason))
     out = io.StringIO()
-    validate.write_report(out, validate.summary("s", ordered, counts), ordered)
-    assert out.getvalue() == json.dumps(validate.report("s", problems, counts), indent=1)
+    problem_report.write_report(out, problem_report.summary("s", ordered, counts), ordered)
+    assert out.getvalue() == json.dumps(problem_report.report("s", problems, counts), indent=1)
 
 
 @pytest.mark.parametrize(("reasons", "drop", "kept"), [

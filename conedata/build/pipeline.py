@@ -22,9 +22,10 @@ from conedata.build.manifest import write_manifest
 from conedata.build.summary import Summary, tally
 from conedata.build.worker import GC_THRESHOLD, pool_of, run
 from conedata.ledger import Ledger, scratch_folder
+from conedata.problems import Problem, write_report
+from conedata.problems import summary as report_summary
 from conedata.split import SPLITS
 from conedata.storage import S3Store, Store
-from conedata.validate import Problem
 
 
 @contextlib.contextmanager
@@ -151,11 +152,11 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
     writer.finish(summary.outputs)
     summary.groups = dict.fromkeys(SPLITS, 0) | ledger.group_counts()
     found = (Problem(*row) for row in ledger.problems())
-    rep = validate.summary("", found, {"crops_in_release": sum(summary.crops.values())})
+    rep = report_summary("", found, {"crops_in_release": sum(summary.crops.values())})
     rep.pop("store")
     tally(summary, rep["reasons"], cfg)
     with open(stage / "validation.json", "w") as fp:
-        validate.write_report(fp, rep, (Problem(*row) for row in ledger.problems()))
+        write_report(fp, rep, (Problem(*row) for row in ledger.problems()))
         fp.write("\n")
     (stage / "keypoints.png").write_bytes(mean.picture(names))
     summary.placeholder_id = cfg.placeholder_id
