@@ -1,0 +1,97 @@
+"""The demo store: synthetic crops written with a mix of ground-truth labels, rejections and
+unlabelled crops, never over what a store already holds."""
+
+from __future__ import annotations
+
+import contextlib
+from datetime import UTC, datetime
+from typing import Any, Protocol
+
+import numpy as np
+from tqdm import tqdm
+
+from conedata.layout import annotation_key, image_key
+from conedata.schema import NOT_IN_CROP, REJECT_REASONS, Annotation
+from conedata.storage import PreconditionFailed
+
+from .crops import SynthCrop, generate
+
+LABELED_SHARE, REJECTED_SHARE = 0.5, 0.05
+
+
+class PutStore(Protocol):
+    """The part of conedata.storage.Store that write_demo_store needs."""
+
+    def put(
+        self, key: str, data: bytes, *, if_match: str | None = None, if_none_match: bool = False
+    ) -> str: ...
+
+
+def demo_annotation(
+    crop: SynthCrop, kind: str, rng: np.random.Generator, now: datetime
+) -> Annotation | None:
+    """The annotation of a demo crop: ground truth, a rejection, or None (left unlabelled)."""
+    common: dict[str, Any] = {
+        "image": image_key(crop.name),
+        "width": crop.width,
+        "height": crop.height,
+        "labeler": "synth",
+        "source": crop.source,
+        "updated_at": now,
+        "revision": 1,
+    }
+    if kind == "labeled":
+        points = [(round(x, 3), round(y, 3)) for x, y in crop.keypoints]
+        return Annotation.model_validate(
+            {"status": "labeled", "keypoints": points, "visibility": crop.visibility,
+             "color": crop.color, **common})
+    if kind == "rejected":
+        cut = NOT_IN_CROP in crop.visibility
+        reason = (
+            "truncated" if cut else str(rng.choice([r for r in REJECT_REASONS if r != "truncated"]))
+        )
+        return Annotation.model_validate({"status": "rejected", "reject_reason": reason, **common})
+    return None
+
+
+DEMO_TIME = datetime(2026, 1, 1, tzinfo=UTC)
+
+
+def _demo_kind(u: float) -> str:
+    if u < REJECTED_SHARE:
+        return "rejected"
+    return "labeled" if u < REJECTED_SHARE + LABELED_SHARE else "unlabeled"
+
+
+def write_demo_store(
+    store: PutStore, count: int, seed: int, progress: bool = True, *, workers: int = 1
+) -> dict[str, int]:
+    """Write `count` crops and a mix of ground-truth labels, rejections and unlabelled crops.
+
+    Nothing already in the store is replaced (a labeler may have worked on an earlier demo
+    store): those objects are counted as `kept`."""
+    counts = {"images": 0, "labeled": 0, "rejected": 0, "unlabeled": 0, "kept": 0}
+
+    def create(key: str, data: bytes) -> None:
+        try:
+            store.put(key, data, if_none_match=True)
+        except PreconditionFailed:
+            counts["kept"] += 1
+
+    # A fixed time, not the clock: the same seed must give the same bytes.
+    now = DEMO_TIME
+    # Closed here even when a put fails, so the worker pool stops now, not whenever the
+    # abandoned generator is collected.
+    with contextlib.closing(generate(count, seed, workers=workers)) as crops:
+        for i, crop in enumerate(
+            tqdm(crops, total=count, disable=not progress, desc="synth", unit="crop")
+        ):
+            create(image_key(crop.name), crop.data)
+            counts["images"] += 1
+            rng = np.random.default_rng([seed, 3, i])
+            kind = _demo_kind(rng.random())
+            ann = demo_annotation(crop, kind, rng, now)
+            if ann is not None:
+                create(annotation_key(crop.name), ann.to_json())
+            counts[kind] += 1
+    return counts
