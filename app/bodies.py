@@ -9,7 +9,7 @@ from typing import Any
 
 from flask import abort, request
 
-from conedata.schema import load_json
+from conedata.bounded_json import load_json
 
 
 class BadBody(ValueError):

@@ -16,8 +16,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from datetime import UTC, datetime
 
+from conedata.bounded_json import load_json
 from conedata.layout import annotation_key, crop_name, history_prefix
-from conedata.schema import SchemaError, load_json, parse_annotation
+from conedata.schema import SchemaError, parse_annotation
 from conedata.storage import NotFound, PreconditionFailed, Store, md5_etag
 
 

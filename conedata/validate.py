@@ -20,11 +20,12 @@ import numpy as np
 from pydantic import ValidationError
 
 from conedata import geometry, images, layout
+from conedata.bounded_json import load_json
 from conedata.images import MAX_BYTES, MIN_SIDE
 from conedata.ledger import Ledger
 from conedata.pool import THREADS, bounded_map
 from conedata.problems import Problem, report
-from conedata.schema import Annotation, bounds_problems, format_errors, load_json
+from conedata.schema import Annotation, bounds_problems, format_errors
 from conedata.storage import LocalStore, Store, StoreError
 
 _SCHEMA_REASONS = {

@@ -14,9 +14,10 @@ from test_api import Labeler, make_app
 
 from cli import main
 from conedata import synth
+from conedata.bounded_json import load_json
 from conedata.build import BuildConfig, build
 from conedata.layout import annotation_key, image_key
-from conedata.schema import SchemaError, load_json, parse_annotation
+from conedata.schema import SchemaError, parse_annotation
 from conedata.storage import Store
 
 BAD_NAME = "bad_file.jpg"

@@ -13,8 +13,8 @@ from app import create_app
 from app.bodies import BadBody, parse_json
 from cli import main
 from conedata import synth
+from conedata.bounded_json import MAX_JSON_DEPTH as MAX_DEPTH
 from conedata.layout import image_key
-from conedata.schema import MAX_JSON_DEPTH as MAX_DEPTH
 from conedata.schema import SchemaError, parse_annotation
 from conedata.storage import LocalStore
 

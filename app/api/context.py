@@ -7,8 +7,9 @@ from typing import Any
 
 from flask import Response, abort, current_app
 
+from conedata.bounded_json import load_json
 from conedata.layout import IMAGES, annotation_key, crop_info_key, image_key
-from conedata.schema import CropInfo, SchemaError, load_json, parse_annotation, parse_crop_info
+from conedata.schema import CropInfo, SchemaError, parse_annotation, parse_crop_info
 from conedata.storage import NotFound, check_key
 
 from .. import get_store

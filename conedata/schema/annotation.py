@@ -1,0 +1,290 @@
+"""The annotation file (schema_version 1): the pydantic model, its checks, and the readable
+messages of a refusal."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
+
+from conedata import layout
+from conedata.bounded_json import MAX_INT, load_json
+
+from .template import (
+    BOUNDS_TOLERANCE,
+    KEYPOINT_NAMES,
+    NOT_IN_CROP,
+    NUM_KEYPOINTS,
+    REVIEW_FIELDS,
+    REVIEW_NOTE_MAX,
+    SCHEMA_VERSION,
+    VISIBLE,
+    ConeColor,
+    RejectReason,
+    ReviewState,
+    Status,
+)
+
+
+class SchemaError(ValueError):
+    """An annotation that does not follow the schema; `messages` names each field at fault."""
+
+    def __init__(self, messages: list[str]) -> None:
+        super().__init__("; ".join(messages))
+        self.messages = messages
+
+def _point_label(i: int) -> str:
+    name = KEYPOINT_NAMES[i] if 0 <= i < NUM_KEYPOINTS else "?"
+    return f"keypoints[{i}] ({name})"
+
+
+def fail(kind: str, message: str) -> PydanticCustomError:
+    return PydanticCustomError(kind, message)
+
+
+def finite(v: float) -> bool:
+    """math.isfinite, and False for an integer too large for a float (not an OverflowError)."""
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
+
+class Prelabel(BaseModel):
+    """Where a label started from a model's prediction: accepted as it was, or corrected."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    model: str = Field(min_length=1, max_length=200)
+    accepted: Literal["as_is", "corrected"]
+    # Distance in crop px from each predicted point to the saved one (None: marked not in crop).
+    corrections_px: list[float | None] = Field(min_length=NUM_KEYPOINTS, max_length=NUM_KEYPOINTS)
+    mean_correction_px: float = Field(ge=0, le=1e6)
+
+    @field_validator("corrections_px")
+    @classmethod
+    def _check_corrections(cls, value: list[float | None]) -> list[float | None]:
+        if not all(c is None or (finite(c) and 0 <= c <= 1e6) for c in value):
+            raise fail("prelabel_corrections", "prelabel.corrections_px must be distances >= 0")
+        return value
+
+
+class Review(BaseModel):
+    """A reviewer's verdict on the version it is stored in: accepted, or returned with a note."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    state: ReviewState
+    by: str = Field(min_length=1, max_length=100)
+    at: datetime
+    note: str | None = Field(default=None, max_length=REVIEW_NOTE_MAX)
+
+    @model_validator(mode="after")
+    def _returned_has_note(self) -> Review:
+        if self.state == "returned" and not (self.note or "").strip():
+            raise fail("review_note", "a returned crop needs a note saying what to fix")
+        return self
+
+
+class Annotation(BaseModel):
+    """One crop's annotation: six keypoints, or a rejection with a reason."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    schema_version: Literal[1] = SCHEMA_VERSION
+    image: str | None = None
+    width: int | None = Field(default=None, gt=0, le=MAX_INT)
+    height: int | None = Field(default=None, gt=0, le=MAX_INT)
+    status: Status = "labeled"
+    keypoints: list[tuple[float, float]] | None = None
+    visibility: list[Literal[0, 1, 2]] | None = None
+    color: ConeColor | None = None
+    reject_reason: RejectReason | None = None
+    labeler: str | None = Field(default=None, max_length=100)
+    source: str | None = Field(default=None, max_length=500)
+    updated_at: datetime | None = None
+    revision: int = Field(default=0, ge=0, le=MAX_INT)
+    prelabel: Prelabel | None = None
+    review: Review | None = None
+    # A reviewer's edit keeps `labeler` (whose work it is) and names the reviewer here, with how
+    # far each point moved from the version the reviewer replaced, in px (None: not comparable).
+    edited_by: str | None = Field(default=None, max_length=100)
+    edit_px: list[float | None] | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _upgrade_legacy(cls, data: Any) -> Any:
+        """Read the authors' files, which hold only `keypoints` and/or `status`."""
+        if not isinstance(data, dict) or "schema_version" in data:
+            return data
+        data = dict(data)
+        data["schema_version"] = SCHEMA_VERSION
+        if data.get("status") == "rejected":
+            # Their rejects carry no reason and sometimes an empty point list.
+            data.setdefault("reject_reason", "other")
+            if not data.get("keypoints"):
+                data.pop("keypoints", None)
+        elif data.get("keypoints") is not None:
+            data.setdefault("status", "labeled")
+            if isinstance(data["keypoints"], list):
+                data.setdefault("visibility", [VISIBLE] * len(data["keypoints"]))
+        return data
+
+    @field_validator("keypoints", mode="before")
+    @classmethod
+    def _check_points(cls, value: Any) -> Any:
+        if value is None:
+            return value
+        if not isinstance(value, list):
+            raise fail("keypoints_type", "keypoints must be a list of six [x, y] pairs")
+        if len(value) != NUM_KEYPOINTS:
+            raise fail(
+                "keypoints_count",
+                f"keypoints must hold exactly {NUM_KEYPOINTS} points, got {len(value)}",
+            )
+        # The common case in a few C-level passes (this runs for every annotation read); any
+        # doubt falls through to the loop below, which names the first bad value.
+        if all(type(p) is list and len(p) == 2 for p in value):
+            flat = [v for p in value for v in p]
+            if all(type(v) is float or type(v) is int for v in flat) and all(map(finite, flat)):
+                return value
+        for i, point in enumerate(value):
+            if not isinstance(point, list | tuple) or len(point) != 2:
+                raise fail("keypoint_shape", f"{_point_label(i)} must be an [x, y] pair")
+            for axis, v in zip("xy", point, strict=True):
+                if isinstance(v, bool) or not isinstance(v, int | float):
+                    raise fail("keypoint_type", f"{_point_label(i)}: {axis}={v!r} is not a number")
+                if not finite(v):
+                    shown = v if isinstance(v, float) else "an integer too large for a float"
+                    raise fail("keypoint_finite", f"{_point_label(i)}: {axis}={shown} is not finite")
+        return value
+
+    @field_validator("visibility", mode="before")
+    @classmethod
+    def _check_visibility(cls, value: Any) -> Any:
+        if value is None:
+            return value
+        if not isinstance(value, list) or len(value) != NUM_KEYPOINTS:
+            raise fail("visibility_count", f"visibility must hold exactly {NUM_KEYPOINTS} values")
+        for i, v in enumerate(value):
+            if isinstance(v, bool) or v not in (0, 1, 2):
+                name = KEYPOINT_NAMES[i]
+                raise fail(
+                    "visibility_value",
+                    f"visibility[{i}] ({name}): {v!r} is not 0 (not in crop), 1 (occluded) or 2 (visible)",
+                )
+        return value
+
+    @model_validator(mode="after")
+    def _check_consistency(self) -> Annotation:
+        if self.status == "rejected":
+            if self.reject_reason is None:
+                raise fail("reject_reason", "a rejected annotation needs a reject_reason")
+            if self.keypoints:
+                raise fail("rejected_points", "a rejected annotation has no keypoints")
+            return self
+        if self.reject_reason is not None:
+            raise fail("reject_reason", "reject_reason is only allowed when status is 'rejected'")
+        if self.keypoints is None:
+            raise fail("keypoints_missing", "a labeled annotation needs six keypoints")
+        if self.visibility is None:
+            raise fail("visibility_missing", "a labeled annotation needs six visibility values")
+        if self.width is not None and self.height is not None:
+            problems = bounds_problems(self.keypoints, self.visibility, self.width, self.height)
+            if problems:
+                raise fail("keypoint_bounds", problems[0])
+        return self
+
+    @property
+    def name(self) -> str | None:
+        """The crop's file name, the part of `image` after `cone_img/`."""
+        return layout.crop_name(self.image) if self.image else None
+
+    def to_json(self) -> bytes:
+        """The bytes stored in `annotations/<image>.json` (no `prelabel` or review keys unless set)."""
+        # Files without them stay byte for byte what they were before either existed.
+        unset = {k for k in ("prelabel", *REVIEW_FIELDS) if getattr(self, k) is None}
+        return self.model_dump_json(indent=2, exclude_none=False, exclude=unset).encode() + b"\n"
+
+
+def bounds_problems(
+    keypoints: Sequence[tuple[float, float]],
+    visibility: Sequence[int],
+    width: int,
+    height: int,
+    tolerance: float = BOUNDS_TOLERANCE,
+) -> list[str]:
+    """Messages for visible or occluded points outside [0, W] x [0, H] (plus the tolerance)."""
+    out = []
+    for i, ((x, y), v) in enumerate(zip(keypoints, visibility, strict=True)):
+        if v == NOT_IN_CROP:
+            continue  # its position is a guess beyond the crop, or nothing at all
+        if not -tolerance <= x <= width + tolerance:
+            out.append(f"{_point_label(i)}: x={x:g} is outside the image width {width}")
+        if not -tolerance <= y <= height + tolerance:
+            out.append(f"{_point_label(i)}: y={y:g} is outside the image height {height}")
+    return out
+
+
+def format_errors(err: ValidationError) -> list[str]:
+    """One line per problem, each naming its field: `keypoints: ...`."""
+    lines = []
+    for e in err.errors(include_url=False):
+        loc = ".".join(str(p) for p in e["loc"])
+        msg = e["msg"]
+        # Our own messages already name the field and point; pydantic's need the location.
+        if e["type"] in _OWN_TYPES or not loc:
+            lines.append(msg)
+        else:
+            lines.append(f"{loc}: {msg}")
+    return lines
+
+
+_OWN_TYPES = {
+    "keypoints_type",
+    "keypoints_count",
+    "keypoint_shape",
+    "keypoint_type",
+    "keypoint_finite",
+    "visibility_count",
+    "visibility_value",
+    "reject_reason",
+    "rejected_points",
+    "keypoints_missing",
+    "visibility_missing",
+    "keypoint_bounds",
+    "prelabel_corrections",
+    "review_note",
+}
+
+
+def parse_annotation(data: bytes | str | dict[str, Any]) -> Annotation:
+    """Validate JSON bytes, text or a dict; raise SchemaError with readable messages."""
+    if isinstance(data, bytes | str):
+        try:
+            data = load_json(data)
+        except (ValueError, UnicodeDecodeError) as e:
+            raise SchemaError([f"not valid JSON: {e}"]) from None
+    if not isinstance(data, dict):
+        raise SchemaError([f"an annotation must be a JSON object, got {type(data).__name__}"])
+    try:
+        return Annotation.model_validate(data)
+    except ValidationError as e:
+        raise SchemaError(format_errors(e)) from None
+    except (OverflowError, RecursionError) as e:  # a number or a nesting no validator can take
+        raise SchemaError([f"not an annotation: {e}"]) from None
+
+
+def json_schema() -> dict[str, Any]:
+    """The JSON Schema of the annotation file."""
+    return Annotation.model_json_schema()
