@@ -1,4 +1,5 @@
-"""Shared fixtures: stores on a folder, on moto, and on a real SeaweedFS S3 server."""
+"""Shared fixtures: stores on a folder, on moto, and on a real SeaweedFS S3 server; the browser
+tests' Chromium, live server and pages come from the browser_fixtures plugin."""
 
 from __future__ import annotations
 
@@ -11,6 +12,8 @@ import pytest
 
 from conedata.storage import LocalStore, S3Store, Store, s3_client
 from s3servers import CREDENTIALS, moto_server, seaweedfs, weed_binary
+
+pytest_plugins = ["browser_fixtures"]
 
 # Before any test module imports torch: its OpenMP threads sleep while they wait (conedata/train.py).
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")

@@ -2,19 +2,23 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
-import socket
-import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-from werkzeug.serving import ThreadedWSGIServer, make_server
+from browser_fixtures import (
+    LiveServer,
+    click_image,
+    crop_of,
+    image_point,
+    open_page,
+    screen_point,
+    wait_crop,
+    wait_saved,
+)
 
-from app import create_app
 from conedata import synth
 from conedata.layout import annotation_key, image_key
 from conedata.schema import parse_annotation
@@ -22,139 +26,7 @@ from conedata.storage import LocalStore
 
 pytestmark = pytest.mark.browser
 
-CHROMIUM = "/usr/bin/chromium"
-ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 SHOTS = Path("/tmp")
-
-
-class LiveServer:
-    """The app under werkzeug in a thread; stop() really drops every open connection."""
-
-    def __init__(self, app: Any) -> None:
-        self.app = app
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            self.port = s.getsockname()[1]
-        self.url = f"http://127.0.0.1:{self.port}"
-        self._srv: ThreadedWSGIServer | None = None
-        self._socks: list[socket.socket] = []
-
-    def start(self) -> None:
-        srv = make_server("127.0.0.1", self.port, self.app, threaded=True)
-        socks = self._socks
-        orig = srv.process_request
-
-        def track(request: Any, client_address: Any) -> None:
-            socks.append(request)
-            orig(request, client_address)
-
-        srv.process_request = track  # type: ignore[method-assign]
-        srv.daemon_threads = True
-        self._srv = srv
-        threading.Thread(target=srv.serve_forever, kwargs={"poll_interval": 0.05},
-                         daemon=True).start()
-
-    def stop(self) -> None:
-        assert self._srv is not None
-        self._srv.shutdown()
-        self._srv.server_close()
-        for s in self._socks:  # keep-alive connections too: the server is really gone
-            with contextlib.suppress(OSError):
-                s.shutdown(socket.SHUT_RDWR)
-        self._socks.clear()
-        self._srv = None
-
-
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Any]:
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        yield b
-        b.close()
-
-
-@pytest.fixture
-def crops() -> list[synth.SynthCrop]:
-    return list(synth.generate(6, seed=11))
-
-
-@pytest.fixture
-def store(tmp_path: Path, crops: list[synth.SynthCrop]) -> LocalStore:
-    st = LocalStore(tmp_path / "store")
-    for c in crops:
-        st.put(image_key(c.name), c.data)
-    return st
-
-
-@pytest.fixture
-def server(store: LocalStore) -> Iterator[LiveServer]:
-    app = create_app({"STORE": store, "NO_AUTH": True, "SECRET_KEY": "browser-test-key-0123456789"})
-    srv = LiveServer(app)
-    srv.start()
-    yield srv
-    if srv._srv is not None:
-        srv.stop()
-
-
-def open_page(browser: Any, server: LiveServer, *, width: int = 1280, height: int = 800,
-              path: str = "/label", name: str = "masha") -> Any:
-    ctx = browser.new_context(viewport={"width": width, "height": height})
-    page = ctx.new_page()
-    errors: list[str] = []
-    page.on("pageerror", lambda e: errors.append(str(e)))
-    page.errors = errors  # type: ignore[attr-defined]
-    page.goto(server.url + path)
-    if name:
-        page.fill("#name-input", name)
-        page.click("#name-form button")
-    wait_crop(page)
-    return page
-
-
-def wait_crop(page: Any, other_than: str | None = None) -> str:
-    page.wait_for_function(
-        "(prev) => { const c = window.__labeler && window.__labeler.crop;"
-        " return c && c.width && c.image !== prev && document.getElementById('crop').complete; }",
-        arg=other_than, timeout=10000)
-    return page.evaluate("() => window.__labeler.crop.image")  # type: ignore[no-any-return]
-
-
-def crop_of(crops: list[synth.SynthCrop], image: str) -> synth.SynthCrop:
-    return next(c for c in crops if image_key(c.name) == image)
-
-
-def screen_point(page: Any, crop: synth.SynthCrop, x: float, y: float) -> tuple[float, float]:
-    box = page.locator("#crop").bounding_box()
-    return box["x"] + x / crop.width * box["width"], box["y"] + y / crop.height * box["height"]
-
-
-def image_point(page: Any, crop: synth.SynthCrop, sx: float, sy: float) -> tuple[float, float]:
-    box = page.locator("#crop").bounding_box()
-    return (sx - box["x"]) / box["width"] * crop.width, (sy - box["y"]) / box["height"] * crop.height
-
-
-def click_image(page: Any, crop: synth.SynthCrop, x: float, y: float, **kw: Any) -> tuple[float, float]:
-    """Click at image position (x, y); return the image position the click really hit."""
-    sx, sy = screen_point(page, crop, x, y)
-    hit = image_point(page, crop, sx, sy)  # before the click: the sixth one opens the next crop
-    page.mouse.click(sx, sy, **kw)
-    return hit
-
-
-def wait_saved(store: LocalStore, image: str, timeout: float = 10.0, revision: int = 1) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            ann = parse_annotation(store.get(annotation_key(image))[0])
-            if ann.revision >= revision:
-                return ann
-        except KeyError:
-            pass
-        time.sleep(0.05)
-    raise AssertionError(f"{image} was not saved within {timeout}s")
 
 
 def assert_close(got: Any, want: Any, tol: float = 0.25) -> None:
@@ -164,7 +36,7 @@ def assert_close(got: Any, want: Any, tol: float = 0.25) -> None:
 
 @pytest.mark.parametrize("viewport, zoom_keys", [((1280, 800), ""), ((760, 560), "-")],
                          ids=["fit-large", "zoomed-small-window"])
-def test_six_clicks_save_exact_coordinates(browser: Any, server: LiveServer, store: LocalStore,
+def test_six_clicks_save_exact_coordinates(browser: Any, server: LiveServer, page_store: LocalStore,
                                            crops: list[synth.SynthCrop], viewport: Any,
                                            zoom_keys: str) -> None:
     page = open_page(browser, server, width=viewport[0], height=viewport[1])
@@ -179,7 +51,7 @@ def test_six_clicks_save_exact_coordinates(browser: Any, server: LiveServer, sto
         if i == 2:
             page.mouse.move(*screen_point(page, crop, *crop.keypoints[3]))
             page.screenshot(path=str(SHOTS / f"label_{viewport[0]}_three_points.png"))
-    ann = wait_saved(store, image)
+    ann = wait_saved(page_store, image)
     assert ann.status == "labeled" and ann.labeler == "masha"
     assert_close(ann.keypoints, hit)  # exactly where the clicks landed, at this zoom
     assert_close(ann.keypoints, crop.keypoints, tol=0.5 / scale + 0.25)
@@ -232,7 +104,7 @@ def test_drag_undo_redo_nudge(browser: Any, server: LiveServer, crops: list[synt
     assert not page.errors
 
 
-def test_occluded_and_not_in_crop(browser: Any, server: LiveServer, store: LocalStore,
+def test_occluded_and_not_in_crop(browser: Any, server: LiveServer, page_store: LocalStore,
                                   crops: list[synth.SynthCrop]) -> None:
     page = open_page(browser, server)
     image = wait_crop(page)
@@ -244,33 +116,33 @@ def test_occluded_and_not_in_crop(browser: Any, server: LiveServer, store: Local
     page.keyboard.press("x")
     for p in pts[2:]:
         click_image(page, crop, *p)
-    ann = wait_saved(store, image)
+    ann = wait_saved(page_store, image)
     assert ann.visibility == [1, 0, 2, 2, 2, 2]
     assert ann.keypoints[1] == (0.0, 0.0)
     assert_close(ann.keypoints[:1], pts[:1], tol=0.5)
 
 
-def test_reject_by_keys_and_skip(browser: Any, server: LiveServer, store: LocalStore) -> None:
+def test_reject_by_keys_and_skip(browser: Any, server: LiveServer, page_store: LocalStore) -> None:
     page = open_page(browser, server)
     image = wait_crop(page)
     page.keyboard.press("r")
     assert page.locator("#banner").is_visible()
     page.screenshot(path=str(SHOTS / "label_reject.png"))
     page.keyboard.press("5")
-    ann = wait_saved(store, image)
+    ann = wait_saved(page_store, image)
     assert ann.status == "rejected" and ann.reject_reason == "blurry" and ann.keypoints is None
     second = wait_crop(page, other_than=image)
     page.keyboard.press("s")  # skip: released, no annotation
     wait_crop(page, other_than=second)
     deadline = time.monotonic() + 5
-    while store.etag(f"claims/{second.split('/')[-1]}.json") and time.monotonic() < deadline:
+    while page_store.etag(f"claims/{second.split('/')[-1]}.json") and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert store.etag(f"claims/{second.split('/')[-1]}.json") is None
-    assert store.etag(annotation_key(second)) is None
+    assert page_store.etag(f"claims/{second.split('/')[-1]}.json") is None
+    assert page_store.etag(annotation_key(second)) is None
 
 
 def test_swapped_points_are_red_and_need_a_key(browser: Any, server: LiveServer,
-                                               store: LocalStore,
+                                               page_store: LocalStore,
                                                crops: list[synth.SynthCrop]) -> None:
     page = open_page(browser, server)
     image = wait_crop(page)
@@ -283,14 +155,14 @@ def test_swapped_points_are_red_and_need_a_key(browser: Any, server: LiveServer,
     assert page.locator("#overlay line.warn").count() >= 1
     page.screenshot(path=str(SHOTS / "label_swap_warning.png"))
     time.sleep(0.3)
-    assert store.etag(annotation_key(image)) is None  # not saved silently
+    assert page_store.etag(annotation_key(image)) is None  # not saved silently
     page.keyboard.press("f")  # flip left/right, then save
-    ann = wait_saved(store, image)
+    ann = wait_saved(page_store, image)
     assert_close(ann.keypoints, crop.keypoints, tol=0.5)
     assert not page.errors
 
 
-def test_outbox_survives_server_restart(browser: Any, server: LiveServer, store: LocalStore,
+def test_outbox_survives_server_restart(browser: Any, server: LiveServer, page_store: LocalStore,
                                         crops: list[synth.SynthCrop]) -> None:
     page = open_page(browser, server)
     first = wait_crop(page)
@@ -310,32 +182,32 @@ def test_outbox_survives_server_restart(browser: Any, server: LiveServer, store:
     page.screenshot(path=str(SHOTS / "label_offline.png"))
     outbox = json.loads(page.evaluate("() => localStorage.getItem('conedata.outbox.v1')"))
     assert [i["image"] for i in outbox] == done
-    assert all(store.etag(annotation_key(i)) is None for i in done)
+    assert all(page_store.etag(annotation_key(i)) is None for i in done)
     server.start()  # same port
     for i in done:
-        ann = wait_saved(store, i, timeout=20)
+        ann = wait_saved(page_store, i, timeout=20)
         assert_close(ann.keypoints, crop_of(crops, i).keypoints, tol=0.5)
     page.wait_for_selector("#pending", state="hidden", timeout=10000)
     assert page.evaluate("() => localStorage.getItem('conedata.outbox.v1')") == "[]"
 
 
 def test_conflict_dialog_keep_mine_and_take_theirs(browser: Any, server: LiveServer,
-                                                   store: LocalStore,
+                                                   page_store: LocalStore,
                                                    crops: list[synth.SynthCrop]) -> None:
     crop = crops[0]
     image = image_key(crop.name)
     base = {"schema_version": 1, "image": image, "width": crop.width, "height": crop.height,
             "status": "labeled", "keypoints": crop.keypoints, "visibility": crop.visibility,
             "color": crop.color, "labeler": "ann", "revision": 1}
-    store.put(annotation_key(crop.name), parse_annotation(base).to_json())
+    page_store.put(annotation_key(crop.name), parse_annotation(base).to_json())
     for choice in ("keep", "take"):
         page = open_page(browser, server, path=f"/label?image={image}")
         assert page.evaluate("() => window.__labeler.crop.etag")
         # A reviewer saves a rejection meanwhile.
-        rev = parse_annotation(store.get(annotation_key(crop.name))[0]).revision
+        rev = parse_annotation(page_store.get(annotation_key(crop.name))[0]).revision
         theirs = {**base, "status": "rejected", "keypoints": None, "visibility": None,
                   "reject_reason": "occluded", "labeler": "rita", "revision": rev + 1}
-        store.put(annotation_key(crop.name), parse_annotation(theirs).to_json())
+        page_store.put(annotation_key(crop.name), parse_annotation(theirs).to_json())
         page.keyboard.press("1")
         page.keyboard.press("ArrowLeft")
         page.keyboard.press("Enter")
@@ -345,27 +217,27 @@ def test_conflict_dialog_keep_mine_and_take_theirs(browser: Any, server: LiveSer
         page.keyboard.press("k" if choice == "keep" else "t")
         page.wait_for_selector("#conflict", state="hidden")
         if choice == "keep":
-            ann = wait_saved(store, image, revision=rev + 2)
+            ann = wait_saved(page_store, image, revision=rev + 2)
             # masha (a reviewer: no-auth users are) edits rita's crop: it stays rita's work.
             assert ann.status == "labeled" and (ann.labeler, ann.edited_by) == ("rita", "masha")
             assert ann.keypoints[0][0] == pytest.approx(crop.keypoints[0][0] - 0.25)
         else:
             time.sleep(0.5)
-            ann = parse_annotation(store.get(annotation_key(crop.name))[0])
+            ann = parse_annotation(page_store.get(annotation_key(crop.name))[0])
             assert ann.status == "rejected" and ann.labeler == "rita"
         page.context.close()
 
 
-def test_review_and_progress_pages(browser: Any, server: LiveServer, store: LocalStore,
+def test_review_and_progress_pages(browser: Any, server: LiveServer, page_store: LocalStore,
                                    crops: list[synth.SynthCrop]) -> None:
     for c in crops[:3]:
         ann = {"schema_version": 1, "image": image_key(c.name), "width": c.width,
                "height": c.height, "status": "labeled", "keypoints": c.keypoints,
                "visibility": c.visibility, "color": c.color, "labeler": "ann"}
-        store.put(annotation_key(c.name), parse_annotation(ann).to_json())
+        page_store.put(annotation_key(c.name), parse_annotation(ann).to_json())
     rej = {"schema_version": 1, "status": "rejected", "reject_reason": "blurry",
            "labeler": "<script>alert(1)</script>"}
-    store.put(annotation_key(crops[3].name), parse_annotation(rej).to_json())
+    page_store.put(annotation_key(crops[3].name), parse_annotation(rej).to_json())
     page = open_page(browser, server)
     page.goto(server.url + "/review")
     page.wait_for_selector(".grid .card")
@@ -387,7 +259,7 @@ def test_review_and_progress_pages(browser: Any, server: LiveServer, store: Loca
 
 
 def test_colour_key_and_back_to_fix_the_last_crop(browser: Any, server: LiveServer,
-                                                  store: LocalStore,
+                                                  page_store: LocalStore,
                                                   crops: list[synth.SynthCrop]) -> None:
     page = open_page(browser, server)
     image = wait_crop(page)
@@ -399,7 +271,7 @@ def test_colour_key_and_back_to_fix_the_last_crop(browser: Any, server: LiveServ
     assert page.inner_text("#color") == want.replace("_", " ")
     for x, y in crop.keypoints:
         click_image(page, crop, x, y)
-    ann = wait_saved(store, image)
+    ann = wait_saved(page_store, image)
     assert ann.color == want
     wait_crop(page, other_than=image)
     page.keyboard.press("b")  # back to the crop just saved
@@ -409,7 +281,7 @@ def test_colour_key_and_back_to_fix_the_last_crop(browser: Any, server: LiveServ
     page.keyboard.press("1")
     page.keyboard.press("ArrowUp")
     page.keyboard.press("Enter")
-    fixed = wait_saved(store, image, revision=2)
+    fixed = wait_saved(page_store, image, revision=2)
     assert fixed.keypoints[0][1] == pytest.approx(ann.keypoints[0][1] - 0.25)
     assert fixed.keypoints[1:] == ann.keypoints[1:]
     assert not page.errors

@@ -8,11 +8,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-import test_browser as tb
-from test_browser import (
+from browser_fixtures import (
     LiveServer,
     click_image,
     crop_of,
+    new_page,
     open_page,
     screen_point,
     wait_crop,
@@ -25,8 +25,6 @@ from conedata.layout import annotation_key, image_key
 from conedata.schema import parse_annotation
 from conedata.storage import LocalStore
 
-# The page's fixtures are test_browser's (bound here, so they win over conftest's `store`).
-browser, crops, store, server = tb.browser, tb.crops, tb.store, tb.server
 pytestmark = pytest.mark.browser
 SHOTS = Path("/tmp/shots/labelui")
 
@@ -76,12 +74,12 @@ def test_warnings_number_points_like_the_keys(browser: Any, server: LiveServer,
 
 
 def test_back_and_return_keeps_the_points_of_the_crop_left(browser: Any, server: LiveServer,
-                                                          store: LocalStore,
+                                                          page_store: LocalStore,
                                                           crops: list[synth.SynthCrop]) -> None:
     page = open_page(browser, server)
     first = wait_crop(page)
     label(page, crop_of(crops, first))
-    wait_saved(store, first)
+    wait_saved(page_store, first)
     second = wait_crop(page, other_than=first)
     crop = crop_of(crops, second)
     for x, y in crop.keypoints[:2]:
@@ -91,7 +89,7 @@ def test_back_and_return_keeps_the_points_of_the_crop_left(browser: Any, server:
     page.wait_for_function("(img) => window.__labeler.crop.image === img", arg=first)
     page.wait_for_function("() => window.__labeler.points.every(Boolean)")
     page.keyboard.press("Enter")  # save the fix; the page returns to the crop it left
-    wait_saved(store, first, revision=2)
+    wait_saved(page_store, first, revision=2)
     assert wait_crop(page, other_than=first) == second
     assert state(page, "points") == draft
     page.keyboard.press("z")  # its undo history came back too
@@ -175,14 +173,14 @@ LOUPE_VS_CROP = """([mx, my]) => {
 
 
 def test_the_loupe_shows_the_new_crop_after_a_save(browser: Any, server: LiveServer,
-                                                   store: LocalStore,
+                                                   page_store: LocalStore,
                                                    crops: list[synth.SynthCrop]) -> None:
     page = open_page(browser, server)
     first = wait_crop(page)
     crop = crop_of(crops, first)
     mouse = screen_point(page, crop, *crop.keypoints[-1])
     label(page, crop)  # the mouse stays where the sixth click left it
-    wait_saved(store, first)
+    wait_saved(page_store, first)
     second = wait_crop(page, other_than=first)
     page.wait_for_function("() => !document.getElementById('loupe').hidden")
     got = page.evaluate(LOUPE_VS_CROP, list(mouse))
@@ -220,7 +218,7 @@ def test_a_click_near_a_placed_point_places_the_next(browser: Any, server: LiveS
 
 
 def test_a_warning_holds_the_save_for_one_enter(browser: Any, server: LiveServer,
-                                                store: LocalStore,
+                                                page_store: LocalStore,
                                                 crops: list[synth.SynthCrop]) -> None:
     page = open_page(browser, server)
     image = wait_crop(page)
@@ -233,9 +231,9 @@ def test_a_warning_holds_the_save_for_one_enter(browser: Any, server: LiveServer
     assert "far from the cone template" in page.inner_text("#banner")
     shot(page, "label_1366_warning_held")
     time.sleep(0.4)
-    assert store.etag(annotation_key(image)) is None  # held, not saved behind the labeler's back
+    assert page_store.etag(annotation_key(image)) is None  # held, not saved behind the labeler's back
     page.keyboard.press("Enter")
-    assert wait_saved(store, image).color == "large_orange_cone"
+    assert wait_saved(page_store, image).color == "large_orange_cone"
     assert not page.errors
 
 
@@ -244,13 +242,9 @@ def test_a_warning_holds_the_save_for_one_enter(browser: Any, server: LiveServer
 
 @pytest.mark.parametrize("size", [(390, 844), (820, 1180)], ids=["phone", "tablet"])
 def test_phone_and_tablet_layout_with_a_toolbar(browser: Any, server: LiveServer,
-                                                store: LocalStore, crops: list[synth.SynthCrop],
+                                                page_store: LocalStore, crops: list[synth.SynthCrop],
                                                 size: tuple[int, int]) -> None:
-    ctx = browser.new_context(viewport={"width": size[0], "height": size[1]}, has_touch=True,
-                              is_mobile=True, device_scale_factor=2)
-    page = ctx.new_page()
-    errors: list[str] = []
-    page.on("pageerror", lambda e: errors.append(str(e)))
+    page = new_page(browser, *size, has_touch=True, is_mobile=True, device_scale_factor=2)
     page.goto(server.url + "/label")
     page.fill("#name-input", "tess")
     page.tap("#name-form button")
@@ -298,15 +292,15 @@ def test_phone_and_tablet_layout_with_a_toolbar(browser: Any, server: LiveServer
     page.wait_for_selector("#banner button.reason")
     shot(page, f"label_{size[0]}_reject")
     page.tap("#banner button.reason:nth-child(5)")  # blurry
-    ann = wait_saved(store, second)
+    ann = wait_saved(page_store, second)
     assert ann.status == "rejected" and ann.reject_reason == "blurry"
     for path in ("/review", "/progress"):
         page.goto(server.url + path)
         page.wait_for_load_state("networkidle")
         assert page.evaluate("() => document.documentElement.scrollWidth") <= size[0], path
         shot(page, f"{path[1:]}_{size[0]}")
-    assert not errors
-    ctx.close()
+    assert not page.errors
+    page.context.close()
 
 
 def test_laptop_screenshot(browser: Any, server: LiveServer,
@@ -326,7 +320,7 @@ def test_laptop_screenshot(browser: Any, server: LiveServer,
 
 
 def test_enter_short_of_six_skip_and_help_say_what_happens(browser: Any, server: LiveServer,
-                                                          store: LocalStore,
+                                                          page_store: LocalStore,
                                                           crops: list[synth.SynthCrop]) -> None:
     page = open_page(browser, server)
     image = wait_crop(page)
@@ -336,7 +330,7 @@ def test_enter_short_of_six_skip_and_help_say_what_happens(browser: Any, server:
     page.keyboard.press("Enter")
     msg = toast_text(page)
     assert "2 of 6 points placed" in msg and "3 stripe top left" in msg, msg
-    assert store.etag(annotation_key(image)) is None
+    assert page_store.etag(annotation_key(image)) is None
     page.keyboard.press("s")
     assert "Skipped" in toast_text(page) and image.split("/")[-1] in page.inner_text("#toast")
     wait_crop(page, other_than=image)
@@ -360,13 +354,13 @@ def test_the_large_orange_cone_rule_is_shown(browser: Any, server: LiveServer) -
 
 
 def test_an_edit_from_review_returns_to_review(browser: Any, server: LiveServer,
-                                               store: LocalStore,
+                                               page_store: LocalStore,
                                                crops: list[synth.SynthCrop]) -> None:
     c = crops[0]
     ann = {"schema_version": 1, "image": image_key(c.name), "width": c.width, "height": c.height,
            "status": "labeled", "keypoints": c.keypoints, "visibility": c.visibility,
            "color": c.color, "labeler": "masha", "revision": 1}
-    store.put(annotation_key(c.name), parse_annotation(ann).to_json())
+    page_store.put(annotation_key(c.name), parse_annotation(ann).to_json())
     page = open_page(browser, server)
     page.goto(server.url + "/review?status=labeled")
     page.wait_for_selector(".grid .card")
@@ -377,7 +371,7 @@ def test_an_edit_from_review_returns_to_review(browser: Any, server: LiveServer,
     page.keyboard.press("ArrowUp")
     page.keyboard.press("Enter")
     page.wait_for_url("**/review?status=labeled", timeout=10000)
-    assert wait_saved(store, image_key(c.name), revision=2).labeler == "masha"
+    assert wait_saved(page_store, image_key(c.name), revision=2).labeler == "masha"
     assert not page.errors
 
 

@@ -6,8 +6,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-import test_browser as tb
-from test_browser import (
+from browser_fixtures import (
     LiveServer,
     click_image,
     crop_of,
@@ -22,8 +21,6 @@ from conedata.layout import prediction_key
 from conedata.schema import Prediction
 from conedata.storage import LocalStore
 
-# The page's fixtures are test_browser's (bound here, so they win over conftest's `store`).
-browser, crops, store, server = tb.browser, tb.crops, tb.store, tb.server
 pytestmark = pytest.mark.browser
 SHOTS = Path("/tmp/shots/model")
 OFFSET = (0.6, -0.4)  # the model's error on every point, in crop px
@@ -51,9 +48,9 @@ def _shoot(page: Any, name: str) -> None:
 
 
 @pytest.mark.parametrize("viewport", [(1366, 768), (820, 1180)], ids=["laptop", "tablet"])
-def test_draft_style_and_enter_accepts(browser: Any, server: LiveServer, store: LocalStore,
+def test_draft_style_and_enter_accepts(browser: Any, server: LiveServer, page_store: LocalStore,
                                        crops: list[synth.SynthCrop], viewport: tuple[int, int]):
-    preds = _predict(store, crops)
+    preds = _predict(page_store, crops)
     page = open_page(browser, server, width=viewport[0], height=viewport[1])
     image = wait_crop(page)
     _wait_draft(page)
@@ -71,7 +68,7 @@ def test_draft_style_and_enter_accepts(browser: Any, server: LiveServer, store: 
     assert all(d not in ("none", "") for d in style["dash"]) and set(style["fill"]) == {"none"}
     assert style["badge"]
     page.keyboard.press("Enter")
-    ann = wait_saved(store, image)
+    ann = wait_saved(page_store, image)
     assert [c for p in ann.keypoints for c in p] == pytest.approx(
         [c for p in preds[image] for c in p], abs=1e-6)
     assert ann.prelabel is not None and ann.prelabel.model == "unet-w12-test"
@@ -87,9 +84,9 @@ def test_draft_style_and_enter_accepts(browser: Any, server: LiveServer, store: 
     _shoot(page, f"prelabel-progress-{viewport[0]}x{viewport[1]}.png")
 
 
-def test_drag_corrects_and_backspace_clears(browser: Any, server: LiveServer, store: LocalStore,
+def test_drag_corrects_and_backspace_clears(browser: Any, server: LiveServer, page_store: LocalStore,
                                             crops: list[synth.SynthCrop]):
-    preds = _predict(store, crops)
+    preds = _predict(page_store, crops)
     page = open_page(browser, server)
     image = wait_crop(page)
     _wait_draft(page)
@@ -104,7 +101,7 @@ def test_drag_corrects_and_backspace_clears(browser: Any, server: LiveServer, st
     page.mouse.move(ex, sy, steps=3)
     page.mouse.up()
     page.keyboard.press("Enter")
-    ann = wait_saved(store, image)
+    ann = wait_saved(page_store, image)
     assert ann.prelabel is not None and ann.prelabel.accepted == "corrected"
     moved = ann.prelabel.corrections_px
     assert moved[0] == pytest.approx(5, abs=0.3) and all(c == 0 for c in moved[1:])
@@ -117,14 +114,14 @@ def test_drag_corrects_and_backspace_clears(browser: Any, server: LiveServer, st
     c2 = crop_of(crops, nxt)
     for px, py in c2.keypoints:
         click_image(page, c2, px, py)
-    ann2 = wait_saved(store, nxt)
+    ann2 = wait_saved(page_store, nxt)
     assert ann2.prelabel is None
     assert page.errors == []
 
 
 def test_number_then_click_corrects_one_point(browser: Any, server: LiveServer,
-                                              store: LocalStore, crops: list[synth.SynthCrop]):
-    preds = _predict(store, crops)
+                                              page_store: LocalStore, crops: list[synth.SynthCrop]):
+    preds = _predict(page_store, crops)
     page = open_page(browser, server)
     image = wait_crop(page)
     _wait_draft(page)
@@ -133,7 +130,7 @@ def test_number_then_click_corrects_one_point(browser: Any, server: LiveServer,
     page.keyboard.press("4")
     hit = click_image(page, crop, tx, ty)
     page.keyboard.press("Enter")
-    ann = wait_saved(store, image)
+    ann = wait_saved(page_store, image)
     assert ann.keypoints[3] == pytest.approx(hit, abs=0.05)
     assert ann.prelabel is not None and ann.prelabel.accepted == "corrected"
     want = ((hit[0] - preds[image][3][0]) ** 2 + (hit[1] - preds[image][3][1]) ** 2) ** 0.5

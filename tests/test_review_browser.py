@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
+from browser_fixtures import LiveServer, log_in
 from pipeline_data import annotation, put_crop
-from test_browser import ARGS, CHROMIUM, LiveServer
 
-from app import create_app
 from app.auth import add_user
 from conedata import gold, overlap, synth
 from conedata.layout import annotation_key, gold_key, image_key
@@ -23,23 +22,13 @@ SHOTS = Path("/tmp/shots/quality")
 VIEWPORTS = {"laptop": (1366, 768), "tablet": (820, 1180)}
 
 
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Any]:
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        yield b
-        b.close()
-
-
 @pytest.fixture
 def crops() -> list[synth.SynthCrop]:
     return list(synth.generate(5, seed=21))
 
 
 @pytest.fixture
-def store(tmp_path: Path, crops: list[synth.SynthCrop]) -> LocalStore:
+def page_store(tmp_path: Path, crops: list[synth.SynthCrop]) -> LocalStore:
     """Three crops labelled by lara, one by lena, one left to label."""
     st = LocalStore(tmp_path / "store")
     for i, c in enumerate(crops[:4]):
@@ -49,31 +38,13 @@ def store(tmp_path: Path, crops: list[synth.SynthCrop]) -> LocalStore:
 
 
 @pytest.fixture
-def server(store: LocalStore, tmp_path: Path) -> Iterator[LiveServer]:
+def server(page_store: LocalStore, tmp_path: Path,
+           live_server: Callable[[dict[str, Any]], LiveServer]) -> LiveServer:
+    """The app on `page_store` behind logins: lara and lena label, rita reviews."""
     users = tmp_path / "users.json"
     for name, role in (("lara", "labeler"), ("lena", "labeler"), ("rita", "reviewer")):
         add_user(users, name, f"{name}-password", role)
-    app = create_app({"STORE": store, "USERS_FILE": str(users),
-                      "SECRET_KEY": "browser-test-key-0123456789"})
-    srv = LiveServer(app)
-    srv.start()
-    yield srv
-    srv.stop()
-
-
-def log_in(browser: Any, server: LiveServer, name: str, path: str,
-           viewport: tuple[int, int] = VIEWPORTS["laptop"]) -> Any:
-    ctx = browser.new_context(viewport={"width": viewport[0], "height": viewport[1]})
-    page = ctx.new_page()
-    errors: list[str] = []
-    page.on("pageerror", lambda e: errors.append(str(e)))
-    page.errors = errors  # type: ignore[attr-defined]
-    page.goto(f"{server.url}/login?next={path}")
-    page.fill("input[name=username]", name)
-    page.fill("input[name=password]", f"{name}-password")
-    page.click("form button")
-    page.wait_for_url(lambda url: path.split("?")[0] in url and "/login" not in url)
-    return page
+    return live_server({"STORE": page_store, "USERS_FILE": str(users)})
 
 
 def ann(store: LocalStore, crop: synth.SynthCrop) -> Any:
@@ -94,7 +65,7 @@ def shown(page: Any) -> str:
     return page.inner_text("#rq-name")  # type: ignore[no-any-return]
 
 
-def test_queue_keys_accept_return_arrows_edit(browser: Any, server: LiveServer, store: LocalStore,
+def test_queue_keys_accept_return_arrows_edit(browser: Any, server: LiveServer, page_store: LocalStore,
                                               crops: list[synth.SynthCrop]) -> None:
     SHOTS.mkdir(parents=True, exist_ok=True)
     page = log_in(browser, server, "rita", "/review?mode=queue")
@@ -106,7 +77,7 @@ def test_queue_keys_accept_return_arrows_edit(browser: Any, server: LiveServer, 
     page.keyboard.press("a")
     page.wait_for_function(f"() => document.getElementById('rq-name').textContent === '{order[1]}'")
     first = next(c for c in crops if c.name == order[0])
-    assert ann(store, first).review.state == "accepted" and ann(store, first).labeler == "lara"
+    assert ann(page_store, first).review.state == "accepted" and ann(page_store, first).labeler == "lara"
     page.keyboard.press("r")
     page.wait_for_selector("#rq-note-input:focus")
     page.keyboard.type("stripe_top_left sits on the background")
@@ -114,7 +85,7 @@ def test_queue_keys_accept_return_arrows_edit(browser: Any, server: LiveServer, 
     page.keyboard.press("Enter")
     page.wait_for_function(f"() => document.getElementById('rq-name').textContent === '{order[2]}'")
     second = next(c for c in crops if c.name == order[1])
-    got = ann(store, second).review
+    got = ann(page_store, second).review
     assert got.state == "returned" and got.note == "stripe_top_left sits on the background"
     page.keyboard.press("ArrowLeft")
     page.wait_for_function(f"() => document.getElementById('rq-name').textContent === '{order[1]}'")
@@ -131,7 +102,7 @@ def test_queue_keys_accept_return_arrows_edit(browser: Any, server: LiveServer, 
     assert not page.errors
 
 
-def test_returned_crop_round_trip(browser: Any, server: LiveServer, store: LocalStore,
+def test_returned_crop_round_trip(browser: Any, server: LiveServer, page_store: LocalStore,
                                   crops: list[synth.SynthCrop]) -> None:
     SHOTS.mkdir(parents=True, exist_ok=True)
     target = sorted(crops[:3], key=lambda c: c.name)[0]  # lara's, first in the queue
@@ -141,7 +112,7 @@ def test_returned_crop_round_trip(browser: Any, server: LiveServer, store: Local
     rita.keyboard.press("r")
     rita.keyboard.type("base_right is off the cone")
     rita.keyboard.press("Enter")
-    wait_for(lambda: ann(store, target).review is not None)
+    wait_for(lambda: ann(page_store, target).review is not None)
 
     lara = log_in(browser, server, "lara", "/label")
     lara.wait_for_function("() => window.__labeler && window.__labeler.crop && window.__labeler.crop.width")
@@ -151,23 +122,23 @@ def test_returned_crop_round_trip(browser: Any, server: LiveServer, store: Local
     assert lara.locator("#overlay circle.pt").count() == 6  # her points, as they were
     lara.screenshot(path=str(SHOTS / "label-returned-1366x768.png"))
     lara.keyboard.press("Enter")  # she checks, fixes nothing more here, and saves
-    fixed = wait_for(lambda: (a := ann(store, target)).revision == 3 and a)
+    fixed = wait_for(lambda: (a := ann(page_store, target)).revision == 3 and a)
     assert fixed.review is None and fixed.labeler == "lara" and fixed.edited_by is None
 
     rita.goto(f"{server.url}/review?mode=queue&review=none&labeler=lara")
     rita.wait_for_function(f"() => document.getElementById('rq-name').textContent === '{target.name}'")
     rita.keyboard.press("a")
-    accepted = wait_for(lambda: (a := ann(store, target)).review is not None and a)
+    accepted = wait_for(lambda: (a := ann(page_store, target)).review is not None and a)
     assert accepted.review.state == "accepted" and accepted.labeler == "lara"
     assert not rita.errors and not lara.errors
 
 
 def test_a_labeler_sees_another_labelers_crop_read_only(browser: Any, server: LiveServer,
-                                                        store: LocalStore,
+                                                        page_store: LocalStore,
                                                         crops: list[synth.SynthCrop]) -> None:
     SHOTS.mkdir(parents=True, exist_ok=True)
     laras = crops[0]
-    before = store.get(annotation_key(laras.name))[0]
+    before = page_store.get(annotation_key(laras.name))[0]
     lena = log_in(browser, server, "lena", f"/label?image={image_key(laras.name)}")
     lena.wait_for_selector("#review-note:not([hidden])")
     assert "Read only" in lena.inner_text("#review-note")
@@ -179,7 +150,7 @@ def test_a_labeler_sees_another_labelers_crop_read_only(browser: Any, server: Li
     lena.keyboard.press("r")
     lena.keyboard.press("1")
     time.sleep(0.5)
-    assert store.get(annotation_key(laras.name))[0] == before  # nothing was sent, nothing lost
+    assert page_store.get(annotation_key(laras.name))[0] == before  # nothing was sent, nothing lost
     assert lena.evaluate("() => JSON.parse(localStorage.getItem('conedata.outbox.v1') || '[]')"
                          ".length") == 0
     lena.screenshot(path=str(SHOTS / "label-read-only-1366x768.png"))
@@ -188,7 +159,7 @@ def test_a_labeler_sees_another_labelers_crop_read_only(browser: Any, server: Li
     assert lena.locator("#rq-actions").is_hidden()
     lena.keyboard.press("a")
     time.sleep(0.3)
-    assert store.get(annotation_key(laras.name))[0] == before
+    assert page_store.get(annotation_key(laras.name))[0] == before
     assert not lena.errors
 
 
@@ -211,16 +182,16 @@ def test_review_pages_at_laptop_and_tablet_size(browser: Any, server: LiveServer
 
 @pytest.mark.parametrize("size", list(VIEWPORTS))
 def test_progress_page_shows_precision_per_labeler(browser: Any, server: LiveServer,
-                                                   store: LocalStore, crops: list[synth.SynthCrop],
+                                                   page_store: LocalStore, crops: list[synth.SynthCrop],
                                                    size: str) -> None:
     SHOTS.mkdir(parents=True, exist_ok=True)
     g, o = crops[0], crops[1]
-    store.put(gold_key(g.name), store.get(annotation_key(g.name))[0])  # lara's label is gold
+    page_store.put(gold_key(g.name), page_store.get(annotation_key(g.name))[0])  # lara's label is gold
     body = {k: v for k, v in annotation(g).items() if k in ("status", "visibility", "color")}
     body["keypoints"] = [[x + 3.0, y + 4.0] for x, y in annotation(g)["keypoints"]]
-    gold.record_answer(store, g.name, body, labeler="lena", size=(g.width, g.height))
+    gold.record_answer(page_store, g.name, body, labeler="lena", size=(g.width, g.height))
     second = dict(body, keypoints=[[x, y + 1.0] for x, y in annotation(o)["keypoints"]])
-    overlap.record_second(store, o.name, second, labeler="lena", size=(o.width, o.height))
+    overlap.record_second(page_store, o.name, second, labeler="lena", size=(o.width, o.height))
     w, h = VIEWPORTS[size]
     page = log_in(browser, server, "rita", "/progress", viewport=(w, h))
     page.wait_for_selector("#agreement tbody tr td a")
