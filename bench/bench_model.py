@@ -179,8 +179,8 @@ def converge(release: str, tmp: Path) -> None:
 def _label_run(store: LocalStore, crops: list, prelabel: bool) -> tuple[float, float]:
     """(input events per cone, seconds per cone) of labelling every crop on the page."""
     sys.path.insert(0, str(ROOT / "tests"))
+    from browser_fixtures import ARGS, CHROMIUM, LiveServer, crop_of, screen_point, wait_crop
     from playwright.sync_api import sync_playwright
-    from test_browser import ARGS, CHROMIUM, LiveServer, crop_of, screen_point, wait_crop
 
     from app import create_app
 
