@@ -14,7 +14,15 @@ from typing import Any
 
 from . import history, metrics
 from .layout import annotation_key, image_key
-from .saving import Conflict, PreconditionRequired, Saved, SaveRefused, iso
+from .refusals import (
+    BadReview,
+    Conflict,
+    InvalidFile,
+    NothingToReview,
+    NotReviewer,
+    PreconditionRequired,
+)
+from .saving import Saved, iso
 from .schema import (
     REVIEW_NOTE_MAX,
     REVIEW_STATES,
@@ -25,24 +33,6 @@ from .schema import (
 from .storage import NotFound, PreconditionFailed, Store
 
 REVIEWER_ROLES = ("reviewer", "admin")
-
-
-class NotReviewer(SaveRefused):
-    status = 403
-
-
-class BadReview(SaveRefused):
-    status = 400
-
-
-class NothingToReview(SaveRefused):
-    status = 404
-
-
-class InvalidFile(SaveRefused):
-    """The stored file is not a valid annotation: edit it first."""
-
-    status = 409
 
 
 def moved_px(before: Annotation, after: Mapping[str, Any],

@@ -10,6 +10,7 @@ from typing import Any, Protocol
 
 from . import history
 from .layout import annotation_key, image_key
+from .refusals import ClaimedByOther, Conflict, NotYours, PreconditionRequired
 from .schema import Annotation, SchemaError, parse_annotation
 from .storage import NotFound, PreconditionFailed, Store
 
@@ -20,37 +21,6 @@ SERVER_FIELDS = ("labeler", "updated_at", "revision", "width", "height", "image"
 
 def iso(ts: datetime) -> str:
     return ts.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
-
-
-class SaveRefused(Exception):
-    """A save the rules refuse; `status` is the HTTP status the API answers with."""
-
-    status = 400
-
-    def __init__(self, message: str, **extra: Any) -> None:
-        super().__init__(message)
-        self.message = message
-        self.extra = extra
-
-
-class PreconditionRequired(SaveRefused):
-    status = 428
-
-
-class NotYours(SaveRefused):
-    """A labeler editing a crop another labeler saved (only reviewers may)."""
-
-    status = 403
-
-
-class ClaimedByOther(SaveRefused):
-    status = 409
-
-
-class Conflict(SaveRefused):
-    """The stored annotation is not the one the save was based on (412)."""
-
-    status = 412
 
 
 class HeldClaim(Protocol):
@@ -147,7 +117,7 @@ def save_annotation(store: Store, name: str, body: Mapping[str, Any], *, labeler
     width, height = size
     # A reviewer's edit of another labeler's crop stays that labeler's work (review.edit_fields);
     # any save clears the review, which was of the version it replaces.
-    from .review import edit_fields  # review builds on this module's refusals
+    from .review import edit_fields  # review builds on this module's Saved
 
     fields.update(edit_fields(previous, fields, labeler, role, size))
     fields.update(image=key, width=width, height=height,

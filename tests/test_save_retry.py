@@ -8,7 +8,8 @@ from test_saving import CREATE, NAME, labeled, save
 
 from conedata import history
 from conedata.layout import annotation_key
-from conedata.saving import Conflict, Precondition
+from conedata.refusals import Conflict
+from conedata.saving import Precondition
 from conedata.storage import Store
 
 

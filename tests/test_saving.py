@@ -9,15 +9,10 @@ from datetime import UTC, datetime
 
 import pytest
 
+from conedata import refusals
 from conedata.layout import annotation_key
-from conedata.saving import (
-    ClaimedByOther,
-    Conflict,
-    NotYours,
-    Precondition,
-    PreconditionRequired,
-    save_annotation,
-)
+from conedata.refusals import ClaimedByOther, Conflict, NotYours, PreconditionRequired
+from conedata.saving import Precondition, save_annotation
 from conedata.schema import SchemaError
 from conedata.storage import Store
 
@@ -127,3 +122,14 @@ def test_a_save_without_a_precondition_is_refused(if_match: str | None,
     with pytest.raises(PreconditionRequired) as e:
         Precondition.from_headers(if_match, if_none_match)
     assert e.value.status == 428
+
+
+@pytest.mark.parametrize(("refusal", "status"), [
+    (refusals.BadReview, 400), (refusals.NotYours, 403), (refusals.NotReviewer, 403),
+    (refusals.NothingToReview, 404), (refusals.ClaimedByOther, 409), (refusals.InvalidFile, 409),
+    (refusals.Conflict, 412), (refusals.PreconditionRequired, 428), (refusals.SaveRefused, 400),
+])
+def test_each_refusal_carries_its_status(refusal: type[refusals.SaveRefused], status: int) -> None:
+    e = refusal("not now", claimed_by="bob")
+    assert isinstance(e, refusals.SaveRefused)
+    assert (e.status, e.message, str(e), e.extra) == (status, "not now", "not now", {"claimed_by": "bob"})

@@ -13,7 +13,8 @@ from typing import Any
 from flask import Blueprint, abort, current_app, jsonify, request
 
 from conedata.layout import image_key, prediction_key
-from conedata.saving import ClaimedByOther, Conflict, Precondition, SaveRefused, save_annotation
+from conedata.refusals import ClaimedByOther, Conflict, SaveRefused
+from conedata.saving import Precondition, save_annotation
 from conedata.schema import SchemaError, parse_prediction
 from conedata.storage import NotFound, StoreError
 

@@ -8,8 +8,8 @@ from typing import Any
 from flask import Blueprint, abort, current_app, jsonify, request
 
 from conedata.layout import image_key
+from conedata.refusals import Conflict, SaveRefused
 from conedata.review import review_annotation
-from conedata.saving import Conflict, SaveRefused
 
 from .. import auth, geom, get_store
 from ..bodies import json_body
