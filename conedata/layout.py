@@ -20,6 +20,8 @@ Every module asks this one for a prefix or a key; none spells a prefix out itsel
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 IMAGES = "cone_img/"
 ANNOTATIONS = "annotations/"
 CROPS = "crops/"
@@ -53,34 +55,22 @@ def image_key(image_name: str) -> str:
     return f"{IMAGES}{crop_name(image_name)}"
 
 
-def annotation_key(image_name: str) -> str:
-    """`annotations/<image file name>.json` for a crop name or `cone_img/` key."""
-    return f"{ANNOTATIONS}{crop_name(image_name)}{JSON}"
+def _json_key(prefix: str, holds: str) -> Callable[[str], str]:
+    """The key function `<prefix><image file name>.json` for a crop name or `cone_img/` key."""
+
+    def key(image_name: str) -> str:
+        return f"{prefix}{crop_name(image_name)}{JSON}"
+
+    key.__doc__ = f"`{prefix}<image file name>.json`: {holds}."
+    return key
 
 
-def crop_info_key(image_name: str) -> str:
-    """`crops/<image file name>.json`: what `conedata crop` knows of a crop before labelling."""
-    return f"{CROPS}{crop_name(image_name)}{JSON}"
-
-
-def claim_key(image_name: str) -> str:
-    """`claims/<image file name>.json`: who holds the crop now."""
-    return f"{CLAIMS}{crop_name(image_name)}{JSON}"
-
-
-def prediction_key(image_name: str) -> str:
-    """`predictions/<image file name>.json`: a model's points for the crop."""
-    return f"{PREDICTIONS}{crop_name(image_name)}{JSON}"
-
-
-def second_key(image_name: str) -> str:
-    """`second/<image file name>.json`: a second labeling of the crop."""
-    return f"{SECOND}{crop_name(image_name)}{JSON}"
-
-
-def gold_key(image_name: str) -> str:
-    """`gold/<image file name>.json`: the reference labeling of the crop."""
-    return f"{GOLD}{crop_name(image_name)}{JSON}"
+annotation_key = _json_key(ANNOTATIONS, "the crop's label")
+crop_info_key = _json_key(CROPS, "what `conedata crop` knows of a crop before labelling")
+claim_key = _json_key(CLAIMS, "who holds the crop now")
+prediction_key = _json_key(PREDICTIONS, "a model's points for the crop")
+second_key = _json_key(SECOND, "a second labeling of the crop")
+gold_key = _json_key(GOLD, "the reference labeling of the crop")
 
 
 def gold_answer_key(image_name: str, labeler: str) -> str:
