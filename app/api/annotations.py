@@ -10,7 +10,7 @@ import math
 import time
 from typing import Any
 
-from flask import Blueprint, abort, current_app, jsonify, request
+from flask import Blueprint, Response, abort, current_app, jsonify, request
 
 from conedata.layout import image_key, prediction_key
 from conedata.refusals import ClaimedByOther, Conflict, SaveRefused
@@ -35,10 +35,7 @@ def get_annotation(image: str) -> Any:
     if got is None:
         abort(404, f"no annotation for {image_key(name)}")
     body, etag = got
-    resp = jsonify(body)
-    resp.headers["ETag"] = context.etag_header(etag)
-    resp.headers["Cache-Control"] = "no-store"
-    return resp
+    return _uncached(body, etag)
 
 
 @bp.get("/predictions/<path:image>")
@@ -54,7 +51,14 @@ def get_prediction(image: str) -> Any:
         pred = parse_prediction(data, prediction_key(name))
     except SchemaError as e:
         return error_response(422, str(e))
-    resp = jsonify(pred.model_dump(mode="json"))
+    return _uncached(pred.model_dump(mode="json"))
+
+
+def _uncached(body: dict[str, Any], etag: str | None = None) -> Response:
+    """The JSON of a file that may change at any time: never cached, with its ETag if it has one."""
+    resp = jsonify(body)
+    if etag is not None:
+        resp.headers["ETag"] = context.etag_header(etag)
     resp.headers["Cache-Control"] = "no-store"
     return resp
 

@@ -13,6 +13,7 @@ from pydantic import (
     ConfigDict,
     Field,
     ValidationError,
+    ValidationInfo,
     field_validator,
     model_validator,
 )
@@ -140,50 +141,13 @@ class Annotation(BaseModel):
                 data.setdefault("visibility", [VISIBLE] * len(data["keypoints"]))
         return data
 
-    @field_validator("keypoints", mode="before")
+    @field_validator("keypoints", "visibility", mode="before")
     @classmethod
-    def _check_points(cls, value: Any) -> Any:
+    def _check_six(cls, value: Any, info: ValidationInfo) -> Any:
+        """Six [x, y] pairs of finite numbers, or six visibility codes; None is left to the model."""
         if value is None:
             return value
-        if not isinstance(value, list):
-            raise fail("keypoints_type", "keypoints must be a list of six [x, y] pairs")
-        if len(value) != NUM_KEYPOINTS:
-            raise fail(
-                "keypoints_count",
-                f"keypoints must hold exactly {NUM_KEYPOINTS} points, got {len(value)}",
-            )
-        # The common case in a few C-level passes (this runs for every annotation read); any
-        # doubt falls through to the loop below, which names the first bad value.
-        if all(type(p) is list and len(p) == 2 for p in value):
-            flat = [v for p in value for v in p]
-            if all(type(v) is float or type(v) is int for v in flat) and all(map(finite, flat)):
-                return value
-        for i, point in enumerate(value):
-            if not isinstance(point, list | tuple) or len(point) != 2:
-                raise fail("keypoint_shape", f"{_point_label(i)} must be an [x, y] pair")
-            for axis, v in zip("xy", point, strict=True):
-                if isinstance(v, bool) or not isinstance(v, int | float):
-                    raise fail("keypoint_type", f"{_point_label(i)}: {axis}={v!r} is not a number")
-                if not finite(v):
-                    shown = v if isinstance(v, float) else "an integer too large for a float"
-                    raise fail("keypoint_finite", f"{_point_label(i)}: {axis}={shown} is not finite")
-        return value
-
-    @field_validator("visibility", mode="before")
-    @classmethod
-    def _check_visibility(cls, value: Any) -> Any:
-        if value is None:
-            return value
-        if not isinstance(value, list) or len(value) != NUM_KEYPOINTS:
-            raise fail("visibility_count", f"visibility must hold exactly {NUM_KEYPOINTS} values")
-        for i, v in enumerate(value):
-            if isinstance(v, bool) or v not in (0, 1, 2):
-                name = KEYPOINT_NAMES[i]
-                raise fail(
-                    "visibility_value",
-                    f"visibility[{i}] ({name}): {v!r} is not 0 (not in crop), 1 (occluded) or 2 (visible)",
-                )
-        return value
+        return _check_points(value) if info.field_name == "keypoints" else _check_visibility(value)
 
     @model_validator(mode="after")
     def _check_consistency(self) -> Annotation:
@@ -215,6 +179,45 @@ class Annotation(BaseModel):
         # Files without them stay byte for byte what they were before either existed.
         unset = {k for k in ("prelabel", *REVIEW_FIELDS) if getattr(self, k) is None}
         return self.model_dump_json(indent=2, exclude_none=False, exclude=unset).encode() + b"\n"
+
+
+def _check_points(value: Any) -> Any:
+    if not isinstance(value, list):
+        raise fail("keypoints_type", "keypoints must be a list of six [x, y] pairs")
+    if len(value) != NUM_KEYPOINTS:
+        raise fail(
+            "keypoints_count",
+            f"keypoints must hold exactly {NUM_KEYPOINTS} points, got {len(value)}",
+        )
+    # The common case in a few C-level passes (this runs for every annotation read); any
+    # doubt falls through to the loop below, which names the first bad value.
+    if all(type(p) is list and len(p) == 2 for p in value):
+        flat = [v for p in value for v in p]
+        if all(type(v) is float or type(v) is int for v in flat) and all(map(finite, flat)):
+            return value
+    for i, point in enumerate(value):
+        if not isinstance(point, list | tuple) or len(point) != 2:
+            raise fail("keypoint_shape", f"{_point_label(i)} must be an [x, y] pair")
+        for axis, v in zip("xy", point, strict=True):
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                raise fail("keypoint_type", f"{_point_label(i)}: {axis}={v!r} is not a number")
+            if not finite(v):
+                shown = v if isinstance(v, float) else "an integer too large for a float"
+                raise fail("keypoint_finite", f"{_point_label(i)}: {axis}={shown} is not finite")
+    return value
+
+
+def _check_visibility(value: Any) -> Any:
+    if not isinstance(value, list) or len(value) != NUM_KEYPOINTS:
+        raise fail("visibility_count", f"visibility must hold exactly {NUM_KEYPOINTS} values")
+    for i, v in enumerate(value):
+        if isinstance(v, bool) or v not in (0, 1, 2):
+            name = KEYPOINT_NAMES[i]
+            raise fail(
+                "visibility_value",
+                f"visibility[{i}] ({name}): {v!r} is not 0 (not in crop), 1 (occluded) or 2 (visible)",
+            )
+    return value
 
 
 def bounds_problems(
