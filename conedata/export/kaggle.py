@@ -4,7 +4,7 @@ labels.csv and inputs.csv."""
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 from .records import csv_columns
 
@@ -37,23 +37,31 @@ def csv_schema(num_points: int, names: Sequence[str]) -> list[dict[str, str]]:
         fields.append({"name": col, "description": text, "type": kind})
     return fields
 
-# inputs.csv: (column, Frictionless type, description), in column order.
-INPUT_FIELDS: tuple[tuple[str, str, str], ...] = (
-    ("crop", "string", "crop file name in the store"),
-    ("group", "string", "split group: the camera frame the crop was cut from"),
-    ("bucket", "integer", "the group's split bucket, 0-99 (see manifest.json split.rule)"),
-    ("split", "string", "train, val or test"),
-    ("width", "integer", "crop width in px, as stored"),
-    ("height", "integer", "crop height in px, as stored"),
-    ("image_sha256", "string", "sha256 of the stored image"),
-    ("annotation_sha256", "string", "sha256 of the stored annotation JSON"),
+class Column(NamedTuple):
+    """A column of a CSV file as Frictionless describes it."""
+
+    name: str
+    type: str
+    description: str
+
+
+# inputs.csv's columns, in order.
+INPUT_FIELDS: tuple[Column, ...] = (
+    Column("crop", "string", "crop file name in the store"),
+    Column("group", "string", "split group: the camera frame the crop was cut from"),
+    Column("bucket", "integer", "the group's split bucket, 0-99 (see manifest.json split.rule)"),
+    Column("split", "string", "train, val or test"),
+    Column("width", "integer", "crop width in px, as stored"),
+    Column("height", "integer", "crop height in px, as stored"),
+    Column("image_sha256", "string", "sha256 of the stored image"),
+    Column("annotation_sha256", "string", "sha256 of the stored annotation JSON"),
 )
-INPUT_COLUMNS = tuple(name for name, _, _ in INPUT_FIELDS)
+INPUT_COLUMNS = tuple(c.name for c in INPUT_FIELDS)
 
 
 def inputs_schema() -> list[dict[str, str]]:
     """Frictionless field list of inputs.csv, for Kaggle's dataset-metadata.json."""
-    return [{"name": c, "description": text, "type": kind} for c, kind, text in INPUT_FIELDS]
+    return [{"name": c.name, "description": c.description, "type": c.type} for c in INPUT_FIELDS]
 
 
 # Kaggle's client (kaggle 2.2.5, `upload_files`) matches a resource to what it uploads by the
