@@ -65,14 +65,10 @@ def new_bucket(endpoint: str | None) -> str:
 
 
 @pytest.fixture
-def moto_store() -> Iterator[S3Store]:
-    """An S3Store under in-process moto, with a prefix so prefix handling is exercised."""
-    from moto import mock_aws
-
-    with mock_aws():
-        client = s3_client()
-        client.create_bucket(Bucket="cones")
-        yield S3Store(client, "cones", "data/v1")
+def moto_store(moto_endpoint: str) -> S3Store:
+    """An S3Store on a fresh bucket of moto's server, with a prefix so prefix handling is
+    exercised (the store's requests go over HTTP, which in-process moto does not stand in for)."""
+    return S3Store(s3_client(moto_endpoint), new_bucket(moto_endpoint), "data/v1")
 
 
 @pytest.fixture

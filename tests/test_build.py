@@ -523,35 +523,27 @@ def test_the_cli_builds_the_release_the_api_builds(local_store, tmp_path) -> Non
     assert not list(tmp_path.glob(".cli.*"))
 
 
-def test_signed_gets_read_what_boto3_reads(seaweed_store) -> None:
+def test_gets_read_what_boto3_reads(seaweed_store) -> None:
     from conedata.storage import NotFound
     from conedata.validate import fetch as _fetch
 
     for key in ["cone_img/plain.jpg", 'cone_img/odd name, "q" ü+1~(x).jpg']:
         seaweed_store.put(key, b"bytes of " + key.encode())
-        assert _fetch(seaweed_store, key) == seaweed_store.get(key)[0]
-    assert seaweed_store._signed is not None  # the signed path, not boto3
+        got = seaweed_store.client.get_object(Bucket=seaweed_store.bucket, Key=f"ds/{key}")
+        assert _fetch(seaweed_store, key) == got["Body"].read()
     assert isinstance(_fetch(seaweed_store, "cone_img/missing.jpg"), NotFound)
 
 
 def test_reader_threads_keep_their_s3_connections_across_chunks(seaweed_store, tmp_path,
                                                                  monkeypatch) -> None:
-    from conedata import http11
+    from urllib3.connectionpool import HTTPConnectionPool
 
     good_store(seaweed_store, 2 * CHUNK + 1)  # three chunks
     connects = []
-    real = http11.Connection.__init__
-    monkeypatch.setattr(http11.Connection, "__init__",
-                        lambda self, *a, **k: (connects.append(1), real(self, *a, **k))[1])
+    real = HTTPConnectionPool._new_conn
+    monkeypatch.setattr(HTTPConnectionPool, "_new_conn",
+                        lambda self: (connects.append(1), real(self))[1])
     summary = build(seaweed_store, tmp_path / "r", BuildConfig(size=32, formats=("native",)),
                     workers=1)
     assert sum(summary.crops.values()) == 2 * CHUNK + 1
     assert 0 < len(connects) <= 16  # one per reader thread, not one per thread per chunk
-
-
-def test_in_process_moto_keeps_boto3(moto_store) -> None:
-    from conedata.validate import fetch as _fetch
-
-    moto_store.put("cone_img/a.jpg", b"a")
-    assert _fetch(moto_store, "cone_img/a.jpg") == b"a"
-    assert moto_store._signed is None

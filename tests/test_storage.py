@@ -14,8 +14,10 @@ from pathlib import Path
 import pytest
 
 from conedata.storage import (
+    Entry,
     InvalidKey,
     LocalStore,
+    NotAStore,
     NotFound,
     PreconditionFailed,
     S3Store,
@@ -27,6 +29,7 @@ from conedata.storage import (
     open_store,
     s3_client,
 )
+from conedata.storage.s3 import parse_listing
 
 BAD_KEYS = [
     "../escape.json",
@@ -175,44 +178,47 @@ ODD_KEYS = ["cone_img/a b.jpg", "cone_img/a+b.jpg", "cone_img/100%.jpg", "cone_i
             'cone_img/"q",&<x>.jpg', "cone_img/a=b?c#d.jpg", "cone_img/日本.jpg"]
 
 
-def test_signed_listing_lists_what_boto3_lists(seaweed_store: S3Store, monkeypatch) -> None:
-    """Off AWS the listing is a plain signed request (botocore's parser cost 80 us a key): the
-    same keys, sizes and ETags, in the same order, for keys that need encoding too."""
+@pytest.mark.parametrize("kind", ["moto", pytest.param("seaweed", marks=pytest.mark.s3real)])
+def test_listing_lists_what_boto3_lists(request: pytest.FixtureRequest, kind: str) -> None:
+    """The store's own ListObjectsV2 and ElementTree parser against boto3's paginator: the same
+    keys, sizes and ETags, in the same order, for keys that need encoding too."""
+    store: S3Store = request.getfixturevalue(f"{kind}_store")
     for i, key in enumerate(ODD_KEYS):
-        seaweed_store.put(key, b"x" * i)
-    seaweed_store.put("annotations/a.json", b"{}")
-    with monkeypatch.context() as m:
-        m.setattr(seaweed_store.client, "get_paginator", None)  # not called on this path
-        fast = list(seaweed_store.entries("cone_img/"))
-        after = list(seaweed_store.list("cone_img/", start_after=sorted(ODD_KEYS)[2]))
-    assert sorted(e.key for e in fast) == sorted(ODD_KEYS)
-    assert {e.key: e.size for e in fast} == {k: i for i, k in enumerate(ODD_KEYS)}
-    monkeypatch.setattr(S3Store, "_signed_client", lambda self: None)  # boto3's paginator, as on AWS
-    assert list(seaweed_store.entries("cone_img/")) == fast
-    assert list(seaweed_store.list("cone_img/", start_after=sorted(ODD_KEYS)[2])) == after
+        store.put(key, b"x" * i)
+    store.put("annotations/a.json", b"{}")
+    ours = list(store.entries("cone_img/"))
+    pages = store.client.get_paginator("list_objects_v2").paginate(
+        Bucket=store.bucket, Prefix=store.prefix + "cone_img/")
+    boto3s = [Entry(o["Key"][len(store.prefix):], o["Size"], o["ETag"].strip('"'))
+              for page in pages for o in page.get("Contents", [])]
+    assert ours == boto3s
+    assert {e.key: e.size for e in ours} == {k: i for i, k in enumerate(ODD_KEYS)}
+    after = sorted(ODD_KEYS)[2]
+    assert list(store.list("cone_img/", start_after=after)) == [e.key for e in ours
+                                                                if e.key > after]
 
 
 @pytest.mark.parametrize("encoding, listed", [("<EncodingType>url</EncodingType>", "a b+c%.jpg"),
                                              ("", "a+b%2Bc%25.jpg")])
-def test_signed_listing_decodes_keys_only_when_told(seaweed_store: S3Store, monkeypatch,
-                                                    encoding: str, listed: str) -> None:
+def test_listing_decodes_keys_only_when_told(encoding: str, listed: str) -> None:
     """A server that ignores encoding-type=url sends keys as they are: nothing to decode."""
-    signed = seaweed_store._signed_client()
-    assert signed is not None
     page = (f'<ListBucketResult xmlns="http://s3.amazonaws.com/doc/2006-03-01/">{encoding}'
             f"<IsTruncated>false</IsTruncated><Contents><Key>ds/cone_img/a+b%2Bc%25.jpg</Key>"
             f"<Size>7</Size><ETag>&quot;e&quot;</ETag></Contents></ListBucketResult>").encode()
-    monkeypatch.setattr(signed, "send", lambda *a, **k: (200, {}, page))
-    assert [(e.key, e.size, e.etag) for e in seaweed_store.entries("cone_img/")] == [
-        (f"cone_img/{listed}", 7, "e")]
+    assert parse_listing(page, "http://s3", "s3://b/ds") == ([(f"ds/cone_img/{listed}", 7, '"e"')],
+                                                             None)
 
 
-def test_signed_listing_of_garbage_is_a_store_error(seaweed_store: S3Store, monkeypatch) -> None:
-    signed = seaweed_store._signed_client()
-    assert signed is not None
-    monkeypatch.setattr(signed, "send", lambda *a, **k: (200, {}, b"<html>not a listing"))
+def test_listing_of_garbage_is_a_store_error() -> None:
     with pytest.raises(StoreUnavailable, match="not XML"):
-        list(seaweed_store.list("cone_img/"))
+        parse_listing(b"<html>not a listing", "http://s3", "s3://b/ds")
+
+
+def test_truncated_listing_gives_its_continuation_token() -> None:
+    page = (b"<ListBucketResult><IsTruncated>true</IsTruncated><NextContinuationToken>t1"
+            b"</NextContinuationToken><Contents><Key>k</Key><Size>1</Size></Contents>"
+            b"</ListBucketResult>")
+    assert parse_listing(page, "http://s3", "s3://b") == ([("k", 1, None)], "t1")
 
 
 @pytest.mark.parametrize("key", BAD_KEYS, ids=repr)
@@ -297,7 +303,7 @@ def test_local_write_is_atomic(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) 
     def boom(*args: object) -> None:
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr("conedata.storage.os.replace", boom)
+    monkeypatch.setattr("conedata.storage.local.os.replace", boom)
     with pytest.raises(StoreUnavailable, match="No space left"):
         store.put("annotations/a.json", b"new" * 1000)
     monkeypatch.undo()
@@ -333,17 +339,13 @@ def test_dead_endpoint_is_unavailable_not_a_hang() -> None:
     assert time.monotonic() - t < 60
 
 
-def test_missing_bucket_is_a_clear_error() -> None:
-    from moto import mock_aws
-
-    with mock_aws():
-        store = open_store("s3://no-such-bucket-here/x")
-        with pytest.raises(StoreError, match="no-such-bucket-here"):
-            store.get("a")
-        with pytest.raises(StoreError, match="no-such-bucket-here"):
-            store.read("a")
-        with pytest.raises(StoreError, match="no-such-bucket-here"):
-            list(store.list())
+def test_missing_bucket_is_a_clear_error(moto_endpoint: str) -> None:
+    store = open_store("s3://no-such-bucket-here/x", moto_endpoint)
+    for op in (lambda: store.get("a"), lambda: store.read("a"), lambda: list(store.list()),
+               lambda: store.put("a", b"x"), lambda: store.put("a", b"x", if_match="e"),
+               lambda: store.delete_many(["a"])):
+        with pytest.raises(NotAStore, match="no-such-bucket-here"):
+            op()
 
 
 def test_read_on_a_missing_bucket_of_a_real_server(seaweed_endpoint: str) -> None:
@@ -417,7 +419,7 @@ def test_local_durable_flag_decides_fsync(
     """Claims skip the disk flush (a lost claim costs a retry); annotations never do."""
     synced: list[int] = []
     real = os.fsync
-    monkeypatch.setattr("conedata.storage.os.fsync", lambda fd: (synced.append(fd), real(fd)))
+    monkeypatch.setattr("conedata.storage.local.os.fsync", lambda fd: (synced.append(fd), real(fd)))
     store = LocalStore(tmp_path)
     store.put("claims/a.json", b"claim", if_none_match=True, durable=durable)
     assert store.get("claims/a.json")[0] == b"claim"

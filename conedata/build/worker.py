@@ -45,11 +45,7 @@ def store_spec(store: Store) -> tuple[Any, ...]:
 def _open_spec(spec: tuple[Any, ...]) -> Store:
     if spec[0] == "local":
         return LocalStore(spec[1])
-    endpoint = spec[3]
-    # boto3 fills a None endpoint with the AWS default; in-process moto patches that one.
-    if endpoint and "amazonaws.com" in endpoint:
-        endpoint = None
-    return S3Store(s3_client(endpoint), spec[1], spec[2])
+    return S3Store(s3_client(spec[3]), spec[1], spec[2])
 
 
 @dataclass
