@@ -236,8 +236,11 @@ def test_bad_keys_refused(store: Store, key: str) -> None:
     assert list(store.list()) == []
 
 
-def test_threads_racing_on_one_key(store: Store) -> None:
-    """Of 16 threads creating one claim, exactly one wins; of 16 updating one ETag, one wins."""
+@pytest.mark.parametrize("kind", ["local", pytest.param("seaweed", marks=pytest.mark.s3real)])
+def test_threads_racing_on_one_key(request: pytest.FixtureRequest, kind: str) -> None:
+    """Of 16 threads creating one claim, exactly one wins; of 16 updating one ETag, one wins.
+    Not on moto's server: it checks a condition and writes in two steps (two of 16 won there)."""
+    store: Store = request.getfixturevalue(f"{kind}_store")
 
     def create(i: int) -> bool:
         try:
