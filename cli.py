@@ -327,9 +327,12 @@ def clean_cmd(store_url: str, endpoint_url: str | None, rules: tuple[str, ...], 
               help="A model folder (model.onnx).")
 @click.option("--only", type=click.Choice(["unlabelled", "all"]), default="unlabelled",
               show_default=True, help="Which crops to pre-label.")
-@click.option("--batch", type=click.IntRange(1, 4096), default=256, show_default=True)
+@click.option("--batch", type=click.IntRange(1, 4096), default=None,
+              help="Crops per model run; memory grows with it (the default is as fast per crop "
+                   "as larger batches).")
 @clear_errors
-def predict(store_url: str, endpoint_url: str | None, model_dir: str, only: str, batch: int) -> None:
+def predict(store_url: str, endpoint_url: str | None, model_dir: str, only: str,
+            batch: int | None) -> None:
     """Pre-label the store's crops with an ONNX model: predictions/<image>.json (resumable)."""
     from conedata import predict as prediction
     from conedata.storage import open_store
@@ -337,7 +340,7 @@ def predict(store_url: str, endpoint_url: str | None, model_dir: str, only: str,
     with model_errors():
         model = prediction.load_model(model_dir)
         summary = prediction.predict_store(open_store(store_url, endpoint_url), model, only=only,
-                                           batch=batch)
+                                           batch=batch or prediction.BATCH)
     click.echo(summary.line(model.model_id))
 
 

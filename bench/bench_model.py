@@ -1,6 +1,7 @@
 """Benchmark the model loop: predict crops/s and memory, train s/epoch per 1,000 crops.
 
     python bench/bench_model.py [--crops 2000] [--train-batches 6] [--converge RELEASE]
+                                [--only predict|train|events|converge ...]
 
 predict: a folder store of --crops synthetic crops (native sizes, as labelers see them), the
 default-width UNet exported to ONNX (speed does not depend on the weights). Three figures from
@@ -48,6 +49,7 @@ from conedata.storage import LocalStore  # noqa: E402
 SIZE = 80
 DEFAULT_WIDTH = train.TrainConfig().width
 TARGET_PREDICT = 250.0
+PARTS = ("predict", "train", "events")
 
 
 def _load() -> str:
@@ -89,7 +91,8 @@ def _child_peak_mb(store_root: Path, model_dir: Path) -> tuple[float, float]:
 
 
 def bench_predict(n: int, tmp: Path) -> None:
-    print(f"== predict: {n} crops, UNet width {DEFAULT_WIDTH}, {SIZE} x {SIZE}, 2 cores ({_load()})")
+    print(f"== predict: {n} crops, UNet width {DEFAULT_WIDTH}, {SIZE} x {SIZE}, batch "
+          f"{predict.BATCH}, 2 cores ({_load()})")
     store = _store(tmp / "store", n)
     model_dir = _model(tmp / "model", DEFAULT_WIDTH)
     model = predict.load_model(model_dir)
@@ -99,13 +102,13 @@ def bench_predict(n: int, tmp: Path) -> None:
     floor = n / (time.perf_counter() - start)
     floor_cpu = n / (time.process_time() - cpu0)
     images = np.stack([r[0] for r in ready if not isinstance(r, str)])
-    predict.run_batched(model, images[:256])  # warm-up
+    predict.run_batched(model, images[:predict.BATCH])  # warm-up
     start, cpu0 = time.perf_counter(), time.process_time()
-    predict.run_batched(model, images, 256)
+    predict.run_batched(model, images, predict.BATCH)
     model_only = n / (time.perf_counter() - start)
     model_cpu = n / (time.process_time() - cpu0)
     start, cpu0 = time.perf_counter(), time.process_time()
-    summary = predict.predict_store(store, model, only="all", batch=256, progress=False)
+    summary = predict.predict_store(store, model, only="all", progress=False)
     full = summary.written / (time.perf_counter() - start)
     full_cpu = summary.written / (time.process_time() - cpu0)
     # Crops per CPU-second: what two idle cores would give at most twice over, whatever the
@@ -165,13 +168,16 @@ def bench_train(batches: int) -> None:
 
 def converge(release: str, tmp: Path) -> None:
     print(f"== converge: default model on {release} ({_load()})")
-    start = time.perf_counter()
+    start, cpu0 = time.perf_counter(), time.process_time()
     train.run(release, tmp / "converge", train.TrainConfig(), progress=False)
     minutes = (time.perf_counter() - start) / 60
+    cpu = time.process_time() - cpu0
     test = dataset.load_split(release, "test")
     found, _ = predict.run_batched(predict.load_model(tmp / "converge"), test.images)
     o = metrics.compare(found, test.keypoints, test.visibility, (test.size, test.size)).overall
-    print(f"trained in {minutes:.1f} min: test mean error {o.mean:.3f} px (target <= 1 px: "
+    # CPU seconds: 1,200 of them is ten minutes of two idle cores, whatever else runs.
+    print(f"trained in {minutes:.1f} min wall, {cpu:.0f} s CPU (target <= 10 min on 2 cores, "
+          f"<= 1200 CPU-s): test mean error {o.mean:.3f} px (target <= 1 px: "
           f"{'met' if (o.mean or 99) <= 1 else 'NOT met'}), RMSE {o.rmse:.3f}, within 3 px "
           f"{o.within_3px:.3f} ({_load()})")
 
@@ -248,13 +254,19 @@ def main() -> None:
     parser.add_argument("--train-batches", type=int, default=6)
     parser.add_argument("--converge", metavar="RELEASE")
     parser.add_argument("--label-crops", type=int, default=12)
+    parser.add_argument("--only", choices=(*PARTS, "converge"), action="append",
+                        help="run only these parts (repeatable), e.g. --only converge")
     args = parser.parse_args()
+    parts = args.only or [*PARTS, "converge"]
     with tempfile.TemporaryDirectory(prefix="bench-model-") as t:
         tmp = Path(t)
-        bench_predict(args.crops, tmp)
-        bench_train(args.train_batches)
-        bench_events(args.label_crops, tmp)
-        if args.converge:
+        if "predict" in parts:
+            bench_predict(args.crops, tmp)
+        if "train" in parts:
+            bench_train(args.train_batches)
+        if "events" in parts:
+            bench_events(args.label_crops, tmp)
+        if args.converge and "converge" in parts:
             converge(args.converge, tmp)
 
 

@@ -7,7 +7,9 @@ and the keypoints.
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
+from collections import deque
+from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -59,9 +61,10 @@ def load_model(model_dir: str | Path, threads: int = 0) -> OnnxModel:
     opts.log_severity_level = 3
     # Waiting threads sleep instead of spinning: the machine is shared.
     opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    # The arena keeps a block per batch shape it has seen and never returns it: the last,
-    # shorter batch of a run raised the peak.
-    opts.enable_cpu_mem_arena = False
+    # The arena keeps the activations' memory between runs (without it every batch's pages are
+    # faulted in afresh), but a block per batch shape it has seen: predict_store pads its
+    # last batch so that there is one.
+    opts.enable_cpu_mem_arena = True
     if threads:
         opts.intra_op_num_threads = threads
     try:
@@ -109,6 +112,7 @@ def run_batched(model: OnnxModel, images: np.ndarray, batch: int = 256
 # ---- predicting a store's crops -------------------------------------------------------------
 
 PREDICTIONS = layout.PREDICTIONS
+BATCH = 32  # crops per model run: as fast per crop as 256, an eighth of the activations held
 
 
 @dataclass
@@ -169,7 +173,7 @@ def _existing(store: Store, key: str) -> tuple[Prediction | None, str | None]:
         return None, etag
 
 
-def predict_store(store: Store, model: OnnxModel, *, only: str = "unlabelled", batch: int = 256,
+def predict_store(store: Store, model: OnnxModel, *, only: str = "unlabelled", batch: int = BATCH,
                   progress: bool = True, threads: int = 8) -> PredictSummary:
     """Write predictions/<image>.json for the store's crops (unlabelled ones, or all).
 
@@ -181,6 +185,8 @@ def predict_store(store: Store, model: OnnxModel, *, only: str = "unlabelled", b
         raise ModelError(f"model {model.model_id} gives {len(model.names)} keypoints; "
                          f"pre-labels need all {NUM_KEYPOINTS} (train with --keypoints 6)")
     summary = PredictSummary()
+    # The listing is held whole (a name per crop, for the bar's total and the two filters):
+    # a thousandth of what a batch of images holds per crop.
     names = [layout.image_name(k) for k in store.list(layout.IMAGES)]
     if not names:
         raise ModelError(f"{store!r} holds no crops under {layout.IMAGES}")
@@ -189,45 +195,87 @@ def predict_store(store: Store, model: OnnxModel, *, only: str = "unlabelled", b
         summary.labelled = sum(1 for n in names if n in labelled)
         names = [n for n in names if n not in labelled]
     predicted = {n for k in store.list(PREDICTIONS) if (n := layout.json_name(PREDICTIONS, k))}
-    pool = ThreadPoolExecutor(threads)
     bar = tqdm(total=len(names), desc="predict", unit="crop", disable=not progress)
-    try:
-        for start in range(0, len(names), batch):
-            chunk = names[start:start + batch]
-            todo = list(pool.map(lambda n: _plan(store, model, n, predicted), chunk))
-            work = [t for t in todo if t is not None]
-            summary.kept += len(todo) - len(work)
-            ready = [(n, etag, prepare(data, image_key(n), model.size)) for n, etag, data in work]
-            for n, _, got in ready:
-                if isinstance(got, str):
-                    summary.unreadable.append(n)
-            ok = [(n, etag, got) for n, etag, got in ready if not isinstance(got, str)]
-            if ok:
-                pts, conf = model.run(np.stack([got[0] for _, _, got in ok]))
-                writes = [(n, etag, _record(model, n, pts[i], conf[i], got[1], got[2]))
-                          for i, (n, etag, got) in enumerate(ok)]
-                for n, etag, outcome in pool.map(lambda w: (w[0], w[1], _write(store, *w)), writes):
-                    if outcome:
-                        summary.written += 1
-                        summary.replaced += etag is not None
-                    else:
-                        summary.conflicts.append(n)
-            bar.update(len(chunk))
-    finally:
-        bar.close()
-        pool.shutdown()
+    with ThreadPoolExecutor(threads) as pool:
+        writing: list[Future[tuple[str, str | None, bool]]] = []
+        first = 0  # the first batch's length: only the last batch can be shorter
+        for ready in _batches(pool, store, model, names, predicted, batch, summary, bar):
+            images = np.stack([r.image for r in ready])
+            first = first or len(images)
+            if len(images) < first:
+                # Every run of the model sees one batch shape: onnxruntime's arena keeps a block
+                # per shape, so a shorter last batch would add its own to the peak.
+                images = np.concatenate([images, np.zeros((first - len(images), *images.shape[1:]),
+                                                          images.dtype)])
+            pts, conf = model.run(images)
+            _collect(writing, summary)  # the batch before's writes: one batch in flight at most
+            writing = [pool.submit(_write, store, model, r, pts[i], conf[i])
+                       for i, r in enumerate(ready)]
+        _collect(writing, summary)
+    bar.close()
     return summary
 
 
-def _plan(store: Store, model: OnnxModel, name: str, predicted: set[str]
-          ) -> tuple[str, str | None, bytes] | None:
-    """(name, etag of the prediction to replace, image bytes), or None if this model did it."""
+@dataclass
+class _Ready:
+    """A crop ready for the model: its name, the ETag of the prediction it replaces, the pixels."""
+
+    name: str
+    etag: str | None
+    image: np.ndarray
+    width: int
+    height: int
+
+
+def _batches(pool: ThreadPoolExecutor, store: Store, model: OnnxModel, names: list[str],
+             predicted: set[str], batch: int, summary: PredictSummary, bar: tqdm
+             ) -> Iterator[list[_Ready]]:
+    """Batches of `batch` crops ready for the model, read and decoded by `pool` while the model
+    runs the batch before: one batch loading ahead of the one yielded, never more."""
+    ahead: deque[Future[_Ready | str | None]] = deque()
+    todo = iter(names)
+    ready: list[_Ready] = []
+    while True:
+        while len(ahead) < batch and (name := next(todo, None)) is not None:
+            ahead.append(pool.submit(_load, store, model, name, predicted))
+        if not ahead:
+            break
+        got = ahead.popleft().result()
+        bar.update(1)
+        if got is None:
+            summary.kept += 1
+        elif isinstance(got, str):
+            summary.unreadable.append(got)
+        else:
+            ready.append(got)
+            if len(ready) == batch:
+                yield ready
+                ready = []
+    if ready:
+        yield ready
+
+
+def _load(store: Store, model: OnnxModel, name: str, predicted: set[str]) -> _Ready | str | None:
+    """The crop ready for the model; None if this model predicted it, its name if unreadable."""
     etag = None
     if name in predicted:
         have, etag = _existing(store, prediction_key(name))
         if have is not None and have.model == model.model_id:
             return None
-    return name, etag, store.read(image_key(name))
+    got = prepare(store.read(image_key(name)), image_key(name), model.size)
+    if isinstance(got, str):
+        return name
+    return _Ready(name, etag, *got)
+
+
+def _collect(writing: list[Future[tuple[str, str | None, bool]]], summary: PredictSummary) -> None:
+    for future in writing:
+        name, etag, written = future.result()
+        if written:
+            summary.written += 1
+            summary.replaced += etag is not None
+        else:
+            summary.conflicts.append(name)
 
 
 def _record(model: OnnxModel, name: str, pts: np.ndarray, conf: np.ndarray, width: int,
@@ -240,15 +288,22 @@ def _record(model: OnnxModel, name: str, pts: np.ndarray, conf: np.ndarray, widt
     ).to_json()
 
 
-def _write(store: Store, name: str, etag: str | None, data: bytes) -> bool:
+def _write(store: Store, model: OnnxModel, crop: _Ready, pts: np.ndarray, conf: np.ndarray
+           ) -> tuple[str, str | None, bool]:
+    """(name, replaced ETag, written?) of the crop's prediction put conditionally; not written
+    when another writer got there first."""
+    key, data = prediction_key(crop.name), _record(model, crop.name, pts, conf, crop.width,
+                                                        crop.height)
+    # Not fsynced: a prediction is recomputed by the next run if a crash loses it, and an fsync
+    # per file cost more CPU than the model's run of the crop.
     try:
-        if etag is None:
-            store.put(prediction_key(name), data, if_none_match=True)
+        if crop.etag is None:
+            store.put(key, data, if_none_match=True, durable=False)
         else:
-            store.put(prediction_key(name), data, if_match=etag)
+            store.put(key, data, if_match=crop.etag, durable=False)
     except PreconditionFailed:
-        return False
-    return True
+        return crop.name, crop.etag, False
+    return crop.name, crop.etag, True
 
 
 def uncertain_order(store: Store, names: list[str], threads: int = 16) -> list[str]:

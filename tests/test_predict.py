@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -91,6 +92,46 @@ def test_predict_writes_resumes_and_replaces(kind: str, model_dir: Path, tmp_pat
     fixed = predict.predict_store(store, model, batch=4, progress=False)
     assert (fixed.written, fixed.replaced) == (2, 2)
     assert parse_prediction(store.read(keys[1])).model == model.model_id
+
+
+def test_predict_holds_three_batches_at_most_and_runs_one_batch_shape(
+        model_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    # Flat memory without measuring RSS: the crops loaded and not yet written never exceed
+    # three batches (one loading ahead, one in the model, one being written), however large
+    # the store, and the model sees one input shape (the short last batch is padded).
+    store = LocalStore(tmp_path / "s")
+    for crop in synth.generate(30, seed=5):
+        store.put(image_key(crop.name), crop.data)
+    model = predict.load_model(model_dir)
+    lock, held, peak, shapes = threading.Lock(), [0], [0], []
+    load, write, run = predict._load, predict._write, model.run
+
+    def counted_load(*args):  # noqa: ANN002, ANN202
+        got = load(*args)
+        if isinstance(got, predict._Ready):
+            with lock:
+                held[0] += 1
+                peak[0] = max(peak[0], held[0])
+        return got
+
+    def counted_write(*args):  # noqa: ANN002, ANN202
+        done = write(*args)
+        with lock:
+            held[0] -= 1
+        return done
+
+    def shaped_run(images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        shapes.append(images.shape)
+        return run(images)
+
+    monkeypatch.setattr(predict, "_load", counted_load)
+    monkeypatch.setattr(predict, "_write", counted_write)
+    monkeypatch.setattr(model, "run", shaped_run)
+    summary = predict.predict_store(store, model, only="all", batch=4, progress=False)
+    assert summary.written == 30 and held[0] == 0
+    assert 4 <= peak[0] <= 3 * 4
+    assert len(shapes) == 8 and set(shapes) == {(4, SIZE, SIZE, 3)}  # 30 = 7 x 4 + 2 padded
+    assert len(list(store.list(predict.PREDICTIONS))) == 30
 
 
 def test_predict_cli_on_a_folder_and_evaluate_predictions(model_dir: Path, tmp_path: Path):
