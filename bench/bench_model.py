@@ -32,7 +32,9 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path[:0] = [str(ROOT)]
@@ -49,6 +51,7 @@ from conedata.storage import LocalStore  # noqa: E402
 SIZE = 80
 DEFAULT_WIDTH = train.TrainConfig().width
 TARGET_PREDICT = 250.0
+T = TypeVar("T")
 PARTS = ("predict", "train", "events")
 
 
@@ -56,9 +59,9 @@ def _load() -> str:
     return f"load {os.getloadavg()[0]:.1f}"
 
 
-def _store(root: Path, n: int) -> LocalStore:
+def _store(root: Path, crops: list[synth.SynthCrop]) -> LocalStore:
     store = LocalStore(root)
-    for crop in synth.generate(n, seed=7):
+    for crop in crops:
         store.put(image_key(crop.name), crop.data)
     return store
 
@@ -71,6 +74,13 @@ def _model(out: Path, width: int) -> Path:
         "model": f"bench-w{width}", "size": str(SIZE), "names": ",".join(KEYPOINT_NAMES),
         "confidence": "yes"})
     return out
+
+
+def _timed(f: Callable[[], T]) -> tuple[tuple[float, T], float]:
+    """((wall seconds, result), CPU seconds of this process) of f()."""
+    start, cpu0 = time.perf_counter(), time.process_time()
+    got = f()
+    return (time.perf_counter() - start, got), time.process_time() - cpu0
 
 
 def _child_peak_mb(store_root: Path, model_dir: Path) -> tuple[float, float]:
@@ -93,34 +103,40 @@ def _child_peak_mb(store_root: Path, model_dir: Path) -> tuple[float, float]:
 def bench_predict(n: int, tmp: Path) -> None:
     print(f"== predict: {n} crops, UNet width {DEFAULT_WIDTH}, {SIZE} x {SIZE}, batch "
           f"{predict.BATCH}, 2 cores ({_load()})")
-    store = _store(tmp / "store", n)
+    crops = list(synth.generate(4 * n, seed=7))  # made once: the three stores share them
+    store = _store(tmp / "store", crops[:n])
     model_dir = _model(tmp / "model", DEFAULT_WIDTH)
     model = predict.load_model(model_dir)
-    names = list(store.list(layout.IMAGES))
-    start, cpu0 = time.perf_counter(), time.process_time()
-    ready = [predict.prepare(store.read(k), k, SIZE) for k in names]
-    floor = n / (time.perf_counter() - start)
-    floor_cpu = n / (time.process_time() - cpu0)
+    (_, names), list_cpu = _timed(lambda: list(store.list(layout.IMAGES)))
+    (read_s, datas), read_cpu = _timed(lambda: [store.read(k) for k in names])
+    (prep_s, ready), prep_cpu = _timed(lambda: [predict.prepare(d, k, SIZE)
+                                                for d, k in zip(datas, names, strict=True)])
+    floor, floor_cpu = n / (read_s + prep_s), n / (read_cpu + prep_cpu)
     images = np.stack([r[0] for r in ready if not isinstance(r, str)])
     predict.run_batched(model, images[:predict.BATCH])  # warm-up
-    start, cpu0 = time.perf_counter(), time.process_time()
-    predict.run_batched(model, images, predict.BATCH)
-    model_only = n / (time.perf_counter() - start)
-    model_cpu = n / (time.process_time() - cpu0)
-    start, cpu0 = time.perf_counter(), time.process_time()
-    summary = predict.predict_store(store, model, only="all", progress=False)
-    full = summary.written / (time.perf_counter() - start)
-    full_cpu = summary.written / (time.process_time() - cpu0)
+    (model_s, (pts, conf)), model_cpu = _timed(lambda: predict.run_batched(model, images,
+                                                                           predict.BATCH))
+    scratch = LocalStore(tmp / "scratch")
+    (_, _), write_cpu = _timed(lambda: [predict._write(scratch, model, predict._Ready(
+        layout.image_name(k), None, r[0], r[1], r[2]), pts[i], conf[i])
+        for i, (k, r) in enumerate(zip(names, ready, strict=True))])
+    (full_s, summary), full_cpu = _timed(lambda: predict.predict_store(store, model, only="all",
+                                                                       progress=False))
+    full = summary.written / full_s
     # Crops per CPU-second: what two idle cores would give at most twice over, whatever the
     # other processes on the machine take.
     print(f"floor (read + decode + resize): {floor:8.0f} crops/s  {floor_cpu:6.0f} per CPU-s")
-    print(f"model alone (onnxruntime):      {model_only:8.0f} crops/s  {model_cpu:6.0f} per CPU-s")
-    print(f"predict end to end:             {full:8.0f} crops/s  {full_cpu:6.0f} per CPU-s  "
+    print(f"model alone (onnxruntime):      {n / model_s:8.0f} crops/s  {n / model_cpu:6.0f} per CPU-s")
+    print(f"predict end to end:             {full:8.0f} crops/s  {n / full_cpu:6.0f} per CPU-s  "
           f"(x{full / floor:.2f} of the floor, target {TARGET_PREDICT:.0f}/s: "
           f"{'met' if full >= TARGET_PREDICT else 'NOT met'}; 25k crops in {25000 / full:.0f} s)")
+    stages = {"list": list_cpu, "read": read_cpu, "decode + resize": prep_cpu, "model": model_cpu,
+              "JSON write": write_cpu}
+    print("stages, ms CPU per crop: " + ", ".join(f"{k} {v / n * 1e3:.3f}" for k, v in stages.items())
+          + f"; their sum {sum(stages.values()) / n * 1e3:.3f}, end to end {full_cpu / n * 1e3:.3f}")
     # Fresh stores (the one above is predicted already: a child would only resume).
-    _store(tmp / "store1", n)
-    _store(tmp / "store4", 4 * n)
+    _store(tmp / "store1", crops[:n])
+    _store(tmp / "store4", crops)
     s1, m1 = _child_peak_mb(tmp / "store1", model_dir)
     s4, m4 = _child_peak_mb(tmp / "store4", model_dir)
     print(f"peak memory of `conedata predict`: {m1:.0f} MB at {n} crops, {m4:.0f} MB at {4 * n} "

@@ -43,13 +43,20 @@ class OnnxModel:
         if images.shape[1:] != (self.size, self.size, 3):
             raise ModelError(f"model {self.model_id} takes {self.size} x {self.size} RGB images, "
                              f"got {images.shape[1:]}")
-        x = np.ascontiguousarray(images.transpose(0, 3, 1, 2), dtype=np.float32) / np.float32(255)
+        # One pass: uint8 to float32 and / 255 (torch's to_tensor arithmetic) into the NCHW array.
+        x = np.empty((len(images), 3, self.size, self.size), np.float32)
+        np.divide(images.transpose(0, 3, 1, 2), np.float32(255), out=x)
         pts, conf = self.session.run(None, {"images": x})  # type: ignore[attr-defined]
         return pts, conf
 
 
-def load_model(model_dir: str | Path, threads: int = 0) -> OnnxModel:
-    """model_dir/model.onnx in onnxruntime, refusing a missing, corrupted or unfit file."""
+def load_model(model_dir: str | Path, threads: int = 1) -> OnnxModel:
+    """model_dir/model.onnx in onnxruntime, refusing a missing, corrupted or unfit file.
+
+    `threads` is onnxruntime's intra-op threads (0: one per core). One does more per CPU-second
+    than two on a shared 2-core machine, and leaves the other core to predict_store's pool,
+    which reads, decodes and writes meanwhile.
+    """
     try:
         import onnxruntime as ort
     except ImportError:
@@ -65,8 +72,7 @@ def load_model(model_dir: str | Path, threads: int = 0) -> OnnxModel:
     # faulted in afresh), but a block per batch shape it has seen: predict_store pads its
     # last batch so that there is one.
     opts.enable_cpu_mem_arena = True
-    if threads:
-        opts.intra_op_num_threads = threads
+    opts.intra_op_num_threads = threads
     try:
         session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
     except Exception as e:  # onnxruntime raises its own Fail/InvalidProtobuf types
@@ -196,24 +202,29 @@ def predict_store(store: Store, model: OnnxModel, *, only: str = "unlabelled", b
         names = [n for n in names if n not in labelled]
     predicted = {n for k in store.list(PREDICTIONS) if (n := layout.json_name(PREDICTIONS, k))}
     bar = tqdm(total=len(names), desc="predict", unit="crop", disable=not progress)
-    with ThreadPoolExecutor(threads) as pool:
-        writing: list[Future[tuple[str, str | None, bool]]] = []
-        first = 0  # the first batch's length: only the last batch can be shorter
-        for ready in _batches(pool, store, model, names, predicted, batch, summary, bar):
-            images = np.stack([r.image for r in ready])
-            first = first or len(images)
-            if len(images) < first:
-                # Every run of the model sees one batch shape: onnxruntime's arena keeps a block
-                # per shape, so a shorter last batch would add its own to the peak.
-                images = np.concatenate([images, np.zeros((first - len(images), *images.shape[1:]),
-                                                          images.dtype)])
-            pts, conf = model.run(images)
-            _collect(writing, summary)  # the batch before's writes: one batch in flight at most
-            writing = [pool.submit(_write, store, model, r, pts[i], conf[i])
-                       for i, r in enumerate(ready)]
-        _collect(writing, summary)
-    bar.close()
+    try:
+        with ThreadPoolExecutor(threads) as pool:
+            writing: list[Future[tuple[str, str | None, bool]]] = []
+            first = 0  # the first batch's length: only the last batch can be shorter
+            for ready in _batches(pool, store, model, names, predicted, batch, summary, bar):
+                first = first or len(ready)
+                pts, conf = model.run(_padded([r.image for r in ready], first))
+                _collect(writing, summary)  # the batch before's writes: one batch in flight at most
+                writing = [pool.submit(_write, store, model, r, pts[i], conf[i])
+                           for i, r in enumerate(ready)]
+            _collect(writing, summary)
+    finally:
+        bar.close()
     return summary
+
+
+def _padded(images: list[np.ndarray], length: int) -> np.ndarray:
+    """The images stacked, blank ones added up to `length`: every run of the model sees one
+    batch shape, as onnxruntime's arena keeps a block per shape (a shorter last batch would add
+    its own to the peak)."""
+    out = np.zeros((max(length, len(images)), *images[0].shape), images[0].dtype)
+    out[:len(images)] = images
+    return out
 
 
 @dataclass
