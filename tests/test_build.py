@@ -536,12 +536,12 @@ def test_gets_read_what_boto3_reads(seaweed_store) -> None:
 
 def test_reader_threads_keep_their_s3_connections_across_chunks(seaweed_store, tmp_path,
                                                                  monkeypatch) -> None:
-    from urllib3.connectionpool import HTTPConnectionPool
+    import http.client
 
     good_store(seaweed_store, 2 * CHUNK + 1)  # three chunks
     connects = []
-    real = HTTPConnectionPool._new_conn
-    monkeypatch.setattr(HTTPConnectionPool, "_new_conn",
+    real = http.client.HTTPConnection.connect
+    monkeypatch.setattr(http.client.HTTPConnection, "connect",
                         lambda self: (connects.append(1), real(self))[1])
     summary = build(seaweed_store, tmp_path / "r", BuildConfig(size=32, formats=("native",)),
                     workers=1)

@@ -216,6 +216,58 @@ def test_http_proxy_from_the_environment(moto_endpoint: str, bucket: str, bypass
         assert f"GET {moto_endpoint}/{bucket}/ds/cone_img/p.jpg HTTP/1.1".encode() in sent
 
 
+class ConnectProxy(Relay):
+    """An HTTP proxy that only tunnels: CONNECT host:port, then bytes both ways."""
+
+    def __init__(self) -> None:
+        super().__init__("http://127.0.0.1:9")
+        self.tunnels: list[bytes] = []
+
+    def _serve(self, client: socket.socket) -> None:
+        head = b""
+        while b"\r\n\r\n" not in head:
+            got = client.recv(4096)
+            if not got:
+                client.close()
+                return
+            head += got
+        line = head.split(b"\r\n", 1)[0]
+        self.tunnels.append(line)
+        host, port = line.split()[1].decode().rsplit(":", 1)
+        upstream = socket.create_connection((host, int(port)))
+        client.sendall(b"HTTP/1.1 200 Connection established\r\n\r\n")
+        threading.Thread(target=self._pipe, args=(upstream, client, False), daemon=True).start()
+        self._pipe(client, upstream, True)
+
+
+def test_https_through_a_proxy_tunnel(moto_endpoint: str, bucket: str, tmp_path: Path,
+                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """HTTPS_PROXY tunnels with CONNECT; TLS (with the CA bundle) runs inside the tunnel."""
+    ca, server = _self_signed(tmp_path)
+    proxy = ConnectProxy()
+    try:
+        with relay(moto_endpoint, tls=server) as r:
+            monkeypatch.setenv("AWS_CA_BUNDLE", str(ca))
+            monkeypatch.setenv("HTTPS_PROXY", proxy.url())
+            monkeypatch.setenv("NO_PROXY", "")
+            store = S3Store(s3_client(r.url("https")), bucket, "ds")
+            store.put("cone_img/t.jpg", b"tunnelled")
+            assert store.read("cone_img/t.jpg") == b"tunnelled"
+        assert proxy.tunnels and all(t.startswith(f"CONNECT 127.0.0.1:{r.port} HTTP/".encode())
+                                     for t in proxy.tunnels)
+        assert b"tunnelled" not in proxy.take()  # the proxy saw TLS only
+    finally:
+        proxy.stop()
+
+
+def test_an_https_proxy_is_a_clear_error(moto_endpoint: str, bucket: str,
+                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("HTTP_PROXY", "https://127.0.0.1:9")
+    monkeypatch.setenv("NO_PROXY", "")
+    with pytest.raises(StoreError, match="only http:// proxies"):
+        S3Store(s3_client(moto_endpoint), bucket, "ds").read("a")
+
+
 def test_retries_come_from_boto3s_configuration() -> None:
     """max_attempts of boto3's Config (or AWS_MAX_ATTEMPTS) decides how often a failing
     endpoint is tried before the store gives up."""

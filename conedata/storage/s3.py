@@ -1,11 +1,9 @@
 """A store in an S3 bucket under a prefix: conditional writes are S3's conditional PUT.
 
-One path for every endpoint, AWS as SeaweedFS, MinIO or moto's server: each request is signed by
-botocore's SigV4 signer with credentials frozen for that request (so refreshed ones are used) and
-sent over a keep-alive urllib3 pool set up as boto3 sets up its own: CA bundle, proxies, client
-certificate, timeouts, pool size, retries and addressing style all come from the boto3 client's
-configuration and the environment. boto3's full request pipeline (models, validation, events,
-response parsing) costs several times the client CPU of these few plain requests.
+One path for every endpoint, AWS as SeaweedFS, MinIO or moto's server: the requests of
+`s3http.Transport`, signed by botocore and configured as boto3 would be. boto3's own request
+pipeline (models, validation, events, response parsing) costs several times the client CPU of
+these few plain requests; the boto3 client given to S3Store is read for its configuration only.
 """
 
 from __future__ import annotations
@@ -13,18 +11,14 @@ from __future__ import annotations
 import base64
 import hashlib
 import os
-import random
 import re
 import threading
-import time
 import uuid
 from collections.abc import Iterator, Sequence
 from typing import Any
 from urllib.parse import quote, unquote_plus, urlsplit
 from xml.etree import ElementTree
 from xml.sax.saxutils import escape
-
-import urllib3
 
 from conedata.storage.protocol import (
     Entry,
@@ -39,24 +33,17 @@ from conedata.storage.protocol import (
     md5_etag,
     norm_etag,
 )
+from conedata.storage.s3http import BodyTooLarge, Transport
 
 # Enough for the app's worker threads and the pipeline's concurrent copies at once.
 S3_POOL_SIZE = 64
 # User metadata of a conditional PUT: a token per write, so a retried write knows its own object.
 WRITE_TOKEN = "conedata-write"
-_RETRY_STATUS = (500, 502, 503, 504)
-_DNS_BUCKET = re.compile(r"^[a-z0-9][a-z0-9-]{1,61}[a-z0-9]$")
-
-
-class _BodyTooLarge(Exception):
-    def __init__(self, size: int) -> None:
-        super().__init__(size)
-        self.size = size
 
 
 class S3Store:
     """An S3 bucket and prefix. `client` (boto3's, see `s3_client`) is read for its
-    configuration only; the store's requests go through `_Transport`."""
+    configuration only; the store's requests go through `Transport`."""
 
     def __init__(self, client: Any, bucket: str, prefix: str = "", *, url: str | None = None):
         if prefix and not prefix.endswith("/"):
@@ -66,7 +53,7 @@ class S3Store:
         self.prefix = check_prefix(prefix)
         self.url = url or f"s3://{bucket}/{prefix}"
         self.endpoint: str = client.meta.endpoint_url
-        self._transport: _Transport | None = None
+        self._transport: Transport | None = None
         self._transport_pid = 0
         self._transport_lock = threading.Lock()
 
@@ -76,13 +63,13 @@ class S3Store:
     def _key(self, key: str) -> str:
         return self.prefix + check_key(key)
 
-    def _http(self) -> _Transport:
+    def _http(self) -> Transport:
         """This process's transport: a pool from before a fork holds the parent's sockets."""
         transport = self._transport
         if transport is None or self._transport_pid != os.getpid():
             with self._transport_lock:
                 if self._transport is None or self._transport_pid != os.getpid():
-                    self._transport = _Transport(self)
+                    self._transport = Transport(self)
                     self._transport_pid = os.getpid()
                 transport = self._transport
         return transport
@@ -157,7 +144,7 @@ class S3Store:
         """The object's bytes and the ETag its answer gave; TooLarge, unread, over `limit`."""
         try:
             status, headers, data = self._send("GET", key, limit=limit)
-        except _BodyTooLarge as e:
+        except BodyTooLarge as e:
             raise TooLarge(key, e.size) from None
         self._found(key, status, data)
         return data, norm_etag(headers.get("etag"))
@@ -287,131 +274,6 @@ def parse_listing(body: bytes, endpoint: str,
     token = root.findtext(f"{ns}NextContinuationToken")
     truncated = root.findtext(f"{ns}IsTruncated") == "true" and bool(token)
     return page, token if truncated else None
-
-
-class _Transport:
-    """Signed requests to one bucket over a urllib3 pool, configured from boto3's client."""
-
-    def __init__(self, store: S3Store) -> None:
-        import botocore.session
-        from botocore.httpsession import ProxyConfiguration, get_cert_path
-        from botocore.utils import get_environ_proxies
-
-        session = botocore.session.get_session()
-        credentials = _credentials(store, session.get_credentials)
-        if credentials is None:
-            raise StoreError(f"no AWS credentials for {store.url} at {store.endpoint}")
-        self.credentials = credentials
-        self.store = store
-        meta = store.client.meta
-        config = meta.config
-        self.region = meta.region_name or "us-east-1"
-        endpoint = urlsplit(store.endpoint)
-        scheme, netloc, host = endpoint.scheme, endpoint.netloc, endpoint.hostname or ""
-        base = endpoint.path.rstrip("/")
-        style = (config.s3 or {}).get("addressing_style") or "auto"
-        if style == "virtual" or (style == "auto" and host.endswith(".amazonaws.com")
-                                  and _DNS_BUCKET.match(store.bucket) and "." not in store.bucket):
-            self.origin, self.base = f"{scheme}://{store.bucket}.{netloc}", f"{base}/"
-        else:
-            self.origin, self.base = f"{scheme}://{netloc}", f"{base}/{quote(store.bucket)}/"
-        # As boto3 resolves them: ca_bundle (AWS_CA_BUNDLE or the profile), REQUESTS_CA_BUNDLE,
-        # else certifi's; Config.proxies, else HTTP(S)_PROXY and NO_PROXY.
-        verify = session.get_config_variable("ca_bundle") or os.environ.get("REQUESTS_CA_BUNDLE", True)
-        proxies = ProxyConfiguration(proxies=config.proxies or get_environ_proxies(self.origin))
-        proxy = proxies.proxy_url_for(self.origin)
-        cert = config.client_cert
-        pool_kw: dict[str, Any] = {
-            "maxsize": config.max_pool_connections or S3_POOL_SIZE,
-            "timeout": urllib3.Timeout(connect=config.connect_timeout, read=config.read_timeout),
-            "retries": False,
-            "cert_reqs": "CERT_REQUIRED" if verify else "CERT_NONE",
-            "ca_certs": get_cert_path(verify) if verify else None,
-            "cert_file": cert[0] if isinstance(cert, tuple) else cert,
-            "key_file": cert[1] if isinstance(cert, tuple) else None,
-        }
-        manager: urllib3.PoolManager = (
-            urllib3.ProxyManager(proxy, proxy_headers=proxies.proxy_headers_for(proxy), **pool_kw)
-            if proxy else urllib3.PoolManager(**pool_kw))
-        self.manager = manager  # keeps the pool's manager alive
-        self.pool = manager.connection_from_url(self.origin)
-        # A plain-HTTP proxy forwards requests that name the whole URL; HTTPS ones tunnel.
-        self.absolute = bool(proxy) and scheme == "http"
-        self.attempts = max(1, int((config.retries or {}).get("total_max_attempts", 4)))
-
-    def send(self, method: str, key: str | None, headers: dict[str, str], body: bytes,
-             query: str, *, limit: int | None) -> tuple[int, Any, bytes]:
-        """(status, headers, body) of one signed request on the full `key` (the bucket for
-        None, with a `query` already encoded as SigV4 wants it), retried on connection errors
-        and 5xx answers; _BodyTooLarge if a 2xx answer's body is over `limit` bytes."""
-        from botocore.auth import S3SigV4Auth
-        from botocore.awsrequest import AWSRequest
-
-        target = self.base + quote(key, safe="/~") if key is not None else self.base[:-1] or "/"
-        if query:
-            target += "?" + query
-        url = self.origin + target
-        for attempt in range(self.attempts):
-            request = AWSRequest(method=method, url=url, data=body, headers=headers)
-            # Frozen per request: refreshable credentials renew themselves as they near expiry.
-            frozen = _credentials(self.store, self.credentials.get_frozen_credentials)
-            S3SigV4Auth(frozen, "s3", self.region).add_auth(request)
-            last = attempt == self.attempts - 1
-            try:
-                answer = self.pool.urlopen(
-                    method, url if self.absolute else target, body=body or None,
-                    headers=dict(request.headers.items()), retries=False, redirect=False,
-                    assert_same_host=False, preload_content=False, decode_content=False)
-                data = _read(answer, limit)
-            except urllib3.exceptions.SSLError as e:
-                raise StoreError(f"TLS to S3 at {self.store.endpoint} failed for "
-                                 f"{self.store.url}: {e} (AWS_CA_BUNDLE names the CA to trust)") from e
-            except (urllib3.exceptions.HTTPError, OSError) as e:
-                # A keep-alive connection the server closed, a dead server, a timeout.
-                if last:
-                    raise StoreUnavailable(f"cannot reach S3 at {self.store.endpoint} for "
-                                           f"{self.store.url}: {e}") from e
-                time.sleep(_backoff(attempt))
-                continue
-            if answer.status in _RETRY_STATUS and not last:
-                time.sleep(_backoff(attempt + 1))
-                continue
-            return answer.status, answer.headers, data
-        raise AssertionError("unreachable")
-
-
-def _credentials(store: S3Store, get: Any) -> Any:
-    """`get()`, with a failing credential source (a profile, a process, SSO) a store error."""
-    from botocore.exceptions import BotoCoreError
-
-    try:
-        return get()
-    except BotoCoreError as e:
-        raise StoreError(f"cannot get AWS credentials for {store.url}: {e}") from e
-
-
-def _backoff(attempt: int) -> float:
-    """Seconds before retry `attempt` (0: at once, as a stale keep-alive connection needs)."""
-    return min(5.0, 0.2 * attempt * (1 + random.random()))
-
-
-def _read(answer: urllib3.BaseHTTPResponse, limit: int | None) -> bytes:
-    """The answer's whole body, and its connection back to the pool; over `limit` (2xx only),
-    _BodyTooLarge with the connection closed and the rest unread."""
-    if limit is None or not 200 <= answer.status < 300:
-        data = answer.read()
-    else:
-        length = answer.headers.get("content-length")
-        if length is not None and length.isdigit() and int(length) > limit:
-            answer.close()
-            raise _BodyTooLarge(int(length))
-        data = answer.read(limit + 1)
-        if len(data) > limit:  # no Content-Length: known only once read this far
-            answer.close()
-            raise _BodyTooLarge(len(data))
-        data += answer.read()
-    answer.release_conn()
-    return data
 
 
 def s3_client(endpoint_url: str | None = None, *, pool_size: int = S3_POOL_SIZE) -> Any:
