@@ -269,8 +269,8 @@ def test_an_https_proxy_is_a_clear_error(moto_endpoint: str, bucket: str,
 
 
 def test_retries_come_from_boto3s_configuration() -> None:
-    """max_attempts of boto3's Config (or AWS_MAX_ATTEMPTS) decides how often a failing
-    endpoint is tried before the store gives up."""
+    """The attempts of boto3's Config decide how often a failing endpoint is tried before the
+    store gives up."""
     import boto3
     from botocore.config import Config
 

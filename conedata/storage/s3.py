@@ -35,7 +35,8 @@ from conedata.storage.protocol import (
 )
 from conedata.storage.s3http import BodyTooLarge, Transport
 
-# Enough for the app's worker threads and the pipeline's concurrent copies at once.
+# boto3's own pool in s3_client (tools that upload with the client); the store keeps one
+# connection per thread instead.
 S3_POOL_SIZE = 64
 # User metadata of a conditional PUT: a token per write, so a retried write knows its own object.
 WRITE_TOKEN = "conedata-write"
