@@ -5,10 +5,11 @@
 
 predict: a folder store of --crops synthetic crops (native sizes, as labelers see them), the
 default-width UNet exported to ONNX (speed does not depend on the weights). Three figures from
-one run: the floor (decode + resize every crop, what predict cannot skip), the model alone
-(onnxruntime on ready batches), and `predict_store` end to end (list, read, decode, resize, run,
-write JSON). Peak memory is read per child process for a fresh store and one four times
-its size (each child's own VmHWM): flat means the same.
+one run: the floor (read + decode + resize every crop, what predict cannot skip), the model
+alone (onnxruntime on ready batches), and `predict_store` end to end (list, read, decode,
+resize, run, write JSON), then each stage's CPU per crop beside the end to end figure. Peak
+memory is read per child process for a fresh store and one four times its size (each child's
+own VmHWM): flat means the same.
 
 train: seconds per epoch per 1,000 crops at the default width and at --width 64 (80 x 80,
 batch 32, mirroring on), wall and CPU, against a matmul floor measured in the same run.
