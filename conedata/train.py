@@ -296,6 +296,7 @@ def card(info: dict, table: str, onnx_diff: float) -> str:
     rows = "\n".join(f"| {k} | `{v}` |" for k, v in cfg.items())
     curve = "\n".join(f"| {r['epoch']} | {r['loss']:.4f} | {r['val_mean_px']:.4f} | "
                       f"{r['seconds']:.1f} |" for r in info["curve"])
+    d = TrainConfig()
     schedule = ("a cosine decay to zero" if cfg.get("schedule", "cosine") == "cosine"
                 else f"x{cfg['lr_decay']} per epoch (the paper's)")
     arch = ("the paper's UNet (heatmap per keypoint, soft-argmax)" if cfg["arch"] == "unet"
@@ -329,7 +330,10 @@ the label, plus {SPREAD_WEIGHT} x the heatmap's spread (px^2). AdamW (weight dec
 {cfg['weight_decay']}), a linear warm-up over the first epoch, then {schedule};
 horizontal mirroring with flip_idx {info['flip_idx']} on a random half of the crops
 {'(on)' if cfg['mirror'] else '(off)'}; rotations are the release's. The epoch with the lowest
-val mean error is kept. Trained in {info['train_seconds']:.0f} s with torch {info['torch']}.
+val mean error is kept. The defaults (width {d.width}, {d.epochs} epochs, batch {d.batch}, lr
+{d.lr:g}, the {d.schedule} schedule) are sized for two CPU cores: minutes of training on the
+demo's 3,000-crop release; `--width 64` is the paper's width, for a GPU. Trained in {info['train_seconds']:.0f} s
+with torch {info['torch']}.
 
 ## Curve
 
