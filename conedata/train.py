@@ -296,7 +296,7 @@ def card(info: dict, table: str, onnx_diff: float) -> str:
     rows = "\n".join(f"| {k} | `{v}` |" for k, v in cfg.items())
     curve = "\n".join(f"| {r['epoch']} | {r['loss']:.4f} | {r['val_mean_px']:.4f} | "
                       f"{r['seconds']:.1f} |" for r in info["curve"])
-    d = TrainConfig()
+    d = TrainConfig.model_validate({})  # the defaults
     schedule = ("a cosine decay to zero" if cfg.get("schedule", "cosine") == "cosine"
                 else f"x{cfg['lr_decay']} per epoch (the paper's)")
     arch = ("the paper's UNet (heatmap per keypoint, soft-argmax)" if cfg["arch"] == "unet"
