@@ -64,19 +64,26 @@ def seed_s3(endpoint: str, n: int) -> tuple[S3Store, str]:
 
 
 @contextmanager
-def server(store_url: str, endpoint: str | None, workers: int = 2,
-           threads: int | None = None) -> Iterator[tuple[str, int]]:
-    """`conedata serve --no-auth` on a free port, up and answering; yields (URL, master pid)."""
+def server(store_url: str, endpoint: str | None, workers: int = 2, threads: int | None = None,
+           tree: str | None = None) -> Iterator[tuple[str, int]]:
+    """`conedata serve --no-auth` on a free port, up and answering; yields (URL, master pid).
+
+    `tree`: serve the code of that checkout (an A/B against an older commit) instead of this one.
+    """
     port = _port()
     threads = threads or default_threads(store_url)
     cmd = [CONEDATA, "serve", "--store", store_url, "--no-auth", "--port", str(port),
            "--workers", str(workers), "--threads", str(threads)]
-    print(f"  server: conedata serve, gunicorn, {workers} workers x {threads} threads")
+    print(f"  server: conedata serve, gunicorn, {workers} workers x {threads} threads"
+          + (f", code of {tree}" if tree else ""))
     if endpoint:
         cmd += ["--endpoint-url", endpoint]
     log = tempfile.TemporaryFile()  # noqa: SIM115 (closed with the process below)
-    proc = subprocess.Popen(cmd, env={**os.environ, "CONEDATA_SECRET_KEY": SECRET}, stdout=log,
-                            stderr=subprocess.STDOUT, start_new_session=True)
+    env = {**os.environ, "CONEDATA_SECRET_KEY": SECRET}
+    if tree:
+        env["PYTHONPATH"] = str(Path(tree).resolve())  # ahead of this checkout's editable install
+    proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT,
+                            start_new_session=True)
     url = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 60
@@ -110,8 +117,8 @@ class Served:
 
 
 @contextmanager
-def served(kind: str, crops: int, workers: int = 2, threads: int | None = None
-           ) -> Iterator[Served]:
+def served(kind: str, crops: int, workers: int = 2, threads: int | None = None,
+           tree: str | None = None) -> Iterator[Served]:
     """`crops` crops on a fresh folder store or SeaweedFS bucket, served; all gone afterwards."""
     tmp = Path(tempfile.mkdtemp(prefix="bench-app-"))
     try:
@@ -127,7 +134,7 @@ def served(kind: str, crops: int, workers: int = 2, threads: int | None = None
                 store, store_url = seed_s3(endpoint, crops)
                 where = " on SeaweedFS"
             print(f"\n[{kind}] seeded {crops} crops{where} in {time.monotonic() - t0:.1f} s")
-            url, pid = stack.enter_context(server(store_url, endpoint, workers, threads))
+            url, pid = stack.enter_context(server(store_url, endpoint, workers, threads, tree))
             yield Served(kind, store, url, pid, endpoint)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -9,7 +9,7 @@ there, no crop was handed to or labelled by two labelers, every JSON is valid. T
 once every labeler is logged in (bench/loadgen.py), so a short run reports real figures too.
 
     python bench/bench_app.py [--labelers 20] [--seconds 20] [--crops 100000] [--stores local,s3]
-                              [--think 0.5] [--workers 2] [--threads N]
+                              [--think 0.5] [--workers 2] [--threads N] [--tree DIR]
 """
 
 from __future__ import annotations
@@ -117,7 +117,7 @@ def phase(kind: str, url: str, server: list[int], s3: list[int], args: argparse.
 
 
 def bench(kind: str, args: argparse.Namespace) -> bool:
-    with served(kind, args.crops, args.workers, args.threads) as srv:
+    with served(kind, args.crops, args.workers, args.threads, args.tree) as srv:
         return verify(srv.store, phases(kind, srv.url, srv.pid, srv.endpoint, args))
 
 
@@ -128,6 +128,8 @@ def main() -> int:
                    help="threads per gunicorn worker (default: what `conedata serve` picks)")
     p.add_argument("--think", type=float, default=0.5,
                    help="seconds a labeler looks at a crop in the paced run (0: stress only)")
+    p.add_argument("--tree", default=None,
+                   help="serve the code of this checkout (an A/B against an older commit)")
     return over_stores(p.parse_args(), bench)
 
 
