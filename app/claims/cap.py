@@ -1,0 +1,116 @@
+"""The claim cap: one labeler holds at most `MAX_LIVE` live claims over every process that shares
+the store, not per process.
+
+Each process knows its own claims; the others' are files under `claims/`. After each new claim the
+queue counts the labeler's live claims there: one listing of `claims/` (a few files per labeler at
+work) and a read of only the claims this process has not seen yet, since nobody takes over a live
+claim, so its holder stays until it expires or goes. Counting after claiming, not before, is what
+makes the cap hold when two processes claim for one labeler at the same moment: each sees the
+other's claim, and the one over the cap gives its claim back. Only a count over the cap reads the
+counted claims again (a claim of a saved crop, or one released elsewhere, does not count) before
+it refuses.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterable
+from typing import Protocol
+
+from conedata.layout import CLAIMS, annotation_key
+from conedata.storage import Store
+
+from .claim import read_claim
+
+# Live claims one labeler may hold: the crop on screen, the page's two preloaded ones (label.js
+# AHEAD), the server's spare and one whose save is still on its way. More is a labeler hoarding
+# crops. A spare is only claimed while one more claim would stay within the cap, so a spare never
+# makes the labeler's own next request a refusal.
+MAX_LIVE = 5
+
+
+class TooManyClaims(Exception):
+    """The labeler holds `MAX_LIVE` live claims already: save or skip one first."""
+
+    def __init__(self, labeler: str) -> None:
+        super().__init__(f"{labeler} holds {MAX_LIVE} crops already: save or skip one first")
+
+
+class CapTarget(Protocol):
+    """What the cap needs of the claim queue (app.claims.protocol.ClaimQueue)."""
+
+    def known_claims(self) -> dict[str, tuple[float, str]]: ...
+    def mine(self, labeler: str) -> set[str]: ...
+    def mark_done(self, name: str) -> None: ...
+    def let_go(self, labeler: str, name: str) -> None: ...
+
+
+class ClaimCap:
+    """Counts a labeler's live claims in the store, for the queue of one process."""
+
+    def __init__(self, store: Store, target: CapTarget) -> None:
+        self.store = store
+        self.target = target
+        # name -> (expiry, holder) of the live claims the last count read. Kept apart from what
+        # the queue knows, so the sweep still reads (and cleans up) every claim it is not sure of.
+        self._seen: dict[str, tuple[float, str]] = {}
+        self._lock = threading.Lock()
+
+    def live(self, labeler: str) -> list[str]:
+        """The names `labeler` holds a live claim on, as far as one listing and the claims known
+        here tell (a claim of a saved crop still counts)."""
+        now = time.time()
+        with self._lock:
+            known = {**self._seen, **self.target.known_claims()}
+        seen = {}
+        names = []
+        for key in self.store.list(CLAIMS):
+            if not key.endswith(".json"):
+                continue
+            name = key[len(CLAIMS):-5]
+            got = known.get(name)
+            if got is None or got[0] <= now:
+                claim = read_claim(self.store, name)
+                if claim is None:
+                    continue  # released since the listing
+                got = claim.expires, claim.labeler
+            if got[0] > now:
+                seen[name] = got
+                if got[1] == labeler:
+                    names.append(name)
+        with self._lock:
+            self._seen = seen
+        return names
+
+    def refuse_if_full_here(self, labeler: str) -> None:
+        """Raise TooManyClaims if `labeler` holds MAX_LIVE live claims made in this process, as
+        checked in the store (some may be gone through another process): no claim is tried then."""
+        now = time.time()
+        known = self.target.known_claims()
+        here = [n for n in self.target.mine(labeler) if known.get(n, (0.0, ""))[0] > now]
+        if len(here) >= MAX_LIVE and self.verified(labeler, here) >= MAX_LIVE:
+            raise TooManyClaims(labeler)
+
+    def over(self, labeler: str, limit: int) -> bool:
+        """Whether `labeler` holds more than `limit` live claims on unsaved crops."""
+        names = self.live(labeler)
+        return len(names) > limit and self.verified(labeler, names) > limit
+
+    def verified(self, labeler: str, names: Iterable[str]) -> int:
+        """How many of `names` `labeler` really holds a live claim on, their crop unsaved; the
+        queue forgets the rest."""
+        mine = self.target.mine(labeler)
+        count = 0
+        for name in names:
+            stored = read_claim(self.store, name)
+            if stored is None or stored.labeler != labeler or not stored.live():
+                with self._lock:
+                    self._seen.pop(name, None)
+                if name in mine:
+                    self.target.let_go(labeler, name)
+            elif self.store.etag(annotation_key(name)) is not None:
+                self.target.mark_done(name)
+            else:
+                count += 1
+        return count
