@@ -2,13 +2,14 @@
 the store, not per process.
 
 Each process knows its own claims; the others' are files under `claims/`. After each new claim the
-queue counts the labeler's live claims there: one listing of `claims/` (a few files per labeler at
-work) and a read of only the claims this process has not seen yet, since nobody takes over a live
-claim, so its holder stays until it expires or goes. Counting after claiming, not before, is what
-makes the cap hold when two processes claim for one labeler at the same moment: each sees the
-other's claim, and the one over the cap gives its claim back. Only a count over the cap reads the
-counted claims again (a claim of a saved crop, or one released elsewhere, does not count) before
-it refuses.
+queue counts the labeler's live claims: its own as they are, the others' from a listing of
+`claims/` at most `FRESH_SECONDS` old, and from a listing made then and there once the count comes
+within one of the cap. A listing reads only the claims this process has not seen yet (nobody takes
+over a live claim, so its holder stays until it expires or goes) and none of a crop it knows saved.
+Counting after claiming, not before, is what makes the cap hold when two processes claim for one
+labeler at the same moment: each sees the other's claim, and the one over the cap gives its claim
+back. Only a count over the cap reads the counted claims again (a claim of a saved crop, or one
+released elsewhere, does not count) before it refuses.
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ from conedata.storage import Store
 
 from .claim import read_claim
 
+# How old the listing of `claims/` a count uses may be, while the count is not near the cap.
+FRESH_SECONDS = 1.0
 # Live claims one labeler may hold: the crop on screen, the page's two preloaded ones (label.js
 # AHEAD), the server's spare and one whose save is still on its way. More is a labeler hoarding
 # crops. A spare is only claimed while one more claim would stay within the cap, so a spare never
@@ -42,6 +45,7 @@ class CapTarget(Protocol):
 
     def known_claims(self) -> dict[str, tuple[float, str]]: ...
     def mine(self, labeler: str) -> set[str]: ...
+    def saved_here(self, name: str) -> bool: ...
     def mark_done(self, name: str) -> None: ...
     def let_go(self, labeler: str, name: str) -> None: ...
 
@@ -55,33 +59,48 @@ class ClaimCap:
         # name -> (expiry, holder) of the live claims the last count read. Kept apart from what
         # the queue knows, so the sweep still reads (and cleans up) every claim it is not sure of.
         self._seen: dict[str, tuple[float, str]] = {}
+        self._listed_at = float("-inf")  # time.monotonic() of that listing
         self._lock = threading.Lock()
 
-    def live(self, labeler: str) -> list[str]:
-        """The names `labeler` holds a live claim on, as far as one listing and the claims known
-        here tell (a claim of a saved crop still counts)."""
-        now = time.time()
+    def live(self, labeler: str, limit: int | None = None) -> list[str]:
+        """The names `labeler` holds a live claim on: this process's own claims as they are now,
+        the others' from a listing at most `FRESH_SECONDS` old, listed again when the count comes
+        within one of `limit` (a claim of a crop saved through another process still counts)."""
         with self._lock:
-            known = {**self._seen, **self.target.known_claims()}
+            fresh = time.monotonic() - self._listed_at < FRESH_SECONDS
+        names = self._count(labeler, relist=not fresh)
+        if fresh and limit is not None and len(names) >= limit - 1:
+            names = self._count(labeler, relist=True)
+        return names
+
+    def _count(self, labeler: str, relist: bool) -> list[str]:
+        now = time.time()
+        known = self.target.known_claims()
+        here = {n for n in self.target.mine(labeler) if known.get(n, (0.0, ""))[0] > now}
+        seen = self._list(known, now) if relist else self._seen
+        return sorted(here | {n for n, (exp, who) in seen.items() if who == labeler and exp > now})
+
+    def _list(self, known: dict[str, tuple[float, str]], now: float) -> dict[str, tuple[float, str]]:
+        """Every live claim under `claims/`: name -> (expiry, holder)."""
+        with self._lock:
+            known = {**self._seen, **known}
         seen = {}
-        names = []
         for key in self.store.list(CLAIMS):
             if not key.endswith(".json"):
                 continue
             name = key[len(CLAIMS):-5]
+            if self.target.saved_here(name):
+                continue  # its claim is deleted soon, and counts for nothing meanwhile
             got = known.get(name)
             if got is None or got[0] <= now:
                 claim = read_claim(self.store, name)
-                if claim is None:
-                    continue  # released since the listing
-                got = claim.expires, claim.labeler
-            if got[0] > now:
+                if claim is not None:  # else released since the listing
+                    got = claim.expires, claim.labeler
+            if got is not None and got[0] > now:
                 seen[name] = got
-                if got[1] == labeler:
-                    names.append(name)
         with self._lock:
-            self._seen = seen
-        return names
+            self._seen, self._listed_at = seen, time.monotonic()
+        return seen
 
     def refuse_if_full_here(self, labeler: str) -> None:
         """Raise TooManyClaims if `labeler` holds MAX_LIVE live claims made in this process, as
@@ -94,7 +113,7 @@ class ClaimCap:
 
     def over(self, labeler: str, limit: int) -> bool:
         """Whether `labeler` holds more than `limit` live claims on unsaved crops."""
-        names = self.live(labeler)
+        names = self.live(labeler, limit)
         return len(names) > limit and self.verified(labeler, names) > limit
 
     def verified(self, labeler: str, names: Iterable[str]) -> int:

@@ -179,6 +179,9 @@ class ClaimQueue:
         with self._lock:
             return set(self._mine.get(labeler, {}))
 
+    def saved_here(self, name: str) -> bool:
+        return name in self.cursor.done.names
+
     def known_claims(self) -> dict[str, tuple[float, str]]:
         """name -> (expiry, holder) of every claim this process made or knows another made."""
         with self._lock:
@@ -206,10 +209,8 @@ class ClaimQueue:
         # A spare leaves room for one more claim within the cap: the labeler's next request may
         # land in another process, which has no spare to hand them.
         try:
-            if len(self._cap.live(labeler)) >= MAX_LIVE - 1:
-                return
             spare = self._claim_new(labeler, exclude, prefetch)
-            if spare is not None and len(self._cap.live(labeler)) > MAX_LIVE - 1:
+            if spare is not None and len(self._cap.live(labeler, MAX_LIVE - 1)) > MAX_LIVE - 1:
                 self.release(spare.name, spare)  # another process claimed for them meanwhile
         except Exception as e:  # a spare is only a head start; next() claims one itself
             log.warning("could not claim ahead for %s: %s", labeler, e)
