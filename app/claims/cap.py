@@ -17,6 +17,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Iterable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Protocol
 
 from conedata.layout import CLAIMS, annotation_key
@@ -59,32 +60,45 @@ class ClaimCap:
         # name -> (expiry, holder) of the live claims the last count read. Kept apart from what
         # the queue knows, so the sweep still reads (and cleans up) every claim it is not sure of.
         self._seen: dict[str, tuple[float, str]] = {}
-        self._listed_at = float("-inf")  # time.monotonic() of that listing
+        self._listed_at = float("-inf")  # time.monotonic() when that listing was done
+        self._list_began = float("-inf")  # ...and when it began
         self._lock = threading.Lock()
+        self._listing = threading.Lock()
 
     def live(self, labeler: str, limit: int | None = None) -> list[str]:
         """The names `labeler` holds a live claim on: this process's own claims as they are now,
         the others' from a listing at most `FRESH_SECONDS` old, listed again when the count comes
         within one of `limit` (a claim of a crop saved through another process still counts)."""
+        asked = time.monotonic()
         with self._lock:
-            fresh = time.monotonic() - self._listed_at < FRESH_SECONDS
-        names = self._count(labeler, relist=not fresh)
+            fresh = asked - self._listed_at < FRESH_SECONDS
+        names = self._count(labeler, None if fresh else asked)
         if fresh and limit is not None and len(names) >= limit - 1:
-            names = self._count(labeler, relist=True)
+            names = self._count(labeler, asked)
         return names
 
-    def _count(self, labeler: str, relist: bool) -> list[str]:
+    def _count(self, labeler: str, listed_since: float | None) -> list[str]:
+        """The count from the last listing, or from one begun after `listed_since`."""
         now = time.time()
         known = self.target.known_claims()
         here = {n for n in self.target.mine(labeler) if known.get(n, (0.0, ""))[0] > now}
-        seen = self._list(known, now) if relist else self._seen
+        seen = self._seen
+        if listed_since is not None:
+            # One listing at a time: one begun after `listed_since` saw every claim made before,
+            # so the threads that waited for it share it instead of each listing again.
+            with self._listing:
+                if self._list_began <= listed_since:
+                    self._list_began = time.monotonic()
+                    self._list(known, now)
+                seen = self._seen
         return sorted(here | {n for n, (exp, who) in seen.items() if who == labeler and exp > now})
 
-    def _list(self, known: dict[str, tuple[float, str]], now: float) -> dict[str, tuple[float, str]]:
-        """Every live claim under `claims/`: name -> (expiry, holder)."""
+    def _list(self, known: dict[str, tuple[float, str]], now: float) -> None:
+        """Every live claim under `claims/` (name -> (expiry, holder)) into `_seen`."""
         with self._lock:
             known = {**self._seen, **known}
-        seen = {}
+        seen: dict[str, tuple[float, str]] = {}
+        unseen = []
         for key in self.store.list(CLAIMS):
             if not key.endswith(".json"):
                 continue
@@ -93,14 +107,16 @@ class ClaimCap:
                 continue  # its claim is deleted soon, and counts for nothing meanwhile
             got = known.get(name)
             if got is None or got[0] <= now:
-                claim = read_claim(self.store, name)
-                if claim is not None:  # else released since the listing
-                    got = claim.expires, claim.labeler
-            if got is not None and got[0] > now:
+                unseen.append(name)
+            else:
                 seen[name] = got
+        # Claims made elsewhere since the last listing, read side by side: a count waits for all.
+        with ThreadPoolExecutor(8) as pool:
+            for claim in pool.map(lambda n: read_claim(self.store, n), unseen):
+                if claim is not None and claim.live(now):  # else released since the listing
+                    seen[claim.name] = claim.expires, claim.labeler
         with self._lock:
             self._seen, self._listed_at = seen, time.monotonic()
-        return seen
 
     def refuse_if_full_here(self, labeler: str) -> None:
         """Raise TooManyClaims if `labeler` holds MAX_LIVE live claims made in this process, as
