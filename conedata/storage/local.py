@@ -174,15 +174,8 @@ class LocalStore:
         except NotFound:
             return None
 
-    def put(
-        self,
-        key: str,
-        data: bytes,
-        *,
-        if_match: str | None = None,
-        if_none_match: bool = False,
-        durable: bool = True,
-    ) -> str:
+    def put(self, key: str, data: bytes, *, if_match: str | None = None,
+            if_none_match: bool = False, durable: bool = True) -> str:
         folder = self._folder(key)
         if_match = norm_etag(if_match)
         if if_none_match and if_match is None:

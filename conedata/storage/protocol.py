@@ -90,15 +90,8 @@ class Store(Protocol):
         """The current ETag, or None if there is no object."""
         ...
 
-    def put(
-        self,
-        key: str,
-        data: bytes,
-        *,
-        if_match: str | None = None,
-        if_none_match: bool = False,
-        durable: bool = True,
-    ) -> str:
+    def put(self, key: str, data: bytes, *, if_match: str | None = None,
+            if_none_match: bool = False, durable: bool = True) -> str:
         """Write and return the new ETag; PreconditionFailed if a condition does not hold.
 
         `durable=False` lets a store skip flushing to disk for data that may be lost in a

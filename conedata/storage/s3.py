@@ -161,15 +161,9 @@ class S3Store:
         head = self._head(key)
         return head[0] if head else None
 
-    def put(
-        self,
-        key: str,
-        data: bytes,
-        *,
-        if_match: str | None = None,
-        if_none_match: bool = False,
-        durable: bool = True,  # S3 acknowledges a PUT only once it is stored
-    ) -> str:
+    def put(self, key: str, data: bytes, *, if_match: str | None = None,
+            if_none_match: bool = False, durable: bool = True) -> str:
+        # durable is moot: S3 acknowledges a PUT only once it is stored
         # A PUT whose answer was lost is sent again, and the retry then meets the object its
         # first attempt stored and fails its condition. A token per conditional write, in the
         # object's metadata, tells that object apart.
