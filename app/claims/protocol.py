@@ -126,6 +126,8 @@ class ClaimQueue:
             claim = self._resume(labeler, exclude)
         if claim is None:
             self._cap.refuse_if_full_here(labeler)
+            if self._cap.over(labeler, MAX_LIVE - 1):  # full already: no claim to give back
+                raise TooManyClaims(labeler)
             with self._lock:
                 self.cursor.refresh()
             claim = self._claim_new(labeler, exclude, prefetch)
