@@ -140,12 +140,20 @@ def served(kind: str, crops: int, workers: int = 2, threads: int | None = None,
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def over_stores(args: argparse.Namespace, bench: Callable[[str, argparse.Namespace], bool]) -> int:
-    """Run `bench` on each of `--stores` (all of them, even after a failure); the exit code."""
+def over_stores(args: argparse.Namespace, bench: Callable[[Served, argparse.Namespace], bool]
+                ) -> int:
+    """Run `bench` on each of `--stores`, freshly seeded and served (all of them, even after a
+    failure); the exit code."""
     from s3servers import CREDENTIALS
 
     os.environ.update(CREDENTIALS)
-    ok = all([bench(kind, args) for kind in args.stores.split(",")])
+
+    def on(kind: str) -> bool:
+        with served(kind, args.crops, getattr(args, "workers", 2), getattr(args, "threads", None),
+                    getattr(args, "tree", None)) as srv:
+            return bench(srv, args)
+
+    ok = all([on(kind) for kind in args.stores.split(",")])
     return 0 if ok else 1
 
 

@@ -24,7 +24,7 @@ from typing import Any
 
 sys.path[:0] = [str(Path(__file__).resolve().parent)]
 
-from appserver import arguments, over_stores, s3_server_pids, served, tree_cpu  # noqa: E402
+from appserver import Served, arguments, over_stores, s3_server_pids, tree_cpu  # noqa: E402
 from loadgen import Labeling, by_route, labelers, print_routes, refused, run  # noqa: E402
 
 from conedata import layout  # noqa: E402
@@ -116,9 +116,8 @@ def phase(kind: str, url: str, server: list[int], s3: list[int], args: argparse.
     return results
 
 
-def bench(kind: str, args: argparse.Namespace) -> bool:
-    with served(kind, args.crops, args.workers, args.threads, args.tree) as srv:
-        return verify(srv.store, phases(kind, srv.url, srv.pid, srv.endpoint, args))
+def bench(srv: Served, args: argparse.Namespace) -> bool:
+    return verify(srv.store, phases(srv.kind, srv.url, srv.pid, srv.endpoint, args))
 
 
 def main() -> int:

@@ -28,7 +28,7 @@ from typing import Any
 
 sys.path[:0] = [str(Path(__file__).resolve().parent)]
 
-from appserver import Served, arguments, over_stores, s3_server_pids, served  # noqa: E402
+from appserver import Served, arguments, over_stores, s3_server_pids  # noqa: E402
 from loadgen import Labeling, by_route, labelers, print_routes, run  # noqa: E402
 
 from conedata.layout import ANNOTATIONS, CLAIMS  # noqa: E402
@@ -112,16 +112,11 @@ def verify(store: Store, results: list[dict[str, Any]], settle: float) -> bool:
     return ok
 
 
-def bench(kind: str, args: argparse.Namespace) -> bool:
-    with served(kind, args.crops) as srv:
-        return run_faults(srv, args)
-
-
 def main() -> int:
     p = arguments(__doc__ or "", labelers=50, seconds=30, crops=5000)
     p.add_argument("--outage", type=float, default=10)
     p.add_argument("--settle", type=float, default=10)
-    return over_stores(p.parse_args(), bench)
+    return over_stores(p.parse_args(), run_faults)
 
 
 if __name__ == "__main__":

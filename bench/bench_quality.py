@@ -26,7 +26,7 @@ from typing import Any
 
 sys.path[:0] = [str(Path(__file__).resolve().parent)]
 
-from appserver import arguments, over_stores, served  # noqa: E402
+from appserver import Served, arguments, over_stores  # noqa: E402
 from loadgen import Job, Labeling, Person, by_route, labelers, print_routes, refused, run  # noqa: E402
 
 from conedata import layout  # noqa: E402
@@ -123,11 +123,10 @@ def verify(store: Store, results: list[dict[str, Any]]) -> bool:
     return ok
 
 
-def bench(kind: str, args: argparse.Namespace) -> bool:
-    with served(kind, args.crops) as srv:
-        results, wall, _ = run(srv.url, people(args), args.seconds)
-        print_times(kind, results, wall)
-        return verify(srv.store, results)
+def bench(srv: Served, args: argparse.Namespace) -> bool:
+    results, wall, _ = run(srv.url, people(args), args.seconds)
+    print_times(srv.kind, results, wall)
+    return verify(srv.store, results)
 
 
 def main() -> int:
