@@ -502,47 +502,6 @@ def test_skips_through_either_of_two_servers_stick_and_free_the_crop(
         assert r.status_code == 200 and r.json()["image"] in handed, r.text
 
 
-def live_claims_of(store: Store, labeler: str) -> list[str]:
-    """The images `labeler` holds a live claim on, read from every file under `claims/`."""
-    claims = (ClaimQueue(store).current(k.removeprefix("claims/").removesuffix(".json"))
-              for k in store.list("claims/"))
-    return sorted(c.image for c in claims if c is not None and c.labeler == labeler and c.live())
-
-
-@pytest.mark.parametrize("kind", ["local", pytest.param("seaweedfs", marks=pytest.mark.s3real)])
-def test_the_cap_holds_across_two_servers(kind: str, tmp_path: Path,
-                                          request: pytest.FixtureRequest) -> None:
-    from app.claims.protocol import MAX_LIVE
-
-    store, url, endpoint = shared_store(kind, tmp_path, request)
-    fill(store, 4 * MAX_LIVE)
-    with serve(url, endpoint, workers=1) as a, serve(url, endpoint, workers=1) as b:
-        ann, bob = requests.Session(), requests.Session()
-        t_ann, t_bob = _login(ann, a, "ann"), _login(bob, a, "bob")
-        held: list[str] = []
-        answers = []
-        for i in range(3 * MAX_LIVE):  # a labeler who never saves, each request on the other server
-            r = ann.post((a, b)[i % 2] + "/api/next", json={"exclude": held},
-                         headers={"X-CSRF-Token": t_ann}, timeout=30)
-            answers.append(r.status_code)
-            if r.status_code == 200:
-                held.append(r.json()["image"])
-            else:
-                assert r.status_code == 429 and "save or skip one first" in r.json()["message"]
-        assert answers == [200] * MAX_LIVE + [429] * (2 * MAX_LIVE), answers
-        assert live_claims_of(store, "ann") == sorted(held)  # no spare beyond the cap either
-        # Others are not capped by ann's claims.
-        r = bob.post(b + "/api/next", json={}, headers={"X-CSRF-Token": t_bob}, timeout=30)
-        assert r.status_code == 200 and r.json()["image"] not in held, r.text
-        # A skip through the other server than the one that claimed makes room for one more.
-        assert ann.delete(b + f"/api/claims/{held[0]}?skip=1",
-                          headers={"X-CSRF-Token": t_ann}, timeout=30).status_code == 204
-        r = ann.post(a + "/api/next", json={"exclude": held[1:]},
-                     headers={"X-CSRF-Token": t_ann}, timeout=30)
-        assert r.status_code == 200 and r.json()["image"] not in held, r.text
-        assert len(live_claims_of(store, "ann")) == MAX_LIVE
-
-
 def test_a_labeler_at_the_cap_is_told_so(tmp_path: Path) -> None:
     from app import create_app
     from app.claims.protocol import MAX_LIVE

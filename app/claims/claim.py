@@ -8,8 +8,6 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 
 from conedata.layout import IMAGES as IMG_PREFIX
-from conedata.layout import claim_key
-from conedata.storage import NotFound, Store
 
 
 def iso(ts: float) -> str:
@@ -51,12 +49,3 @@ class Claim:
         except (ValueError, KeyError, TypeError):
             # An unreadable claim protects nothing: treat it as long expired.
             return cls(name, "", 0.0, 0.0, etag)
-
-
-def read_claim(store: Store, name: str) -> Claim | None:
-    """The claim stored for `name` (live or not), None if there is none."""
-    try:
-        data, etag = store.get(claim_key(name))
-    except NotFound:
-        return None
-    return Claim.parse(name, data, etag)

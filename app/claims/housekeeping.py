@@ -21,7 +21,7 @@ from typing import Protocol
 from conedata.layout import CLAIMS, annotation_key, claim_key
 from conedata.storage import NotFound, PreconditionFailed, Store, StoreError
 
-from .claim import read_claim
+from .claim import Claim
 
 # Seconds the cleaner lets deletions gather into one request.
 CLEAN_PAUSE = 0.2
@@ -139,16 +139,18 @@ class ClaimSweeper:
                 self._delete(key, None)
                 got.saved.append(name)
                 continue
-            claim = read_claim(self.store, name)
-            if claim is None:
+            try:
+                data, etag = self.store.get(key)
+            except NotFound:
                 continue
+            claim = Claim.parse(name, data, etag)
             if self.store.etag(annotation_key(name)) is not None:
-                if self._delete(key, claim.etag):
+                if self._delete(key, etag):
                     got.saved.append(name)
                 self.target.mark_done(name)
             elif claim.live(now):
                 self.target.note_held(name, claim.expires, claim.labeler)
-            elif self._delete(key, claim.etag):
+            elif self._delete(key, etag):
                 got.expired.append(name)
                 self.target.offer(name)
         for name, expires in held.items():

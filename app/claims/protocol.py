@@ -5,6 +5,10 @@ The store is the only source of truth. A claim is the conditional create of
 ETag we read, so of two processes racing for one crop exactly one wins. What this module keeps in
 memory (the listing cursor, claims known to be held by others until they expire, this process's
 own claims) only makes claiming cheap: a stale cache costs an extra request, never a double claim.
+
+The cap on one labeler's live claims (`MAX_LIVE`) is per process: counting every process's claims
+from `claims/` on each new claim would list `claims/` on most claims. One module over
+~400 lines because claim, resume, claim ahead, renew and release share one lock and one cache.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import replace
 from typing import Any
 
@@ -24,14 +28,16 @@ from conedata.layout import IMAGES as IMG_PREFIX
 from conedata.layout import annotation_key, claim_key
 from conedata.storage import NotFound, PreconditionFailed, Store, StoreError
 
-from .ahead import PerLabeler
-from .cap import MAX_LIVE, ClaimCap, TooManyClaims
-from .claim import Claim, read_claim
+from .claim import Claim
 from .housekeeping import ClaimCleaner, ClaimSweeper
 from .listing import CropCursor
 
 # A labeler's cached claims: how many to resume before handing out new ones.
 MAX_HELD = 8
+# Live claims one labeler may hold in one process: the crop on screen, the page's two preloaded
+# ones (label.js AHEAD), the server's spare and one whose save is still on its way. More is a
+# labeler hoarding crops.
+MAX_LIVE = 5
 # No claiming ahead once fewer crops than this may be left: a spare held in one process while
 # the labeler's next request lands in another would otherwise leave one of the last crops
 # unclaimable until it expires, and hand that labeler a 204 with work still waiting.
@@ -40,6 +46,10 @@ log = logging.getLogger("conedata.app")
 
 Names = set[str] | frozenset[str]
 Prefetch = Callable[[str], Any] | None
+
+
+class TooManyClaims(Exception):
+    """The labeler holds `MAX_LIVE` live claims already: save or skip one first."""
 
 
 class ClaimQueue:
@@ -54,7 +64,9 @@ class ClaimQueue:
         # out, so `next` usually answers from memory. The spare is a real claim in the store
         # (exclusive, with the same expiry), only made earlier.
         self._ahead = ahead
-        self._spares = PerLabeler()
+        self._ahead_pool: ThreadPoolExecutor | None = None
+        self._ahead_pid: int | None = None
+        self._filling: dict[str, Future[None]] = {}
         # Served apps delete the claims of saved crops in a housekeeping thread.
         self._cleaner = ClaimCleaner(store) if background_release else None
         self._pool: ThreadPoolExecutor | None = None
@@ -69,7 +81,6 @@ class ClaimQueue:
         # so a crop someone let go is free for everyone at once, not only on the next lap.
         self._freed: deque[str] = deque(maxlen=10_000)
         self._sweeper = ClaimSweeper(store, self) if background_release else None
-        self._cap = ClaimCap(store, self)
 
     def warm(self) -> None:
         """Read the first page of names now, so the first labeler does not wait for it."""
@@ -121,19 +132,19 @@ class ClaimQueue:
         alongside the last check of a fresh claim, to save the caller a round trip.
         """
         claim = self._resume(labeler, exclude)
-        # A spare on its way: waiting for it costs less than racing it.
-        if claim is None and self._ahead and self._spares.wait(labeler, timeout=10):
-            claim = self._resume(labeler, exclude)
+        if claim is None and self._ahead:
+            with self._lock:
+                filling = self._filling.get(labeler)
+            if filling is not None:
+                # The spare is on its way: waiting for it costs less than racing it.
+                with contextlib.suppress(Exception):
+                    filling.result(timeout=10)
+                claim = self._resume(labeler, exclude)
         if claim is None:
-            self._cap.refuse_if_full_here(labeler)
-            if self._cap.over(labeler, MAX_LIVE - 1):  # full already: no claim to give back
-                raise TooManyClaims(labeler)
+            self._check_cap(labeler)
             with self._lock:
                 self.cursor.refresh()
             claim = self._claim_new(labeler, exclude, prefetch)
-            if claim is not None and self._cap.over(labeler, MAX_LIVE):
-                self.release(claim.name, claim)  # others claimed for them meanwhile
-                raise TooManyClaims(labeler)
         if claim is None:
             return None
         with self._lock:
@@ -162,7 +173,7 @@ class ClaimQueue:
                 continue
             stored = self.current(claim.name)
             if stored is None or stored.labeler != labeler or not stored.live(now):
-                self.let_go(labeler, claim.name)
+                self._let_go(labeler, claim.name)
                 continue
             claim = replace(claim, etag=stored.etag, expires=stored.expires)
             with self._lock:
@@ -170,31 +181,39 @@ class ClaimQueue:
                     self._mine[labeler][claim.name] = claim
             return claim
 
-    def let_go(self, labeler: str, name: str) -> None:
+    def _let_go(self, labeler: str, name: str) -> None:
         """`labeler` released (or lost) `name` elsewhere: not theirs, and not again at once."""
         with self._lock:
             self._mine.get(labeler, {}).pop(name, None)
             self._skipped.setdefault(labeler, set()).add(name)
 
-    def mine(self, labeler: str) -> set[str]:
-        """The names this process claimed for `labeler`."""
+    def _live_count(self, labeler: str) -> int:
+        now = time.time()
         with self._lock:
-            return set(self._mine.get(labeler, {}))
+            return sum(c.live(now) for c in self._mine.get(labeler, {}).values())
 
-    def saved_here(self, name: str) -> bool:
-        return name in self.cursor.done.names
-
-    def known_claims(self) -> dict[str, tuple[float, str]]:
-        """name -> (expiry, holder) of every claim this process made or knows another made."""
+    def _check_cap(self, labeler: str) -> None:
+        """Raise TooManyClaims if `labeler` holds MAX_LIVE live claims, checked in the store."""
+        if self._live_count(labeler) < MAX_LIVE:
+            return
+        # Some may be gone through another process (saved, released): look before refusing.
         with self._lock:
-            return {**self._held, **{n: (c.expires, who) for who, claims in self._mine.items()
-                                     for n, c in claims.items()}}
+            claims = list(self._mine.get(labeler, {}).values())
+        for c in claims:
+            stored = self.current(c.name)
+            if stored is None or stored.labeler != labeler or not stored.live():
+                self._let_go(labeler, c.name)
+            elif self.store.etag(annotation_key(c.name)) is not None:
+                self._mark_done(c.name)
+        if self._live_count(labeler) >= MAX_LIVE:
+            raise TooManyClaims(f"{labeler} holds {MAX_LIVE} crops already: save or skip one "
+                                "first")
 
     def _fill_later(self, labeler: str, exclude: Names, prefetch: Prefetch) -> None:
         """Claim a spare crop for `labeler` in the background unless one is held or coming."""
         now = time.time()
         with self._lock:
-            if self._spares.busy(labeler):
+            if labeler in self._filling:
                 return
             left = self.cursor.left()
             if left is not None and left < AHEAD_MIN_LEFT:
@@ -204,18 +223,22 @@ class ClaimQueue:
                 return
             if sum(c.live(now) for c in mine.values()) >= MAX_LIVE:
                 return
+            if self._ahead_pool is None or self._ahead_pid != os.getpid():
+                self._ahead_pool = ThreadPoolExecutor(16, thread_name_prefix="conedata-ahead")
+                self._ahead_pid = os.getpid()
+                self._filling = {}
             taken = frozenset(exclude) | {c.image for c in mine.values()}
-        self._spares.submit(labeler, self._fill, labeler, taken, prefetch)
+            fut = self._ahead_pool.submit(self._fill, labeler, taken, prefetch)
+            self._filling[labeler] = fut
 
     def _fill(self, labeler: str, exclude: frozenset[str], prefetch: Prefetch) -> None:
-        # A spare leaves room for one more claim within the cap: the labeler's next request may
-        # land in another process, which has no spare to hand them.
         try:
-            spare = self._claim_new(labeler, exclude, prefetch)
-            if spare is not None and len(self._cap.live(labeler, MAX_LIVE - 1)) > MAX_LIVE - 1:
-                self.release(spare.name, spare)  # another process claimed for them meanwhile
+            self._claim_new(labeler, exclude, prefetch)
         except Exception as e:  # a spare is only a head start; next() claims one itself
             log.warning("could not claim ahead for %s: %s", labeler, e)
+        finally:
+            with self._lock:
+                self._filling.pop(labeler, None)
 
     def _claim_new(self, labeler: str, exclude: Names, prefetch: Prefetch) -> Claim | None:
         while True:
@@ -253,9 +276,11 @@ class ClaimQueue:
             etag = store.put(claim_key(name), claim.to_json(), if_none_match=True,
                              durable=False)
         except PreconditionFailed:
-            old = read_claim(store, name)
-            if old is None:
+            try:
+                data, old_etag = store.get(claim_key(name))
+            except NotFound:
                 return None  # released a moment ago; the next lap may get it
+            old = Claim.parse(name, data, old_etag)
             if old.live(now):
                 # Not even its own labeler takes over a live claim: it may be a spare that
                 # another process keeps for them and would hand them too, one crop twice.
@@ -263,7 +288,7 @@ class ClaimQueue:
                     self._held[name] = (old.expires, old.labeler)
                 return None
             try:
-                etag = store.put(claim_key(name), claim.to_json(), if_match=old.etag,
+                etag = store.put(claim_key(name), claim.to_json(), if_match=old_etag,
                                  durable=False)
             except PreconditionFailed:
                 return None  # someone else took it over first
@@ -310,7 +335,11 @@ class ClaimQueue:
 
     def current(self, name: str) -> Claim | None:
         """The claim stored for `name` (live or not), None if there is none."""
-        return read_claim(self.store, name)
+        try:
+            data, etag = self.store.get(claim_key(name))
+        except NotFound:
+            return None
+        return Claim.parse(name, data, etag)
 
     def renew(self, name: str, labeler: str) -> Claim | None:
         """Extend the labeler's own claim (or claim it if free); None if someone else holds it."""
@@ -381,7 +410,7 @@ class ClaimQueue:
         with self._lock:
             holders = [who for who, claims in self._mine.items() if name in claims]
         for who in holders:
-            self.let_go(who, name)
+            self._let_go(who, name)
         self.offer(name)
 
     def saved(self, name: str, claim: Claim | None = None) -> None:
