@@ -16,36 +16,26 @@ from collections.abc import Iterator
 import pytest
 
 from conedata.storage import PreconditionFailed, S3Store, s3_client
-from s3servers import free_port
+from relay import TcpRelay
 
 
-class DroppingProxy:
+class DroppingProxy(TcpRelay):
     """Forwards every connection to `upstream`; drops the answer to the next PUT when armed."""
 
     def __init__(self, upstream: str) -> None:
-        host, port = upstream.removeprefix("http://").split(":")
-        self.upstream = (host, int(port))
-        self.port = free_port()
+        super().__init__(upstream)
         self.armed = 0  # answers to PUTs still to drop
         self.dropped = 0
-        self.lock = threading.Lock()
-        self.server = socket.create_server(("127.0.0.1", self.port))
-        threading.Thread(target=self._accept, daemon=True).start()
 
     @property
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
-    def _accept(self) -> None:
-        while True:
-            try:
-                client, _ = self.server.accept()
-            except OSError:
-                return
-            upstream = socket.create_connection(self.upstream)
-            state = {"method": b""}
-            threading.Thread(target=self._up, args=(client, upstream, state), daemon=True).start()
-            threading.Thread(target=self._down, args=(upstream, client, state), daemon=True).start()
+    def _serve(self, client: socket.socket) -> None:
+        upstream = socket.create_connection(self.upstream)
+        state = {"method": b""}
+        threading.Thread(target=self._down, args=(upstream, client, state), daemon=True).start()
+        self._up(client, upstream, state)
 
     def _up(self, client: socket.socket, upstream: socket.socket, state: dict[str, bytes]) -> None:
         with contextlib.suppress(OSError):
@@ -76,9 +66,6 @@ class DroppingProxy:
             with contextlib.suppress(OSError):
                 s.shutdown(socket.SHUT_RDWR)
             s.close()
-
-    def stop(self) -> None:
-        self.server.close()
 
 
 @pytest.fixture(params=["moto", pytest.param("seaweed", marks=pytest.mark.s3real)])

@@ -23,35 +23,20 @@ from pathlib import Path
 import pytest
 
 from conedata.storage import NotFound, S3Store, StoreError, StoreUnavailable, s3_client
-from s3servers import free_port
+from relay import TcpRelay
 
 
-class Relay:
+class Relay(TcpRelay):
     """Forwards each connection to `upstream` (host, port), keeping every byte clients send;
     with `tls`, the relay's side of each connection is TLS."""
 
     def __init__(self, upstream: str, tls: ssl.SSLContext | None = None) -> None:
-        host, port = upstream.removeprefix("http://").split(":")
-        self.upstream = (host, int(port))
+        super().__init__(upstream)
         self.tls = tls
-        self.port = free_port()
         self.sent = bytearray()
-        self.connections = 0
-        self.lock = threading.Lock()
-        self.server = socket.create_server(("127.0.0.1", self.port))
-        threading.Thread(target=self._accept, daemon=True).start()
 
     def url(self, scheme: str = "http") -> str:
         return f"{scheme}://127.0.0.1:{self.port}"
-
-    def _accept(self) -> None:
-        while True:
-            try:
-                client, _ = self.server.accept()
-            except OSError:
-                return
-            self.connections += 1
-            threading.Thread(target=self._serve, args=(client,), daemon=True).start()
 
     def _serve(self, client: socket.socket) -> None:
         try:
@@ -81,9 +66,6 @@ class Relay:
             out = bytes(self.sent)
             self.sent.clear()
         return out
-
-    def stop(self) -> None:
-        self.server.close()
 
 
 @contextlib.contextmanager
