@@ -60,6 +60,7 @@ class Record:
     annotation: Annotation | None
     error: str | None = None
     warnings: list[dict[str, Any]] = field(default_factory=list)
+    listed: str | None = None  # the listing's version of the file when it was read
 
 
 @dataclass
@@ -161,6 +162,7 @@ class AnnotationIndex:
         self.snapshot_after = snapshot_after
         self.snapshot_interval = snapshot_interval
         self._lock = threading.Lock()
+        self._refreshing = threading.Lock()
         self._records: dict[str, Record] = {}
         self._seconds: dict[str, tuple[str, float]] = {}  # name -> (labeler, seconds)
         self._stamp = 0.0
@@ -172,7 +174,7 @@ class AnnotationIndex:
         self._written_at: float | None = None  # monotonic time of the last snapshot started
         self._writer: threading.Thread | None = None
 
-    def _read(self, name: str, etag: str | None) -> Record:
+    def _read(self, name: str, listed: str | None) -> Record:
         try:
             data, etag = self.store.get(f"{ANN_PREFIX}{name}.json")
         except NotFound:
@@ -180,8 +182,8 @@ class AnnotationIndex:
         try:
             ann = parse_annotation(data)
         except SchemaError as e:
-            return Record(name, etag, None, "; ".join(e.messages))
-        return Record(name, etag, ann, None, warnings_for(ann))
+            return Record(name, etag, None, "; ".join(e.messages), listed=listed)
+        return Record(name, etag, ann, None, warnings_for(ann), listed=listed)
 
     def _load_snapshot(self) -> Snapshot | None:
         """The shared snapshot, or None (missing, unreadable or untrusted: logged, never raised)."""
@@ -199,49 +201,65 @@ class AnnotationIndex:
             return None
 
     def refresh(self, *, force: bool = False) -> None:
-        with self._lock:
-            if not force and time.monotonic() - self._stamp < self.max_age:
-                return
-            listed = {e.key[len(ANN_PREFIX):-5]: e.etag for e in self.store.entries(ANN_PREFIX)
+        """List the store and read what changed, if the last refresh is older than `max_age`.
+
+        One refresh at a time (a caller that waited for another finds the index fresh). The store
+        is listed and read without holding the lock that saves (`update`) and readers take, and a
+        record saved in the meantime is not overwritten by what the listing saw before it.
+        """
+        with self._refreshing:
+            with self._lock:
+                if not force and time.monotonic() - self._stamp < self.max_age:
+                    return
+                seen = dict(self._records)
+            listed = {e.key[len(ANN_PREFIX):-5]: e for e in self.store.entries(ANN_PREFIX)
                       if e.key.endswith(".json")}
             batches = [k for k in self.store.list(STATS_PREFIX)
                        if k.endswith(".jsonl") and k not in self._batches]
             # Without ETags in the listing (a folder) a snapshot's record could only be checked
             # by reading the file, which is all a cold start costs there anyway.
-            self._etags_listed = all(t is not None for t in listed.values())
+            self._etags_listed = all(e.etag is not None for e in listed.values())
             snap = None
             if not self._loaded and self._etags_listed:
                 snap = self._load_snapshot()
             self._loaded = True
+            found: list[Record] = []
             todo = []
-            for n, t in listed.items():
-                have = self._records.get(n)
-                if have is not None and (t is None or have.etag == t):
+            for n, e in listed.items():
+                have, v = seen.get(n), e.version
+                # A save through this process left a record without the folder's stamp: read
+                # once more, which records it.
+                if have is not None and (v is None or v in (have.etag, have.listed)):
                     continue
-                rec = snap.record(n, t) if snap is not None else None
+                rec = snap.record(n, e.etag) if snap is not None else None
                 if rec is not None:
-                    self._records[n] = rec
+                    found.append(rec)
                 else:
-                    todo.append((n, t))
+                    todo.append((n, v))
+            timings: list[tuple[str, str, float]] = []
+            # Timings come merged, so only a snapshot whose batches all still exist is used.
+            snap_batches: set[str] = set()
             if snap is not None and snap.batches <= set(batches):
-                # Timings come merged, so only a snapshot whose batches all still exist is used.
-                for name, who, seconds in snap.seconds:
-                    self._seconds[name] = (who, seconds)
-                self._batches |= snap.batches
-                batches = [k for k in batches if k not in snap.batches]
+                snap_batches = snap.batches
+                timings += snap.seconds
+                batches = [k for k in batches if k not in snap_batches]
             with ThreadPoolExecutor(16) as pool:
-                for rec in pool.map(lambda nt: self._read(*nt), todo):
-                    self._records[rec.name] = rec
-                for key, rows in zip(batches, pool.map(
-                        lambda k: list(read_batch(self.store, k)), batches), strict=True):
-                    self._batches.add(key)
-                    for name, who, seconds in rows:
-                        self._seconds[name] = (who, seconds)
-            for gone in set(self._records) - set(listed):
-                del self._records[gone]
-            self._stamp = time.monotonic()
-            self._changes += len(todo) + len(batches)
-            self._maybe_snapshot()
+                found += pool.map(lambda nt: self._read(*nt), todo)
+                for rows in pool.map(lambda k: list(read_batch(self.store, k)), batches):
+                    timings += rows
+            with self._lock:
+                for rec in found:
+                    if self._records.get(rec.name) is seen.get(rec.name):
+                        self._records[rec.name] = rec
+                for gone in set(seen) - set(listed):
+                    if self._records.get(gone) is seen[gone]:
+                        del self._records[gone]
+                for name, who, seconds in timings:
+                    self._seconds[name] = (who, seconds)
+                self._batches |= snap_batches | set(batches)
+                self._stamp = time.monotonic()
+                self._changes += len(todo) + len(batches)
+                self._maybe_snapshot()
 
     def _maybe_snapshot(self) -> None:
         """Start writing a snapshot in the background if enough changed (lock held)."""

@@ -11,21 +11,27 @@ found here and claimed like any crop (an exclusive claim file: two labelers neve
 
 A save of a handed-out crop is a first save (`If-None-Match: *`) to the label page, which does not
 know what kind of crop it had; `route` sends it to the right place, in whichever process it lands.
+
+Finding these crops means listing the store (the annotation index, `gold/`). A request never waits
+for that once a process has a first answer: a stale answer is refreshed in the background and the
+request uses the last one, so a crop returned through another process reaches its labeler one
+scan later.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 from conedata import gold, layout, overlap
 from conedata.layout import annotation_key, image_key
 from conedata.saving import Precondition, Saved
 from conedata.schema import Annotation, SchemaError, parse_annotation
-from conedata.storage import NotFound, Store
+from conedata.storage import NotFound, Store, StoreError
 
 from .claims import Claim, ClaimQueue
 from .index import AnnotationIndex, Record
@@ -36,6 +42,8 @@ SCAN_SECONDS = 2.0
 GOLD_SCAN_SECONDS = 30.0
 DEFAULT_RETURN_GRACE = 3600.0
 DEFAULT_GOLD_RATE = 0.05
+log = logging.getLogger("conedata.app")
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -44,6 +52,55 @@ class Task:
 
     claim: Claim
     extra: dict[str, Any]
+
+
+class Refreshed(Generic[T]):
+    """A value recomputed every `seconds`: by the first caller, then in one background thread
+    at a time while callers get the last value."""
+
+    def __init__(self, compute: Callable[[], T], seconds: float, name: str) -> None:
+        self.compute = compute
+        self.seconds = seconds
+        self.name = name
+        self._lock = threading.Lock()
+        self._value: T | None = None
+        self._at = 0.0
+        self._running = False
+
+    def get(self) -> T:
+        with self._lock:
+            value = self._value
+            if value is not None:
+                if not self._running and time.monotonic() - self._at >= self.seconds:
+                    self._running = True
+                    threading.Thread(target=self._refresh, name=f"conedata-{self.name}",
+                                     daemon=True).start()
+                return value
+        value = self.compute()  # nothing to answer from yet
+        with self._lock:
+            if self._value is None:
+                self._value, self._at = value, time.monotonic()
+            return self._value
+
+    def change(self, edit: Callable[[T], T]) -> None:
+        """Apply a change made in this process to the value held (no-op before the first)."""
+        with self._lock:
+            if self._value is not None:
+                self._value = edit(self._value)
+
+    def _refresh(self) -> None:
+        try:
+            value = self.compute()
+        except StoreError as e:  # the last value stays; the next request tries again
+            log.warning("could not refresh the %s: %s", self.name, e)
+            with self._lock:
+                self._running = False
+            return
+        with self._lock:
+            self._value, self._at, self._running = value, time.monotonic(), False
+
+
+Scan = tuple[list[Record], list[Record]]
 
 
 class Tasks:
@@ -59,20 +116,19 @@ class Tasks:
         self.overlap = overlap
         self.gold_every = round(1 / gold_rate) if gold_rate > 0 else 0
         self._lock = threading.Lock()
-        self._returned: list[Record] = []
-        self._overlap: list[Record] = []
-        self._scanned = 0.0
-        self._gold: set[str] = set()
-        self._gold_scanned = -GOLD_SCAN_SECONDS
+        self._scans = Refreshed(self._scan_now, SCAN_SECONDS, "task-scan")
+        self._gold = Refreshed(lambda: set(gold.gold_names(self.store)), GOLD_SCAN_SECONDS,
+                               "gold-list")
         self._seconds: set[str] = set()  # overlap crops known to have their second labeling
         self._handed: dict[str, int] = {}
 
     # --- what the index and the store say -----------------------------------------------------
 
-    def _scan(self) -> tuple[list[Record], list[Record]]:
-        with self._lock:
-            if time.monotonic() - self._scanned < SCAN_SECONDS:
-                return self._returned, self._overlap
+    def _scan(self) -> Scan:
+        """(returned crops, overlap crops waiting for their second labeling), as last scanned."""
+        return self._scans.get()
+
+    def _scan_now(self) -> Scan:
         returned, twice = [], []
         for r in self.index.records():
             a = r.annotation
@@ -83,23 +139,14 @@ class Tasks:
             elif (self.overlap > 0 and a.status == "labeled" and r.name not in self._seconds
                   and overlap.in_overlap(r.name, self.overlap)):
                 twice.append(r)
-        with self._lock:
-            self._returned, self._overlap, self._scanned = returned, twice, time.monotonic()
         return returned, twice
 
     def gold_names(self) -> set[str]:
-        with self._lock:
-            if time.monotonic() - self._gold_scanned < GOLD_SCAN_SECONDS:
-                return self._gold
-        names = set(gold.gold_names(self.store))
-        with self._lock:
-            self._gold, self._gold_scanned = names, time.monotonic()
-        return names
+        return self._gold.get()
 
     def forget(self, name: str) -> None:
         """`name` was saved: do not offer it as returned until the next scan says so."""
-        with self._lock:
-            self._returned = [r for r in self._returned if r.name != name]
+        self._scans.change(lambda scan: ([r for r in scan[0] if r.name != name], scan[1]))
 
     def _current(self, name: str) -> tuple[Annotation | None, str | None]:
         try:

@@ -394,3 +394,48 @@ def test_validate_build_and_copy_ignore_the_snapshot(tmp_path: Path) -> None:
     dst = LocalStore(tmp_path / "copy")
     copy(store, dst)
     assert list(dst.list("index/")) == [] and list(dst.list("annotations/"))
+
+
+# --- a refresh and the saves made meanwhile ----------------------------------------------------
+
+class Gated(Counting):
+    """A store whose annotation listing waits for `gate` once `listing` is set."""
+
+    def __init__(self, inner: Store) -> None:
+        super().__init__(inner)
+        self.listing = threading.Event()
+        self.gate = threading.Event()
+        self.gate.set()
+
+    def entries(self, prefix: str) -> Any:
+        self.listing.set()
+        assert self.gate.wait(30)
+        return self.inner.entries(prefix)
+
+
+@pytest.mark.parametrize("kind", ["local_store", "seaweed_store"])
+def test_a_save_neither_waits_for_a_refresh_nor_is_undone_by_it(
+        kind: str, request: pytest.FixtureRequest) -> None:
+    store: Store = request.getfixturevalue(kind)
+    names = seed(store, 8)
+    gated = Gated(store)
+    index = AnnotationIndex(gated)
+    index.refresh()
+    gated.gate.clear()
+    gated.listing.clear()
+    refreshing = threading.Thread(target=index.refresh, kwargs={"force": True})
+    refreshing.start()
+    assert gated.listing.wait(10)
+    # A save through this process while the store is being listed (the file is not in the
+    # listing the refresh gets, as on a store a moment behind).
+    crop = next(iter(synth.generate(1, seed=5)))
+    ann = Annotation.model_validate(annotation(crop, image="cone_img/new.png", labeler="al"))
+    saving = threading.Thread(target=index.update, args=("new.png", ann, "etag-new", 3.0, []))
+    saving.start()
+    saving.join(5)
+    assert not saving.is_alive(), "a save waited for the store's listing"
+    gated.gate.set()
+    refreshing.join(30)
+    recs = {r.name: r for r in index.records()}
+    assert recs["new.png"].etag == "etag-new"
+    assert set(recs) == {*names, "new.png"}

@@ -4,18 +4,22 @@ way back to its labeler, and a reviewer's edit that keeps the labeler's name."""
 from __future__ import annotations
 
 import json
+import logging
+import threading
+import time
 from pathlib import Path
 from typing import Any
 
 import pytest
 from pipeline_data import annotation, good_store, put_crop
 
-from app import create_app
+from app import create_app, tasks
 from app.auth import add_user
+from app.tasks import Refreshed
 from conedata import history, synth
 from conedata.layout import annotation_key, image_key
 from conedata.schema import REVIEW_NOTE_MAX, parse_annotation
-from conedata.storage import LocalStore, Store
+from conedata.storage import LocalStore, Store, StoreUnavailable
 
 SECRET = "test-secret-key-0123456789abcdef"
 
@@ -186,6 +190,71 @@ def test_after_the_grace_anyone_may_fix_a_returned_crop(review_store, labelled, 
     crop = labelled[0]
     rita.review(image(crop), {"state": "returned", "note": "redo"}, rita.get(image(crop)).headers["ETag"])
     assert lena.next().json["image"] == image(crop)
+
+
+def test_a_crop_returned_through_another_process_reaches_its_labeler_a_scan_later(
+        review_store, labelled, tmp_path, monkeypatch) -> None:
+    monkeypatch.setattr(tasks, "SCAN_SECONDS", 0.0)
+    users = tmp_path / "u.json"
+    for name, role in (("lara", "labeler"), ("rita", "reviewer")):
+        add_user(users, name, f"{name}-password", role)
+    config = {"TESTING": True, "STORE": review_store, "USERS_FILE": str(users),
+              "SECRET_KEY": SECRET}
+    here, there = create_app(config), create_app(config)
+    here.extensions["index"].max_age = 0.0
+    lara, rita = User(here, "lara"), User(there, "rita")
+    first = lara.next()  # this process has scanned: nothing returned yet
+    assert first.status_code == 200 and first.json["image"] == image(labelled[4])
+    crop = labelled[1]
+    r = rita.review(image(crop), {"state": "returned", "note": "stripe"},
+                    rita.get(image(crop)).headers["ETag"])
+    assert r.status_code == 200
+    deadline = time.monotonic() + 20
+    while (got := lara.next([image(labelled[4])])).status_code == 204:
+        assert time.monotonic() < deadline, "the returned crop never reached its labeler"
+        time.sleep(0.05)
+    assert got.json["image"] == image(crop) and got.json["returned"]["note"] == "stripe"
+
+
+def test_a_stale_value_is_answered_at_once_and_refreshed_once(caplog) -> None:
+    calls: list[int] = []
+    gate = threading.Event()
+    fail = False
+
+    def compute() -> int:
+        calls.append(1)
+        if len(calls) > 1:
+            assert gate.wait(10)
+        if fail:
+            raise StoreUnavailable("store down")
+        return len(calls)
+
+    value = Refreshed(compute, 0.0, "test value")
+    assert value.get() == 1  # the first caller computes it
+    started = time.monotonic()
+    assert [value.get() for _ in range(20)] == [1] * 20  # stale: answered from the last value
+    assert time.monotonic() - started < 1
+    deadline = time.monotonic() + 10
+    while len(calls) < 2:
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    time.sleep(0.1)
+    assert len(calls) == 2  # one background refresh, however many callers found it stale
+    value.change(lambda v: v + 100)  # a change made in this process shows at once
+    assert value.get() == 101
+    gate.set()
+    while value.get() in (1, 101):
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    fail = True
+    with caplog.at_level(logging.WARNING, logger="conedata.app"):
+        while "could not refresh the test value: store down" not in caplog.text:
+            value.get()
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+    kept = value.get()
+    time.sleep(0.05)
+    assert value.get() == kept >= 2  # the last good value stays while the store is down
 
 
 def test_a_reviewers_edit_keeps_the_labelers_name(app, labelled, review_store) -> None:

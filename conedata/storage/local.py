@@ -101,7 +101,8 @@ class LocalStore:
     def entries(self, prefix: str = "") -> Iterator[Entry]:
         root = self.url + "/"
         for key in self._walk(check_prefix(prefix), None):
-            yield Entry(key, os.stat(root + key).st_size)
+            st = os.stat(root + key)
+            yield Entry(key, st.st_size, stamp=f"{st.st_ino}:{st.st_mtime_ns}:{st.st_size}")
 
     def _walk(self, prefix: str, start_after: str | None) -> Iterator[str]:
         """The keys under `prefix` (after `start_after`), walking only the folders the prefix

@@ -61,6 +61,14 @@ class Entry:
     key: str
     size: int
     etag: str | None = None
+    # Where there is no ETag (a folder): the file's inode, modification time and size, which
+    # change when a save replaces it.
+    stamp: str | None = None
+
+    @property
+    def version(self) -> str | None:
+        """What changes when the object does, as the listing tells it (None: it cannot)."""
+        return self.etag or self.stamp
 
 
 @runtime_checkable
