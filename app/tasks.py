@@ -12,38 +12,43 @@ found here and claimed like any crop (an exclusive claim file: two labelers neve
 A save of a handed-out crop is a first save (`If-None-Match: *`) to the label page, which does not
 know what kind of crop it had; `route` sends it to the right place, in whichever process it lands.
 
-Finding these crops means listing the store (the annotation index, `gold/`). A request never waits
-for that once a process has a first answer: a stale answer is refreshed in the background and the
-request uses the last one, so a crop returned through another process reaches its labeler one
-scan later.
+Finding these crops means listing the store: `returned/` (conedata.returns, a marker per
+returned crop, so the cost is that of the returned crops, not of every annotation), `gold/`, and
+for overlap the annotation index. A request never waits for a listing once its process has a first
+answer: a stale answer is refreshed in the background and the request uses the last one, so a crop
+returned through another process reaches its labeler a scan later.
 """
 
 from __future__ import annotations
 
-import logging
 import threading
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from typing import Any, Generic, TypeVar
+from typing import Any
 
-from conedata import gold, layout, overlap
+from conedata import gold, layout, overlap, returns
 from conedata.layout import annotation_key, image_key
+from conedata.pool import bounded_map
+from conedata.returns import Returned
 from conedata.saving import Precondition, Saved
 from conedata.schema import Annotation, SchemaError, parse_annotation
-from conedata.storage import NotFound, Store, StoreError
+from conedata.storage import NotFound, Store
 
 from .claims import Claim, ClaimQueue
 from .index import AnnotationIndex, Record
+from .refreshed import Refreshed
 
-# How often a process looks through its index (which lists the store at most every few seconds)
-# and lists the gold crops.
+# How often a process lists the returned crops, the overlap crops (from its annotation index,
+# which lists every annotation) and the gold crops.
 SCAN_SECONDS = 2.0
+OVERLAP_SCAN_SECONDS = 30.0
 GOLD_SCAN_SECONDS = 30.0
 DEFAULT_RETURN_GRACE = 3600.0
 DEFAULT_GOLD_RATE = 0.05
-log = logging.getLogger("conedata.app")
-T = TypeVar("T")
+# A marker whose annotation is not returned is deleted only once it is this old: a younger one may
+# belong to a review whose annotation write is still on its way.
+STALE_MARKER_SECONDS = 300.0
 
 
 @dataclass(frozen=True)
@@ -52,55 +57,6 @@ class Task:
 
     claim: Claim
     extra: dict[str, Any]
-
-
-class Refreshed(Generic[T]):
-    """A value recomputed every `seconds`: by the first caller, then in one background thread
-    at a time while callers get the last value."""
-
-    def __init__(self, compute: Callable[[], T], seconds: float, name: str) -> None:
-        self.compute = compute
-        self.seconds = seconds
-        self.name = name
-        self._lock = threading.Lock()
-        self._value: T | None = None
-        self._at = 0.0
-        self._running = False
-
-    def get(self) -> T:
-        with self._lock:
-            value = self._value
-            if value is not None:
-                if not self._running and time.monotonic() - self._at >= self.seconds:
-                    self._running = True
-                    threading.Thread(target=self._refresh, name=f"conedata-{self.name}",
-                                     daemon=True).start()
-                return value
-        value = self.compute()  # nothing to answer from yet
-        with self._lock:
-            if self._value is None:
-                self._value, self._at = value, time.monotonic()
-            return self._value
-
-    def change(self, edit: Callable[[T], T]) -> None:
-        """Apply a change made in this process to the value held (no-op before the first)."""
-        with self._lock:
-            if self._value is not None:
-                self._value = edit(self._value)
-
-    def _refresh(self) -> None:
-        try:
-            value = self.compute()
-        except StoreError as e:  # the last value stays; the next request tries again
-            log.warning("could not refresh the %s: %s", self.name, e)
-            with self._lock:
-                self._running = False
-            return
-        with self._lock:
-            self._value, self._at, self._running = value, time.monotonic(), False
-
-
-Scan = tuple[list[Record], list[Record]]
 
 
 class Tasks:
@@ -116,7 +72,10 @@ class Tasks:
         self.overlap = overlap
         self.gold_every = round(1 / gold_rate) if gold_rate > 0 else 0
         self._lock = threading.Lock()
-        self._scans = Refreshed(self._scan_now, SCAN_SECONDS, "task-scan")
+        self._returned = Refreshed(self._returned_now, SCAN_SECONDS, "returned crops")
+        self._markers: dict[str, tuple[str | None, Returned]] = {}  # name -> (listed version, it)
+        self._restored = False
+        self._overlap = Refreshed(self._overlap_now, OVERLAP_SCAN_SECONDS, "overlap crops")
         self._gold = Refreshed(lambda: set(gold.gold_names(self.store)), GOLD_SCAN_SECONDS,
                                "gold-list")
         self._seconds: set[str] = set()  # overlap crops known to have their second labeling
@@ -124,29 +83,37 @@ class Tasks:
 
     # --- what the index and the store say -----------------------------------------------------
 
-    def _scan(self) -> Scan:
-        """(returned crops, overlap crops waiting for their second labeling), as last scanned."""
-        return self._scans.get()
+    def _returned_now(self) -> list[Returned]:
+        names = returns.listed(self.store)
+        if not self._restored:
+            # A process's first look: mark returned crops that have no marker yet (returned by
+            # an older version, or edited by hand).
+            found = ((r.name, r.annotation) for r in self.index.records() if r.annotation)
+            if returns.restore(self.store, found, names):
+                names = returns.listed(self.store)
+            self._restored = True
+        known = self._markers
+        keep = {n: known[n] for n, v in names.items() if n in known and v and known[n][0] == v}
+        todo = [n for n in names if n not in keep]
+        for name, got in zip(todo, bounded_map(lambda n: returns.read(self.store, n), todo, 8),
+                             strict=True):
+            if got is not None:
+                keep[name] = (names[name], got)
+        self._markers = keep
+        return [r for _, r in sorted(keep.values(), key=lambda vr: vr[1].name)]
 
-    def _scan_now(self) -> Scan:
-        returned, twice = [], []
-        for r in self.index.records():
-            a = r.annotation
-            if a is None:
-                continue
-            if a.review is not None and a.review.state == "returned":
-                returned.append(r)
-            elif (self.overlap > 0 and a.status == "labeled" and r.name not in self._seconds
-                  and overlap.in_overlap(r.name, self.overlap)):
-                twice.append(r)
-        return returned, twice
+    def _overlap_now(self) -> list[Record]:
+        return [r for r in self.index.records()
+                if r.annotation is not None and r.annotation.status == "labeled"
+                and not returns.is_returned(r.annotation) and r.name not in self._seconds
+                and overlap.in_overlap(r.name, self.overlap)]
 
     def gold_names(self) -> set[str]:
         return self._gold.get()
 
     def forget(self, name: str) -> None:
         """`name` was saved: do not offer it as returned until the next scan says so."""
-        self._scans.change(lambda scan: ([r for r in scan[0] if r.name != name], scan[1]))
+        self._returned.change(lambda rs: [r for r in rs if r.name != name])
 
     def _current(self, name: str) -> tuple[Annotation | None, str | None]:
         try:
@@ -176,19 +143,19 @@ class Tasks:
     def returned(self, labeler: str, skip: set[str]) -> Task | None:
         """Claim a returned crop for `labeler`: one of theirs, else one that waited too long."""
         now = time.time()
-        records = self._scan()[0]
-        mine = [r for r in records if r.annotation and r.annotation.labeler == labeler]
-        others = [r for r in records if r.annotation and r.annotation.labeler != labeler
-                  and r.annotation.review and now - r.annotation.review.at.timestamp()
-                  > self.return_grace]
-        for rec in mine + others:
-            if image_key(rec.name) in skip or (claim := self._claim(rec.name, labeler)) is None:
+        marked = self._returned.get()
+        mine = [r for r in marked if r.labeler == labeler]
+        others = [r for r in marked if r.labeler != labeler and now - r.at > self.return_grace]
+        for r in mine + others:
+            if image_key(r.name) in skip or (claim := self._claim(r.name, labeler)) is None:
                 continue
-            # The index may be a few seconds behind another process: the file says for sure.
-            ann, etag = self._current(rec.name)
+            # The marker is a hint, and the scan a few seconds old: the annotation says for sure.
+            ann, etag = self._current(r.name)
             if ann is None or ann.review is None or ann.review.state != "returned":
-                self.forget(rec.name)
-                self.queue.release(rec.name, claim)
+                self.forget(r.name)
+                self.queue.release(r.name, claim)
+                if now - r.at > STALE_MARKER_SECONDS:
+                    returns.unmark(self.store, r.name, r.etag)
                 continue
             return Task(claim, {"etag": etag, "annotation": ann.model_dump(mode="json"),
                                 "returned": ann.review.model_dump(mode="json")})
@@ -206,7 +173,7 @@ class Tasks:
         return None
 
     def _overlap_task(self, labeler: str, skip: set[str]) -> Task | None:
-        for rec in self._scan()[1]:
+        for rec in self._overlap.get():
             a = rec.annotation
             if image_key(rec.name) in skip or a is None or a.labeler == labeler:
                 continue

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any, Literal
 
-from . import agreement, geometry, history, layout
+from . import agreement, geometry, history, layout, returns
 from .pool import bounded_map
 from .saving import iso
 from .schema import REJECT_REASONS, Annotation, SchemaError, parse_annotation
@@ -257,7 +257,8 @@ def act(store: Store, items: list[Item], action: Action, *, reason: str | None =
         new = _changed(item, action, reason, note or f"{BY}: {'; '.join(item.why) or 'selected'}")
         history.keep(store, item.name, data)
         try:
-            store.put(key, new.to_json(), if_match=etag)
+            returns.write(store, item.name, item.annotation, new,
+                          lambda: store.put(key, new.to_json(), if_match=etag))
         except PreconditionFailed:
             return "skipped: saved while cleaning"
         except StoreError as e:

@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from datetime import UTC, datetime
 
+from conedata import returns
 from conedata.bounded_json import load_json
 from conedata.layout import annotation_key, crop_name, history_prefix
 from conedata.schema import SchemaError, parse_annotation
@@ -136,5 +137,10 @@ def restore(store: Store, image: str, revision: int | None = None) -> Restored:
     new_revision = max(_revision(current) if current else 0, max(v.revision for v in kept)) + 1
     replaced = keep(store, name, current) if current is not None else None
     restored = ann.model_copy(update={"revision": new_revision})
-    store.put(annotation_key(name), restored.to_json(), if_match=etag, if_none_match=etag is None)
+    try:
+        before = parse_annotation(current) if current is not None else None
+    except SchemaError:
+        before = None
+    returns.write(store, name, before, restored, lambda: store.put(
+        annotation_key(name), restored.to_json(), if_match=etag, if_none_match=etag is None))
     return Restored(name, pick.revision, new_revision, replaced)

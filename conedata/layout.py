@@ -7,6 +7,7 @@ after the crop's file name (`<name>`, e.g. `synth_00001_0.jpg`):
     annotations/<name>.json      its label (conedata.schema.Annotation)
     crops/<name>.json            what `conedata crop` knew of it (conedata.schema.CropInfo)
     claims/<name>.json           which labeler holds it now (app state; not copied)
+    returned/<name>.json         a crop a reviewer returned, to hand back first (app state)
     stats/<stem>.jsonl           time spent per crop, written in batches by the app
     index/annotations.jsonl.gz   the app's shared review snapshot (app state; not copied)
     predictions/<name>.json      a model's points for the crop
@@ -33,11 +34,13 @@ HISTORY = "history/"
 SECOND = "second/"
 GOLD = "gold/"
 GOLD_ANSWERS = "gold-answers/"
+RETURNED = "returned/"
 
 PREFIXES: tuple[str, ...] = (IMAGES, ANNOTATIONS, CROPS, CLAIMS, STATS, INDEX, PREDICTIONS,
-                             HISTORY, SECOND, GOLD, GOLD_ANSWERS)
-# What a running app keeps for itself: meaningless in another store, so `copy` leaves it out.
-APP_STATE: tuple[str, ...] = (CLAIMS, INDEX)
+                             HISTORY, SECOND, GOLD, GOLD_ANSWERS, RETURNED)
+# What a running app keeps for itself, meaningless in another store or rebuilt there from the
+# annotations, so `copy` leaves it out.
+APP_STATE: tuple[str, ...] = (CLAIMS, INDEX, RETURNED)
 # A store is a conedata store when it holds at least one of these.
 DATA_PREFIXES: tuple[str, ...] = (IMAGES, ANNOTATIONS)
 
@@ -71,6 +74,7 @@ claim_key = _json_key(CLAIMS, "who holds the crop now")
 prediction_key = _json_key(PREDICTIONS, "a model's points for the crop")
 second_key = _json_key(SECOND, "a second labeling of the crop")
 gold_key = _json_key(GOLD, "the reference labeling of the crop")
+returned_key = _json_key(RETURNED, "a reviewer returned the crop: hand it back first")
 
 
 def gold_answer_key(image_name: str, labeler: str) -> str:

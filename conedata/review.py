@@ -12,7 +12,7 @@ from collections.abc import Mapping
 from datetime import UTC, datetime
 from typing import Any
 
-from . import history, metrics
+from . import history, metrics, returns
 from .layout import annotation_key, image_key
 from .refusals import (
     BadReview,
@@ -112,7 +112,8 @@ def review_annotation(store: Store, name: str, body: Any, *, by: str, role: str,
     reviewed = parse_annotation(fields)
     history.keep(store, name, data)
     try:
-        new_etag = store.put(key, reviewed.to_json(), if_match=etag)
+        new_etag = returns.write(store, name, current, reviewed,
+                                 lambda: store.put(key, reviewed.to_json(), if_match=etag))
     except PreconditionFailed:
         raise Conflict(f"{image_key(name)} changed while saving the review") from None
     return Saved(reviewed, new_etag, False, current)

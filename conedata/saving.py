@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any, Protocol
 
-from . import history
+from . import history, returns
 from .layout import annotation_key, image_key
 from .refusals import ClaimedByOther, Conflict, NotYours, PreconditionRequired
 from .schema import Annotation, SchemaError, parse_annotation
@@ -127,8 +127,9 @@ def save_annotation(store: Store, name: str, body: Mapping[str, Any], *, labeler
     if not precondition.create:
         history.keep(store, name, cur_bytes)  # before the write that replaces it
     try:
-        etag = store.put(annotation_key(name), ann.to_json(),
-                         if_match=cur_etag, if_none_match=precondition.create)
+        etag = returns.write(store, name, previous, ann, lambda: store.put(
+            annotation_key(name), ann.to_json(), if_match=cur_etag,
+            if_none_match=precondition.create))
     except PreconditionFailed:
         if precondition.create:
             try:

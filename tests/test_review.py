@@ -15,7 +15,7 @@ from pipeline_data import annotation, good_store, put_crop
 
 from app import create_app, tasks
 from app.auth import add_user
-from app.tasks import Refreshed
+from app.refreshed import Refreshed
 from conedata import history, synth
 from conedata.layout import annotation_key, image_key
 from conedata.schema import REVIEW_NOTE_MAX, parse_annotation

@@ -1,0 +1,98 @@
+"""The crops a reviewer returned, one small marker each under `returned/`, so that the app finds
+them by listing that prefix rather than every annotation.
+
+The annotation's review is the truth and the marker only a hint. Every write of an annotation goes
+through `write`, which puts the marker before an annotation that is returned (a crash in between
+leaves a marker whose annotation says otherwise, which the app drops when it looks) and deletes it
+after a write that ends a return (a labeler's fix, a reviewer's acceptance).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import TypeVar
+
+from .layout import RETURNED, json_name, returned_key
+from .schema import Annotation
+from .storage import NotFound, PreconditionFailed, Store
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class Returned:
+    """A returned crop's marker: whose labeling it was, when (epoch seconds) it was returned,
+    and the marker's ETag."""
+
+    name: str
+    labeler: str | None
+    at: float
+    etag: str | None = None
+
+
+def is_returned(ann: Annotation | None) -> bool:
+    return ann is not None and ann.review is not None and ann.review.state == "returned"
+
+
+def mark(store: Store, name: str, ann: Annotation) -> None:
+    """Write the marker of `ann`, an annotation of crop `name` that a reviewer returned."""
+    at = ann.review.at.timestamp() if ann.review is not None else 0.0
+    store.put(returned_key(name), json.dumps({"labeler": ann.labeler, "at": at}).encode())
+
+
+def unmark(store: Store, name: str, etag: str | None = None) -> None:
+    """Delete the marker of crop `name` (only the version `etag`, if given)."""
+    with contextlib.suppress(NotFound, PreconditionFailed):
+        store.delete(returned_key(name), if_match=etag)
+
+
+def write(store: Store, name: str, before: Annotation | None, after: Annotation,
+          put: Callable[[], T]) -> T:
+    """Run `put`, the write of `after` over `before`, with the marker kept in step."""
+    if is_returned(after):
+        mark(store, name, after)
+    result = put()
+    if is_returned(before) and not is_returned(after):
+        unmark(store, name)
+    return result
+
+
+def listed(store: Store) -> dict[str, str | None]:
+    """The returned crops' names, each with its marker's version (None where unknown)."""
+    out: dict[str, str | None] = {}
+    for e in store.entries(RETURNED):
+        name = json_name(RETURNED, e.key)
+        if name is not None:
+            out[name] = e.version
+    return out
+
+
+def read(store: Store, name: str) -> Returned | None:
+    """The marker of crop `name`; None if it is gone. One that cannot be read names nobody (the
+    annotation, read before the crop is handed out, says whose it is)."""
+    try:
+        data, etag = store.get(returned_key(name))
+    except NotFound:
+        return None
+    try:
+        fields = json.loads(data)
+        labeler, at = fields.get("labeler"), float(fields.get("at", 0.0))
+    except (ValueError, TypeError, AttributeError):
+        return Returned(name, None, 0.0, etag)
+    return Returned(name, labeler if isinstance(labeler, str) else None, at, etag)
+
+
+def restore(store: Store, annotations: Iterable[tuple[str, Annotation]],
+            have: Iterable[str]) -> int:
+    """Mark the returned annotations that have no marker (written before markers, or by hand);
+    how many were marked."""
+    known = set(have)
+    count = 0
+    for name, ann in annotations:
+        if name not in known and is_returned(ann):
+            mark(store, name, ann)
+            count += 1
+    return count
