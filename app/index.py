@@ -60,7 +60,8 @@ class Record:
     annotation: Annotation | None
     error: str | None = None
     warnings: list[dict[str, Any]] = field(default_factory=list)
-    listed: str | None = None  # the listing's version of the file when it was read
+    # The listing's version of the file when it was read: bookkeeping, not part of the record.
+    listed: str | None = field(default=None, compare=False)
 
 
 @dataclass

@@ -140,17 +140,16 @@ def served(kind: str, crops: int, workers: int = 2, threads: int | None = None,
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def over_stores(args: argparse.Namespace, bench: Callable[[Served, argparse.Namespace], bool]
-                ) -> int:
+def over_stores(args: argparse.Namespace, bench: Callable[[Served, argparse.Namespace], bool],
+                *, workers: int = 2, threads: int | None = None, tree: str | None = None) -> int:
     """Run `bench` on each of `--stores`, freshly seeded and served (all of them, even after a
-    failure); the exit code."""
+    failure) by `workers` x `threads` of this checkout's code or `tree`'s; the exit code."""
     from s3servers import CREDENTIALS
 
     os.environ.update(CREDENTIALS)
 
     def on(kind: str) -> bool:
-        with served(kind, args.crops, getattr(args, "workers", 2), getattr(args, "threads", None),
-                    getattr(args, "tree", None)) as srv:
+        with served(kind, args.crops, workers, threads, tree) as srv:
             return bench(srv, args)
 
     ok = all([on(kind) for kind in args.stores.split(",")])

@@ -129,7 +129,8 @@ def main() -> int:
                    help="seconds a labeler looks at a crop in the paced run (0: stress only)")
     p.add_argument("--tree", default=None,
                    help="serve the code of this checkout (an A/B against an older commit)")
-    return over_stores(p.parse_args(), bench)
+    args = p.parse_args()
+    return over_stores(args, bench, workers=args.workers, threads=args.threads, tree=args.tree)
 
 
 if __name__ == "__main__":

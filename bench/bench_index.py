@@ -3,7 +3,9 @@ the shared snapshot (`index/annotations.jsonl.gz`).
 
 Seeds N annotations (and N/100 stats batches), then times a fresh AnnotationIndex's first refresh:
 reading every file, then from the snapshot, then from a snapshot 1% stale. Prints seconds, GETs,
-the ratio and the snapshot's size; checks that all three answer the same records.
+the ratio and the snapshot's size; checks that all three answer the same records. Then times a
+warm refresh that finds nothing changed: the listing of every annotation, which is why the app's
+labeling requests list `returned/` instead (conedata.returns).
 
     python bench/bench_index.py [--count 20000]
 """
@@ -134,6 +136,9 @@ def main() -> int:
         stale_s, stale_gets, recs3, _ = cold(store)
         writer.refresh(force=True)  # the long-running process reads the changed files: the truth
         ref3 = writer.records()
+        cpu, t = time.process_time(), time.perf_counter()
+        writer.refresh(force=True)
+        warm_s, warm_cpu = time.perf_counter() - t, time.process_time() - cpu
 
     same = recs == recs2 and prog == prog2 and recs3 == ref3
     print(f"[index] cold refresh, no snapshot:   {none_s:6.2f} s  {none_gets:6d} GETs")
@@ -141,6 +146,8 @@ def main() -> int:
           f"({none_s / snap_s:.1f}x faster)")
     print(f"[index] cold refresh, 1% stale:      {stale_s:6.2f} s  {stale_gets:6d} GETs  "
           f"({none_s / stale_s:.1f}x faster)")
+    print(f"[index] warm refresh, no change:     {warm_s:6.2f} s  {warm_cpu:6.2f} s CPU in this "
+          f"process (every annotation listed)")
     print(f"[index] same records and progress: {'yes' if same else 'NO'}")
     return 0 if same else 1
 
