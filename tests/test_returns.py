@@ -13,18 +13,16 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from api_users import User, team_app
 from pipeline_data import put_crop
 
-from app import create_app, tasks
-from app.auth import add_user
+from app import tasks
 from conedata import clean, history, returns, synth
 from conedata.layout import ANNOTATIONS, RETURNED, annotation_key, image_key, returned_key
 from conedata.review import review_annotation
 from conedata.saving import Precondition, save_annotation
 from conedata.schema import parse_annotation
 from conedata.storage import Store
-
-SECRET = "test-secret-key-0123456789abcdef"
 
 
 @pytest.fixture(params=["local_store", "moto_store"])
@@ -129,34 +127,12 @@ class Counting:
         return self.inner.list(prefix, **kw)
 
 
-class User:
-    def __init__(self, app: Any, name: str) -> None:
-        self.c = app.test_client()
-        token = self.c.get("/api/session").json["csrf_token"]
-        r = self.c.post("/api/session", json={"labeler": name, "password": f"{name}-password"},
-                        headers={"X-CSRF-Token": token})
-        assert r.status_code == 200, r.json
-        self.token = r.json["csrf_token"]
-
-    def next(self, exclude: list[str] | None = None) -> Any:
-        return self.c.post("/api/next", json={"exclude": exclude or []},
-                           headers={"X-CSRF-Token": self.token})
-
-
-def app_on(store: Any, tmp_path: Path, **config: Any) -> Any:
-    users = tmp_path / "users.json"
-    for name, role in (("lara", "labeler"), ("lena", "labeler"), ("rita", "reviewer")):
-        add_user(users, name, f"{name}-password", role)
-    return create_app({"TESTING": True, "STORE": store, "USERS_FILE": str(users),
-                       "SECRET_KEY": SECRET, **config})
-
-
 def test_labelers_requests_list_returned_not_every_annotation(
         store: Store, crops: list[synth.SynthCrop], tmp_path: Path,
         monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(tasks, "SCAN_SECONDS", 0.0)
     counting = Counting(store)
-    lara = User(app_on(counting, tmp_path), "lara")
+    lara = User(team_app(counting, tmp_path), "lara")
     first = lara.next()
     assert first.status_code == 200 and first.json["image"] == image_key(crops[2].name)
     at_first = counting.listings[ANNOTATIONS]  # the first look, which restores missing markers
@@ -179,7 +155,7 @@ def test_a_return_without_a_marker_is_restored_by_the_first_look(
                           "at": datetime.now(UTC).isoformat(), "note": "redo"}, revision=2)
     store.put(annotation_key(name), parse_annotation(fields).to_json())
     assert marked(store) == set()
-    got = User(app_on(store, tmp_path), "lara").next()
+    got = User(team_app(store, tmp_path), "lara").next()
     assert got.status_code == 200 and got.json["image"] == image_key(name)
     assert got.json["returned"]["note"] == "redo"
     assert marked(store) == {name}
@@ -192,7 +168,7 @@ def test_a_marker_whose_crop_is_not_returned_is_dropped_once_old(
     name = crops[0].name
     at = (datetime.now(UTC) - timedelta(seconds=age)).timestamp()
     store.put(returned_key(name), json.dumps({"labeler": "lara", "at": at}).encode())
-    got = User(app_on(store, tmp_path), "lara").next()
+    got = User(team_app(store, tmp_path), "lara").next()
     # Not handed out as returned (its annotation is not): she gets the unlabelled crop.
     assert got.status_code == 200 and got.json["image"] == image_key(crops[2].name)
     assert "returned" not in got.json

@@ -3,7 +3,6 @@ way back to its labeler, and a reviewer's edit that keeps the labeler's name."""
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
@@ -11,48 +10,15 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from api_users import User, team_app
 from pipeline_data import annotation, good_store, put_crop
 
-from app import create_app, tasks
-from app.auth import add_user
+from app import tasks
 from app.refreshed import Refreshed
 from conedata import history, synth
 from conedata.layout import annotation_key, image_key
 from conedata.schema import REVIEW_NOTE_MAX, parse_annotation
 from conedata.storage import LocalStore, Store, StoreUnavailable
-
-SECRET = "test-secret-key-0123456789abcdef"
-
-
-class User:
-    """A test client logged in with a password (roles come from the users file)."""
-
-    def __init__(self, app: Any, name: str) -> None:
-        self.name = name
-        self.c = app.test_client()
-        token = self.c.get("/api/session").json["csrf_token"]
-        r = self.c.post("/api/session", json={"labeler": name, "password": f"{name}-password"},
-                        headers={"X-CSRF-Token": token})
-        assert r.status_code == 200, r.json
-        self.token = r.json["csrf_token"]
-
-    def h(self, **more: str) -> dict[str, str]:
-        return {"X-CSRF-Token": self.token, **more}
-
-    def get(self, image: str) -> Any:
-        return self.c.get(f"/api/annotations/{image}")
-
-    def review(self, image: str, body: Any, etag: str | None) -> Any:
-        headers = self.h(**({"If-Match": etag} if etag else {}))
-        return self.c.post(f"/api/reviews/{image}", data=json.dumps(body),
-                           content_type="application/json", headers=headers)
-
-    def put(self, image: str, body: dict[str, Any], **headers: str) -> Any:
-        return self.c.put(f"/api/annotations/{image}", data=json.dumps(body),
-                          content_type="application/json", headers=self.h(**headers))
-
-    def next(self, exclude: list[str] | None = None) -> Any:
-        return self.c.post("/api/next", json={"exclude": exclude or []}, headers=self.h())
 
 
 @pytest.fixture(params=["local_store", "moto_store"])
@@ -72,11 +38,7 @@ def labelled(review_store: Store) -> list[synth.SynthCrop]:
 
 @pytest.fixture
 def app(review_store: Store, labelled: Any, tmp_path: Path) -> Any:
-    users = tmp_path / "users.json"
-    for name, role in (("lara", "labeler"), ("lena", "labeler"), ("rita", "reviewer")):
-        add_user(users, name, f"{name}-password", role)
-    return create_app({"TESTING": True, "STORE": review_store, "USERS_FILE": str(users),
-                       "SECRET_KEY": SECRET})
+    return team_app(review_store, tmp_path)
 
 
 def image(crop: synth.SynthCrop) -> str:
@@ -181,11 +143,7 @@ def test_a_returned_crop_goes_back_to_its_labeler_with_note_and_points(app, labe
 
 
 def test_after_the_grace_anyone_may_fix_a_returned_crop(review_store, labelled, tmp_path) -> None:
-    users = tmp_path / "u.json"
-    for name, role in (("lara", "labeler"), ("lena", "labeler"), ("rita", "reviewer")):
-        add_user(users, name, f"{name}-password", role)
-    app = create_app({"TESTING": True, "STORE": review_store, "USERS_FILE": str(users),
-                      "SECRET_KEY": SECRET, "RETURN_GRACE": 0.0})
+    app = team_app(review_store, tmp_path, RETURN_GRACE=0.0)
     rita, lena = User(app, "rita"), User(app, "lena")
     crop = labelled[0]
     rita.review(image(crop), {"state": "returned", "note": "redo"}, rita.get(image(crop)).headers["ETag"])
@@ -195,12 +153,7 @@ def test_after_the_grace_anyone_may_fix_a_returned_crop(review_store, labelled, 
 def test_a_crop_returned_through_another_process_reaches_its_labeler_a_scan_later(
         review_store, labelled, tmp_path, monkeypatch) -> None:
     monkeypatch.setattr(tasks, "SCAN_SECONDS", 0.0)
-    users = tmp_path / "u.json"
-    for name, role in (("lara", "labeler"), ("rita", "reviewer")):
-        add_user(users, name, f"{name}-password", role)
-    config = {"TESTING": True, "STORE": review_store, "USERS_FILE": str(users),
-              "SECRET_KEY": SECRET}
-    here, there = create_app(config), create_app(config)
+    here, there = team_app(review_store, tmp_path), team_app(review_store, tmp_path)
     here.extensions["index"].max_age = 0.0
     lara, rita = User(here, "lara"), User(there, "rita")
     first = lara.next()  # this process has scanned: nothing returned yet
