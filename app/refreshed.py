@@ -50,12 +50,13 @@ class Refreshed(Generic[T]):
                 self._value = edit(self._value)
 
     def _refresh(self) -> None:
+        value: T | None = None
         try:
             value = self.compute()
         except StoreError as e:  # the last value stays; the next request tries again
             log.warning("could not refresh the %s: %s", self.name, e)
+        finally:  # whatever went wrong, a later request may start the next refresh
             with self._lock:
+                if value is not None:
+                    self._value, self._at = value, time.monotonic()
                 self._running = False
-            return
-        with self._lock:
-            self._value, self._at, self._running = value, time.monotonic(), False

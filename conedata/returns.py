@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import TypeVar
 
 from .layout import RETURNED, json_name, returned_key
+from .pool import bounded_map
 from .schema import Annotation
 from .storage import NotFound, PreconditionFailed, Store
 
@@ -90,9 +91,7 @@ def restore(store: Store, annotations: Iterable[tuple[str, Annotation]],
     """Mark the returned annotations that have no marker (written before markers, or by hand);
     how many were marked."""
     known = set(have)
-    count = 0
-    for name, ann in annotations:
-        if name not in known and is_returned(ann):
-            mark(store, name, ann)
-            count += 1
-    return count
+    todo = [(name, ann) for name, ann in annotations if name not in known and is_returned(ann)]
+    for _ in bounded_map(lambda na: mark(store, *na), todo, 16):
+        pass
+    return len(todo)
