@@ -21,6 +21,7 @@ returned through another process reaches its labeler a scan later.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Iterable, Mapping
@@ -33,7 +34,7 @@ from conedata.pool import bounded_map
 from conedata.returns import Returned
 from conedata.saving import Precondition, Saved
 from conedata.schema import Annotation, SchemaError, parse_annotation
-from conedata.storage import NotFound, Store
+from conedata.storage import NotFound, Store, StoreError
 
 from .claims import Claim, ClaimQueue
 from .index import AnnotationIndex, Record
@@ -49,6 +50,7 @@ DEFAULT_GOLD_RATE = 0.05
 # A marker whose annotation is not returned is deleted only once it is this old: a younger one may
 # belong to a review whose annotation write is still on its way.
 STALE_MARKER_SECONDS = 300.0
+log = logging.getLogger("conedata.app")
 
 
 @dataclass(frozen=True)
@@ -85,13 +87,14 @@ class Tasks:
 
     def _returned_now(self) -> list[Returned]:
         names = returns.listed(self.store)
-        if not self._restored:
-            # A process's first look: mark returned crops that have no marker yet (returned by
-            # an older version, or edited by hand).
-            found = ((r.name, r.annotation) for r in self.index.records() if r.annotation)
-            if returns.restore(self.store, found, names):
-                names = returns.listed(self.store)
-            self._restored = True
+        with self._lock:
+            restore, self._restored = not self._restored, True
+        if restore:
+            # A process's first look also marks, in the background, the returned crops that
+            # have no marker (returned by an older version, or edited by hand): that reads every
+            # annotation, which no request should wait for.
+            threading.Thread(target=self._restore, args=(names,), name="conedata-restore",
+                             daemon=True).start()
         known = self._markers
         keep = {n: known[n] for n, v in names.items() if n in known and v and known[n][0] == v}
         todo = [n for n in names if n not in keep]
@@ -101,6 +104,16 @@ class Tasks:
                 keep[name] = (names[name], got)
         self._markers = keep
         return [r for _, r in sorted(keep.values(), key=lambda vr: vr[1].name)]
+
+    def _restore(self, have: dict[str, str | None]) -> None:
+        try:
+            found = [(r.name, r.annotation) for r in self.index.records() if r.annotation]
+            if count := returns.restore(self.store, found, have):
+                log.info("marked %d returned crops that had no marker", count)
+        except StoreError as e:
+            log.warning("could not look for returned crops without a marker: %s", e)
+            with self._lock:
+                self._restored = False  # the next scan tries again
 
     def _overlap_now(self) -> list[Record]:
         return [r for r in self.index.records()

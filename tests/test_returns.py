@@ -135,9 +135,13 @@ def test_labelers_requests_list_returned_not_every_annotation(
     lara = User(team_app(counting, tmp_path), "lara")
     first = lara.next()
     assert first.status_code == 200 and first.json["image"] == image_key(crops[2].name)
-    at_first = counting.listings[ANNOTATIONS]  # the first look, which restores missing markers
-    review(store, crops[1].name, "returned")
     deadline = time.monotonic() + 20
+    while not counting.listings[ANNOTATIONS]:  # the first look's restore of missing markers
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    time.sleep(0.2)
+    at_first = counting.listings[ANNOTATIONS]
+    review(store, crops[1].name, "returned")
     while (got := lara.next([image_key(crops[2].name)])).status_code == 204:
         assert time.monotonic() < deadline, "the returned crop never reached its labeler"
         time.sleep(0.02)
@@ -147,7 +151,8 @@ def test_labelers_requests_list_returned_not_every_annotation(
 
 
 def test_a_return_without_a_marker_is_restored_by_the_first_look(
-        store: Store, crops: list[synth.SynthCrop], tmp_path: Path) -> None:
+        store: Store, crops: list[synth.SynthCrop], tmp_path: Path,
+        monkeypatch: pytest.MonkeyPatch) -> None:
     # Written as an older version (or a hand edit) would: the review, and no marker.
     name = crops[0].name
     fields = parse_annotation(store.get(annotation_key(name))[0]).model_dump(mode="json")
@@ -155,9 +160,14 @@ def test_a_return_without_a_marker_is_restored_by_the_first_look(
                           "at": datetime.now(UTC).isoformat(), "note": "redo"}, revision=2)
     store.put(annotation_key(name), parse_annotation(fields).to_json())
     assert marked(store) == set()
-    got = User(team_app(store, tmp_path), "lara").next()
-    assert got.status_code == 200 and got.json["image"] == image_key(name)
-    assert got.json["returned"]["note"] == "redo"
+    monkeypatch.setattr(tasks, "SCAN_SECONDS", 0.0)
+    lara = User(team_app(store, tmp_path), "lara")
+    deadline = time.monotonic() + 20
+    while "returned" not in (got := lara.next()).json:  # marked in the background, then found
+        assert time.monotonic() < deadline, "the return without a marker was never found"
+        lara.c.delete(f"/api/claims/{got.json['image']}", headers=lara.h())
+        time.sleep(0.02)
+    assert got.json["image"] == image_key(name) and got.json["returned"]["note"] == "redo"
     assert marked(store) == {name}
 
 
