@@ -75,11 +75,10 @@ class Tasks:
         self.gold_every = round(1 / gold_rate) if gold_rate > 0 else 0
         self._lock = threading.Lock()
         self._returned = Refreshed(self._returned_now, SCAN_SECONDS, "returned crops")
-        self._markers: dict[str, tuple[str | None, Returned]] = {}  # name -> (listed version, it)
         self._restored = False
         self._overlap = Refreshed(self._overlap_now, OVERLAP_SCAN_SECONDS, "overlap crops")
         self._gold = Refreshed(lambda: set(gold.gold_names(self.store)), GOLD_SCAN_SECONDS,
-                               "gold-list")
+                               "gold crops")
         self._seconds: set[str] = set()  # overlap crops known to have their second labeling
         self._handed: dict[str, int] = {}
 
@@ -95,17 +94,10 @@ class Tasks:
             # annotation, which no request should wait for.
             threading.Thread(target=self._restore, args=(names,), name="conedata-restore",
                              daemon=True).start()
-        known = self._markers
-        keep = {n: known[n] for n, v in names.items() if n in known and v and known[n][0] == v}
-        todo = [n for n in names if n not in keep]
-        for name, got in zip(todo, bounded_map(lambda n: returns.read(self.store, n), todo, 8),
-                             strict=True):
-            if got is not None:
-                keep[name] = (names[name], got)
-        self._markers = keep
-        return [r for _, r in sorted(keep.values(), key=lambda vr: vr[1].name)]
+        got = bounded_map(lambda n: returns.read(self.store, n), sorted(names), 8)
+        return [r for r in got if r is not None]
 
-    def _restore(self, have: dict[str, str | None]) -> None:
+    def _restore(self, have: set[str]) -> None:
         try:
             found = [(r.name, r.annotation) for r in self.index.records() if r.annotation]
             if count := returns.restore(self.store, found, have):

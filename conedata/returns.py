@@ -61,14 +61,9 @@ def write(store: Store, name: str, before: Annotation | None, after: Annotation,
     return result
 
 
-def listed(store: Store) -> dict[str, str | None]:
-    """The returned crops' names, each with its marker's version (None where unknown)."""
-    out: dict[str, str | None] = {}
-    for e in store.entries(RETURNED):
-        name = json_name(RETURNED, e.key)
-        if name is not None:
-            out[name] = e.version
-    return out
+def listed(store: Store) -> set[str]:
+    """The names of the crops that have a marker."""
+    return {name for key in store.list(RETURNED) if (name := json_name(RETURNED, key))}
 
 
 def read(store: Store, name: str) -> Returned | None:
