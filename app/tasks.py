@@ -7,7 +7,9 @@ found here and claimed like any crop (an exclusive claim file: two labelers neve
 - gold crops, every `1 / gold_rate`-th crop a labeler gets, unannounced (it looks like any crop);
   the save goes to `gold-answers/`, never over the gold label;
 - overlap crops (`overlap` > 0, conedata.overlap): labelled by someone else and not yet twice,
-  handed without the first label; the save goes to `second/`.
+  handed without the first label; the save goes to `second/`. A gold crop is never an overlap
+  crop (gold wins): its saves go to `gold-answers/`, so a second labeling would never come and
+  the crop would be handed out without end.
 
 A save of a handed-out crop is a first save (`If-None-Match: *`) to the label page, which does not
 know what kind of crop it had; `route` sends it to the right place, in whichever process it lands.
@@ -108,10 +110,11 @@ class Tasks:
                 self._restored = False  # the next scan tries again
 
     def _overlap_now(self) -> list[Record]:
+        golden = self.gold_names()
         return [r for r in self.index.records()
                 if r.annotation is not None and r.annotation.status == "labeled"
                 and not returns.is_returned(r.annotation) and r.name not in self._seconds
-                and overlap.in_overlap(r.name, self.overlap)]
+                and r.name not in golden and overlap.in_overlap(r.name, self.overlap)]
 
     def gold_names(self) -> set[str]:
         return self._gold.get()
@@ -178,9 +181,11 @@ class Tasks:
         return None
 
     def _overlap_task(self, labeler: str, skip: set[str]) -> Task | None:
+        golden = self.gold_names()  # may be newer than the overlap scan
         for rec in self._overlap.get():
             a = rec.annotation
-            if image_key(rec.name) in skip or a is None or a.labeler == labeler:
+            if image_key(rec.name) in skip or a is None or a.labeler == labeler \
+                    or rec.name in golden:
                 continue
             if self.store.etag(layout.second_key(rec.name)) is not None:
                 with self._lock:
