@@ -3,7 +3,8 @@
 The plain queue (app.claims) hands out crops without an annotation. These have one, so they are
 found here and claimed like any crop (an exclusive claim file: two labelers never hold one):
 
-- crops a reviewer returned: to their own labeler first, to anyone after `return_grace` seconds;
+- crops a reviewer returned: to their own labeler first, to anyone after `return_grace` seconds
+  (whose save of it the save rules then take: conedata.returns.open_to_anyone);
 - gold crops, every `1 / gold_rate`-th crop a labeler gets, unannounced (it looks like any crop);
   the save goes to `gold-answers/`, never over the gold label;
 - overlap crops (`overlap` > 0, conedata.overlap): labelled by someone else and not yet twice,
@@ -164,6 +165,9 @@ class Tasks:
                 self.queue.release(r.name, claim)
                 if now - r.at > STALE_MARKER_SECONDS:
                     returns.unmark(self.store, r.name, r.etag)
+                continue
+            if ann.labeler != labeler and not returns.open_to_anyone(ann, self.return_grace, now):
+                self.queue.release(r.name, claim)  # returned again since the marker: not yet
                 continue
             return Task(claim, {"etag": etag, "annotation": ann.model_dump(mode="json"),
                                 "returned": ann.review.model_dump(mode="json")})

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import TypeVar
@@ -36,6 +37,14 @@ class Returned:
 
 def is_returned(ann: Annotation | None) -> bool:
     return ann is not None and ann.review is not None and ann.review.state == "returned"
+
+
+def open_to_anyone(ann: Annotation | None, grace: float | None, now: float | None = None) -> bool:
+    """Whether `ann` was returned more than `grace` seconds ago, so that any labeler may take it
+    over (its own labeler did not fix it in time); never when `grace` is None."""
+    if grace is None or not is_returned(ann) or ann is None or ann.review is None:
+        return False
+    return (time.time() if now is None else now) - ann.review.at.timestamp() > grace
 
 
 def mark(store: Store, name: str, ann: Annotation) -> None:

@@ -9,18 +9,32 @@ from datetime import UTC, datetime
 from typing import Any, Protocol
 
 from . import history, returns
-from .layout import annotation_key, image_key
+from .layout import annotation_key, crop_info_key, image_key
 from .refusals import ClaimedByOther, Conflict, NotYours, PreconditionRequired
-from .schema import Annotation, SchemaError, parse_annotation
-from .storage import NotFound, PreconditionFailed, Store
+from .schema import Annotation, SchemaError, parse_annotation, parse_crop_info
+from .storage import NotFound, PreconditionFailed, Store, TooLarge
 
 # Fields only the server writes; a client's values for them are ignored.
 SERVER_FIELDS = ("labeler", "updated_at", "revision", "width", "height", "image",
                  "review", "edited_by", "edit_px")
 
 
+# A crop record (`crops/<name>.json`) is a few hundred bytes; more is not one.
+CROP_INFO_MAX = 64 * 1024
+
+
 def iso(ts: datetime) -> str:
     return ts.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+def crop_source(store: Store, name: str) -> str | None:
+    """The source frame `crops/<name>.json` records for crop `name`, None without one: the
+    build fills a missing source from the same record."""
+    try:
+        info = parse_crop_info(store.read(crop_info_key(name), limit=CROP_INFO_MAX))
+    except (NotFound, TooLarge):
+        return None
+    return info.source if info is not None else None
 
 
 class HeldClaim(Protocol):
@@ -72,13 +86,15 @@ class Saved:
 def save_annotation(store: Store, name: str, body: Mapping[str, Any], *, labeler: str, role: str,
                     precondition: Precondition, size: tuple[int, int],
                     claim: HeldClaim | None = None,
-                    source: Callable[[], str | None] = lambda: None,
-                    now: datetime | None = None) -> Saved:
+                    source: Callable[[], str | None] | None = None,
+                    now: datetime | None = None, return_grace: float | None = None) -> Saved:
     """Write `body` as the annotation of crop `name` (`size` = its width, height) for `labeler`.
 
     Raises a `SaveRefused` subclass (claimed by someone else, not this labeler's crop, a stale
     or missing precondition) or `SchemaError` for a body the schema refuses. `source()` gives the
-    crop's source when neither the body nor the previous version has one.
+    crop's source when neither the body nor the previous version has one (by default the one
+    `crops/<name>.json` records, as the build takes it). A crop returned more
+    than `return_grace` seconds ago is any labeler's to redo (None: only its own labeler's).
     """
     key = image_key(name)
     if claim is not None and claim.live() and claim.labeler != labeler:
@@ -103,17 +119,23 @@ def save_annotation(store: Store, name: str, body: Mapping[str, Any], *, labeler
         except SchemaError:
             previous = None  # a hand-edited file the schema refuses: this save replaces it
     if (previous is not None and role == "labeler" and previous.labeler
-            and previous.labeler != labeler):
+            and previous.labeler != labeler
+            and not returns.open_to_anyone(previous, return_grace,
+                                           now.timestamp() if now else None)):
         raise NotYours(f"{key} was labelled by {previous.labeler}; only reviewers may edit "
                        "another labeler's crop")
 
     fields = {k: v for k, v in body.items() if k not in SERVER_FIELDS}
     fields.setdefault("schema_version", 1)
-    if "source" not in fields:
+    if not fields.get("source"):  # none sent (or null, or ""): the build's rule, kept here
         if previous is not None and previous.source:
             fields["source"] = previous.source
-        elif src := source():
+        elif src := (source or (lambda: crop_source(store, name)))():
             fields["source"] = src
+    if "prelabel" not in fields and previous is not None and previous.prelabel is not None:
+        # Where the label started (a model draft, accepted or corrected) stays on record through
+        # later edits, a reviewer's or the labeler's own, which send none.
+        fields["prelabel"] = previous.prelabel.model_dump(mode="json")
     width, height = size
     # A reviewer's edit of another labeler's crop stays that labeler's work (review.edit_fields);
     # any save clears the review, which was of the version it replaces.
@@ -159,7 +181,10 @@ def _saved_before(store: Store, name: str, body: Mapping[str, Any], labeler: str
         return None
     fields = {k: v for k, v in body.items() if k not in SERVER_FIELDS}
     fields.setdefault("schema_version", 1)
-    fields.setdefault("source", current.source)
+    if not fields.get("source"):
+        fields["source"] = current.source
+    if "prelabel" not in fields and current.prelabel is not None:
+        fields["prelabel"] = current.prelabel.model_dump(mode="json")  # kept, as save_annotation does
     fields.update(image=image_key(name), width=size[0], height=size[1], labeler=labeler,
                   updated_at=current.updated_at, revision=current.revision)
     try:
@@ -194,3 +219,46 @@ def create_labeling(store: Store, key: str, name: str, body: Mapping[str, Any], 
     except PreconditionFailed:
         raise Conflict(f"{image_key(name)} {taken}") from None
     return Saved(ann, etag, True)
+
+
+def update_labeling(store: Store, key: str, name: str, body: Mapping[str, Any], *,
+                    labeler: str, size: tuple[int, int], if_match: str,
+                    kept_at: Callable[[int, str | None], str],
+                    now: datetime | None = None) -> Saved:
+    """Replace `labeler`'s own labeling of crop `name` at `key` (her second labeling, her gold
+    answer) with `body`, on the version whose ETag is `if_match`. The version replaced is kept
+    first at `kept_at(revision, None)` (`kept_at(revision, etag)` if another file has that
+    revision). A Conflict if it is not hers or changed since; a retry of this very update that
+    did land is recognised as such, as `save_annotation` recognises one."""
+    try:
+        cur_bytes, cur_etag = store.get(key)
+        previous = parse_annotation(cur_bytes)
+    except (NotFound, SchemaError):
+        raise Conflict(f"{image_key(name)} has no labeling of yours to correct") from None
+    if previous.labeler != labeler:
+        raise Conflict(f"{image_key(name)} has no labeling of yours to correct")
+    fields = {k: v for k, v in body.items() if k in LABELING_FIELDS}
+    fields.update(schema_version=1, image=image_key(name), width=size[0], height=size[1],
+                  labeler=labeler)
+    ann = parse_annotation({**fields, "updated_at": iso(now or datetime.now(UTC)),
+                            "revision": previous.revision + 1})  # a bad body: SchemaError
+    if cur_etag != if_match:
+        again = ann.model_copy(update={"updated_at": previous.updated_at,
+                                       "revision": previous.revision})
+        if again == previous and store.etag(kept_at(previous.revision - 1, None)) == if_match:
+            return Saved(previous, cur_etag, False)
+        raise Conflict(f"{image_key(name)} changed since you loaded it")
+    for kept in (kept_at(previous.revision, None), kept_at(previous.revision, cur_etag)):
+        try:
+            store.put(kept, cur_bytes, if_none_match=True)  # before the write that replaces it
+            break
+        except PreconditionFailed:
+            if store.get(kept)[0] == cur_bytes:
+                break
+    else:  # both taken by other bytes (a hand edit): write nothing rather than lose a version
+        raise Conflict(f"{image_key(name)}: the version it replaces cannot be kept")
+    try:
+        etag = store.put(key, ann.to_json(), if_match=cur_etag)
+    except PreconditionFailed:
+        raise Conflict(f"{image_key(name)} changed while saving") from None
+    return Saved(ann, etag, False, previous)

@@ -3,6 +3,7 @@ overlap set, returned crops after their grace period, and skips across two proce
 
 from __future__ import annotations
 
+import time
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -11,7 +12,15 @@ from api_users import User, team_app
 from pipeline_data import annotation, put_crop
 
 from conedata import synth
-from conedata.layout import annotation_key, gold_answer_key, gold_key, image_key, second_key
+from conedata.history import history_key
+from conedata.layout import (
+    annotation_key,
+    gold_answer_key,
+    gold_key,
+    image_key,
+    returned_key,
+    second_key,
+)
 from conedata.schema import parse_annotation
 from conedata.storage import LocalStore
 
@@ -48,3 +57,35 @@ def test_a_gold_crop_in_the_overlap_set_is_handed_out_once_per_labeler(
     assert local_store.etag(second_key(g.name)) is None  # gold wins: never a second labeling
     assert all(local_store.etag(second_key(c.name)) for c in crops[1:3])
     assert parse_annotation(local_store.get(annotation_key(crops[3].name))[0]).labeler == "lena"
+
+
+def test_after_the_grace_a_returned_crop_goes_to_anyone_and_their_save_is_taken(
+        local_store: LocalStore, tmp_path: Path) -> None:
+    crops = list(synth.generate(3, seed=6))
+    for c in crops[:2]:
+        put_crop(local_store, c, labeler="lara")
+    local_store.put(image_key(crops[2].name), crops[2].data)
+    app = team_app(local_store, tmp_path, RETURN_GRACE=1.0, GOLD_RATE=0.0)
+    rita, lara, lena = User(app, "rita"), User(app, "lara"), User(app, "lena")
+    crop, image = crops[0], image_key(crops[0].name)
+    etag = rita.get(image).headers["ETag"].strip('"')
+    assert rita.review(image, {"state": "returned", "note": "redo the base"}, etag).status_code == 200
+    etag = rita.get(image).headers["ETag"].strip('"')
+    # Within the grace it is lara's alone: lena gets the plain queue, and may not save it.
+    first = lena.next()
+    assert first.status_code == 200 and first.json["image"] == image_key(crops[2].name)
+    assert lena.put(image, answer(crop), **{"If-Match": f'"{etag}"'}).status_code == 403
+    assert lena.c.delete(f"/api/claims/{first.json['image']}", headers=lena.h()).status_code == 204
+    time.sleep(1.1)
+    got = lena.next([image_key(crops[2].name)])
+    assert got.status_code == 200 and got.json["image"] == image, got.json
+    assert got.json["returned"]["note"] == "redo the base" and got.json["etag"] == etag
+    saved = lena.put(image, answer(crop), **{"If-Match": f'"{got.json["etag"]}"'})
+    assert saved.status_code == 200, saved.json
+    ann = parse_annotation(local_store.get(annotation_key(crop.name))[0])
+    assert ann.labeler == "lena" and ann.review is None and ann.revision == 3
+    assert local_store.etag(returned_key(crop.name)) is None
+    assert local_store.etag(history_key(crop.name, 2)) is not None  # lara's, as returned
+    # lara's late fix of the version she had is a conflict, not a silent overwrite.
+    late = lara.put(image, answer(crop), **{"If-Match": f'"{etag}"'})
+    assert late.status_code == 412

@@ -85,7 +85,7 @@ def put_annotation(image: str) -> Any:
                                                         size)  # a gold answer, a second labeling
         saved = routed or save_annotation(get_store(), name, body, labeler=labeler, role=role,
                                           precondition=precondition, size=size, claim=claim,
-                                          source=lambda: context.crop_info(name).source)
+                                          return_grace=tasks.return_grace)
     except ClaimedByOther as e:
         return error_response(e.status, e.message, claimed_by=e.extra["claimed_by"],
                               claim_expires_at=iso(e.extra["expires"]))
