@@ -8,6 +8,7 @@ One module by the project's rule: the schema is one truth, and a reader finds al
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Sequence
 from datetime import datetime
 from typing import Any, Final, Literal
@@ -89,6 +90,9 @@ REVIEW_FIELDS: tuple[str, ...] = ("review", "edited_by", "edit_px")
 # A click on the outer edge of a border pixel may land a hair outside [0, W]; half a pixel
 # is the most a careful labeler can be off without meaning a point outside the crop.
 BOUNDS_TOLERANCE = 0.5
+# No crop is a million pixels wide: a coordinate past this is a broken or hostile file, even on a
+# point not in the crop (whose position is otherwise only a guess).
+MAX_COORD = 1e6
 
 VISIBLE, OCCLUDED, NOT_IN_CROP = 2, 1, 0
 
@@ -255,6 +259,9 @@ class Annotation(BaseModel):
             problems = bounds_problems(self.keypoints, self.visibility, self.width, self.height)
             if problems:
                 raise fail("keypoint_bounds", problems[0])
+            placed = place_not_in_crop(self.keypoints, self.visibility, self.width, self.height)
+            if placed != self.keypoints:
+                return self.model_copy(update={"keypoints": placed})
         return self
 
     @property
@@ -269,6 +276,17 @@ class Annotation(BaseModel):
         return self.model_dump_json(indent=2, exclude_none=False, exclude=unset).encode() + b"\n"
 
 
+def place_not_in_crop(
+    keypoints: Sequence[tuple[float, float]], visibility: Sequence[int], width: int, height: int
+) -> list[tuple[float, float]]:
+    """The points with each one not in the crop (v = 0) moved onto the nearest point of
+    [0, W] x [0, H], as stored: every point of an annotation lies in the crop, as the README
+    says, whatever a client sent for a point it says is not there (the build's rule too)."""
+    return [(min(max(x, 0.0), float(width)), min(max(y, 0.0), float(height)))
+            if v == NOT_IN_CROP and not (0 <= x <= width and 0 <= y <= height) else (x, y)
+            for (x, y), v in zip(keypoints, visibility, strict=True)]
+
+
 def _check_points(value: Any) -> Any:
     if not isinstance(value, list):
         raise fail("keypoints_type", "keypoints must be a list of six [x, y] pairs")
@@ -281,7 +299,8 @@ def _check_points(value: Any) -> Any:
     # doubt falls through to the loop below, which names the first bad value.
     if all(type(p) is list and len(p) == 2 for p in value):
         flat = [v for p in value for v in p]
-        if all(type(v) is float or type(v) is int for v in flat) and all(map(finite, flat)):
+        if all(type(v) is float or type(v) is int for v in flat) and all(map(finite, flat)) \
+                and min(flat) >= -MAX_COORD and max(flat) <= MAX_COORD:
             return value
     for i, point in enumerate(value):
         if not isinstance(point, list | tuple) or len(point) != 2:
@@ -292,6 +311,9 @@ def _check_points(value: Any) -> Any:
             if not finite(v):
                 shown = v if isinstance(v, float) else "an integer too large for a float"
                 raise fail("keypoint_finite", f"{_point_label(i)}: {axis}={shown} is not finite")
+            if not -MAX_COORD <= v <= MAX_COORD:
+                raise fail("keypoint_range",
+                           f"{_point_label(i)}: {axis}={v:g} is past any crop (|{axis}| > {MAX_COORD:g})")
     return value
 
 
@@ -299,13 +321,28 @@ def _check_visibility(value: Any) -> Any:
     if not isinstance(value, list) or len(value) != NUM_KEYPOINTS:
         raise fail("visibility_count", f"visibility must hold exactly {NUM_KEYPOINTS} values")
     for i, v in enumerate(value):
-        if isinstance(v, bool) or v not in (0, 1, 2):
-            name = KEYPOINT_NAMES[i]
+        # Strictly an integer: 2.0 or "2" is a client that does not follow the schema.
+        name = KEYPOINT_NAMES[i]
+        if not _is_int(v) and isinstance(v, int | float) and not isinstance(v, bool):
+            raise fail("visibility_value",
+                       f"visibility[{i}] ({name}): {v!r} is not an integer (0, 1 or 2)")
+        if not _is_int(v) or v not in (0, 1, 2):
             raise fail(
                 "visibility_value",
                 f"visibility[{i}] ({name}): {v!r} is not 0 (not in crop), 1 (occluded) or 2 (visible)",
             )
     return value
+
+
+def _is_int(v: Any) -> bool:
+    """An int (NumPy's too), never a bool or a float that happens to be whole."""
+    if isinstance(v, bool):
+        return False
+    try:
+        operator.index(v)
+    except TypeError:
+        return False
+    return True
 
 
 def bounds_problems(
@@ -347,6 +384,7 @@ _OWN_TYPES = {
     "keypoint_shape",
     "keypoint_type",
     "keypoint_finite",
+    "keypoint_range",
     "visibility_count",
     "visibility_value",
     "reject_reason",

@@ -32,6 +32,7 @@ _SCHEMA_REASONS = {
     "keypoints_count": "keypoint_count",
     "keypoint_finite": "keypoint_not_finite",
     "keypoint_bounds": "keypoint_outside_image",
+    "keypoint_range": "keypoint_outside_image",
     "visibility_count": "bad_visibility",
     "visibility_value": "bad_visibility",
     "visibility_missing": "bad_visibility",

@@ -185,3 +185,38 @@ def test_json_schema_describes_the_file() -> None:
 def test_annotation_model_direct() -> None:
     ann = Annotation(keypoints=[tuple(p) for p in POINTS], visibility=[2] * 6, width=48, height=64)
     assert not any(math.isnan(c) for p in ann.keypoints for c in p)
+
+
+@pytest.mark.parametrize("bad", [2.0, 1.0, 0.0, "2", None])
+def test_visibility_is_strictly_an_integer(bad: object) -> None:
+    vis = [2, 2, 2, 2, 2, bad]
+    with pytest.raises(SchemaError, match=r"visibility\[5\] \(base_right\)"):
+        parse_annotation(good(visibility=vis))
+    # pydantic's own JSON parser (validate's fast path) refuses it too
+    with pytest.raises(ValueError, match=r"visibility\[5\]"):
+        Annotation.model_validate_json(json.dumps(good(visibility=vis)))
+
+
+@pytest.mark.parametrize("point", [[1e308, -1e308], [2e6, 3.0], [3.0, -1e7], [10**17, 3]])
+@pytest.mark.parametrize("v", [0, 2])
+def test_huge_coordinates_are_refused_whatever_the_visibility(point: list, v: int) -> None:
+    with pytest.raises(SchemaError, match=r"keypoints\[0\] \(base_left\)"):
+        parse_annotation(good(keypoints=_with(0, point), visibility=[v, 2, 2, 2, 2, 2]))
+    doc = good(keypoints=_with(0, point), visibility=[v, 2, 2, 2, 2, 2], width=None, height=None)
+    with pytest.raises(SchemaError, match="past any crop"):
+        parse_annotation(doc)  # no size to check against: still refused
+
+
+def test_a_point_not_in_the_crop_is_stored_on_the_crop_border() -> None:
+    # README: points lie in [0, W] x [0, H]; whatever a client sends for a v = 0 point, the
+    # stored one is its nearest point of the crop (the build's rule, so releases agree).
+    pts = _with(0, [-7.0, 70.0])
+    pts[5] = [500.0, 30.0]
+    ann = parse_annotation(good(keypoints=pts, visibility=[0, 2, 2, 2, 2, 0]))
+    assert ann.keypoints[0] == (0.0, 64.0) and ann.keypoints[5] == (48.0, 30.0)
+    assert ann.keypoints[1:5] == [tuple(p) for p in POINTS[1:5]]
+    stored = json.loads(ann.to_json())
+    assert stored["keypoints"][0] == [0.0, 64.0] and stored["keypoints"][5] == [48.0, 30.0]
+    assert parse_annotation(ann.to_json()) == ann
+    inside = parse_annotation(good(keypoints=_with(0, [3.0, 4.0]), visibility=[0, 2, 2, 2, 2, 2]))
+    assert inside.keypoints[0] == (3.0, 4.0)  # already in the crop: kept as sent

@@ -174,7 +174,10 @@ def test_demo_annotations_validate(crops: list[synth.SynthCrop], kind: str) -> N
         assert back == ann and back.name == c.name and back.source == c.source
         if kind == "labeled":
             assert back.keypoints is not None and back.visibility == c.visibility
-            assert np.allclose(back.keypoints, c.keypoints, atol=1e-3)
+            # A point not in the crop is stored on its nearest border point (schema, README).
+            want = [(x, y) if v else (min(max(x, 0), c.width), min(max(y, 0), c.height))
+                    for (x, y), v in zip(c.keypoints, c.visibility, strict=True)]
+            assert np.allclose(back.keypoints, want, atol=1e-3)
         else:
             assert back.keypoints is None and back.reject_reason is not None
 
