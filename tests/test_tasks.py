@@ -3,14 +3,18 @@ overlap set, returned crops after their grace period, and skips across two proce
 
 from __future__ import annotations
 
+import json
 import time
 from collections import Counter
 from pathlib import Path
 from typing import Any
 
+import requests
 from api_users import User, team_app
 from pipeline_data import annotation, put_crop
+from test_claims import _login, fill, serve
 
+from app import skips
 from conedata import synth
 from conedata.history import history_key
 from conedata.layout import (
@@ -89,3 +93,39 @@ def test_after_the_grace_a_returned_crop_goes_to_anyone_and_their_save_is_taken(
     # lara's late fix of the version she had is a conflict, not a silent overwrite.
     late = lara.put(image, answer(crop), **{"If-Match": f'"{etag}"'})
     assert late.status_code == 412
+
+
+def test_a_skipped_crop_does_not_come_back_whichever_of_two_servers_answers(
+        tmp_path: Path) -> None:
+    store = LocalStore(tmp_path / "store")
+    fill(store, 24)
+    with serve(str(store.root), workers=1) as a, serve(str(store.root), workers=1) as b:
+        ann = requests.Session()
+        token = _login(ann, a, "ann")
+        handed = []
+        for i in range(20):
+            # Requests spread over both processes; the skip reaches the one that handed it out,
+            # so the other never hears of it but through the labeler's session.
+            here = (a, b)[i % 3 % 2]
+            r = ann.post(here + "/api/next", json={}, headers={"X-CSRF-Token": token},
+                         timeout=30)
+            assert r.status_code == 200, r.text
+            handed.append(r.json()["image"])
+            assert ann.delete(here + f"/api/claims/{handed[-1]}?skip=1",
+                              headers={"X-CSRF-Token": token}, timeout=30).status_code == 204
+        assert len(set(handed)) == 20, Counter(handed).most_common(4)
+
+
+def test_the_skips_kept_in_the_session_stay_bounded(local_store: LocalStore,
+                                                    tmp_path: Path) -> None:
+    from flask import session
+
+    app = team_app(local_store, tmp_path)
+    with app.test_request_context():
+        for i in range(200):
+            skips.remember(f"{i:03d}" + "x" * 200 + ".jpg")
+        kept = skips.recent()
+        assert kept[-1].startswith("199") and len(kept) == skips.MAX_CHARS // 207
+        assert len(json.dumps(session[skips.KEY])) < 2000
+        session[skips.KEY] = [["old.jpg", time.time() - skips.KEEP_SECONDS - 1], "junk"]
+        assert skips.recent() == []

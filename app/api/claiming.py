@@ -10,7 +10,7 @@ from flask import Blueprint, Response, abort, current_app, jsonify, request
 from conedata.layout import image_key
 from conedata.storage import NotFound
 
-from .. import auth, get_store
+from .. import auth, get_store, skips
 from ..bodies import json_body
 from ..claims import TooManyClaims, iso
 from ..errors import error_response
@@ -28,13 +28,15 @@ def next_crop() -> Any:
     if not isinstance(exclude, list) or not all(isinstance(x, str) for x in exclude):
         abort(400, "exclude must be a list of image keys")
     labeler, _ = auth.logged_in()
+    # What the page holds, and what this labeler skipped lately through any process.
+    exclude = exclude[:100] + [image_key(n) for n in skips.recent()]
     queue = context.queue()
     images, store = context.images(), get_store()
     warm = functools.partial(_warm, current_app._get_current_object(), images, store)  # type: ignore[attr-defined]
     for _ in range(5):
-        task = context.tasks().next(labeler, exclude[:100])  # returned, gold and overlap crops first
+        task = context.tasks().next(labeler, exclude)  # returned, gold and overlap crops first
         try:
-            claim = task.claim if task else queue.next(labeler, exclude=set(exclude[:100]),
+            claim = task.claim if task else queue.next(labeler, exclude=set(exclude),
                                                        prefetch=warm)
         except TooManyClaims as e:
             return error_response(429, str(e))
@@ -69,6 +71,8 @@ def _warm(app: Any, images: ImageCache, store: Any, name: str) -> None:
 def release_claim(image: str) -> Any:
     name = context.crop_name(image)
     labeler, role = auth.logged_in()
+    if request.args.get("skip") == "1":
+        skips.remember(name)  # in the session: whichever process answers next knows it
     claim = context.queue().current(name)
     if claim is None:
         abort(404, f"no claim on {image_key(name)}")
