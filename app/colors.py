@@ -1,6 +1,10 @@
-"""A quick guess of a crop's cone colour from its pixels, to pre-fill the colour field."""
+"""A quick guess of a crop's cone colour from its pixels, to pre-fill the colour field: from the
+stripe and body a model's keypoints outline (conedata.colour) where the crop has a prediction,
+else from the middle third of the crop."""
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
@@ -9,15 +13,21 @@ _REDUCED = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4),
             (2, cv2.IMREAD_REDUCED_COLOR_2))
 
 
-def guess_color(data: bytes, size: tuple[int, int] | None = None) -> str | None:
+def guess_color(data: bytes, size: tuple[int, int] | None = None,
+                keypoints: Sequence[Sequence[float]] | None = None) -> str | None:
     """`blue_cone`, `yellow_cone`, `orange_cone`, `large_orange_cone` or None when the crop
     does not say clearly.
 
     Looks at the middle third of the crop (the cone body, mostly) and votes over its saturated
     pixels by hue; an orange cone is told large or small by the height of its white stripe.
     `size` (width, height), when known, lets a JPEG decode at a reduced scale: OpenCV, cheaper
-    than Pillow's draft mode.
+    than Pillow's draft mode. `keypoints`, a prediction's six points in crop pixels, make it
+    conedata.colour's call when that is confident (it never swaps blue and yellow).
     """
+    if keypoints is not None and len(keypoints) == 6:
+        found = _from_keypoints(data, keypoints)
+        if found is not None:
+            return found
     flag = cv2.IMREAD_COLOR
     if size is not None:
         flag = next((f for r, f in _REDUCED if min(size) // r >= 32), flag)
@@ -44,6 +54,20 @@ def guess_color(data: bytes, size: tuple[int, int] | None = None) -> str | None:
     if best == "orange_cone":
         return _orange_kind(img)
     return best
+
+
+def _from_keypoints(data: bytes, keypoints: Sequence[Sequence[float]]) -> str | None:
+    """conedata.colour's confident call on the full-size crop, or None."""
+    from conedata import colour
+
+    try:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    except cv2.error:
+        return None
+    if img is None or img.ndim != 3:
+        return None
+    got = colour.classify(img, np.asarray(keypoints, np.float64))
+    return None if got.color == "unknown_cone" else got.color
 
 
 def _orange_kind(img: np.ndarray) -> str | None:

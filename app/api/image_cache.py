@@ -11,8 +11,9 @@ from typing import Any
 from flask import abort
 from PIL import Image, UnidentifiedImageError
 
-from conedata.layout import image_key
-from conedata.storage import md5_etag
+from conedata.layout import image_key, prediction_key
+from conedata.schema import SchemaError, parse_prediction
+from conedata.storage import NotFound, md5_etag
 
 from ..colors import guess_color
 
@@ -61,11 +62,13 @@ class ImageCache:
         return got
 
     def color(self, store: Any, name: str) -> str | None:
-        """`guess_color` of the crop's pixels, worked out once per process."""
+        """`guess_color` of the crop's pixels (and its prediction's points, if it has one), worked
+        out once per process."""
         with self._lock:
             if name in self._colors:
                 return self._colors[name]
-        got = guess_color(self.get(store, name)[0], self.size(store, name))
+        got = guess_color(self.get(store, name)[0], self.size(store, name),
+                          _predicted_points(store, name))
         with self._lock:
             if len(self._colors) > 500_000:
                 self._colors.clear()
@@ -78,3 +81,12 @@ class ImageCache:
         self.size(store, name)
         if color:
             self.color(store, name)
+
+
+def _predicted_points(store: Any, name: str) -> list[tuple[float, float]] | None:
+    """The six points of the crop's prediction in its own pixels, or None without a readable one."""
+    try:
+        pred = parse_prediction(store.read(prediction_key(name)), prediction_key(name))
+    except (NotFound, SchemaError):
+        return None
+    return list(pred.keypoints) if len(pred.keypoints) == 6 else None
