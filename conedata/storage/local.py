@@ -9,6 +9,7 @@ import hashlib
 import itertools
 import os
 import threading
+import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -25,6 +26,12 @@ from conedata.storage.protocol import (
     norm_etag,
     write_all,
 )
+
+# A temp file under .tmp/ lives for one write (write, fsync, rename): one this old belongs to a
+# writer that died (kill -9, a crash) and is swept. Far beyond any live write, even on a stalled
+# disk; the sweep runs on a process's first write and then at most every TMP_SWEEP_SECONDS.
+TMP_MAX_AGE = 900.0
+TMP_SWEEP_SECONDS = 300.0
 
 
 def _open_in(folder: Path, path: str, flags: int) -> int:
@@ -50,6 +57,7 @@ class LocalStore:
         self._tmp = self.root / ".tmp"
         self._safe_dirs: set[str] = set()  # folders resolved inside the root (see _folder)
         self._seq = itertools.count()  # temp file names, with the pid and thread
+        self._next_sweep: tuple[int, float] = (0, 0.0)  # (pid, monotonic time) of the next
 
     def __repr__(self) -> str:
         return f"LocalStore({self.url!r})"
@@ -197,9 +205,38 @@ class LocalStore:
             self._write_atomic(key, folder, data, durable)
         return md5_etag(data)
 
+    def sweep_tmp(self, older_than: float = TMP_MAX_AGE) -> int:
+        """Delete the temp files under .tmp/ last written more than `older_than` seconds ago
+        (left by a writer that died); how many. Any number of processes may sweep at once."""
+        cutoff = time.time() - older_than
+        swept = 0
+        try:
+            with os.scandir(self._tmp) as it:
+                for entry in it:
+                    with contextlib.suppress(OSError):  # gone meanwhile: its write finished
+                        if entry.stat(follow_symlinks=False).st_mtime < cutoff:
+                            os.unlink(entry.path)
+                            swept += 1
+        except FileNotFoundError:
+            pass
+        except OSError as e:
+            raise StoreUnavailable(f"cannot sweep {self._tmp}: {e}") from e
+        return swept
+
+    def _maybe_sweep(self) -> None:
+        """Sweep .tmp/ on this process's first write, then at most every TMP_SWEEP_SECONDS."""
+        pid, due = self._next_sweep
+        now = time.monotonic()
+        if pid == os.getpid() and now < due:
+            return
+        self._next_sweep = (os.getpid(), now + TMP_SWEEP_SECONDS)
+        with contextlib.suppress(StoreUnavailable):  # the write says what is wrong, if anything
+            self.sweep_tmp()
+
     def _write_atomic(self, key: str, folder: str, data: bytes, durable: bool = True, *,
                       create: bool = False) -> None:
         """Write a temp file, then move it into place (`create`: link it, only if absent)."""
+        self._maybe_sweep()
         path = f"{self.url}/{key}"
         place = self._link if create else os.replace
         try:
