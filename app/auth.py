@@ -101,9 +101,11 @@ def _secret_file(path: Path) -> str:
 
 
 class Users:
-    """The users file: JSON `{"users": {name: {"role", "password_hash", "generation"}}}`,
-    re-read on change. A user's sessions carry their generation; raising it (logout, a new
-    password) ends every session made before."""
+    """The users file: JSON `{"users": {name: {"role", "password_hash", "generation",
+    "epoch"}}}`, re-read on change. A user's sessions carry their generation and epoch; raising
+    the generation (logout, a new password) ends every session made before, and the epoch, drawn
+    at random when the name is added, ends them for good when the name is removed: a name added
+    again gets a new one, so no cookie made before the removal works again."""
 
     def __init__(self, path: str | os.PathLike[str] | None) -> None:
         self.path = Path(path) if path else None
@@ -145,6 +147,11 @@ class Users:
         user = self._load().get(name)
         return _generation(user) if user else 0
 
+    def epoch(self, name: str) -> str | None:
+        """The random value drawn when `name` was added (None in files from before epochs)."""
+        user = self._load().get(name)
+        return _epoch(user) if user else None
+
     def end_sessions(self, name: str) -> None:
         """End every session of `name` (on every device), by raising their generation."""
         if self.path is not None:
@@ -155,6 +162,11 @@ class Users:
 def _generation(user: dict[str, Any]) -> int:
     gen = user.get("generation", 0)
     return gen if isinstance(gen, int) and not isinstance(gen, bool) else 0
+
+
+def _epoch(user: dict[str, Any]) -> str | None:
+    epoch = user.get("epoch")
+    return epoch if isinstance(epoch, str) else None
 
 
 _DUMMY_HASH = generate_password_hash("not a password")
@@ -201,7 +213,8 @@ def _editing(path: Path) -> Iterator[dict[str, Any]]:
 
 def add_user(path: Path, name: str, password: str, role: str) -> bool:
     """Add or update a user (hashed password) in the users file; True if the user is new.
-    Updating a user ends the sessions they had."""
+    Updating a user ends the sessions they had; a new user (a name never added, or removed
+    since) gets a new random epoch, so that no cookie of an earlier holder of the name works."""
     if not valid_name(name):
         raise ValueError(f"invalid user name {name!r}: 1-40 letters, digits, '_', '.', '-', ' '")
     if role not in ROLES:
@@ -212,8 +225,9 @@ def add_user(path: Path, name: str, password: str, role: str) -> bool:
         old = users.get(name)
         new = old is None
         gen = _generation(old) + 1 if isinstance(old, dict) else 0
+        epoch = (_epoch(old) if isinstance(old, dict) else None) or secrets.token_hex(16)
         users[name] = {"role": role, "password_hash": generate_password_hash(password),
-                       "generation": gen}
+                       "generation": gen, "epoch": epoch}
     return new
 
 
@@ -251,8 +265,10 @@ def current_user() -> tuple[str | None, str | None]:
         return name, "reviewer"
     users: Users = current_app.extensions["users"]
     role = users.role(name)
-    # Removed from the users file, logged out or given a new password since logging in.
-    if role is None or session.get("gen") != users.generation(name):
+    # Removed from the users file (and perhaps added again: a new epoch), logged out or given a
+    # new password since logging in.
+    if (role is None or session.get("gen") != users.generation(name)
+            or session.get("epoch") != users.epoch(name)):
         return None, None
     return name, role
 
@@ -262,7 +278,9 @@ def log_in(name: str, role: str | None) -> None:
     session["labeler"] = name
     session["csrf"] = secrets.token_urlsafe(32)
     if not current_app.config["NO_AUTH"]:
-        session["gen"] = current_app.extensions["users"].generation(name)
+        users: Users = current_app.extensions["users"]
+        session["gen"] = users.generation(name)
+        session["epoch"] = users.epoch(name)
     session.permanent = True
 
 
@@ -278,14 +296,13 @@ def check_login(name: Any, password: Any) -> str:
     """The role of `name` if `password` is theirs; LoginRefused (401) or Throttled (429)."""
     throttle: LoginThrottle = current_app.extensions["login_throttle"]
     address = request.remote_addr or "?"
-    key = name if isinstance(name, str) else "?"
-    throttle.check(key, address)
+    # The try is counted before the password is checked (and given back if it is right).
+    taken = throttle.take(name if isinstance(name, str) else "?", address)
     role = (current_app.extensions["users"].check(name, password)
             if valid_name(name) and isinstance(password, str) else None)
     if role is None:
-        throttle.failed(key, address)
         raise LoginRefused("wrong name or password")
-    throttle.succeeded(name)
+    throttle.succeeded(taken)
     return role
 
 

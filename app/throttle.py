@@ -1,4 +1,11 @@
-"""Wrong-password throttling per user name and per client address, shared by all workers."""
+"""Wrong-password throttling per user name and client address together, and per client address,
+shared by all workers.
+
+A stranger's guesses count against the name from the stranger's address only, so they cannot
+lock its owner out of her own address; each try is taken (counted as a failure) in the same
+transaction that checks the limits, before the password is checked, so concurrent guesses cannot
+all pass the check before any is counted. A right password gives its try back.
+"""
 
 from __future__ import annotations
 
@@ -8,14 +15,15 @@ import sqlite3
 import threading
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 log = logging.getLogger("conedata.app")
 
 # Failures older than this are forgotten.
 WINDOW = 15 * 60.0
-# A name may be mistyped this often before anyone waits; an address (one office behind one NAT,
-# many names) somewhat more often.
+# A name may be mistyped this often from one address before that name waits there; an address
+# (one office behind one NAT, many names) somewhat more often before it waits for every name.
 NAME_LIMIT = 5
 ADDRESS_LIMIT = 20
 # The first wait is short, so a real user who mistyped is back quickly; each further failure
@@ -77,24 +85,40 @@ class LoginThrottle:
             return 0.0
         return max(0.0, last + min(FIRST_WAIT * 2 ** (n - limit), MAX_WAIT) - now)
 
-    def check(self, name: str, address: str) -> None:
-        """Throttled if this name or address must wait before its next try."""
+    def take(self, name: str, address: str) -> Try:
+        """Take a try for `name` from `address`: Throttled if either must wait; else the try is
+        counted as a failure at once, until `succeeded` gives it back."""
         now = time.time()
+        keys = (("name", _pair_key(name, address), NAME_LIMIT),
+                ("address", f"a:{address}", ADDRESS_LIMIT))
         with self._tx() as db:
-            for what, key, limit in (("name", f"n:{name}", NAME_LIMIT),
-                                     ("address", f"a:{address}", ADDRESS_LIMIT)):
+            for what, key, limit in keys:
                 wait = self._wait(db, key, limit, now)
                 if wait > 0:
                     raise Throttled(what, wait)
-
-    def failed(self, name: str, address: str) -> None:
-        now = time.time()
-        with self._tx() as db:
-            db.executemany("INSERT INTO failures VALUES (?, ?)",
-                           [(f"n:{name}", now), (f"a:{address}", now)])
+            rows = [db.execute("INSERT INTO failures VALUES (?, ?)", (key, now)).lastrowid
+                    for _, key, _ in keys]
             db.execute("DELETE FROM failures WHERE at < ?", (now - WINDOW,))
+        return Try(name, address, tuple(r for r in rows if r is not None))
 
-    def succeeded(self, name: str) -> None:
-        """A right password clears the name's failures (not the address's)."""
+    def succeeded(self, taken: Try) -> None:
+        """A right password: its try is given back, and the name's failures from this address
+        are cleared (not the address's, nor the name's from other addresses)."""
         with self._tx() as db:
-            db.execute("DELETE FROM failures WHERE key = ?", (f"n:{name}",))
+            db.executemany("DELETE FROM failures WHERE rowid = ?", [(r,) for r in taken.rows])
+            db.execute("DELETE FROM failures WHERE key = ?",
+                       (_pair_key(taken.name, taken.address),))
+
+
+@dataclass(frozen=True)
+class Try:
+    """A login try taken by `LoginThrottle.take`: the failure rows it counted."""
+
+    name: str
+    address: str
+    rows: tuple[int, ...]
+
+
+def _pair_key(name: str, address: str) -> str:
+    # An address holds no "|", so the last one ends the name whatever name was sent.
+    return f"na:{name}|{address}"

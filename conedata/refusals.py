@@ -36,6 +36,10 @@ class NotReviewer(SaveRefused, status=403):
     """A labeler accepting or returning a crop (only reviewers may)."""
 
 
+class OwnLabeling(SaveRefused, status=403):
+    """A reviewer accepting their own labeling (review is a second pair of eyes)."""
+
+
 class NothingToReview(SaveRefused, status=404):
     """No annotation to review."""
 

@@ -20,6 +20,7 @@ from .refusals import (
     InvalidFile,
     NothingToReview,
     NotReviewer,
+    OwnLabeling,
     PreconditionRequired,
 )
 from .saving import Saved, iso
@@ -86,7 +87,10 @@ def review_annotation(store: Store, name: str, body: Any, *, by: str, role: str,
     header's value, quoted or not) is `if_match`.
 
     Raises NotReviewer (a labeler), BadReview (state or note), PreconditionRequired (no ETag),
-    NothingToReview (no annotation), InvalidFile, or Conflict (it changed since it was shown).
+    NothingToReview (no annotation), InvalidFile, Conflict (it changed since it was shown), or
+    OwnLabeling: nobody, admins included, accepts a crop they labelled themselves (a second pair
+    of eyes is the point of review). Returning one's own crop, and accepting a crop one only
+    edited as a reviewer, are allowed.
     """
     if role not in REVIEWER_ROLES:
         raise NotReviewer(f"only reviewers may accept or return crops; {by} is a {role}")
@@ -105,6 +109,9 @@ def review_annotation(store: Store, name: str, body: Any, *, by: str, role: str,
         current = parse_annotation(data)
     except SchemaError as e:
         raise InvalidFile(f"{key} is not a valid annotation ({e}); edit it first") from None
+    if state == "accepted" and current.labeler == by:
+        raise OwnLabeling(f"{image_key(name)} was labelled by {by}: another reviewer must accept "
+                          "it (review is a second pair of eyes)")
     fields = current.model_dump(mode="json")
     fields.update(review={"state": state, "by": by, "at": iso(now or datetime.now(UTC)),
                           "note": note},

@@ -167,8 +167,10 @@ def test_cookies_are_secure_behind_a_tls_proxy(tmp_path: Path, users_file: Path,
     assert r.status_code == 200
     assert ("Secure" in r.headers["Set-Cookie"]) is secure, r.headers["Set-Cookie"]
     seen: list[str] = []
-    monkeypatch.setattr(app.extensions["login_throttle"], "failed",
-                        lambda name, address: seen.append(address))
+    throttle_ = app.extensions["login_throttle"]
+    take = throttle_.take
+    monkeypatch.setattr(throttle_, "take",
+                        lambda name, address: seen.append(address) or take(name, address))
     login(app, "lara", "wrong-pass", REMOTE_ADDR="127.0.0.1",
           HTTP_X_FORWARDED_FOR="203.0.113.9", **forwarded)
     # Logins are throttled by the client's address, which only a trusted proxy can tell.
