@@ -242,3 +242,12 @@ def table(rep: dict[str, Any]) -> str:
     rows.append(f"px at the crop's scale; /height = mean px over the cone's height; over = share of "
                 f"crops with a point more than {rep['threshold_px']:g} px off")
     return "\n".join(rows)
+
+
+def seen_by(rep: dict[str, Any], labeler: str) -> dict[str, Any]:
+    """`report` as one labeler may see it: her own figures only, without the names of the crops
+    (they would tell her which crops were gold or compared), the counts hers."""
+    mine = {kind: {w: {**f, "over_crops": []} for w, f in rep[kind].items() if w == labeler}
+            for kind in ("gold", "overlap")}
+    return {**rep, **mine, "gold_crops": sum(f["crops"] for f in mine["gold"].values()),
+            "overlap_crops": sum(f["crops"] for f in mine["overlap"].values())}

@@ -53,6 +53,20 @@ def read_gold(store: Store, name: str) -> Annotation | None:
         return None
 
 
+def is_gold(store: Store, name: str) -> bool:
+    return store.etag(layout.gold_key(name)) is not None
+
+
+def read_answer(store: Store, name: str, labeler: str) -> tuple[Annotation, str] | None:
+    """`labeler`'s answer on gold crop `name` and its ETag; None if she gave none."""
+    try:
+        data, etag = store.get(layout.gold_answer_key(name, labeler))
+        ann = parse_annotation(data)
+    except (NotFound, SchemaError):
+        return None
+    return (ann, etag) if ann.labeler == labeler else None
+
+
 def _accepted(store: Store) -> Iterator[tuple[str, Annotation | str]]:
     for key in store.list(layout.ANNOTATIONS):
         name = layout.annotation_name(key)

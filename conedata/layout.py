@@ -11,7 +11,8 @@ after the crop's file name (`<name>`, e.g. `synth_00001_0.jpg`):
     stats/<stem>.jsonl           time spent per crop, written in batches by the app
     index/annotations.jsonl.gz   the app's shared review snapshot (app state; not copied)
     predictions/<name>.json      a model's points for the crop
-    history/<name>/<version>     every replaced label version
+    history/<name>/<version>     every replaced label version (a second labeling's or a gold
+                                 answer's under history/<name>/second/, .../gold-answers/<labeler>/)
     second/<name>.json           a second, independent labeling (for agreement)
     gold/<name>.json             a reference labeling (for labeler scores)
     gold-answers/<name>/<labeler>.json  a labeler's answer on a gold crop (never the gold label)
@@ -85,6 +86,15 @@ def gold_answer_key(image_name: str, labeler: str) -> str:
 def history_prefix(image_name: str) -> str:
     """`history/<image file name>/`: where the replaced versions of one crop's label lie."""
     return f"{HISTORY}{crop_name(image_name)}/"
+
+
+def kept_labeling_key(image_name: str, record: str, revision: int, etag: str | None = None) -> str:
+    """`history/<image file name>/<record>/<revision>.json`: a replaced version of a labeling kept
+    apart from the annotation (`record`: `second`, or `gold-answers/<labeler>`), beside the
+    annotation's own versions, which `history` lists by their bare revision numbers only;
+    `<revision>.<etag>.json` for a second file of one revision."""
+    tail = f"{revision}.{etag}" if etag else str(revision)
+    return f"{history_prefix(image_name)}{record}/{tail}{JSON}"
 
 
 def image_name(key: str) -> str:

@@ -14,7 +14,8 @@ from typing import Any
 
 from . import layout
 from .saving import Saved, create_labeling
-from .storage import Store
+from .schema import Annotation, SchemaError, parse_annotation
+from .storage import NotFound, Store
 
 SALT = b"conedata-overlap-v1"
 
@@ -32,3 +33,12 @@ def record_second(store: Store, name: str, body: Mapping[str, Any], *, labeler: 
     """Store `labeler`'s second labeling of crop `name` (once: a second save is a Conflict)."""
     return create_labeling(store, layout.second_key(name), name, body, labeler=labeler,
                            size=size, now=now, taken="has its second labeling already")
+
+
+def read_second(store: Store, name: str) -> tuple[Annotation, str] | None:
+    """Crop `name`'s second labeling and its ETag; None if it has none (or an unreadable one)."""
+    try:
+        data, etag = store.get(layout.second_key(name))
+        return parse_annotation(data), etag
+    except (NotFound, SchemaError):
+        return None

@@ -12,6 +12,7 @@ from typing import Any
 
 from flask import Blueprint, Response, abort, current_app, jsonify, request
 
+from conedata import blind
 from conedata.layout import image_key, prediction_key
 from conedata.refusals import ClaimedByOther, Conflict, SaveRefused
 from conedata.saving import Precondition, save_annotation
@@ -30,12 +31,39 @@ bp = Blueprint("annotations", __name__)
 @bp.get("/annotations/<path:image>")
 @auth.login_required
 def get_annotation(image: str) -> Any:
+    """The crop's annotation; a labeler gets her own labeling of a gold or overlap crop instead
+    (conedata.blind), or a 404 as for an unlabelled crop. `?mine=1`: a reviewer's own too (the
+    label page's Back: the crop she just labelled, whatever kind it was)."""
     name = context.crop_name(image)
+    labeler, role = auth.logged_in()
     got = context.read_annotation(name)
+    if got is None or got[0].get("labeler") != labeler:
+        mine = role == "labeler" or request.args.get("mine") == "1"
+        if mine and (own := blind.own_labeling(get_store(), name, labeler)):
+            return _uncached(own.annotation.model_dump(mode="json"), own.etag)
+        if got is not None and role == "labeler" and _blind(name):
+            got = None  # another's labeling of a compared crop: as if there were none
     if got is None:
         abort(404, f"no annotation for {image_key(name)}")
     body, etag = got
     return _uncached(body, etag)
+
+
+def _blind(name: str) -> bool:
+    return blind.is_blind(get_store(), name, context.tasks().overlap)
+
+
+def _conflict(name: str, message: str, labeler: str, role: str) -> Response:
+    """The 412 of a save: with the version stored now, which for a labeler on a gold or overlap
+    crop is her own labeling of it or nothing (never another's, nor the gold label)."""
+    if role == "labeler" and _blind(name):
+        own = blind.own_labeling(get_store(), name, labeler)
+        current = own.annotation.model_dump(mode="json") if own else None
+        resp = error_response(412, message, current=current, etag=own.etag if own else None)
+        if own:
+            resp.headers["ETag"] = context.etag_header(own.etag)
+        return resp
+    return context.conflict(name, message)
 
 
 @bp.get("/predictions/<path:image>")
@@ -83,6 +111,13 @@ def put_annotation(image: str) -> Any:
         held_by_other = claim is not None and claim.live() and claim.labeler != labeler
         routed = None if held_by_other else tasks.route(name, body, labeler, precondition,
                                                         size)  # a gold answer, a second labeling
+        if routed is None and precondition.if_match and (
+                own := blind.own_labeling(get_store(), name, labeler)) is not None and (
+                role == "labeler" or own.etag == precondition.if_match):
+            # Her correction of her own gold answer or second labeling goes there, whoever
+            # holds the crop now (a reviewer's If-Match of the annotation edits the annotation).
+            routed = blind.correct(get_store(), own, name, body, labeler=labeler, size=size,
+                                   if_match=precondition.if_match)
         saved = routed or save_annotation(get_store(), name, body, labeler=labeler, role=role,
                                           precondition=precondition, size=size, claim=claim,
                                           return_grace=tasks.return_grace)
@@ -90,7 +125,7 @@ def put_annotation(image: str) -> Any:
         return error_response(e.status, e.message, claimed_by=e.extra["claimed_by"],
                               claim_expires_at=iso(e.extra["expires"]))
     except Conflict as e:
-        return context.conflict(name, e.message)
+        return _conflict(name, e.message, labeler, role)
     except SaveRefused as e:
         abort(e.status, e.message)
     ann, etag = saved.annotation, saved.etag

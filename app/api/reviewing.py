@@ -3,13 +3,16 @@ and progress."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 from flask import Blueprint, abort, current_app, jsonify, request
 
+from conedata.agreement import seen_by
 from conedata.layout import image_key
+from conedata.overlap import in_overlap
 from conedata.refusals import Conflict, SaveRefused
-from conedata.review import review_annotation
+from conedata.review import REVIEWER_ROLES, review_annotation
 
 from .. import auth, geom, get_store
 from ..bodies import json_body
@@ -70,6 +73,10 @@ def list_annotations() -> Any:
     disagree = _flag(args.get("disagreement"), "disagreement")
     by_model = _flag(args.get("model"), "model")
     apart = _agreement().disagreements()
+    me, role = auth.logged_in()
+    hidden = None if role in REVIEWER_ROLES else _compared(apart)
+    if hidden is not None:  # a labeler: not which crops are compared, nor how far apart
+        apart = {"overlap": {}, "model": apart["model"]}
     who = args.get("labeler") or None
     color = args.get("color") or None
     warned = _flag(args.get("warnings"))
@@ -93,6 +100,8 @@ def list_annotations() -> Any:
             continue
         if a is not None and ((who and a.labeler != who) or (color and a.color != color)):
             continue
+        if hidden is not None and (a is None or a.labeler != me) and hidden(rec.name):
+            continue  # another's labeling of a gold or overlap crop (conedata.blind)
         if warned is not None and bool(rec.warnings) != warned:
             continue
         if review is not None and (a is None or (a.review.state if a.review else "none") != review):
@@ -125,8 +134,18 @@ def list_annotations() -> Any:
 @bp.get("/agreement")
 @auth.login_required
 def get_agreement() -> Any:
-    """Gold error and overlap disagreement per labeler and keypoint (conedata.agreement)."""
-    return jsonify(_agreement().get())
+    """Gold error and overlap disagreement per labeler and keypoint (conedata.agreement); a
+    labeler gets her own figures only."""
+    who, role = auth.logged_in()
+    rep = _agreement().get()
+    return jsonify(rep if role in REVIEWER_ROLES else seen_by(rep, who))
+
+
+def _compared(apart: dict[str, dict[str, float]]) -> Callable[[str], bool]:
+    """Whether a crop is gold or overlap, from what the process knows without a request."""
+    tasks, gold_names = context.tasks(), context.tasks().gold_names()
+    return lambda name: (name in gold_names or name in apart["overlap"]
+                         or in_overlap(name, tasks.overlap))
 
 
 def _agreement() -> Any:
