@@ -70,9 +70,13 @@ def demo(out: str, count: int, seed: int, endpoint_url: str | None) -> None:
 
     from conedata import synth
     from conedata.storage import open_store
+    from conedata.synth.demo import DemoError
 
     store = open_store(out, endpoint_url)
-    counts = synth.write_demo_store(store, count, seed, workers=os.cpu_count() or 1)
+    try:  # into a new or empty store only: never beside another store's crops
+        counts = synth.write_demo_store(store, count, seed, workers=os.cpu_count() or 1)
+    except DemoError as e:
+        raise BadInput(str(e)) from None
     kept = counts.pop("kept")
     click.echo(f"demo store {out}, {count} crops: " + ", ".join(f"{v} {k}" for k, v in counts.items())
                + (f"; {kept} files already there were left as they were" if kept else ""))
@@ -129,6 +133,10 @@ def validate(store_url: str, endpoint_url: str | None, json_path: str | None, st
 @click.option("--salt", help="Split salt; changing it makes a new split. [conedata-v1]")
 @click.option("--keypoints", help="all (six points) or stripe (the four stripe points). [all]")
 @click.option("--drop", help="errors, or warnings to also drop implausible geometry. [errors]")
+@click.option("--include-returned", is_flag=True, default=None,
+              help="Also release labels a reviewer returned, before they are fixed.")
+@click.option("--reviewed-only", is_flag=True, default=None,
+              help="Release only labels a reviewer accepted.")
 @click.option("--formats", help="Any of native,coco,yolo,legacy,npz. [all]")
 @click.option("--quality", help="JPEG quality, 1-100. [95]")
 @click.option("--kaggle-id", help="OWNER/SLUG for dataset-metadata.json (needed to upload).")
@@ -448,11 +456,27 @@ def train(release: str, out: str, keypoints: str | None, **options: Any) -> None
 @endpoint_option
 @click.option("--predictions", is_flag=True, help="Score the store's predictions/ against its labels.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Write the figures here.")
+@click.option("--calib", "calib_file", type=click.Path(dir_okay=False),
+              help="A stereo calibration: add the depth error the keypoint error implies.")
+@click.option("--calib-size", default="1280x720", show_default=True,
+              help="The frames' WIDTHxHEIGHT, to pick the calibration's section.")
 @clear_errors
 def evaluate(release: str | None, model_dir: str | None, split: str, store_url: str,
-             endpoint_url: str | None, predictions: bool, json_path: str | None) -> None:
+             endpoint_url: str | None, predictions: bool, json_path: str | None,
+             calib_file: str | None, calib_size: str) -> None:
     """The paper's metrics for a model on a release split (and rotated), or --predictions in a store."""
     from conedata import evaluate as evaluation
+
+    camera = None
+    if calib_file:
+        from conedata.calib import CalibrationError, load_calibration
+
+        try:
+            w, h = (int(v) for v in calib_size.lower().split("x"))
+            camera = load_calibration(calib_file, (w, h))
+        except ValueError as e:  # CalibrationError, or a size that is not WxH
+            raise BadInput(str(e) if isinstance(e, CalibrationError)
+                           else f"--calib-size is WIDTHxHEIGHT, got {calib_size!r}") from None
 
     with model_errors():
         if predictions:
@@ -463,11 +487,48 @@ def evaluate(release: str | None, model_dir: str | None, split: str, store_url: 
             result, text = evaluation.evaluate_release(release, model_dir, split)
         else:
             raise BadInput("give --release and --model, or --store with --predictions")
+    if camera is not None:
+        cost, more = evaluation.depth_cost(result["overall"]["rmse"], camera,
+                                           None if predictions else result.get("size"))
+        result["depth_cost"] = cost
+        text += "\n" + more
     click.echo(text)
     if json_path:
         with open(json_path, "w") as f:
             json.dump(result, f, indent=2, allow_nan=False)
             f.write("\n")
+
+
+@main.command("localize")
+@click.option("--frames", required=True, help="A folder with left/ and right/ frames.")
+@click.option("--calib", "calib_file", required=True, help="ZED .conf or OpenCV stereo YAML.")
+@click.option("--model", "model_dir", help="A model folder (model.onnx).")
+@click.option("--boxes", help="YOLO txt boxes of the left frames [the truth's, else FRAMES/boxes].")
+@click.option("--method", type=click.Choice(["keypoints", "robust", "box", "sift"]),
+              default="robust", show_default=True)
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="cones.jsonl")
+@click.option("--csv", "csv_path", type=click.Path(dir_okay=False), help="A row per cone.")
+@click.option("--truth", type=click.Path(dir_okay=False), help="A demo's truth.jsonl: evaluate.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="The evaluation.")
+@click.option("--plot", "plot_dir", type=click.Path(file_okay=False), help="Plots go here.")
+@click.option("--extrinsic", help="The left camera in the vehicle: x,y,z[,roll,pitch,yaw] (m, deg).")
+@clear_errors
+def localize_cmd(frames: str, calib_file: str, model_dir: str | None, boxes: str | None,
+                 method: str, out: str, csv_path: str | None, truth: str | None,
+                 json_path: str | None, plot_dir: str | None, extrinsic: str | None) -> None:
+    """Cones in 3D from stereo frames: a ConeArrayWithCovariance-shaped line per frame."""
+    from conedata.calib import CalibrationError
+    from conedata.localize import command
+    from conedata.localize.run import LocalizeError
+
+    with model_errors():
+        try:
+            _, text = command.run(frames, calib_file, model_dir, boxes=boxes, method=method,
+                                  out=out, csv_path=csv_path, truth=truth, json_path=json_path,
+                                  plot_dir=plot_dir, extrinsic=extrinsic)
+        except (LocalizeError, CalibrationError) as e:
+            raise BadInput(str(e)) from None
+    click.echo(text)
 
 
 @main.group()

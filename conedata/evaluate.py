@@ -45,6 +45,7 @@ def evaluate_release(release: str | Path, model_dir: str | Path, split: str = "t
     found, _ = predict.run_batched(model, data.images, batch)
     result = metrics.compare(found, data.keypoints, data.visibility, size, names=data.names)
     out = result.as_json()
+    out["size"] = data.size  # the px the figures are in (evaluate --calib scales them)
     texts = [f"{split} split, {len(data)} crops, model {model.model_id}, px at "
              f"{data.size} x {data.size}:", metrics.table(result)]
     out["rotated"] = {}
@@ -90,3 +91,40 @@ def evaluate_store(store: Store) -> tuple[dict[str, Any], str]:
     head = (f"{len(found)} predicted crops with labels ({len(keys)} predictions), model "
             f"{', '.join(sorted(models))}, px of each crop:")
     return result.as_json(), head + "\n" + metrics.table(result)
+
+
+# ---- what a pixel costs in metres (`evaluate --calib`) ----------------------------------------
+
+SMALL_CONE_M = (0.228, 0.325)  # width, height of a small cone (Formula Student rules)
+COST_DEPTHS = (5.0, 10.0, 15.0, 20.0)
+CROP_PAD = 0.1  # conedata crop's default pad on each side
+
+
+def depth_cost(rmse_px: float, camera: Any, size: int | None,
+               depths: tuple[float, ...] = COST_DEPTHS) -> tuple[dict[str, Any], str]:
+    """The depth error the model's keypoint error implies for `camera` (a calib.StereoCamera).
+
+    A keypoint's column error is taken as RMSE / √2 (the RMSE is of 2D distances). With `size`
+    (a release's S x S crops) it is in model px and becomes frame px at each depth through the
+    small cone's crop there (1.2 × fx × 0.228 m / Z wide, resized to S); without it (a store's
+    predictions) it is in crop px, which are frame px. Six points a view, two views: σ_D =
+    √(2 / 6) σ; dZ = Z² / (fx·T) · σ_D (the stereo error model).
+    """
+    sigma = rmse_px / np.sqrt(2)
+    rows: dict[str, Any] = {}
+    lines = [f"depth error implied by {rmse_px:.3f} px RMSE per keypoint (σ_x {sigma:.3f} px"
+             f"{' of the model input' if size else ' of the crop'}), fx {camera.fx:.1f} px, "
+             f"baseline {camera.baseline:.4f} m:",
+             f"{'depth m':>8} {'crop px':>8} {'σ_kp px':>8} {'σ_D px':>7} {'dZ m':>7} {'dZ/Z %':>7}"]
+    for z in depths:
+        crop_w = (1 + 2 * CROP_PAD) * camera.fx * SMALL_CONE_M[0] / z
+        frame_sigma = sigma * crop_w / size if size else sigma
+        sigma_d = float(np.sqrt(2 / 6) * frame_sigma)
+        dz = float(camera.depth_per_px(np.array(z)) * sigma_d)
+        rows[f"{z:g}"] = {"crop_width_px": round(crop_w, 2),
+                          "sigma_keypoint_frame_px": round(float(frame_sigma), 4),
+                          "sigma_disparity_px": round(sigma_d, 4), "depth_error_m": round(dz, 4)}
+        lines.append(f"{z:>8g} {crop_w:>8.1f} {frame_sigma:>8.3f} {sigma_d:>7.3f} {dz:>7.3f} "
+                     f"{100 * dz / z:>7.2f}")
+    return {"rmse_px": round(rmse_px, 4), "sigma_x_px": round(float(sigma), 4),
+            "fx": camera.fx, "baseline": camera.baseline, "depths": rows}, "\n".join(lines)

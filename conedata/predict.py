@@ -149,14 +149,20 @@ class PredictSummary:
 
 def prepare(data: bytes, key: str, size: int) -> tuple[np.ndarray, int, int] | str:
     """(RGB S x S image, W, H) of a crop's bytes, decoded and resized as the build does; or why not."""
-    from conedata import augment, validate
+    from conedata import validate
 
     img = validate.decode(key, data)
     if isinstance(img, validate.Problem):
         return f"{key}: {img.reason}"
     height, width = img.shape[:2]
-    small = augment.resize_image(img, size, size)
-    return cv2.cvtColor(small, cv2.COLOR_BGR2RGB), width, height
+    return prepare_image(img, size), width, height
+
+
+def prepare_image(img: np.ndarray, size: int) -> np.ndarray:
+    """The model's RGB S x S input of a decoded BGR crop, resized as the build does."""
+    from conedata import augment
+
+    return cv2.cvtColor(augment.resize_image(img, size, size), cv2.COLOR_BGR2RGB)
 
 
 def to_crop(points: np.ndarray, size: int, width: int, height: int) -> list[tuple[float, float]]:

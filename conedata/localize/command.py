@@ -1,0 +1,93 @@
+"""What `conedata localize` does, end to end, for the thin CLI command."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+
+from conedata import calib, predict
+from conedata.localize import evaluation, output, plot
+from conedata.localize.estimate import Extrinsic
+from conedata.localize.run import (
+    METHODS,
+    BoxSource,
+    LocalizeError,
+    Localizer,
+    localize,
+    pair_frames,
+    read_truth,
+)
+
+DEFAULT_METHOD = "robust"
+
+
+def run(frames: str | Path, calib_file: str | Path, model_dir: str | Path | None, *,
+        boxes: str | Path | None = None, method: str = DEFAULT_METHOD, out: str | Path,
+        csv_path: str | Path | None = None, truth: str | Path | None = None,
+        json_path: str | Path | None = None, plot_dir: str | Path | None = None,
+        extrinsic: str | None = None, progress: bool = True) -> tuple[dict[str, Any], str]:
+    """(summary, printed text) of a localize run; LocalizeError, CalibrationError or ModelError
+    (one line each) on input it cannot use."""
+    pairs = pair_frames(frames)
+    first = cv2.imread(str(pairs[0].left), cv2.IMREAD_COLOR)
+    if first is None:
+        raise LocalizeError(f"{pairs[0].left} is not an image OpenCV can read")
+    h, w = first.shape[:2]
+    camera = calib.load_calibration(calib_file, (w, h))
+    methods = list(METHODS) if truth else [method]
+    model = None
+    if set(methods) & {"keypoints", "robust"}:
+        if model_dir is None:
+            raise LocalizeError("--model is needed for the keypoint methods")
+        model = predict.load_model(model_dir, threads=0)
+    ext = Extrinsic.parse(extrinsic) if extrinsic else None
+    truths = read_truth(truth) if truth else None
+    if boxes is not None:
+        if not Path(boxes).is_dir():
+            raise LocalizeError(f"--boxes {boxes} is not a folder of YOLO txt files")
+        source = BoxSource(camera, folder=Path(boxes))
+    elif truths is not None:
+        source = BoxSource(camera, truth=truths)
+    elif (Path(frames) / "boxes").is_dir():
+        source = BoxSource(camera, folder=Path(frames) / "boxes")
+    else:
+        raise LocalizeError(f"no boxes: give --boxes, --truth, or put them in {frames}/boxes")
+    localizer = Localizer(camera, model, methods, ext)
+    all_records = {}
+    writer = output.CsvWriter(csv_path) if csv_path else None
+    cones = 0
+    start = time.perf_counter()
+    try:
+        with open(out, "w") as f:
+            for name, records in localize(pairs, localizer, source, progress=progress):
+                output.write_jsonl_line(f, name, method, records)
+                if writer:
+                    writer.write(records)
+                cones += sum(r.method == method for r in records)
+                if truths is not None:
+                    all_records[name] = records
+    finally:
+        if writer:
+            writer.close()
+    seconds = time.perf_counter() - start
+    summary: dict[str, Any] = {"frames": len(pairs), "cones": cones, "method": method,
+                               "seconds": round(seconds, 3),
+                               "frames_per_second": round(len(pairs) / seconds, 2)}
+    text = (f"{len(pairs)} frames, {cones} cones by {method} in {seconds:.1f} s "
+            f"({len(pairs) / seconds:.1f} frames/s{', all methods' if truth else ''}) -> {out}")
+    if truths is not None:
+        result = evaluation.evaluate(all_records, truths, methods, ext)
+        result["run"] = summary
+        summary["evaluation"] = result
+        text += "\n" + evaluation.table(result)
+        if json_path:
+            Path(json_path).write_text(json.dumps(result, indent=2, allow_nan=False) + "\n")
+        if plot_dir:
+            drawn = plot.draw(evaluation.pairs(all_records, truths, methods, ext), truths,
+                              all_records, plot_dir)
+            text += "\nplots: " + ", ".join(str(p) for p in drawn)
+    return summary, text
