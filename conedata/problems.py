@@ -1,8 +1,8 @@
 """Named problems of a store and the report that counts them.
 
 Reasons have a severity: `error` (the crop cannot go into a release), `warning` (implausible
-geometry: kept unless the build says `--drop warnings`) and `info` (rejected or unlabelled crops,
-left out by design). The report is machine-readable JSON in the manner of Datumaro's `validate`,
+geometry: kept unless the build says `--drop warnings`; a crop without a source frame, a stray
+file: kept) and `info` (rejected, unlabelled or returned crops, left out by design). The report is machine-readable JSON in the manner of Datumaro's `validate`,
 written by `conedata validate` and into every release as validation.json.
 """
 
@@ -34,7 +34,12 @@ REASONS: dict[str, tuple[str, str]] = {
     "duplicate_image": ("error", "the same image bytes under another name (kept: the first)"),
     "name_collision": ("error", "two crops with the same name stem (kept: the first)"),
     "stray_file": ("warning", "a file under annotations/ that is not <image>.json"),
+    "no_source": ("warning", "labelled crop without a source frame in a store where others have "
+                             "one: split on its own, apart from its frame's crops"),
     "unlabelled": ("info", "image without annotation"),
+    "returned": ("info", "returned by a reviewer (or clean): not released until fixed "
+                         "(build --include-returned releases it)"),
+    "not_reviewed": ("info", "not accepted by a reviewer (left out by build --reviewed-only)"),
 }
 
 

@@ -25,7 +25,7 @@ from conedata.images import MAX_BYTES, MIN_SIDE
 from conedata.ledger import Ledger
 from conedata.pool import THREADS, bounded_map
 from conedata.problems import Problem, report
-from conedata.schema import Annotation, bounds_problems, format_errors
+from conedata.schema import Annotation, bounds_problems, format_errors, parse_crop_info
 from conedata.storage import LocalStore, Store, StoreError
 
 _SCHEMA_REASONS = {
@@ -52,6 +52,7 @@ class Crop:
     width: int | None
     height: int | None
     annotation_sha256: str
+    review: str | None = None  # the review state of this version: accepted, returned or none
 
     @property
     def image_key(self) -> str:
@@ -72,6 +73,7 @@ class Scan:
     annotations: int = 0
     statuses: Counter[str] = field(default_factory=Counter)
     unlabelled: list[str] = field(default_factory=list)
+    crop_meta: set[str] = field(default_factory=set)  # names with crops/<name>.json
 
 
 def fetch(store: Store, key: str, limit: int | None = None) -> bytes | Exception:
@@ -158,6 +160,7 @@ def read_crop(name: str, data: bytes | Exception, images: dict[str, int | None] 
         width=ann.width,
         height=ann.height,
         annotation_sha256=hashlib.sha256(data).hexdigest(),
+        review=ann.review.state if ann.review is not None else None,
     )
 
 
@@ -166,6 +169,7 @@ def scan(store: Store, *, threads: int = THREADS, progress: Callable[[int], None
     lst = listing(store)
     out = Scan(images=lst.images, problems=list(lst.problems), annotations=len(lst.annotated))
     out.unlabelled = lst.unlabelled
+    out.crop_meta = lst.crop_meta
     keys = [layout.annotation_key(n) for n in lst.annotated]
     for name, data in zip(lst.annotated, bounded_map(lambda k: fetch(store, k), keys, threads),
                           strict=True):
@@ -179,6 +183,28 @@ def scan(store: Store, *, threads: int = THREADS, progress: Callable[[int], None
         else:
             out.crops.append(item)
     return out
+
+
+def sourceless(store: Store, result: Scan, threads: int = THREADS) -> list[Problem]:
+    """`no_source` for each labelled crop whose frame neither its annotation nor its `crops/`
+    record names, when other crops' do: the build splits such a crop on its own, so it may
+    land in another split than its frame-mates (a store where no crop has one is split per
+    crop throughout, and says nothing)."""
+    missing = [c for c in result.crops if not c.source]
+    if not missing or len(missing) == len(result.crops):
+        return []
+    recorded = [c for c in missing if c.name in result.crop_meta]
+    infos = bounded_map(lambda c: fetch(store, layout.crop_info_key(c.name)), recorded, threads)
+    framed = {c.name for c, data in zip(recorded, infos, strict=True)
+              if (info := parse_crop_info(data if isinstance(data, bytes) else None)) and info.source}
+    without = [c for c in missing if c.name not in framed]
+    have = len(result.crops) - len(without)
+    if not without or not have:
+        return []
+    return [Problem("no_source", c.annotation_key,
+                    f"no source frame in its annotation or {layout.crop_info_key(c.name)}: "
+                    f"split on its own ({have} of {len(result.crops)} labelled crops have one)")
+            for c in without]
 
 
 def decode(key: str, data: bytes) -> np.ndarray | Problem:
@@ -266,7 +292,7 @@ def validate(store: Store, *, threads: int = THREADS, progress: bool = False) ->
     bar = tqdm(desc="annotations", unit="file", disable=not progress, leave=False)
     result = scan(store, threads=threads, progress=bar.update)
     bar.close()
-    problems = list(result.problems)
+    problems = list(result.problems) + sourceless(store, result, threads)
     crops = {c.name: c for c in result.crops}
     dups = Duplicates()
     too_big = {n for n, size in result.images.items() if size is not None and size > MAX_BYTES}

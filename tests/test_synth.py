@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -11,15 +12,21 @@ import numpy as np
 import pytest
 
 from conedata import synth
-from conedata.schema import NOT_IN_CROP, parse_annotation
+from conedata.schema import CONE_COLORS, NOT_IN_CROP, parse_annotation, parse_crop_info
 from conedata.storage import LocalStore, PreconditionFailed
+from conedata.synth.demo import DemoError
 
 
 class DictStore:
     """The smallest store write_demo_store needs."""
 
+    url = "memory://demo"
+
     def __init__(self) -> None:
         self.data: dict[str, bytes] = {}
+
+    def list(self, prefix: str = "", *, start_after: str | None = None) -> Iterator[str]:
+        return iter(sorted(k for k in self.data if k.startswith(prefix)))
 
     def put(
         self, key: str, data: bytes, *, if_match: str | None = None, if_none_match: bool = False
@@ -210,12 +217,26 @@ def test_write_demo_store_local(tmp_path: Path) -> None:
     assert counts["kept"] == 0
 
 
-def test_a_demo_store_written_again_keeps_what_labelers_did(tmp_path: Path) -> None:
+def test_a_demo_store_is_never_written_beside_another_one(tmp_path: Path) -> None:
     store = LocalStore(tmp_path)
     synth.write_demo_store(store, 30, seed=2, progress=False)
     mine = b'{"not": "the demo label"}'
     key = sorted(store.list("annotations/"))[0]
     store.put(key, mine)
-    again = synth.write_demo_store(store, 30, seed=2, progress=False)
-    assert again["kept"] == 30 + again["labeled"] + again["rejected"]
-    assert store.get(key)[0] == mine
+    before = {k: store.get(k)[0] for k in store.list("")}
+    with pytest.raises(DemoError, match="is not empty"):
+        synth.write_demo_store(store, 40, seed=5, progress=False)
+    assert {k: store.get(k)[0] for k in store.list("")} == before
+
+
+def test_every_demo_crop_has_its_crop_record() -> None:
+    store = DictStore()
+    synth.write_demo_store(store, 50, seed=4, progress=False)
+    images = sorted(k for k in store.data if k.startswith("cone_img/"))
+    for key in images:
+        name = key.removeprefix("cone_img/")
+        info = parse_crop_info(store.data[f"crops/{name}.json"])
+        assert info is not None and info.source == name.rsplit("_", 1)[0]
+        assert info.source is not None and synth.is_synthetic(info.source)
+        assert info.color in CONE_COLORS and info.box is None  # rendered: no camera frame
+    assert len([k for k in store.data if k.startswith("crops/")]) == len(images) == 50

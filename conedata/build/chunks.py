@@ -39,6 +39,8 @@ class Done(NamedTuple):
     shape: tuple[float, ...] | None  # the unrotated points / size and visibility: x, y, v, ...
     synthetic: bool  # rendered by `conedata demo`, not cut from a camera frame
     files: tuple[str, ...]  # the release files it wrote (removed again if it is a duplicate)
+    framed: bool = False  # its source frame is known (else it is split on its own)
+    review: str | None = None  # its label's review state (accepted, returned, none)
 
 
 @dataclass

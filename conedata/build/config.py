@@ -45,6 +45,8 @@ class BuildConfig:
     salt: str = DEFAULT_SALT
     keypoints: str = "all"
     drop: str = "errors"
+    include_returned: bool = False  # release labels a reviewer returned, before they are fixed
+    reviewed_only: bool = False  # release only labels a reviewer accepted
     formats: tuple[str, ...] = export.FORMATS
     quality: int = 95
     kaggle_id: str = PLACEHOLDER_KAGGLE_ID
@@ -104,6 +106,9 @@ class BuildConfig:
             raise BuildError("legacy needs --keypoints all: the authors' loader expects six points")
         if self.drop not in ("errors", "warnings"):
             raise BuildError(f"--drop is errors or warnings, got {self.drop!r}")
+        if self.include_returned and self.reviewed_only:
+            raise BuildError("--reviewed-only releases accepted labels only: it cannot also "
+                             "--include-returned")
         if not 0 <= self.crop_jitter < 0.5:
             raise BuildError(f"--crop-jitter is a fraction in [0, 0.5), got {self.crop_jitter}")
         if not 0 <= self.crop_variants <= 20:

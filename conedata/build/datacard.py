@@ -74,6 +74,22 @@ def _loading(cfg: BuildConfig) -> str:
     return ""
 
 
+def reviews(cfg: BuildConfig, summary: Summary) -> str:
+    """The review states of the released labels, and what review held back."""
+    r, crops = summary.reviews, sum(summary.crops.values())
+    text = (f"Review: of the {crops} crops released, {r.get('accepted', 0)} were accepted by a "
+            f"reviewer, {r.get('none', 0)} not reviewed")
+    if r.get("returned"):
+        text += f", {r['returned']} returned by a reviewer and released unfixed (--include-returned)"
+    held = summary.excluded.get("returned", 0)
+    text += (f"; {held} labels a reviewer (or `conedata clean`) returned are left out until they "
+             "are fixed" if held else "; no returned label was left out")
+    if cfg.reviewed_only:
+        text += (f"; built with --reviewed-only: {summary.excluded.get('not_reviewed', 0)} labels "
+                 "no reviewer accepted are left out")
+    return text + "."
+
+
 def readme(cfg: BuildConfig, summary: Summary, names: Sequence[str], short: bool = False) -> str:
     r = summary.realised()
     rows = "\n".join(f"| {s} | {summary.crops[s]} | {summary.groups[s]} | {summary.outputs[s]} | "
@@ -91,9 +107,12 @@ def readme(cfg: BuildConfig, summary: Summary, names: Sequence[str], short: bool
                   f"{crops} synthetic, rendered by `conedata demo`)")
     else:
         origin = "Cone crops from Formula Student camera frames"
+    # "by source frame" only as far as it is true: a crop whose frame is unknown is its own group.
+    unframed = (f" ({summary.unframed} of the {crops} crops, whose frame is unknown, each on "
+                "its own)" if summary.unframed else "")
     intro = (f"{origin}, each with {len(names)} keypoints, "
              f"resized to {size}, split {cfg.split[0]}/{cfg.split[1]}/{cfg.split[2]} by source "
-             f"frame. Built by conedata {__version__}.")
+             f"frame{unframed}. Built by conedata {__version__}.")
     if short:
         return intro + "\n\n" + table + "\n\nSee README.md for the conventions.\n"
     formats = {
@@ -125,8 +144,10 @@ def readme(cfg: BuildConfig, summary: Summary, names: Sequence[str], short: bool
 
 {table}
 
-Crops left out: {sum(summary.dropped.values())} with errors, {sum(summary.excluded.values())} rejected or
-unlabelled (`validation.json` lists every one with its reason).
+Crops left out: {sum(summary.dropped.values())} with errors, {sum(summary.excluded.values())} rejected,
+unlabelled or held back by review (`validation.json` lists every one with its reason).
+
+{reviews(cfg, summary)}
 
 ## Keypoints
 

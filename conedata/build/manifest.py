@@ -74,6 +74,8 @@ def write_manifest(stage: Path, cfg: BuildConfig, summary: Summary, names: Seque
                   "salt": cfg.salt, "ratios": list(cfg.split), "realised": summary.realised(),
                   "crops": summary.crops, "groups": summary.groups, "outputs": summary.outputs},
         "dropped": summary.dropped,
+        "reviews": {"released": summary.reviews, "left_out": {
+            k: v for k, v in summary.excluded.items() if k in ("returned", "not_reviewed")}},
         "inputs": {"file": INPUTS, "crops": sum(summary.crops.values()),
                    "sha256": export.sha256_file(stage / INPUTS)},
     }

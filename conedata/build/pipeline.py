@@ -140,6 +140,9 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
                     continue
                 summary.crops[done.split] += 1
                 summary.synthetic += done.synthetic
+                summary.unframed += not done.framed
+                state = done.review or "none"
+                summary.reviews[state] = summary.reviews.get(state, 0) + 1
                 groups.add((done.split, done.group))
                 summary.outputs[done.split] += done.outputs
                 if done.shape:

@@ -24,6 +24,8 @@ class Summary:
     statuses: dict[str, int] = field(default_factory=dict)
     errors: int = 0
     synthetic: int = 0  # crops of the release rendered by `conedata demo`
+    unframed: int = 0  # crops of the release without a source frame: each split on its own
+    reviews: dict[str, int] = field(default_factory=dict)  # review state -> crops released
     placeholder_id: bool = False  # dataset-metadata.json's id is the default: set it to upload
     zip: str | None = None
     stale_zip: str | None = None  # the replaced release's archive, deleted
@@ -42,7 +44,8 @@ class Summary:
         lines.append(f"{'total':<6} {sum(self.crops.values()):>7} {sum(self.groups.values()):>7} "
                      f"{sum(self.outputs.values()):>8}")
         for title, counts in (("dropped (errors)", self.dropped), ("warnings", self.warnings),
-                              ("left out by design", self.excluded)):
+                              ("left out by design", self.excluded),
+                              ("review states released", self.reviews)):
             if counts:
                 lines.append(f"{title}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
         lines.append(f"release: {self.out}" + (f"  zip: {self.zip}" if self.zip else ""))

@@ -118,6 +118,12 @@ def _load(store: Store, item: Annotated, cfg: BuildConfig) -> tuple[CropResult, 
     if item.has_meta and (got.source is None or got.color is None):
         got = _with_crop_meta(store, got)
     res.crop = got
+    held = filters.review_hold(got.annotation_key, got.review,
+                               include_returned=cfg.include_returned,
+                               reviewed_only=cfg.reviewed_only)
+    if held is not None:  # before its image is read: it is not in this release
+        res.problems.append(held)
+        return res, None
     res.group = group_of(got.name, got.source)
     res.bucket = bucket(res.group, cfg.salt)
     res.split = split_of_bucket(res.bucket, cfg.split)
@@ -193,7 +199,8 @@ def process_chunk(task: Task, store: Store | None = None) -> ChunkResult:
         crops.append(Done(res.status, res.problems,
                           bytes.fromhex(res.digest[:32]) if res.digest else None,
                           res.split, res.group, len(res.outs), shape,
-                          synth.is_synthetic(res.group), tuple(rel for rel, _, _ in res.entries)))
+                          synth.is_synthetic(res.group), tuple(rel for rel, _, _ in res.entries),
+                          bool(crop and crop.source), crop.review if crop else None))
     return ChunkResult(crops, parts)
 
 

@@ -1,17 +1,22 @@
 """The demo store: synthetic crops written with a mix of ground-truth labels, rejections and
-unlabelled crops, never over what a store already holds."""
+unlabelled crops, into a new or empty store only.
+
+Every crop gets its `crops/<name>.json` (source frame, colour, whether the crop cuts the cone), as
+`conedata crop` writes it: a save in the app takes the source from there, so a crop labelled
+later still shares its frame's split. A synthetic crop has no camera frame, so no box."""
 
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Iterator
 from datetime import UTC, datetime
 from typing import Any, Protocol
 
 import numpy as np
 from tqdm import tqdm
 
-from conedata.layout import annotation_key, image_key
-from conedata.schema import NOT_IN_CROP, REJECT_REASONS, Annotation
+from conedata.layout import annotation_key, crop_info_key, image_key
+from conedata.schema import NOT_IN_CROP, REJECT_REASONS, Annotation, CropInfo
 from conedata.storage import PreconditionFailed
 
 from .crops import SynthCrop, generate
@@ -19,12 +24,36 @@ from .crops import SynthCrop, generate
 LABELED_SHARE, REJECTED_SHARE = 0.5, 0.05
 
 
+class DemoError(ValueError):
+    """A demo store that cannot be written where it was asked for (one line for the CLI)."""
+
+
 class PutStore(Protocol):
     """The part of conedata.storage.Store that write_demo_store needs."""
+
+    url: str
+
+    def list(self, prefix: str = "", *, start_after: str | None = None) -> Iterator[str]: ...
 
     def put(
         self, key: str, data: bytes, *, if_match: str | None = None, if_none_match: bool = False
     ) -> str: ...
+
+
+def check_empty(store: PutStore) -> None:
+    """DemoError unless the store holds nothing: demo crops and labels written beside another
+    store's would describe other pixels, and a user's store is never the demo's to delete."""
+    first = next(iter(store.list("")), None)
+    if first is not None:
+        raise DemoError(f"{store.url} is not empty (it holds {first}): the demo writes only into "
+                        "a new or empty store; give another --out, or delete this one first")
+
+
+def crop_info(crop: SynthCrop) -> CropInfo:
+    """What `conedata crop` would record of a demo crop: its frame and colour (no box: a
+    synthetic crop is rendered, not cut from a frame)."""
+    return CropInfo.model_validate({"source": crop.source, "color": crop.color,
+                                    "truncated": NOT_IN_CROP in crop.visibility})
 
 
 def demo_annotation(
@@ -66,10 +95,12 @@ def _demo_kind(u: float) -> str:
 def write_demo_store(
     store: PutStore, count: int, seed: int, progress: bool = True, *, workers: int = 1
 ) -> dict[str, int]:
-    """Write `count` crops and a mix of ground-truth labels, rejections and unlabelled crops.
+    """Write `count` crops, their `crops/` records and a mix of ground-truth labels, rejections
+    and unlabelled crops into an empty store (DemoError otherwise).
 
-    Nothing already in the store is replaced (a labeler may have worked on an earlier demo
-    store): those objects are counted as `kept`."""
+    Every write is a create: a store that something else fills meanwhile keeps what it got
+    (counted as `kept`)."""
+    check_empty(store)
     counts = {"images": 0, "labeled": 0, "rejected": 0, "unlabeled": 0, "kept": 0}
 
     def create(key: str, data: bytes) -> None:
@@ -87,6 +118,7 @@ def write_demo_store(
             tqdm(crops, total=count, disable=not progress, desc="synth", unit="crop")
         ):
             create(image_key(crop.name), crop.data)
+            create(crop_info_key(crop.name), crop_info(crop).to_json())
             counts["images"] += 1
             rng = np.random.default_rng([seed, 3, i])
             kind = _demo_kind(rng.random())
