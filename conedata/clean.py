@@ -16,6 +16,10 @@ Without an action it is a dry run and writes nothing. `requeue` returns each cro
 marks it rejected with a reason, `accept` records a review acceptance. Every write keeps the
 version it replaces in history/ (so `conedata restore` undoes it) and is conditional on the
 ETag read: a labeler's save that lands in between wins, and the crop is reported as skipped.
+
+Acting is idempotent: a crop whose annotation already says what the action would write (returned
+by clean for the same rules, accepted, rejected for the same reason) is left alone, with no new
+revision nor history file, so a rerun (after a kill, or on purpose) changes nothing it did.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ from typing import Any, Literal
 from . import agreement, geometry, history, layout, returns
 from .pool import bounded_map
 from .saving import iso
-from .schema import REJECT_REASONS, Annotation, SchemaError, parse_annotation
+from .schema import REJECT_REASONS, REVIEW_NOTE_MAX, Annotation, SchemaError, parse_annotation
 from .storage import NotFound, PreconditionFailed, Store, StoreError, md5_etag
 from .validate import Duplicates
 
@@ -91,7 +95,8 @@ class Item:
     etag: str
     annotation: Annotation
     why: list[str] = field(default_factory=list)
-    done: str | None = None  # after acting: "requeued" / "rejected" / "accepted" / "skipped: ..."
+    done: str | None = None  # after acting: "returned" / "rejected" / "accepted" / "skipped: ..."
+    # / "left alone: ..." (the annotation already said so)
 
     def as_json(self) -> dict[str, Any]:
         a = self.annotation
@@ -123,9 +128,12 @@ class Result:
                     f"{' and '.join(self.rules) or 'no rule (all)'}; nothing was written "
                     "(act with --requeue, --reject REASON or --accept)")
         else:
-            done = sum(1 for i in self.items if i.done and not i.done.startswith("skipped"))
-            skipped = len(self.items) - done
+            left = sum(1 for i in self.items if i.done and i.done.startswith(LEFT_ALONE))
+            skipped = sum(1 for i in self.items if i.done and i.done.startswith("skipped"))
+            done = len(self.items) - left - skipped
             tail = (f"{done} of {len(self.items)} matching annotations {verb[self.action]}"
+                    + (f", {left} left alone (already {verb[self.action]}"
+                       + (" for these rules)" if self.action == "requeue" else ")") if left else "")
                     + (f", {skipped} skipped (changed since read)" if skipped else "")
                     + "; every replaced version is in history/ (conedata restore)")
         return "\n".join([*rows, tail])
@@ -225,6 +233,35 @@ def find(store: Store, rules: Iterable[Rule], *, threads: int = THREADS) -> tupl
 
 # --- acting ----------------------------------------------------------------------------------------
 
+LEFT_ALONE = "left alone"
+
+
+def rules_tag(rules: Iterable[str]) -> str:
+    """How a requeue note names its rules, the same whatever their order: `(rules a, b)`."""
+    return f"(rules {', '.join(sorted(set(rules))) or 'none'})"
+
+
+def requeue_note(item: Item, rules: Iterable[str]) -> str:
+    """The note of a crop clean returns: its rules, then why it matched (REVIEW_NOTE_MAX)."""
+    note = f"{BY} {rules_tag(rules)}: {'; '.join(item.why) or 'selected'}"
+    return note if len(note) <= REVIEW_NOTE_MAX else note[:REVIEW_NOTE_MAX - 1] + "…"
+
+
+def already(item: Item, action: Action, reason: str | None, rules: Iterable[str]) -> str | None:
+    """Why the annotation already says what `action` would write (None: it does not)."""
+    a, review = item.annotation, item.annotation.review
+    if action == "requeue" and review is not None and review.state == "returned" \
+            and review.by == BY:
+        note = review.note or ""
+        # Also a note written before the rules were named in it: the same reasons, word for word.
+        if note.startswith(f"{BY} {rules_tag(rules)}:") or note == f"{BY}: {'; '.join(item.why)}":
+            return f"{LEFT_ALONE}: already returned {rules_tag(rules)}"
+    if action == "accept" and review is not None and review.state == "accepted":
+        return f"{LEFT_ALONE}: already accepted by {review.by}"
+    if action == "reject" and a.status == "rejected" and a.reject_reason == reason:
+        return f"{LEFT_ALONE}: already rejected as {reason}"
+    return None
+
 
 def _changed(item: Item, action: Action, reason: str | None, note: str) -> Annotation:
     fields = item.annotation.model_dump(mode="json")
@@ -241,20 +278,25 @@ def _changed(item: Item, action: Action, reason: str | None, note: str) -> Annot
 
 
 def act(store: Store, items: list[Item], action: Action, *, reason: str | None = None,
-        note: str = "", threads: int = THREADS) -> None:
-    """Apply `action` to each item, conditionally; sets each item's `done`."""
+        note: str = "", rules: Iterable[str] = (), threads: int = THREADS) -> None:
+    """Apply `action` to each item, conditionally, unless its annotation already says so (for
+    a requeue: returned by clean for the same `rules`); sets each item's `done`."""
+    rules = list(rules)
     if action == "reject" and reason not in REJECT_REASONS:
         raise CleanError(f"--reject needs one of {', '.join(REJECT_REASONS)}, not {reason!r}")
 
     def one(item: Item) -> str:
         key = layout.annotation_key(item.name)
+        same = already(item, action, reason, rules)
+        if same is not None:
+            return same
         try:
             data, etag = store.get(key)
         except NotFound:
             return "skipped: removed since read"
         if etag != item.etag:
             return "skipped: saved since read"
-        new = _changed(item, action, reason, note or f"{BY}: {'; '.join(item.why) or 'selected'}")
+        new = _changed(item, action, reason, note or requeue_note(item, rules))
         history.keep(store, item.name, data)
         try:
             returns.write(store, item.name, item.annotation, new,
@@ -277,5 +319,5 @@ def clean(store: Store, rules: Iterable[str], action: Action | None = None, *,
         raise CleanError(f"--reject needs one of {', '.join(REJECT_REASONS)}, not {reason!r}")
     scanned, items = find(store, parsed, threads=threads)
     if action is not None:
-        act(store, items, action, reason=reason, threads=threads)
+        act(store, items, action, reason=reason, rules=[str(r) for r in parsed], threads=threads)
     return Result([str(r) for r in parsed], action, scanned, items)

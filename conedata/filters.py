@@ -23,10 +23,10 @@ def review_hold(key: str, review: str | None, *, include_returned: bool = False,
                 reviewed_only: bool = False) -> Problem | None:
     """The problem that keeps a labelled crop with this review state out of the release, if
     one does (`key` is its annotation's)."""
-    if reviewed_only and review != "accepted":
-        return Problem("not_reviewed", key, f"review state {review or 'none'}, not accepted")
     if review == "returned" and not include_returned:
         return Problem("returned", key, "returned for a fix that has not been saved yet")
+    if reviewed_only and review != "accepted":
+        return Problem("not_reviewed", key, "no reviewer accepted this label")
     return None
 
 
