@@ -217,13 +217,21 @@ def crop_cmd(frames: str, labels: str, store_url: str, endpoint_url: str | None,
 @endpoint_option
 @click.option("--release", type=click.Path(exists=True, file_okay=False),
               help="Report on a release folder instead of a store.")
+@click.option("--localization", type=click.Path(exists=True, dir_okay=False),
+              help="Report on a `localize --truth --json` run instead.")
 @click.option("--out", type=click.Path(dir_okay=False), default="report.html", show_default=True)
 @clear_errors
-def report_cmd(store_url: str, endpoint_url: str | None, release: str | None, out: str) -> None:
-    """Write a self-contained HTML report on a store or a release."""
+def report_cmd(store_url: str, endpoint_url: str | None, release: str | None,
+               localization: str | None, out: str) -> None:
+    """Write a self-contained HTML report on a store, a release or a localization run."""
     from conedata import report
     from conedata.storage import open_store
 
+    if localization:
+        page, text = report.localization(localization, out)
+        click.echo(text)
+        click.echo(f"wrote {page}")
+        return
     if release:
         data = report.from_release(release)
     else:
@@ -481,8 +489,11 @@ def evaluate(release: str | None, model_dir: str | None, split: str, store_url: 
     with model_errors():
         if predictions:
             from conedata.storage import open_store
+            from conedata.trained_on import trained_on
 
-            result, text = evaluation.evaluate_store(open_store(store_url, endpoint_url))
+            # --model (its card names its release) or --release: leave its train crops out.
+            result, text = evaluation.evaluate_store(open_store(store_url, endpoint_url),
+                                                     trained_on(model_dir, release))
         elif release and model_dir:
             result, text = evaluation.evaluate_release(release, model_dir, split)
         else:

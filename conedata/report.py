@@ -399,3 +399,33 @@ def write(data: Data, out: str | Path) -> Path:
     out = Path(out)
     out.write_text(render(data))
     return out
+
+
+def localization(metrics: str | Path, out: str | Path) -> tuple[Path, str]:
+    """(the page, the table) of a `conedata localize --truth --json` run: the per-bin table of
+    every method side by side and the run's plots (named in the JSON), embedded."""
+    from conedata.localize.evaluation import table
+
+    path = Path(metrics)
+    try:
+        result = json.loads(path.read_text())
+        text = table(result)
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{path} is not a localize --json evaluation ({type(e).__name__})") from None
+    run = result.get("run", {})
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>Localization</title>"
+             f"<style>{CSS}</style></head><body><header><h1>Localization: {html.escape(path.name)}"
+             f"</h1><p>{run.get('frames', '?')} frames, {run.get('frames_per_second', '?')} "
+             "frames/s (all methods); range error = estimated minus true ground range, "
+             "lateral across the line of sight, in metres</p></header><main>",
+             f"<section><h2>Per 5 m bin and method</h2><pre>{html.escape(text)}</pre></section>"]
+    for name in result.get("plots", []):
+        png = path.parent / name
+        if png.is_file():
+            data = base64.b64encode(png.read_bytes()).decode()
+            parts.append(f"<section><h2>{html.escape(png.stem.replace('_', ' '))}</h2><img "
+                         f"src=\"data:image/png;base64,{data}\" style=\"max-width:100%\"></section>")
+    parts.append("</main></body></html>\n")
+    target = Path(out)
+    target.write_text("".join(parts))
+    return target, text

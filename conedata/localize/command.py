@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -17,6 +18,7 @@ from conedata.localize.run import (
     BoxSource,
     LocalizeError,
     Localizer,
+    check_sizes,
     localize,
     pair_frames,
     read_truth,
@@ -38,6 +40,7 @@ def run(frames: str | Path, calib_file: str | Path, model_dir: str | Path | None
         raise LocalizeError(f"{pairs[0].left} is not an image OpenCV can read")
     h, w = first.shape[:2]
     camera = calib.load_calibration(calib_file, (w, h))
+    check_sizes(pairs, camera.width, camera.height)
     methods = list(METHODS) if truth else [method]
     model = None
     if set(methods) & {"keypoints", "robust"}:
@@ -81,13 +84,16 @@ def run(frames: str | Path, calib_file: str | Path, model_dir: str | Path | None
             f"({len(pairs) / seconds:.1f} frames/s{', all methods' if truth else ''}) -> {out}")
     if truths is not None:
         result = evaluation.evaluate(all_records, truths, methods, ext)
-        result["run"] = summary
+        result["run"] = dict(summary)
         summary["evaluation"] = result
         text += "\n" + evaluation.table(result)
-        if json_path:
-            Path(json_path).write_text(json.dumps(result, indent=2, allow_nan=False) + "\n")
         if plot_dir:
             drawn = plot.draw(evaluation.pairs(all_records, truths, methods, ext), truths,
                               all_records, plot_dir)
             text += "\nplots: " + ", ".join(str(p) for p in drawn)
+            if json_path:  # named from the JSON's folder, for `conedata report --localization`
+                base = Path(json_path).resolve().parent
+                result["plots"] = [os.path.relpath(p.resolve(), base) for p in drawn]
+        if json_path:
+            Path(json_path).write_text(json.dumps(result, indent=2, allow_nan=False) + "\n")
     return summary, text

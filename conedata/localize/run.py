@@ -88,6 +88,22 @@ def pair_frames(frames: str | Path) -> list[FramePair]:
     return [FramePair(s, left[s], right[s]) for s in sorted(left)]
 
 
+def check_sizes(pairs: Sequence[FramePair], width: int, height: int) -> None:
+    """Every frame's header against the calibration's size, before any work: LocalizeError."""
+    from conedata.images import image_size
+
+    for pair in pairs:
+        for path in (pair.left, pair.right):
+            with open(path, "rb") as f:
+                head = f.read(1 << 18)
+            size = image_size(head) or image_size(path.read_bytes())
+            if size is None:
+                raise LocalizeError(f"{path} is not an image OpenCV can read")
+            if size != (width, height):
+                raise LocalizeError(f"frame {pair.name} ({path.parent.name}) is {size[0]} x "
+                                    f"{size[1]}, the calibration is for {width} x {height}")
+
+
 def read_image(path: Path) -> np.ndarray:
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
