@@ -14,8 +14,10 @@ import numpy as np
 
 from conedata import augment, dataset, layout, metrics, predict
 from conedata.layout import annotation_key
-from conedata.schema import SchemaError, parse_annotation, parse_prediction
+from conedata.schema import SchemaError, parse_annotation, parse_crop_info, parse_prediction
+from conedata.split import group_of
 from conedata.storage import NotFound, Store
+from conedata.trained_on import TrainedOn
 
 ROTATED = (90, 180, 270)
 
@@ -60,9 +62,15 @@ def evaluate_release(release: str | Path, model_dir: str | Path, split: str = "t
     return out, "\n".join(texts)
 
 
-def evaluate_store(store: Store) -> tuple[dict[str, Any], str]:
-    """Predictions against the store's labelled annotations, in each crop's own pixels."""
-    found, truth, vis, sizes, models = [], [], [], [], set()
+def evaluate_store(store: Store, seen: TrainedOn | None = None) -> tuple[dict[str, Any], str]:
+    """Predictions against the store's labelled annotations, in each crop's own pixels.
+
+    With `seen` (the train split of the model's release, `trained_on`), the crops the model was
+    trained on, and the other crops of their frames, are left out of the figures and scored
+    apart; without it the output says that they may be in."""
+    pairs: dict[str, list[Any]] = {"unseen": [], "train": []}  # (found, truth, vis, size)
+    models: set[str] = set()
+    frames = other_models = 0
     keys = list(store.list(predict.PREDICTIONS))
     if not keys:
         raise predict.ModelError(f"{store!r} holds no predictions/: run conedata predict first")
@@ -80,17 +88,59 @@ def evaluate_store(store: Store) -> tuple[dict[str, Any], str]:
             continue
         if ann.status != "labeled" or ann.keypoints is None or ann.visibility is None:
             continue
-        found.append(pred.keypoints)
-        truth.append(ann.keypoints)
-        vis.append(ann.visibility)
-        sizes.append((pred.width, pred.height))
+        if seen is not None and seen.model is not None and pred.model != seen.model:
+            other_models += 1  # another model's prediction: not the one whose split is known
+            continue
+        where = "unseen"
+        if seen is not None:
+            how = seen.seen(name, group_of(name, ann.source or _crop_source(store, name)))
+            frames += how == "frame"
+            where = "train" if how else "unseen"
+        pairs[where].append((pred.keypoints, ann.keypoints, ann.visibility,
+                             (pred.width, pred.height)))
         models.add(pred.model)
-    if not found:
+    unseen, train = pairs["unseen"], pairs["train"]
+    if seen is not None and not unseen:
+        raise predict.ModelError(
+            f"all {len(train)} predicted crops with labels are crops model "
+            f"{seen.model or ''} was trained on (the train split of {seen.release}, or their "
+            "frames): nothing unseen to score")
+    if not unseen:
         raise predict.ModelError(f"none of the {len(keys)} predictions has a labelled annotation")
-    result = metrics.compare(found, truth, vis, sizes)
-    head = (f"{len(found)} predicted crops with labels ({len(keys)} predictions), model "
+    result = metrics.compare(*(list(col) for col in zip(*unseen, strict=True)))
+    out: dict[str, Any] = result.as_json()
+    head = (f"{len(unseen)} predicted crops with labels ({len(keys)} predictions), model "
             f"{', '.join(sorted(models))}, px of each crop:")
-    return result.as_json(), head + "\n" + metrics.table(result)
+    lines = [head, metrics.table(result)]
+    if seen is None:
+        out["trained_on"] = None
+        lines.append("note: which crops the model was trained on is not known here; give "
+                     "--model DIR (its card names the release) to leave them out: these figures "
+                     "may include crops it has seen")
+    else:
+        out["trained_on"] = {"release": seen.release, "model": seen.model,
+                             "left_out": len(train), "frame_mates": frames,
+                             "other_models": other_models}
+        lines.append(f"left out: {len(train)} crops the model was trained on (the train split "
+                     f"of {seen.release}" + (f", {frames} of them other crops of its frames"
+                                             if frames else "") + ")"
+                     + (f"; {other_models} predictions of other models" if other_models else ""))
+        if train:
+            apart = metrics.compare(*(list(col) for col in zip(*train, strict=True)))
+            out["trained_on"]["figures"] = apart.as_json()
+            o = apart.overall
+            lines.append(f"on those seen crops, apart (not a measure of the model): mean "
+                         f"{o.mean:.3f} px, RMSE {o.rmse:.3f}, within 3 px {o.within_3px:.3f}")
+    return out, "\n".join(lines)
+
+
+def _crop_source(store: Store, name: str) -> str | None:
+    """The source frame `conedata crop` (or `demo`) recorded for a crop, as the build reads it."""
+    try:
+        info = parse_crop_info(store.read(layout.crop_info_key(name)))
+    except NotFound:
+        return None
+    return info.source if info is not None else None
 
 
 # ---- what a pixel costs in metres (`evaluate --calib`) ----------------------------------------

@@ -235,3 +235,47 @@ def test_serve_order_uncertain_hands_out_the_least_confident_first(tmp_path: Pat
     assert order[0][:3] == [image_key(names[1]), image_key(names[2]), image_key(names[0])]
     assert sorted(order[0][3:]) == sorted(image_key(n) for n in names[3:])
     assert order[1][0] == image_key(sorted(names)[0])  # the default order stays by name
+
+
+def test_evaluate_predictions_leaves_the_models_train_crops_out(model_dir: Path, tmp_path: Path):
+    """The model was trained on a release of this very store: its train crops are scored apart
+    (issue 24, item 16), the release found through the model's card."""
+    import csv
+    import shutil
+
+    shutil.copytree(model_dir.parent / "store", tmp_path / "s")
+    release = model_dir.parent / "release"
+    with open(release / "inputs.csv", newline="") as f:
+        splits = {r["crop"]: r["split"] for r in csv.DictReader(f)}
+    train = sum(s == "train" for s in splits.values())
+    assert 0 < train < len(splits) == 24
+    run = CliRunner()
+    res = run.invoke(cli.main, ["predict", "--store", str(tmp_path / "s"), "--model",
+                                str(model_dir), "--only", "all"])
+    assert res.exit_code == 0, res.output
+    res = run.invoke(cli.main, ["evaluate", "--store", str(tmp_path / "s"), "--predictions",
+                                "--json", str(tmp_path / "all.json")])
+    assert res.exit_code == 0, res.output
+    assert "24 predicted crops with labels" in res.output
+    everything = json.loads((tmp_path / "all.json").read_text())["overall"]["points"]
+    assert "may include crops it has seen" in res.output
+    out = tmp_path / "e.json"
+    res = run.invoke(cli.main, ["evaluate", "--store", str(tmp_path / "s"), "--predictions",
+                                "--model", str(model_dir), "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    assert f"{24 - train} predicted crops with labels" in res.output
+    assert f"left out: {train} crops the model was trained on (the train split of {release}" \
+        in res.output
+    assert "on those seen crops, apart" in res.output
+    got = json.loads(out.read_text())
+    assert got["trained_on"]["left_out"] == train
+    apart = got["trained_on"]["figures"]["overall"]["points"]
+    assert 0 < apart < everything and got["overall"]["points"] + apart == everything
+    # A release that is not the model's is refused in one line.
+    other = tmp_path / "other"
+    build(LocalStore(tmp_path / "s"), other, BuildConfig(size=SIZE, formats=("npz",),
+                                                         salt="another"), workers=1)
+    res = run.invoke(cli.main, ["evaluate", "--store", str(tmp_path / "s"), "--predictions",
+                                "--model", str(model_dir), "--release", str(other)])
+    assert res.exit_code == 2 and len(res.output.strip().splitlines()) == 1, res.output
+    assert "is not the one model" in res.output
