@@ -50,6 +50,7 @@ const S = {
   retryMs: 1000,
   retryTimer: null,
   geomSeq: 0,
+  checking: null,      // the crop whose geometry check decides its save (six points, a draft)
 };
 window.__labeler = S;  // for the browser tests and for curious labelers
 
@@ -323,14 +324,15 @@ async function renewClaim() {
 }
 setInterval(() => { if (document.visibilityState === "visible") renewClaim(); }, RENEW_MS);
 
-async function openForEdit(image) {
+// `mine`: the labeler's own labeling of it (Back), wherever the server keeps it, not the crop's.
+async function openForEdit(image, { mine = false } = {}) {
   const url = `/api/images/${image}`;
   const crop = { image, url, width: null, height: null, mode: "edit", etag: null };
   const pending = S.outbox.find((it) => it.image === image);
   let ann = pending ? pending.body : null;
   if (!pending) {
     try {
-      const r = await api("GET", `/api/annotations/${image}`);
+      const r = await api("GET", `/api/annotations/${image}${mine ? "?mine=1" : ""}`);
       ann = r.body;
       crop.etag = r.etag;
     } catch (e) {
@@ -565,6 +567,7 @@ function showNote(crop) {
 
 function onPointerDown(e) {
   if (!S.crop || e.button !== 0 || !$("conflict").hidden || S.panning) return;
+  if (S.rejectMode) hideBanner();  // a click on the crop means points, not a reject
   if (readOnly()) return;
   e.preventDefault();
   const grabbed = S.selected == null ? hit(e.clientX, e.clientY) : null;
@@ -677,12 +680,14 @@ function onPanEnd() {
 async function checkGeometry() {
   if (!S.points.every(Boolean)) { S.warnings = []; return { warnings: [], swap: false }; }
   const seq = ++S.geomSeq;
+  const crop = S.crop;
   try {
     const r = await api("POST", "/api/geometry", {
       json: { keypoints: S.points.map((p) => [p.x, p.y]), visibility: S.points.map((p) => p.v), width: S.crop.width, height: S.crop.height, color: S.color },
       timeout: 2000,
     });
-    if (seq === S.geomSeq) S.warnings = r.body.warnings;
+    // An answer that comes after the crop was saved and left belongs to that crop, not this one.
+    if (seq === S.geomSeq && S.crop === crop) S.warnings = r.body.warnings;
     return r.body;
   } catch {
     return { warnings: [], swap: false, offline: true };  // no server: save anyway, review catches it
@@ -694,9 +699,17 @@ async function liveCheck() {
   render();
 }
 
+// Six points set at once (the sixth click, a model draft accepted): check, then save unless a
+// warning holds the save. Until the check answers, Enter waits for it instead of saving.
 async function finish() {
   const crop = S.crop;
-  const report = await checkGeometry();
+  S.checking = crop;
+  let report;
+  try {
+    report = await checkGeometry();
+  } finally {
+    if (S.checking === crop) S.checking = null;
+  }
   if (S.crop !== crop) return;
   render();
   // Any warning holds the save for one Enter, so the labeler reads it before the next crop.
@@ -807,7 +820,7 @@ async function skip() {
 async function back() {
   if (!S.lastSaved || (S.crop && S.crop.image === S.lastSaved.image)) return;
   if (S.crop && S.crop.mode === "queue") S.queue.unshift(S.crop);
-  await openForEdit(S.lastSaved.image);
+  await openForEdit(S.lastSaved.image, { mine: true });
 }
 
 function setColor(color) {
@@ -849,6 +862,7 @@ function nudge(dx, dy) {
 // --- banners, toasts, help -----------------------------------------------------------------------
 
 function showBanner(text, keysHtml, danger = false) {
+  S.rejectMode = false;  // another message replaces the reject prompt, and the mode with it
   const b = $("banner");
   b.replaceChildren(el("div", { text }));
   if (keysHtml) {
@@ -861,6 +875,7 @@ function showBanner(text, keysHtml, danger = false) {
 }
 
 function hideBanner() {
+  S.rejectMode = false;  // the banner is reject mode's only sign: once hidden, the mode is over
   $("banner").hidden = true;
 }
 
@@ -882,7 +897,7 @@ function startReject() {
   S.tpl.reject_reasons.forEach((r, i) => {
     const k = el("button", { class: "reason", type: "button" });
     k.append(el("kbd", { text: String(i + 1) }), ` ${prettyName(r)}`);
-    k.addEventListener("click", () => { S.rejectMode = false; hideBanner(); reject(r); });
+    k.addEventListener("click", () => { hideBanner(); reject(r); });
     reasons.append(k);
   });
   b.append(reasons);
@@ -900,7 +915,6 @@ function onKey(e) {
   if (k === " ") { S.spaceDown = true; $("stage-wrap").classList.add("can-pan"); e.preventDefault(); return; }
   if (k === "Escape") {
     $("help").hidden = true;
-    S.rejectMode = false;
     S.selected = null;
     hideBanner();
     render();
@@ -911,11 +925,9 @@ function onKey(e) {
     e.preventDefault();
     const d = Number(k);
     if (d >= 1 && d <= S.tpl.reject_reasons.length) {
-      S.rejectMode = false;
       hideBanner();
       reject(S.tpl.reject_reasons[d - 1]);
     } else if (k !== "Shift") {
-      S.rejectMode = false;
       hideBanner();
     }
     return;
@@ -950,6 +962,7 @@ function onKey(e) {
       if (S.points.every(Boolean)) { flipLeftRight(); save(); }
       break;
     case "Enter":
+      if (S.checking === S.crop) break;  // the check decides: it saves, or holds for this key
       if (S.points.every(Boolean)) save();
       else whyNotSave();
       break;
@@ -971,7 +984,8 @@ function setupToolbar() {
   pick.addEventListener("change", () => { setColor(pick.value); pick.blur(); });
   const actions = {
     "tb-undo": undo, "tb-redo": redo, "tb-x": () => { const i = nextIndex(); if (i != null) place(i, 0, 0, 0); },
-    "tb-reject": startReject, "tb-skip": skip, "tb-back": back, "tb-fit": refit, "tb-save": () => save(),
+    "tb-reject": startReject, "tb-skip": skip, "tb-back": back, "tb-fit": refit,
+    "tb-save": () => { if (S.checking !== S.crop) save(); },
     "tb-zoom-in": () => zoomBy(1.25), "tb-zoom-out": () => zoomBy(0.8),
     "tb-pan": () => {
       S.panMode = !S.panMode;
@@ -994,8 +1008,9 @@ export const labeler = {
   /** The six points: null (not placed) or {x, y, v} in image pixels. */
   get points() { return S.points.map((p) => (p ? { ...p } : null)); },
   get color() { return S.color; },
-  /** Replace the draft's points (undoable) and optionally its colour; nothing is saved. */
-  setPoints(points, { color = null } = {}) {
+  /** Replace the draft's points (undoable) and optionally its colour; nothing is saved.
+   *  `check: false` when `finish()` follows, which checks them itself. */
+  setPoints(points, { color = null, check = true } = {}) {
     snapshot();
     S.points = points.map((p) => (p ? { x: p.x, y: p.y, v: p.v ?? 2 } : null));
     if (color) S.color = color;
@@ -1003,14 +1018,15 @@ export const labeler = {
     S.confirm = null;
     hideBanner();
     render();
-    if (S.points.every(Boolean)) liveCheck();
+    if (check && S.points.every(Boolean)) liveCheck();
   },
   /** Select point `i` (0-based): the next click re-places it. */
   select(i) { S.selected = i; render(); },
   /** Redraw the crop, its points and the side panel. */
   draw() { render(); },
-  /** Check the geometry and save, as Enter does. */
-  save() { save(); },
+  /** Check the geometry and save, or hold the save for Enter on a warning, as the sixth click
+   *  does (the points are the labeler's to confirm, wherever they came from). */
+  finish() { return finish(); },
   /** Call `fn(crop)` each time a crop is shown (after its draft, if any, is restored). */
   onCropShown(fn) { S.hooks.cropShown.push(fn); },
   /** Call `fn(body, crop)` before a labelled crop's body is queued (it may add fields). */

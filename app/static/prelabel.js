@@ -65,7 +65,7 @@ function draw() {
   });
   svg.append(ring);
   b.hidden = false;
-  b.innerHTML = "Model draft · <kbd>Enter</kbd> accept · drag or <kbd>1</kbd>–<kbd>6</kbd> to correct · <kbd>Backspace</kbd> clear";
+  b.innerHTML = "Model draft · <kbd>Enter</kbd> or Save accept · drag or <kbd>1</kbd>–<kbd>6</kbd> to correct · <kbd>Backspace</kbd> clear";
 }
 
 function points() {
@@ -78,6 +78,15 @@ function adopt() {
   D.adopted = true;
   labeler.setPoints(points());
   draw();
+}
+
+// Enter (or Save on the toolbar) on the draft: its points become the labeler's, checked and
+// held on a warning exactly as six clicked points are, before any save.
+function accept() {
+  D.adopted = true;
+  labeler.setPoints(points(), { check: false });
+  draw();
+  labeler.finish();
 }
 
 function clear() {
@@ -115,10 +124,7 @@ function onKey(e) {
   if (e.key === "Enter") {
     e.preventDefault();
     e.stopImmediatePropagation();
-    D.adopted = true;
-    labeler.setPoints(points());
-    draw();
-    labeler.save();
+    accept();
   } else if (e.key === "Backspace" || e.key === "Delete") {
     e.preventDefault();
     e.stopImmediatePropagation();
@@ -152,6 +158,13 @@ function start() {
   window.addEventListener("keydown", onKey, true);  // before label.js's own keys
   // A press on the crop starts a correction: the draft's points are there to be dragged.
   $("stage").addEventListener("pointerdown", (e) => { if (e.button === 0) adopt(); }, true);
+  // The toolbar's Save is the touch screen's Enter: on a draft it accepts it (before label.js).
+  $("toolbar").addEventListener("click", (e) => {
+    if (!active() || !e.target.closest("#tb-save")) return;
+    e.stopPropagation();
+    e.target.closest("#tb-save").blur();
+    accept();
+  }, true);
   new MutationObserver(() => { if (active()) draw(); }).observe($("overlay"), { childList: true });
   new ResizeObserver(() => draw()).observe($("crop"));
 }
