@@ -61,3 +61,4 @@ def match_box(left: np.ndarray, right: np.ndarray, box: tuple[float, float, floa
             offset = float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
     whole = x0 - (s0 + j)
     return Match(float(whole - offset), whole, float(scores[j]))
+

@@ -14,6 +14,8 @@ from conedata.localize.run import ConeRecord
 
 COLOURS = {"blue_cone": "#1f4fd1", "yellow_cone": "#e0b000", "orange_cone": "#f07020",
            "large_orange_cone": "#c04000", "unknown_cone": "#808080"}
+# Issue 29's targets for the median |range error| per 5 m bin, drawn for reference.
+TARGETS = {(0, 5): 0.08, (5, 10): 0.15, (10, 15): 0.35, (15, 20): 0.7}
 METHOD_STYLE = {"keypoints": ("#2a9d8f", "o"), "robust": ("#e76f51", "s"),
                 "box": ("#6c757d", "^"), "sift": ("#8e44ad", "v")}
 
@@ -47,6 +49,9 @@ def error_vs_range(ps: Sequence[Pair], path: str | Path) -> Path:
                 mid.append((lo + hi) / 2)
                 med.append(np.median(e[sel]))
         ax.plot(mid, med, color=col, lw=2, label=f"{m} (median per 2.5 m)")
+    for i, ((lo, hi), v) in enumerate(TARGETS.items()):
+        ax.hlines(v, lo, hi, colors="k", linestyles="--", lw=1.2,
+                  label="target median (issue 29)" if i == 0 else None)
     ax.set_yscale("log")
     ax.set_xlabel("true ground range (m)")
     ax.set_ylabel("|range error| (m, log)")
@@ -61,9 +66,11 @@ def error_vs_range(ps: Sequence[Pair], path: str | Path) -> Path:
 
 
 def birds_eye(frame: str, truth: dict, records: Sequence[ConeRecord], path: str | Path,
-              methods: Sequence[str] = ("robust", "keypoints")) -> Path:
+              methods: Sequence[str] = ("robust", "keypoints"),
+              matched: Sequence[Pair] = ()) -> Path:
     """One frame from above: forward up, left on the left; true cones as filled circles in
-    their colour, estimates as crosses with their 1σ ellipses (ground-plane covariance)."""
+    their colour, estimates as crosses with their 1σ ellipses (ground-plane covariance) and a
+    thin line to the true cone each was matched to."""
     plt = _pyplot()
     from matplotlib.patches import Ellipse
 
@@ -74,6 +81,12 @@ def birds_eye(frame: str, truth: dict, records: Sequence[ConeRecord], path: str 
                    linewidth=0.5, zorder=3)
     shown = [m for m in methods if any(r.method == m for r in records)][:1] or \
         list(dict.fromkeys(r.method for r in records))[:1]
+    matched = [p for p in matched if p.method in (*shown, "box")]
+    for p in matched:
+        if p.record is not None and p.record.point is not None:
+            col, _ = METHOD_STYLE.get(p.method, ("k", "."))
+            ax.plot([-p.truth[1], -p.record.point[1]], [p.truth[0], p.record.point[0]],
+                    color=col, lw=0.6, alpha=0.7)
     for m in [*shown, "box"]:
         col, _ = METHOD_STYLE.get(m, ("k", "."))
         for r in records:
@@ -113,5 +126,6 @@ def draw(ps: Sequence[Pair], truth: Mapping[str, dict],
     out = [error_vs_range(ps, d / "error_vs_range.png")]
     if truth:
         frame = max(truth, key=lambda f: (len(truth[f]["cones"]), f))
-        out.append(birds_eye(frame, truth[frame], records.get(frame, []), d / "birds_eye.png"))
+        out.append(birds_eye(frame, truth[frame], records.get(frame, []), d / "birds_eye.png",
+                             matched=[p for p in ps if p.frame == frame]))
     return out
