@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
@@ -18,7 +19,7 @@ from typing import Any
 import pytest
 import requests
 
-from app.claims import Claim, ClaimQueue, TooManyClaims, claim_key
+from app.claims import Claim, ClaimQueue, TooManyClaims, claim_key, iso
 from conedata.layout import annotation_key
 from conedata.storage import LocalStore, S3Store, Store, s3_client
 from s3servers import stop
@@ -425,10 +426,13 @@ def test_the_sweep_deletes_claims_of_saved_crops_and_offers_expired_ones(race_st
 
     names = fill(race_store, 8)
     now = time.time()
-    # Left behind by a process killed before its cleaner ran: saved crops, live claims.
+    # Left behind by a process killed before its cleaner ran: crops saved by the claims' holder,
+    # live claims (issue 24 item 8: a claim is ended by its holder's save, not by any annotation).
     for n in names[:3]:
         race_store.put(claim_key(n), Claim(n, "gone", now, now + 600).to_json())
-        race_store.put(annotation_key(n), b"{}")
+        race_store.put(annotation_key(n), json.dumps({
+            "status": "rejected", "reject_reason": "blurry", "labeler": "gone",
+            "updated_at": iso(now + 5)}).encode())
     # A claim about to expire (its process died holding a spare), and one that stays live.
     race_store.put(claim_key(names[5]), Claim(names[5], "gone", now, now + 100).to_json())
     race_store.put(claim_key(names[6]), Claim(names[6], "dan", now, now + 600).to_json())

@@ -107,7 +107,7 @@ def put_annotation(image: str) -> Any:
             size = context.images().size(get_store(), name)
         except NotFound:
             abort(404, f"no crop {image_key(name)}")
-        claim = queue.held(name, labeler) or queue.current(name)
+        claim = queue.for_save(name, labeler)  # none if its holder's save ended it
         held_by_other = claim is not None and claim.live() and claim.labeler != labeler
         routed = None if held_by_other else tasks.route(name, body, labeler, precondition,
                                                         size)  # a gold answer, a second labeling

@@ -34,8 +34,9 @@ def next_crop() -> Any:
     images, store = context.images(), get_store()
     warm = functools.partial(_warm, current_app._get_current_object(), images, store)  # type: ignore[attr-defined]
     for _ in range(5):
-        task = context.tasks().next(labeler, exclude)  # returned, gold and overlap crops first
         try:
+            # Returned, gold and overlap crops first; every claim is within the cap.
+            task = context.tasks().next(labeler, exclude)
             claim = task.claim if task else queue.next(labeler, exclude=set(exclude),
                                                        prefetch=warm)
         except TooManyClaims as e:
@@ -89,7 +90,10 @@ def renew_claim(image: str) -> Any:
     name = context.crop_name(image)
     labeler, _ = auth.logged_in()
     context.images().size(get_store(), name)  # 404 for a crop that does not exist
-    claim = context.queue().renew(name, labeler)
+    try:
+        claim = context.queue().renew(name, labeler)  # a fresh claim is within the cap
+    except TooManyClaims as e:
+        return error_response(429, str(e))
     if claim is None:
         current = context.queue().current(name)
         who = current.labeler if current else None

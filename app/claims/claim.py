@@ -8,6 +8,9 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 
 from conedata.layout import IMAGES as IMG_PREFIX
+from conedata.layout import annotation_key
+from conedata.schema import Annotation, SchemaError, parse_annotation
+from conedata.storage import NotFound, Store
 
 
 def iso(ts: float) -> str:
@@ -26,6 +29,9 @@ class Claim:
     # In this process's memory only: `next` has handed it to the labeler already, who may have
     # saved it since through another server process.
     handed: bool = field(default=False, compare=False)
+    # In memory only: a claim on a crop that has an annotation (a returned, gold or overlap crop,
+    # handed out by app.tasks): it counts for the cap, but the plain queue never resumes it.
+    task: bool = field(default=False, compare=False)
 
     @property
     def image(self) -> str:
@@ -33,6 +39,15 @@ class Claim:
 
     def live(self, now: float | None = None) -> bool:
         return self.expires > (time.time() if now is None else now)
+
+    def ended_by(self, ann: Annotation | None) -> bool:
+        """Whether `ann`, the crop's annotation, is a save by this claim's holder made since the
+        claim was: that save ended the claim, whether its file is deleted yet or not. (A returned
+        crop's annotation is its labeler's too, but older than her claim on it.)"""
+        if ann is None or ann.updated_at is None or not self.labeler:
+            return False
+        return (self.labeler in (ann.labeler, ann.edited_by)
+                and ann.updated_at.timestamp() >= self.claimed_at)
 
     def to_json(self) -> bytes:
         return json.dumps({
@@ -49,3 +64,15 @@ class Claim:
         except (ValueError, KeyError, TypeError):
             # An unreadable claim protects nothing: treat it as long expired.
             return cls(name, "", 0.0, 0.0, etag)
+
+
+def stored_annotation(store: Store, name: str) -> tuple[bool, Annotation | None]:
+    """(whether crop `name` has an annotation file, the annotation if the schema takes it)."""
+    try:
+        data, _ = store.get(annotation_key(name))
+    except NotFound:
+        return False, None
+    try:
+        return True, parse_annotation(data)
+    except SchemaError:
+        return True, None

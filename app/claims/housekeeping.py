@@ -1,9 +1,15 @@
 """What runs behind the claim queue in a served process: deleting the claims of saved crops
 (`ClaimCleaner`) and sweeping `claims/` for leftovers and expired claims (`ClaimSweeper`).
 
-A saved crop is never handed out again whether its claim file is gone yet or not, so a save
-need not wait for that delete; whatever queues up meanwhile goes in one request (S3
-DeleteObjects) instead of one DELETE per saved crop.
+A saved crop is never handed out again whether its claim file is gone yet or not, and a claim
+stops counting at its holder's save (`Claim.ended_by`), so a save need not wait for that delete;
+whatever queues up meanwhile goes in one request (S3 DeleteObjects) instead of one DELETE per
+saved crop.
+
+A crop with an annotation is not always done: returned, gold and overlap crops have one and are
+labelled again under a claim like any other (app.tasks). Housekeeping deletes only claims that
+are over: expired, or ended by their holder's own save; a live claim on such a crop stays until
+it expires or its holder saves or releases it.
 """
 
 from __future__ import annotations
@@ -21,10 +27,14 @@ from typing import Protocol
 from conedata.layout import CLAIMS, annotation_key, claim_key
 from conedata.storage import NotFound, PreconditionFailed, Store, StoreError
 
-from .claim import Claim
+from .claim import Claim, stored_annotation
 
 # Seconds the cleaner lets deletions gather into one request.
 CLEAN_PAUSE = 0.2
+# The sweep deletes a claim ended by its holder's save only once the save is this old: until
+# then the saving process's cleaner deletes it (unconditionally, in a batch), and must not find
+# in its place a claim someone took since.
+LEFTOVER_SECONDS = 60.0
 log = logging.getLogger("conedata.app")
 
 
@@ -38,7 +48,8 @@ class ClaimCleaner:
         self._pid: int | None = None
 
     def saved(self, name: str) -> None:
-        """`name` has an annotation now: delete its claim soon, whoever holds it."""
+        """`name`'s claim was ended by its holder's save (in this process): delete it soon.
+        Nobody else can hold it meanwhile: it is live until deleted."""
         with self._lock:
             if self._pid != os.getpid():  # first use in this (forked) process
                 self._pid = os.getpid()
@@ -46,8 +57,6 @@ class ClaimCleaner:
         self._names.put(name)
 
     def _run(self) -> None:
-        # A saved crop's claim is dropped whoever holds it now: nobody can save it again, and a
-        # claimer that took it over checks for the annotation.
         while True:
             names = [self._names.get()]
             time.sleep(CLEAN_PAUSE)
@@ -80,15 +89,17 @@ class Swept:
     """What one sweep did, for the log and the tests."""
 
     claims: int = 0
-    saved: list[str] = field(default_factory=list)     # claims of saved crops, deleted
+    saved: list[str] = field(default_factory=list)     # claims ended by a save, deleted
     expired: list[str] = field(default_factory=list)   # expired claims, deleted and offered
     gone: list[str] = field(default_factory=list)      # known held, released elsewhere: offered
     lost: list[str] = field(default_factory=list)      # ours, released elsewhere: offered
 
 
 class ClaimSweeper:
-    """Looks through `claims/`: deletes claims whose crop is saved (left by a process that died
-    before its cleaner ran) and expired ones, and tells the queue which crops are free again.
+    """Looks through `claims/`: deletes claims ended by their holder's save (left by a process
+    that died before its cleaner ran) and expired ones, and tells the queue which crops are free
+    again. A live claim on a crop with an older annotation (a returned, gold or overlap crop)
+    stays.
 
     Deletes are conditional on the ETag read, so a claim taken over meanwhile stays; any number
     of processes may sweep at once.
@@ -135,19 +146,24 @@ class ClaimSweeper:
             got.claims += 1
             if name in mine or held.get(name, 0.0) > now:
                 continue  # ours, or known live: nothing to learn until it expires
-            if name in done:
-                self._delete(key, None)
-                got.saved.append(name)
-                continue
             try:
                 data, etag = self.store.get(key)
             except NotFound:
                 continue
             claim = Claim.parse(name, data, etag)
-            if self.store.etag(annotation_key(name)) is not None:
-                if self._delete(key, etag):
-                    got.saved.append(name)
-                self.target.mark_done(name)
+            annotated, ann = stored_annotation(self.store, name)
+            if annotated:
+                self.target.mark_done(name)  # never the plain queue's to hand out again
+                if not claim.live(now):
+                    if self._delete(key, etag):
+                        got.expired.append(name)
+                elif claim.ended_by(ann):
+                    # The saving process's cleaner deletes it, unless that process died.
+                    saved_at = ann.updated_at.timestamp() if ann and ann.updated_at else now
+                    if now - saved_at > LEFTOVER_SECONDS and self._delete(key, etag):
+                        got.saved.append(name)
+                else:  # its holder labels it again (app.tasks): it stays theirs
+                    self.target.note_held(name, claim.expires, claim.labeler)
             elif claim.live(now):
                 self.target.note_held(name, claim.expires, claim.labeler)
             elif self._delete(key, etag):

@@ -6,8 +6,11 @@ ETag we read, so of two processes racing for one crop exactly one wins. What thi
 memory (the listing cursor, claims known to be held by others until they expire, this process's
 own claims) only makes claiming cheap: a stale cache costs an extra request, never a double claim.
 
-The cap on one labeler's live claims (`MAX_LIVE`) is per process: counting every process's claims
-from `claims/` on each new claim would list `claims/` on most claims. One module over
+The cap on one labeler's live claims (`MAX_LIVE`) holds for every way of taking a claim: `next`,
+a renewal that claims a crop afresh (PUT /api/claims/<image>) and the returned, gold and overlap
+crops app.tasks claims through `renew`. It is per process: counting every process's claims from
+`claims/` on each new claim would list `claims/` on most claims; so one labeler holds at most
+MAX_LIVE claims per server process. One module over
 ~400 lines because claim, resume, claim ahead, renew and release share one lock and one cache.
 """
 
@@ -28,7 +31,7 @@ from conedata.layout import IMAGES as IMG_PREFIX
 from conedata.layout import annotation_key, claim_key
 from conedata.storage import NotFound, PreconditionFailed, Store, StoreError
 
-from .claim import Claim
+from .claim import Claim, stored_annotation
 from .housekeeping import ClaimCleaner, ClaimSweeper
 from .listing import CropCursor
 
@@ -160,7 +163,8 @@ class ClaimQueue:
             now = time.time()
             with self._lock:
                 claim = next((c for c in self._mine.get(labeler, {}).values()
-                              if c.image not in exclude and c.expires > now + 30), None)
+                              if c.image not in exclude and c.expires > now + 30
+                              and not c.task), None)
             # A spare not handed out yet was checked when it was claimed. One handed out before
             # may have been saved, skipped or released since through another process (each
             # request of a labeler may land on either): it is handed back only while its claim
@@ -168,18 +172,22 @@ class ClaimQueue:
             if claim is None or not claim.handed:
                 return claim
             # Saved elsewhere is the common case (a save lands on either process): look first.
-            if self.store.etag(annotation_key(claim.name)) is not None:
+            annotated, ann = stored_annotation(self.store, claim.name)
+            if annotated and claim.ended_by(ann):
                 self._mark_done(claim.name)
                 continue
             stored = self.current(claim.name)
             if stored is None or stored.labeler != labeler or not stored.live(now):
                 self._let_go(labeler, claim.name)
                 continue
-            claim = replace(claim, etag=stored.etag, expires=stored.expires)
+            # Annotated before this claim: a returned, gold or overlap crop (claimed by
+            # app.tasks, which hands it out again itself); it stays the labeler's, and counts.
+            claim = replace(claim, etag=stored.etag, expires=stored.expires, task=annotated)
             with self._lock:
                 if claim.name in self._mine.get(labeler, {}):
                     self._mine[labeler][claim.name] = claim
-            return claim
+            if not annotated:
+                return claim
 
     def _let_go(self, labeler: str, name: str) -> None:
         """`labeler` released (or lost) `name` elsewhere: not theirs, and not again at once."""
@@ -203,8 +211,8 @@ class ClaimQueue:
             stored = self.current(c.name)
             if stored is None or stored.labeler != labeler or not stored.live():
                 self._let_go(labeler, c.name)
-            elif self.store.etag(annotation_key(c.name)) is not None:
-                self._mark_done(c.name)
+            elif stored.ended_by(stored_annotation(self.store, c.name)[1]):
+                self._mark_done(c.name)  # saved since (a returned crop's older save is not)
         if self._live_count(labeler) >= MAX_LIVE:
             raise TooManyClaims(f"{labeler} holds {MAX_LIVE} crops already: save or skip one "
                                 "first")
@@ -219,7 +227,8 @@ class ClaimQueue:
             if left is not None and left < AHEAD_MIN_LEFT:
                 return
             mine = self._mine.get(labeler, {})
-            if any(c.image not in exclude and c.expires > now + 30 for c in mine.values()):
+            if any(c.image not in exclude and c.expires > now + 30 and not c.task
+                   for c in mine.values()):
                 return
             if sum(c.live(now) for c in mine.values()) >= MAX_LIVE:
                 return
@@ -333,6 +342,20 @@ class ClaimQueue:
             claim = self._mine.get(labeler, {}).get(name)
         return claim if claim is not None and claim.live() else None
 
+    def for_save(self, name: str, labeler: str) -> Claim | None:
+        """The claim a save of `name` by `labeler` is made under: theirs, else the one stored.
+
+        Another labeler's live claim that their own save has ended (the annotation is theirs and
+        newer than the claim) is None: its file is deleted a moment after that save (the
+        cleaner), but the claim stopped counting at the save.
+        """
+        claim = self.held(name, labeler) or self.current(name)
+        if claim is None or claim.labeler == labeler or not claim.live():
+            return claim
+        if claim.ended_by(stored_annotation(self.store, name)[1]):
+            return None
+        return claim
+
     def current(self, name: str) -> Claim | None:
         """The claim stored for `name` (live or not), None if there is none."""
         try:
@@ -342,11 +365,16 @@ class ClaimQueue:
         return Claim.parse(name, data, etag)
 
     def renew(self, name: str, labeler: str) -> Claim | None:
-        """Extend the labeler's own claim (or claim it if free); None if someone else holds it."""
+        """Extend the labeler's own claim (or claim it if free); None if someone else holds it.
+
+        Claiming it afresh (no live claim of theirs) is a new claim: TooManyClaims at the cap.
+        """
         old = self.current(name)
         now = time.time()
         if old is not None and old.live(now) and old.labeler != labeler:
             return None
+        if old is None or old.labeler != labeler or not old.live(now):
+            self._check_cap(labeler)
         claim = Claim(name, labeler, old.claimed_at if old and old.labeler == labeler else now,
                       now + self.ttl)
         try:
@@ -358,8 +386,11 @@ class ClaimQueue:
                                       durable=False)
         except PreconditionFailed:
             return None
-        claim = Claim(name, labeler, claim.claimed_at, claim.expires, etag, handed=True)
         with self._lock:
+            known = self._mine.get(labeler, {}).get(name)
+            task = known.task if known is not None else name in self.cursor.done.names
+            claim = Claim(name, labeler, claim.claimed_at, claim.expires, etag, handed=True,
+                          task=task)
             self._mine.setdefault(labeler, {})[name] = claim
         return claim
 

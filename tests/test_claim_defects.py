@@ -1,0 +1,196 @@
+"""Claims that hold what they promise (issue 24 items 2, 8, 20): every way of taking a claim obeys
+the per-labeler cap; a live claim on a returned, gold or overlap crop stays its holder's through
+the housekeeping of any process; a saved crop's claim stops counting at the save."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+import requests
+from api_users import User, team_app
+from pipeline_data import put_crop
+from test_claims import _login, fill, serve
+
+from app.claims import Claim, ClaimQueue, claim_key, housekeeping, iso
+from app.claims.housekeeping import LEFTOVER_SECONDS, ClaimSweeper
+from app.claims.protocol import MAX_LIVE
+from conedata import synth
+from conedata.layout import annotation_key, image_key
+from conedata.review import review_annotation
+from conedata.storage import LocalStore, Store
+
+
+def _returned(store: Store, crop: synth.SynthCrop, labeler: str = "lara") -> None:
+    """`crop` labelled by `labeler` and sent back by rita."""
+    put_crop(store, crop, labeler=labeler, revision=1)
+    etag = store.etag(annotation_key(crop.name))
+    review_annotation(store, crop.name, {"state": "returned", "note": "base points too high"},
+                      by="rita", role="reviewer", if_match=etag)
+
+
+def _body(ann: dict[str, Any]) -> dict[str, Any]:
+    return {k: ann[k] for k in ("status", "color", "visibility", "keypoints")}
+
+
+def _holder(store: Store, image: str) -> str | None:
+    claim = ClaimQueue(store).current(image.removeprefix("cone_img/"))
+    return claim.labeler if claim is not None and claim.live() else None
+
+
+# --- item 2: the cap holds for PUT /api/claims and for app.tasks's claims ---------------------
+
+
+def test_claiming_by_put_obeys_the_cap_on_two_servers(tmp_path: Path) -> None:
+    store = LocalStore(tmp_path / "store")
+    names = fill(store, 30)
+    with serve(str(tmp_path / "store"), workers=1) as a, serve(str(tmp_path / "store"),
+                                                              workers=1) as b:
+        hog, ann = requests.Session(), requests.Session()
+        tokens = {a: _login(hog, a, "hog")}
+        tokens[b] = tokens[a]  # one cookie, signed with the same key, good on both
+        t_ann = _login(ann, b, "ann")
+        answers: list[tuple[str, int, str]] = []
+        for i, name in enumerate(names):  # every crop, alternately through either server
+            url = (a, b)[i % 2]
+            r = hog.put(f"{url}/api/claims/cone_img/{name}", headers={"X-CSRF-Token": tokens[url]},
+                        timeout=30)
+            answers.append((name, r.status_code, r.json().get("message", "")))
+        took = [n for n, status, _ in answers if status == 200]
+        # One labeler holds at most MAX_LIVE claims per server process (2 here).
+        assert len(took) == 2 * MAX_LIVE, answers
+        assert all(status == 429 and "save or skip one first" in msg
+                   for _, status, msg in answers if status != 200), answers
+        assert sorted(n for n in names if _holder(store, f"cone_img/{n}") == "hog") == took
+        # Everyone else still gets work...
+        r = ann.post(b + "/api/next", json={}, headers={"X-CSRF-Token": t_ann}, timeout=30)
+        assert r.status_code == 200 and r.json()["image"].removeprefix("cone_img/") not in took
+        # ...and renewing a claim one holds is no new claim, on either server.
+        for url in (a, b):
+            r = hog.put(f"{url}/api/claims/cone_img/{took[0]}",
+                        headers={"X-CSRF-Token": tokens[url]}, timeout=30)
+            assert r.status_code == 200, r.text
+
+
+def test_returned_crops_handed_out_by_next_obey_the_cap(local_store: LocalStore,
+                                                         tmp_path: Path) -> None:
+    crops = list(synth.generate(MAX_LIVE + 2, seed=31))
+    for c in crops:
+        _returned(local_store, c)
+    lara = User(team_app(local_store, tmp_path), "lara")
+    held: list[str] = []
+    for _ in range(MAX_LIVE):
+        r = lara.next(held)
+        assert r.status_code == 200 and "returned" in r.json, r.json
+        held.append(r.json["image"])
+    r = lara.next(held)
+    assert r.status_code == 429 and "save or skip one first" in r.json["message"], r.json
+    # A save ends one of them: the next returned crop comes.
+    ann = lara.get(held[0])
+    assert lara.put(held[0], _body(ann.json), **{"If-Match": ann.headers["ETag"]}).status_code == 200
+    r = lara.next(held)
+    assert r.status_code == 200 and r.json["image"] not in held
+
+
+# --- item 8: housekeeping keeps a live claim on a crop that has an annotation ------------------
+
+
+def test_a_live_claim_on_a_returned_or_overlap_crop_survives_the_sweep(local_store: LocalStore,
+                                                                       tmp_path: Path) -> None:
+    returned, second = synth.generate(2, seed=41)
+    _returned(local_store, returned)  # lara's, sent back: anyone's at once (no grace)
+    put_crop(local_store, second, labeler="cleo", revision=1)  # in the overlap set (all crops)
+    config = {"OVERLAP": 1.0, "GOLD_RATE": 0.0, "RETURN_GRACE": 0.0}
+    a, b = team_app(local_store, tmp_path, **config), team_app(local_store, tmp_path, **config)
+    lara, lena = User(a, "lara"), User(b, "lena")
+    r = lara.next()
+    assert r.status_code == 200 and r.json["image"] == image_key(returned.name), r.json
+    r = lara.next([image_key(returned.name)])
+    assert r.status_code == 200 and r.json["image"] == image_key(second.name), r.json
+    # The other process sweeps claims/ (any number of times): lara's claims stay hers...
+    for _ in range(2):
+        got = ClaimSweeper(local_store, b.extensions["claims"]).sweep()
+        assert (got.saved, got.expired) == ([], []), got
+    assert _holder(local_store, image_key(returned.name)) == "lara"
+    assert _holder(local_store, image_key(second.name)) == "lara"
+    # ...so nobody else is handed either crop while she has it.
+    assert lena.next().status_code == 204
+    # Once she lets one go, it is someone else's to take, and a sweep keeps that claim too.
+    assert lara.c.delete(f"/api/claims/{image_key(second.name)}",
+                         headers=lara.h()).status_code == 204
+    r = lena.next()
+    assert r.status_code == 200 and r.json["image"] == image_key(second.name), r.json
+    ClaimSweeper(local_store, a.extensions["claims"]).sweep()
+    assert _holder(local_store, image_key(second.name)) == "lena"
+    # An expired one goes, as any expired claim does (swept by a third process).
+    got = ClaimSweeper(local_store, ClaimQueue(local_store)).sweep(now=time.time() + 3600)
+    assert sorted(got.expired) == sorted([returned.name, second.name]), got
+    assert list(local_store.list("claims/")) == []
+
+
+def test_the_sweep_leaves_a_just_ended_claim_to_the_saving_process(local_store: LocalStore) -> None:
+    names = fill(local_store, 2)
+    now = time.time()
+    for n in names:
+        local_store.put(claim_key(n), Claim(n, "gone", now, now + 600).to_json())
+    # Saved by the claim's holder a second after claiming (names[0]); a claim made after the
+    # labeler's older save (names[1], a returned crop claimed again) is not ended by it.
+    for n, at in ((names[0], now + 1), (names[1], now - 100)):
+        local_store.put(annotation_key(n), json.dumps({
+            "status": "rejected", "reject_reason": "blurry", "labeler": "gone",
+            "updated_at": iso(at)}).encode())
+    q = ClaimQueue(local_store)
+    got = ClaimSweeper(local_store, q).sweep(now=now + 2)  # the saver's cleaner is due
+    assert (got.saved, got.expired) == ([], [])
+    got = ClaimSweeper(local_store, ClaimQueue(local_store)).sweep(
+        now=now + 2 + LEFTOVER_SECONDS)  # the saver died before its cleaner ran
+    assert got.saved == [names[0]]
+    assert [k for k in local_store.list("claims/")] == [claim_key(names[1])]
+
+
+# --- item 20: a saved crop's claim stops counting at the save --------------------------------
+
+
+def test_a_reviewer_can_edit_at_once_after_the_labelers_save_through_another_process(
+        local_store: LocalStore, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The cleaner deletes the claims of saved crops later, in batches: make "later" long.
+    monkeypatch.setattr(housekeeping, "CLEAN_PAUSE", 2.0)
+    returned, plain = synth.generate(2, seed=51)
+    _returned(local_store, returned)
+    local_store.put(image_key(plain.name), plain.data)
+    a = team_app(local_store, tmp_path, CLAIM_AHEAD=True)  # a served process: the cleaner runs
+    b = team_app(local_store, tmp_path)
+    lara, rita = User(a, "lara"), User(b, "rita")
+    image = image_key(returned.name)
+    assert lara.next().json["image"] == image
+    # While she relabels her returned crop, her claim counts (her save from before does not
+    # end the claim she took since).
+    shown = rita.get(image)
+    r = rita.put(image, _body(shown.json), **{"If-Match": shown.headers["ETag"]})
+    assert r.status_code == 409 and r.json["claimed_by"] == "lara", r.json
+    r = lara.put(image, _body(shown.json), **{"If-Match": shown.headers["ETag"]})
+    assert r.status_code == 200, r.json
+    # Her save ended it: the reviewer's edit through the other process goes through at once.
+    shown = rita.get(image)
+    body = _body(shown.json)
+    body["keypoints"][0][0] += 0.5
+    r = rita.put(image, body, **{"If-Match": shown.headers["ETag"]})
+    assert r.status_code == 200, r.json
+    assert r.json["annotation"]["labeler"] == "lara" and r.json["annotation"]["edited_by"] == "rita"
+    # The same for a first save of a crop from the plain queue.
+    r = lara.next([image])
+    assert r.status_code == 200 and r.json["image"] == image_key(plain.name), r.json
+    body = {"status": "labeled", "color": plain.color, "visibility": list(plain.visibility),
+            "keypoints": [[round(x, 3), round(y, 3)] for x, y in plain.keypoints]}
+    assert lara.put(image_key(plain.name), body, **{"If-None-Match": "*"}).status_code == 201
+    shown = rita.get(image_key(plain.name))
+    r = rita.put(image_key(plain.name), _body(shown.json), **{"If-Match": shown.headers["ETag"]})
+    assert r.status_code == 200, r.json
+    assert _holder(local_store, image_key(plain.name)) == "lara"  # its file is still there...
+    deadline = time.monotonic() + 15
+    while list(local_store.list("claims/")) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert list(local_store.list("claims/")) == []  # ...until the cleaner deletes it
