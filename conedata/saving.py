@@ -209,7 +209,8 @@ LABELING_FIELDS = ("status", "keypoints", "visibility", "color", "reject_reason"
 def create_labeling(store: Store, key: str, name: str, body: Mapping[str, Any], *, labeler: str,
                     size: tuple[int, int], taken: str, now: datetime | None = None) -> Saved:
     """Store a labeling of crop `name` at `key` once (a second labeling, a gold answer); a
-    Conflict saying `taken` if one is there already. Never touches `annotations/`."""
+    Conflict saying `taken` if one is there already, unless it is this very save, sent again
+    because its answer was lost. Never touches `annotations/`."""
     fields = {k: v for k, v in body.items() if k in LABELING_FIELDS}
     fields.update(schema_version=1, image=image_key(name), width=size[0], height=size[1],
                   labeler=labeler, updated_at=iso(now or datetime.now(UTC)), revision=1)
@@ -217,6 +218,13 @@ def create_labeling(store: Store, key: str, name: str, body: Mapping[str, Any], 
     try:
         etag = store.put(key, ann.to_json(), if_none_match=True)
     except PreconditionFailed:
+        try:
+            data, etag = store.get(key)
+            there = parse_annotation(data)
+        except (NotFound, SchemaError):
+            there = None
+        if there is not None and there == ann.model_copy(update={"updated_at": there.updated_at}):
+            return Saved(there, etag, True)
         raise Conflict(f"{image_key(name)} {taken}") from None
     return Saved(ann, etag, True)
 

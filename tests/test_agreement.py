@@ -139,8 +139,10 @@ def test_overlap_crops_get_a_blind_second_labeling(local_store, crops, users) ->
     assert r.status_code == 201, r.json
     assert parse_annotation(local_store.get(second_key(name))[0]).labeler == "lena"
     assert {c.name: local_store.get(annotation_key(c.name))[0] for c in crops[:3]} == first
-    again = lena.put(got.json["image"], moved(crops[0], {}), **{"If-None-Match": "*"})
+    again = lena.put(got.json["image"], moved(crops[0], {0: (1.0, 0.0)}), **{"If-None-Match": "*"})
     assert again.status_code == 412  # one second labeling per crop
+    retry = lena.put(got.json["image"], moved(crops[0], {}), **{"If-None-Match": "*"})
+    assert retry.status_code == 201 and retry.headers["ETag"] == r.headers["ETag"]  # its answer lost
     ana = User(app, "ana")  # her own crops are never handed to her for a second labeling
     assert ana.next().json["image"] == image_key(crops[3].name)
     assert lena.next().json["image"] not in (got.json["image"], image_key(crops[3].name))
