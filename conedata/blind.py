@@ -49,6 +49,13 @@ def is_blind(store: Store, name: str, overlap_fraction: float) -> bool:
             or store.etag(layout.second_key(name)) is not None)
 
 
+def corrects(store: Store, own: Own, name: str, if_match: str) -> bool:
+    """Whether a save on the version `if_match` names is a correction of `own`: its ETag, or the
+    one of the version it replaced (a correction that landed, sent again)."""
+    return own.etag == if_match or store.etag(
+        layout.kept_labeling_key(name, own.record, own.annotation.revision - 1)) == if_match
+
+
 def correct(store: Store, own: Own, name: str, body: Any, *, labeler: str,
             size: tuple[int, int], if_match: str, now: datetime | None = None) -> Saved:
     """Save `labeler`'s correction `body` of `own`, her gold answer or second labeling of crop

@@ -112,10 +112,10 @@ def put_annotation(image: str) -> Any:
         routed = None if held_by_other else tasks.route(name, body, labeler, precondition,
                                                         size)  # a gold answer, a second labeling
         if routed is None and precondition.if_match and (
-                own := blind.own_labeling(get_store(), name, labeler)) is not None and (
-                role == "labeler" or own.etag == precondition.if_match):
+                own := blind.own_labeling(get_store(), name, labeler)) is not None and \
+                blind.corrects(get_store(), own, name, precondition.if_match):
             # Her correction of her own gold answer or second labeling goes there, whoever
-            # holds the crop now (a reviewer's If-Match of the annotation edits the annotation).
+            # holds the crop now (an If-Match of the annotation is a save of the annotation).
             routed = blind.correct(get_store(), own, name, body, labeler=labeler, size=size,
                                    if_match=precondition.if_match)
         saved = routed or save_annotation(get_store(), name, body, labeler=labeler, role=role,
