@@ -79,6 +79,8 @@ def test_a_draft_is_checked_and_held_like_six_clicks(browser: Any, server: LiveS
     # Held on this crop with the swap warning, as the sixth click would be; nothing saved.
     page.wait_for_selector("#banner:not([hidden])", timeout=5000)
     assert "Left and right look swapped" in page.inner_text("#banner")
+    if touch:  # no keys to name on a touch screen: the toolbar's buttons
+        assert "Save save as is" in page.inner_text("#banner") and "flip" not in page.inner_text("#banner")
     shot(page, f"draft-held-{viewport[0]}x{viewport[1]}")
     time.sleep(0.4)
     assert page_store.etag(annotation_key(image.split("/", 1)[1])) is None

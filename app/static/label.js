@@ -720,8 +720,10 @@ async function finish() {
     const swap = warnings.some((w) => w.code === S.tpl.swap_code);
     showBanner(
       `${swap ? "Left and right look swapped." : serious ? "This cone looks implausible." : "Check before saving:"} ${warnings.map((w) => w.message).join("; ")}`,
-      swap ? "<kbd>F</kbd> flip left/right and save · <kbd>Enter</kbd> save as is · <kbd>Z</kbd> undo · drag to fix"
-        : "<kbd>Enter</kbd> save as is · <kbd>Z</kbd> undo · drag or <kbd>1</kbd>–<kbd>6</kbd> to fix",
+      // A touch screen has no keys: name the toolbar's buttons instead.
+      matchMedia("(pointer: coarse)").matches ? "<b>Save</b> save as is · <b>Undo</b> undo · drag a point to fix"
+        : swap ? "<kbd>F</kbd> flip left/right and save · <kbd>Enter</kbd> save as is · <kbd>Z</kbd> undo · drag to fix"
+          : "<kbd>Enter</kbd> save as is · <kbd>Z</kbd> undo · drag or <kbd>1</kbd>–<kbd>6</kbd> to fix",
       serious,
     );
     return;
