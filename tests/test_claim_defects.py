@@ -18,7 +18,7 @@ from test_claims import _login, fill, serve
 from app.claims import Claim, ClaimQueue, claim_key, housekeeping, iso
 from app.claims.housekeeping import LEFTOVER_SECONDS, ClaimSweeper
 from app.claims.protocol import MAX_LIVE
-from conedata import synth
+from conedata import overlap, synth
 from conedata.layout import annotation_key, image_key
 from conedata.review import review_annotation
 from conedata.storage import LocalStore, Store
@@ -151,6 +151,21 @@ def test_the_sweep_leaves_a_just_ended_claim_to_the_saving_process(local_store: 
     assert [k for k in local_store.list("claims/")] == [claim_key(names[1])]
 
 
+def test_a_save_under_an_expired_claim_leaves_the_claim_taken_over_since(
+        local_store: LocalStore) -> None:
+    fill(local_store, 1)
+    mine = ClaimQueue(local_store, ttl=0.2, background_release=True)  # a served process
+    lara = mine.next("lara")
+    assert lara is not None
+    time.sleep(0.3)  # she took her time: the claim expired, and lena took the crop over
+    lena = ClaimQueue(local_store).next("lena")
+    assert lena is not None and lena.name == lara.name
+    local_store.put(annotation_key(lara.name), b"{}")  # (a gold answer, say: saved elsewhere)
+    mine.saved(lara.name, lara)
+    time.sleep(housekeeping.CLEAN_PAUSE + 0.5)  # the cleaner has run
+    assert _holder(local_store, image_key(lara.name)) == "lena"
+
+
 # --- item 20: a saved crop's claim stops counting at the save --------------------------------
 
 
@@ -158,11 +173,13 @@ def test_a_reviewer_can_edit_at_once_after_the_labelers_save_through_another_pro
         local_store: LocalStore, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # The cleaner deletes the claims of saved crops later, in batches: make "later" long.
     monkeypatch.setattr(housekeeping, "CLEAN_PAUSE", 2.0)
-    returned, plain = synth.generate(2, seed=51)
+    returned, second, plain = synth.generate(3, seed=51)
     _returned(local_store, returned)
+    put_crop(local_store, second, labeler="cleo", revision=1)  # to be labelled again, blind
     local_store.put(image_key(plain.name), plain.data)
-    a = team_app(local_store, tmp_path, CLAIM_AHEAD=True)  # a served process: the cleaner runs
-    b = team_app(local_store, tmp_path)
+    config = {"OVERLAP": 1.0, "GOLD_RATE": 0.0}
+    a = team_app(local_store, tmp_path, CLAIM_AHEAD=True, **config)  # served: the cleaner runs
+    b = team_app(local_store, tmp_path, **config)
     lara, rita = User(a, "lara"), User(b, "rita")
     image = image_key(returned.name)
     assert lara.next().json["image"] == image
@@ -180,15 +197,20 @@ def test_a_reviewer_can_edit_at_once_after_the_labelers_save_through_another_pro
     r = rita.put(image, body, **{"If-Match": shown.headers["ETag"]})
     assert r.status_code == 200, r.json
     assert r.json["annotation"]["labeler"] == "lara" and r.json["annotation"]["edited_by"] == "rita"
-    # The same for a first save of a crop from the plain queue.
-    r = lara.next([image])
-    assert r.status_code == 200 and r.json["image"] == image_key(plain.name), r.json
-    body = {"status": "labeled", "color": plain.color, "visibility": list(plain.visibility),
-            "keypoints": [[round(x, 3), round(y, 3)] for x, y in plain.keypoints]}
-    assert lara.put(image_key(plain.name), body, **{"If-None-Match": "*"}).status_code == 201
-    shown = rita.get(image_key(plain.name))
-    r = rita.put(image_key(plain.name), _body(shown.json), **{"If-Match": shown.headers["ETag"]})
-    assert r.status_code == 200, r.json
+    # The same for her second labeling of an overlap crop (stored apart from the annotation),
+    # and for a first save of a crop from the plain queue.
+    for crop in (second, plain):
+        r = lara.next([image, image_key(second.name)][:1 if crop is second else 2])
+        assert r.status_code == 200 and r.json["image"] == image_key(crop.name), r.json
+        body = {"status": "labeled", "color": crop.color, "visibility": list(crop.visibility),
+                "keypoints": [[round(x, 3), round(y, 3)] for x, y in crop.keypoints]}
+        assert lara.put(image_key(crop.name), body, **{"If-None-Match": "*"}).status_code == 201
+        shown = rita.get(image_key(crop.name))
+        r = rita.put(image_key(crop.name), _body(shown.json),
+                     **{"If-Match": shown.headers["ETag"]})
+        assert r.status_code == 200, (crop.name, r.json)
+    kept = overlap.read_second(local_store, second.name)
+    assert kept is not None and kept[0].labeler == "lara"
     assert _holder(local_store, image_key(plain.name)) == "lara"  # its file is still there...
     deadline = time.monotonic() + 15
     while list(local_store.list("claims/")) and time.monotonic() < deadline:

@@ -7,6 +7,7 @@ import time
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 
+from conedata import gold, overlap
 from conedata.layout import IMAGES as IMG_PREFIX
 from conedata.layout import annotation_key
 from conedata.schema import Annotation, SchemaError, parse_annotation
@@ -76,3 +77,19 @@ def stored_annotation(store: Store, name: str) -> tuple[bool, Annotation | None]
         return True, parse_annotation(data)
     except SchemaError:
         return True, None
+
+
+def ending_save(store: Store, claim: Claim, ann: Annotation | None) -> Annotation | None:
+    """The save by `claim`'s holder that ended it, given the crop's annotation `ann`: that
+    annotation, or her gold answer or second labeling of the crop made since the claim (where
+    app.tasks sends the saves of gold and overlap crops, which have an annotation already);
+    None while the claim is not over."""
+    if claim.ended_by(ann):
+        return ann
+    if ann is None:  # no annotation yet (or one the schema refuses): no task's save either
+        return None
+    for got in (gold.read_answer(store, claim.name, claim.labeler),
+                overlap.read_second(store, claim.name)):
+        if got is not None and claim.ended_by(got[0]):
+            return got[0]
+    return None

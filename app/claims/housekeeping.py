@@ -27,7 +27,7 @@ from typing import Protocol
 from conedata.layout import CLAIMS, annotation_key, claim_key
 from conedata.storage import NotFound, PreconditionFailed, Store, StoreError
 
-from .claim import Claim, stored_annotation
+from .claim import Claim, ending_save, stored_annotation
 
 # Seconds the cleaner lets deletions gather into one request.
 CLEAN_PAUSE = 0.2
@@ -157,9 +157,9 @@ class ClaimSweeper:
                 if not claim.live(now):
                     if self._delete(key, etag):
                         got.expired.append(name)
-                elif claim.ended_by(ann):
+                elif (ending := ending_save(self.store, claim, ann)) is not None:
                     # The saving process's cleaner deletes it, unless that process died.
-                    saved_at = ann.updated_at.timestamp() if ann and ann.updated_at else now
+                    saved_at = ending.updated_at.timestamp() if ending.updated_at else now
                     if now - saved_at > LEFTOVER_SECONDS and self._delete(key, etag):
                         got.saved.append(name)
                 else:  # its holder labels it again (app.tasks): it stays theirs

@@ -31,7 +31,7 @@ from conedata.layout import IMAGES as IMG_PREFIX
 from conedata.layout import annotation_key, claim_key
 from conedata.storage import NotFound, PreconditionFailed, Store, StoreError
 
-from .claim import Claim, stored_annotation
+from .claim import Claim, ending_save, stored_annotation
 from .housekeeping import ClaimCleaner, ClaimSweeper
 from .listing import CropCursor
 
@@ -345,14 +345,14 @@ class ClaimQueue:
     def for_save(self, name: str, labeler: str) -> Claim | None:
         """The claim a save of `name` by `labeler` is made under: theirs, else the one stored.
 
-        Another labeler's live claim that their own save has ended (the annotation is theirs and
-        newer than the claim) is None: its file is deleted a moment after that save (the
-        cleaner), but the claim stopped counting at the save.
+        Another labeler's live claim that their own save has ended (`ending_save`: the annotation,
+        or her gold answer or second labeling, is hers and newer than the claim) is None: its
+        file is deleted a moment after that save (the cleaner), but it stopped counting at the save.
         """
         claim = self.held(name, labeler) or self.current(name)
         if claim is None or claim.labeler == labeler or not claim.live():
             return claim
-        if claim.ended_by(stored_annotation(self.store, name)[1]):
+        if ending_save(self.store, claim, stored_annotation(self.store, name)[1]) is not None:
             return None
         return claim
 
@@ -449,7 +449,9 @@ class ClaimQueue:
         self._mark_done(name)
         if claim is None:
             return
-        if self._cleaner is None:
+        if self._cleaner is None or not claim.live():
+            # An expired claim may be taken over any moment: delete only this one, now (the
+            # cleaner's batch delete is unconditional, safe for a live claim only).
             self._delete_quietly(name, claim.etag)
         else:
             self._cleaner.saved(name)
