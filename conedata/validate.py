@@ -292,7 +292,9 @@ def validate(store: Store, *, threads: int = THREADS, progress: bool = False) ->
     bar = tqdm(desc="annotations", unit="file", disable=not progress, leave=False)
     result = scan(store, threads=threads, progress=bar.update)
     bar.close()
-    problems = list(result.problems) + sourceless(store, result, threads)
+    problems = list(result.problems)
+    # Said only of a crop a release would take: one with errors is left out anyway.
+    no_source = {layout.annotation_name(p.key): p for p in sourceless(store, result, threads)}
     crops = {c.name: c for c in result.crops}
     dups = Duplicates()
     too_big = {n for n, size in result.images.items() if size is not None and size > MAX_BYTES}
@@ -314,6 +316,7 @@ def validate(store: Store, *, threads: int = THREADS, progress: bool = False) ->
             if not errors:
                 usable += 1
                 warned += bool(warnings)
+                found += [no_source[name]] if name in no_source else []
         problems += found
     return report(store.url, problems, {
         "images": len(result.images),
