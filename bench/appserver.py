@@ -65,17 +65,18 @@ def seed_s3(endpoint: str, n: int) -> tuple[S3Store, str]:
 
 @contextmanager
 def server(store_url: str, endpoint: str | None, workers: int = 2, threads: int | None = None,
-           tree: str | None = None) -> Iterator[tuple[str, int]]:
+           tree: str | None = None, extra: tuple[str, ...] = ()) -> Iterator[tuple[str, int]]:
     """`conedata serve --no-auth` on a free port, up and answering; yields (URL, master pid).
 
     `tree`: serve the code of that checkout (an A/B against an older commit) instead of this one.
+    `extra`: more options of `conedata serve` (`--overlap 0.2`, say).
     """
     port = _port()
     threads = threads or default_threads(store_url)
     cmd = [CONEDATA, "serve", "--store", store_url, "--no-auth", "--port", str(port),
-           "--workers", str(workers), "--threads", str(threads)]
+           "--workers", str(workers), "--threads", str(threads), *extra]
     print(f"  server: conedata serve, gunicorn, {workers} workers x {threads} threads"
-          + (f", code of {tree}" if tree else ""))
+          + (f", code of {tree}" if tree else "") + (f", {' '.join(extra)}" if extra else ""))
     if endpoint:
         cmd += ["--endpoint-url", endpoint]
     log = tempfile.TemporaryFile()  # noqa: SIM115 (closed with the process below)
@@ -116,10 +117,17 @@ class Served:
     endpoint: str | None  # SeaweedFS's
 
 
+Seed = Callable[[Store, list[tuple[str, synth.SynthCrop]]], None]
+
+
 @contextmanager
 def served(kind: str, crops: int, workers: int = 2, threads: int | None = None,
-           tree: str | None = None) -> Iterator[Served]:
-    """`crops` crops on a fresh folder store or SeaweedFS bucket, served; all gone afterwards."""
+           tree: str | None = None, extra: tuple[str, ...] = (),
+           seed: Seed | None = None) -> Iterator[Served]:
+    """`crops` crops on a fresh folder store or SeaweedFS bucket, served; all gone afterwards.
+
+    `seed(store, [(name, crop), ...])` adds to the store before the server starts (labels, gold
+    crops)."""
     tmp = Path(tempfile.mkdtemp(prefix="bench-app-"))
     try:
         with ExitStack() as stack:
@@ -133,23 +141,28 @@ def served(kind: str, crops: int, workers: int = 2, threads: int | None = None,
                 endpoint = stack.enter_context(seaweedfs())
                 store, store_url = seed_s3(endpoint, crops)
                 where = " on SeaweedFS"
+            if seed is not None:
+                seed(store, crop_names(crops))
             print(f"\n[{kind}] seeded {crops} crops{where} in {time.monotonic() - t0:.1f} s")
-            url, pid = stack.enter_context(server(store_url, endpoint, workers, threads, tree))
+            url, pid = stack.enter_context(server(store_url, endpoint, workers, threads, tree,
+                                                  extra))
             yield Served(kind, store, url, pid, endpoint)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
 def over_stores(args: argparse.Namespace, bench: Callable[[Served, argparse.Namespace], bool],
-                *, workers: int = 2, threads: int | None = None, tree: str | None = None) -> int:
-    """Run `bench` on each of `--stores`, freshly seeded and served (all of them, even after a
-    failure) by `workers` x `threads` of this checkout's code or `tree`'s; the exit code."""
+                *, workers: int = 2, threads: int | None = None, tree: str | None = None,
+                extra: tuple[str, ...] = (), seed: Seed | None = None) -> int:
+    """Run `bench` on each of `--stores`, freshly seeded (then `seed`) and served (all of them,
+    even after a failure) by `workers` x `threads` of this checkout's code or `tree`'s, with the
+    `extra` options of `conedata serve`; the exit code."""
     from s3servers import CREDENTIALS
 
     os.environ.update(CREDENTIALS)
 
     def on(kind: str) -> bool:
-        with served(kind, args.crops, workers, threads, tree) as srv:
+        with served(kind, args.crops, workers, threads, tree, extra, seed) as srv:
             return bench(srv, args)
 
     ok = all([on(kind) for kind in args.stores.split(",")])

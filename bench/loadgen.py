@@ -122,6 +122,9 @@ class Person:
     returned: list[tuple[str, str]] = field(default_factory=list)  # (crop, its labeler)
     saved: list[tuple[str, str]] = field(default_factory=list)  # (crop, ETag) acknowledged
     conflicts: list[str] = field(default_factory=list)  # crops whose save was answered 412
+    # Every crop handed out: (crop, answered at, its save sent at, the save's last status,
+    # handed as returned), times on the machine's monotonic clock (shared by the processes).
+    handouts: list[tuple[str, float, float, int, bool]] = field(default_factory=list)
     reviews: list[tuple[str, str, str]] = field(default_factory=list)  # (crop, state, ETag)
 
     def __post_init__(self) -> None:
@@ -156,7 +159,7 @@ class Person:
     def result(self) -> dict[str, Any]:
         return {"who": self.name, "times": dict(self.times), "statuses": dict(self.statuses),
                 "claimed": self.claimed, "returned": self.returned, "saved": self.saved,
-                "conflicts": self.conflicts, "reviews": self.reviews}
+                "conflicts": self.conflicts, "reviews": self.reviews, "handouts": self.handouts}
 
 
 def points(w: int, h: int, rng: random.Random) -> list[list[float]]:
@@ -191,6 +194,7 @@ def label(p: Person, stop_at: float, how: Labeling, seed: int) -> None:
             if how.retry_for:
                 time.sleep(RETRY_PAUSE)
             continue
+        handed_at = time.monotonic()
         crop = json.loads(data)
         if "returned" in crop:
             p.returned.append((crop["image"], crop["annotation"]["labeler"]))
@@ -206,6 +210,7 @@ def label(p: Person, stop_at: float, how: Labeling, seed: int) -> None:
             body = {"status": "labeled", "keypoints": points(crop["width"], crop["height"], rng),
                     "visibility": [2] * 6, "color": crop.get("color") or "unknown_cone"}
         cond = {"If-Match": f'"{crop["etag"]}"'} if crop.get("etag") else {"If-None-Match": "*"}
+        sent_at = time.monotonic()
         while True:  # like the page's outbox: the same body and precondition until answered
             status, data = p.call("PUT /api/annotations", "PUT", f"/api/annotations/{crop['image']}",
                                   body, {**cond, "X-Labeling-Seconds": "3"})
@@ -214,6 +219,7 @@ def label(p: Person, stop_at: float, how: Labeling, seed: int) -> None:
                     or time.monotonic() > stop_at + how.retry_for:
                 break
             time.sleep(RETRY_PAUSE)
+        p.handouts.append((crop["image"], handed_at, sent_at, status, "returned" in crop))
         if status in (200, 201):
             p.saved.append((crop["image"], json.loads(data)["etag"]))
         elif status == 412:
@@ -327,3 +333,79 @@ def refused(results: list[dict[str, Any]], ok: tuple[str, ...] = ("200", "201", 
     for r in results:
         got.update({k: v for k, v in r["statuses"].items() if k.rsplit(" ", 1)[1] not in ok})
     return dict(got)
+
+
+# --- gold and overlap ---------------------------------------------------------------------------
+
+# The options the quality benchmarks serve with, and what they seed: a share of the crops
+# labelled already (overlap candidates, and gold's source), gold crops in and out of the overlap
+# set (a crop both gold and overlap was once handed out without end).
+OVERLAP, GOLD_RATE = 0.2, 0.1
+QUALITY_SERVE = ("--overlap", str(OVERLAP), "--gold-rate", str(GOLD_RATE))
+SEED_LABELER = "seed"
+
+
+def seed_quality(store: Any, crops: list[tuple[str, Any]], labelled: float = 0.05,
+                 gold_crops: int = 20) -> None:
+    """Label `labelled` of `crops` as SEED_LABELER and make `gold_crops` of those gold, half of
+    them in the overlap set."""
+    from conedata import layout, overlap
+    from conedata.schema import parse_annotation
+
+    done = crops[:max(50, int(len(crops) * labelled))]
+
+    def ann(name: str, crop: Any, labeler: str) -> bytes:
+        return parse_annotation({
+            "schema_version": 1, "image": layout.image_key(name), "width": crop.width,
+            "height": crop.height, "status": "labeled",
+            "keypoints": [list(p) for p in crop.keypoints], "visibility": list(crop.visibility),
+            "color": crop.color, "labeler": labeler, "source": name, "revision": 1}).to_json()
+
+    inside = [nc for nc in done if overlap.in_overlap(nc[0], OVERLAP)][:gold_crops // 2]
+    outside = [nc for nc in done if not overlap.in_overlap(nc[0], OVERLAP)]
+    gold = inside + outside[:gold_crops - len(inside)]
+    with ThreadPoolExecutor(32) as pool:
+        list(pool.map(lambda nc: store.put(layout.annotation_key(nc[0]),
+                                           ann(*nc, SEED_LABELER)), done))
+        list(pool.map(lambda nc: store.put(layout.gold_key(nc[0]), ann(*nc, "gold")), gold))
+    print(f"  seeded {len(done)} labels ({SEED_LABELER}), {len(gold)} gold crops "
+          f"({len(inside)} of them in the overlap set); served with {' '.join(QUALITY_SERVE)}")
+
+
+class TaskCheck(NamedTuple):
+    held_by_two: list[str]  # crops two labelers held at once
+    surplus: list[str]  # crops handed out more than their tasks need
+    surplus_handouts: int
+
+    def line(self) -> str:
+        return (f"crops held by two labelers at once {len(self.held_by_two)}, crops handed out "
+                f"more than their tasks need {len(self.surplus)} ({self.surplus_handouts} "
+                "hand-outs too many)")
+
+
+def task_check(results: list[dict[str, Any]]) -> TaskCheck:
+    """What the hand-outs say, from the labelers' side.
+
+    Held at once: two labelers each had the crop from the answer of `next` until they sent its
+    save, and those spans overlap (proven: both were handed it before either saved). Beyond
+    need: a labeler handed a crop again after their own save of it was acknowledged (unless it
+    came back as returned), or a hand-out whose save was refused as done already or not theirs
+    (a first save answered 412, any save 403).
+    """
+    spans: dict[str, list[tuple[float, float, str]]] = defaultdict(list)
+    surplus: Counter[str] = Counter()
+    for r in results:
+        saved_at: dict[str, float] = {}
+        for img, handed, sent, status, returned in sorted(r["handouts"], key=lambda h: h[1]):
+            spans[img].append((handed, sent, r["who"]))
+            if (img in saved_at and not returned) or status == 403 \
+                    or (status == 412 and not returned):
+                surplus[img] += 1
+            if status in (200, 201):
+                saved_at[img] = handed
+    held = []
+    for img, ss in spans.items():
+        ss.sort()
+        if any(b[0] < a[1] and a[2] != b[2] for i, a in enumerate(ss) for b in ss[i + 1:]):
+            held.append(img)
+    return TaskCheck(sorted(held), sorted(surplus), sum(surplus.values()))
