@@ -131,6 +131,38 @@ def test_a_live_claim_on_a_returned_or_overlap_crop_survives_the_sweep(local_sto
     assert list(local_store.list("claims/")) == []
 
 
+def test_overlap_crops_stay_with_their_labeler_through_the_sweeps_of_two_servers(
+        tmp_path: Path) -> None:
+    store = LocalStore(tmp_path / "store")
+    crops = list(synth.generate(6, seed=61))
+    for c in crops:
+        put_crop(store, c, labeler="cleo", revision=1)  # each to be labelled again, blind
+    url, overlap_on = str(tmp_path / "store"), ("--overlap", "1")
+    with serve(url, workers=1, extra=overlap_on) as a, serve(url, workers=1,
+                                                             extra=overlap_on) as b:
+        lara, lena = requests.Session(), requests.Session()
+        t_lara, t_lena = _login(lara, a, "lara"), _login(lena, b, "lena")
+        held: list[str] = []
+        for _ in range(3):
+            r = lara.post(a + "/api/next", json={"exclude": held},
+                          headers={"X-CSRF-Token": t_lara}, timeout=30)
+            assert r.status_code == 200, r.text
+            held.append(r.json()["image"])
+        # Each server process has swept claims/ at least once by now.
+        time.sleep(housekeeping.SWEEP_SECONDS * 1.5 + 0.5)
+        assert [_holder(store, image) for image in held] == ["lara"] * 3
+        got: list[str] = []
+        while len(got) <= len(crops):
+            r = lena.post(b + "/api/next", json={"exclude": got},
+                          headers={"X-CSRF-Token": t_lena}, timeout=30)
+            if r.status_code == 204:
+                break
+            assert r.status_code == 200, r.text
+            got.append(r.json()["image"])
+        # lena gets the three crops nobody holds, never one of lara's.
+        assert sorted(got + held) == sorted(image_key(c.name) for c in crops), (got, held)
+
+
 def test_the_sweep_leaves_a_just_ended_claim_to_the_saving_process(local_store: LocalStore) -> None:
     names = fill(local_store, 2)
     now = time.time()

@@ -215,11 +215,12 @@ def _port() -> int:
 
 
 @contextmanager
-def serve(store_url: str, endpoint: str | None = None, workers: int = 2) -> Iterator[str]:
-    """`conedata serve` (gunicorn) on a free port; yield its URL."""
+def serve(store_url: str, endpoint: str | None = None, workers: int = 2,
+          extra: tuple[str, ...] = ()) -> Iterator[str]:
+    """`conedata serve` (gunicorn) on a free port, with `extra` options; yield its URL."""
     port = _port()
     cmd = [CONEDATA, "serve", "--store", store_url, "--no-auth", "--port", str(port),
-           "--workers", str(workers), "--threads", "8"]
+           "--workers", str(workers), "--threads", "8", *extra]
     if endpoint:
         cmd += ["--endpoint-url", endpoint]
     env = {**os.environ, "CONEDATA_SECRET_KEY": SECRET}
