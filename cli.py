@@ -62,15 +62,29 @@ def main() -> None:
 @click.option("--out", default="data", show_default=True, help="Folder or s3://bucket/prefix.")
 @click.option("--count", type=click.IntRange(1, 1_000_000), default=300, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--stereo", is_flag=True, help="Instead: rendered stereo frames of a track in the "
+              "folder --out (left/ right/ calib.conf boxes/ truth.jsonl store/), for localize.")
+@click.option("--frames", type=click.IntRange(1, 100_000), default=20, show_default=True,
+              help="With --stereo: how many stereo frames.")
 @endpoint_option
 @clear_errors
-def demo(out: str, count: int, seed: int, endpoint_url: str | None) -> None:
+def demo(out: str, count: int, seed: int, stereo: bool, frames: int,
+         endpoint_url: str | None) -> None:
     """Write a demo store of synthetic cone crops: half labelled, a few rejected, the rest new."""
     import os
 
     from conedata import synth
     from conedata.storage import open_store
     from conedata.synth.demo import DemoError
+
+    if stereo:
+        from conedata.synth.stereo_demo import write_stereo_demo
+
+        try:
+            click.echo(f"stereo demo {out}: " + write_stereo_demo(out, frames, seed).summary())
+        except DemoError as e:
+            raise BadInput(str(e)) from None
+        return
 
     store = open_store(out, endpoint_url)
     try:  # into a new or empty store only: never beside another store's crops

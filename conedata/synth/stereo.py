@@ -114,9 +114,26 @@ def _sim_radius(h: float) -> float:
     return 0.077 - 0.050 * (h - 0.035) / 0.265
 
 
+# The measured heights are fractions of the cone's image BOX, whose bottom is the plate's near
+# corner: in the image it sits below the plate's bottom under the body's silhouette by about this
+# share of the cone's height (the plate reaches towards the camera). Fitted so the FS simulator's
+# small cone (plate 3.5 cm, stripe 12.8-21.1 cm of 31 cm: 0.113 / 0.413 / 0.681) reproduces the
+# evaluator's medians 0.178 / 0.451 / 0.703 (each of the three points gives 0.065-0.079).
+BOX_DROP_SMALL = 0.074
+
+
+def _on_cone(fraction: float, drop: float) -> float:
+    """A fraction of the box height (from its bottom) -> a fraction of the cone's height."""
+    return fraction * (1.0 + drop) - drop
+
+
 def _shape(large: bool) -> ConeShape:
     height = 0.505 if large else 0.325
-    base, lo, hi = LARGE_CONE_HEIGHTS if large else SMALL_CONE_HEIGHTS
+    # The large cone's plate reaches out 285/228 as far, on a body 505/325 as tall.
+    drop = BOX_DROP_SMALL * (0.1425 / 0.114) * (0.325 / 0.505) if large else BOX_DROP_SMALL
+    base, lo, hi = (
+        _on_cone(f, drop) for f in (LARGE_CONE_HEIGHTS if large else SMALL_CONE_HEIGHTS)
+    )
     plate = base * height
     scale = 1.25 if large else 1.0
     # The simulator's profile at the same fraction of its body's height.
@@ -124,7 +141,8 @@ def _shape(large: bool) -> ConeShape:
     rt = scale * _sim_radius(0.31)
     stripes = [(lo * height, hi * height)]
     if large:
-        stripes.append((LARGE_CONE_UPPER_STRIPE[0] * height, LARGE_CONE_UPPER_STRIPE[1] * height))
+        up_lo, up_hi = (_on_cone(f, drop) for f in LARGE_CONE_UPPER_STRIPE)
+        stripes.append((up_lo * height, up_hi * height))
     return ConeShape(height, 0.1425 if large else 0.114, plate, r0, rt, tuple(stripes))
 
 
@@ -407,7 +425,7 @@ def _shade(scene: Scene, normals: np.ndarray) -> np.ndarray:
     n = normals / np.linalg.norm(normals, axis=-1, keepdims=True)
     sun = np.maximum(0.0, n @ scene.sun)
     sky = 0.5 * (1.0 + n[..., 2])
-    return scene.ambient * (0.6 + 0.4 * sky) + (1.0 - scene.ambient) * 1.1 * sun
+    return scene.ambient * (0.75 + 0.35 * sky) + (1.0 - scene.ambient) * 1.0 * sun
 
 
 _UP = np.array([[0.0, 0.0, 1.0]])
@@ -776,8 +794,9 @@ def _draw_cone(
     # OpenCV puts integer coordinates at sub-pixel centres: corner-origin x maps to x*ss - 0.5.
     q = np.round(((px - [x0, y0]) * ss - 0.5) * (1 << _SHIFT)).astype(np.int32)
     for start, count, bgr in polys:
+        # One call per polygon: a list of overlapping polygons would be filled even-odd.
         cv2.fillPoly(canvas, [q[start : start + count]], bgr, cv2.LINE_8, _SHIFT)
-    cv2.fillPoly(mask, [q[s : s + c] for s, c, _ in polys], 255, cv2.LINE_8, _SHIFT)
+        cv2.fillPoly(mask, [q[start : start + count]], 255, cv2.LINE_8, _SHIFT)
     small = cv2.resize(canvas, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
     alpha = cv2.resize(mask, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA).astype(np.float32)
     roi = img[y0:y1, x0:x1]
