@@ -15,7 +15,7 @@ from api_users import User, team_app
 from pipeline_data import put_crop
 from test_claims import _login, fill, serve
 
-from app.claims import Claim, ClaimQueue, claim_key, housekeeping, iso
+from app.claims import Claim, ClaimQueue, TooManyClaims, claim_key, housekeeping, iso
 from app.claims.housekeeping import LEFTOVER_SECONDS, ClaimSweeper
 from app.claims.protocol import MAX_LIVE
 from conedata import overlap, synth
@@ -93,6 +93,33 @@ def test_returned_crops_handed_out_by_next_obey_the_cap(local_store: LocalStore,
     assert lara.put(held[0], _body(ann.json), **{"If-Match": ann.headers["ETag"]}).status_code == 200
     r = lara.next(held)
     assert r.status_code == 200 and r.json["image"] not in held
+
+
+def test_task_claims_count_and_only_bare_ones_are_resumed(local_store: LocalStore) -> None:
+    gold_like, returned = synth.generate(2, seed=71)
+    put_crop(local_store, gold_like, labeler="cleo", revision=1)
+    _returned(local_store, returned)
+    plain = fill(local_store, 4)
+    q = ClaimQueue(local_store)
+    for name in (gold_like.name, returned.name):  # as app.tasks claims them
+        assert q.renew(name, "lara") is not None
+    # A reloaded page (it holds nothing) gets the gold or overlap crop back as it was handed,
+    # bare; the returned one comes back through app.tasks, with its note, not from here.
+    got = q.next("lara")
+    assert got is not None and got.name == gold_like.name
+    got = q.next("lara", exclude={image_key(gold_like.name)})
+    assert got is not None and got.name == plain[0]
+    # Both count: two more make five, and the sixth is refused, by next and by renew alike.
+    held = {image_key(n) for n in (gold_like.name, returned.name, plain[0])}
+    for _ in range(2):
+        got = q.next("lara", exclude=held)
+        assert got is not None
+        held.add(got.image)
+    with pytest.raises(TooManyClaims):
+        q.next("lara", exclude=held)
+    with pytest.raises(TooManyClaims):
+        q.renew(plain[-1], "lara")
+    assert q.renew(returned.name, "lara") is not None  # renewing her own is no new claim
 
 
 # --- item 8: housekeeping keeps a live claim on a crop that has an annotation ------------------

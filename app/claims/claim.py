@@ -30,8 +30,8 @@ class Claim:
     # In this process's memory only: `next` has handed it to the labeler already, who may have
     # saved it since through another server process.
     handed: bool = field(default=False, compare=False)
-    # In memory only: a claim on a crop that has an annotation (a returned, gold or overlap crop,
-    # handed out by app.tasks): it counts for the cap, but the plain queue never resumes it.
+    # In memory only: a claim on a returned crop (handed out by app.tasks, with the reviewer's
+    # note): it counts for the cap, but the plain queue never resumes it.
     task: bool = field(default=False, compare=False)
 
     @property

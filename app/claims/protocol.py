@@ -29,6 +29,7 @@ from typing import Any
 
 from conedata.layout import IMAGES as IMG_PREFIX
 from conedata.layout import annotation_key, claim_key
+from conedata.returns import is_returned
 from conedata.storage import NotFound, PreconditionFailed, Store, StoreError
 
 from .claim import Claim, ending_save, stored_annotation
@@ -173,20 +174,23 @@ class ClaimQueue:
                 return claim
             # Saved elsewhere is the common case (a save lands on either process): look first.
             annotated, ann = stored_annotation(self.store, claim.name)
-            if annotated and claim.ended_by(ann):
+            if annotated and ending_save(self.store, claim, ann) is not None:
                 self._mark_done(claim.name)
                 continue
             stored = self.current(claim.name)
             if stored is None or stored.labeler != labeler or not stored.live(now):
                 self._let_go(labeler, claim.name)
                 continue
-            # Annotated before this claim: a returned, gold or overlap crop (claimed by
-            # app.tasks, which hands it out again itself); it stays the labeler's, and counts.
-            claim = replace(claim, etag=stored.etag, expires=stored.expires, task=annotated)
+            # Annotated before this claim: a gold or overlap crop (claimed by app.tasks) is
+            # handed back as app.tasks hands it, bare; a returned one (or one the schema
+            # refuses) needs the note app.tasks sends with it: it stays hers, and counts, but
+            # is not resumed here.
+            task = annotated and (ann is None or is_returned(ann))
+            claim = replace(claim, etag=stored.etag, expires=stored.expires, task=task)
             with self._lock:
                 if claim.name in self._mine.get(labeler, {}):
                     self._mine[labeler][claim.name] = claim
-            if not annotated:
+            if not task:
                 return claim
 
     def _let_go(self, labeler: str, name: str) -> None:
@@ -388,9 +392,8 @@ class ClaimQueue:
             return None
         with self._lock:
             known = self._mine.get(labeler, {}).get(name)
-            task = known.task if known is not None else name in self.cursor.done.names
             claim = Claim(name, labeler, claim.claimed_at, claim.expires, etag, handed=True,
-                          task=task)
+                          task=known is not None and known.task)
             self._mine.setdefault(labeler, {})[name] = claim
         return claim
 
