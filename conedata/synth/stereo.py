@@ -4,8 +4,9 @@ A scene is a stretch of Formula Student track seen from a stereo camera (`coneda
 `StereoCamera`, default `ZED2_HD`: 1280x720, fx = fy = 530, baseline 0.12 m) mounted 0.9-1.2 m
 above the ground, pitched 0-2 degrees down: blue cones on the left edge, yellow on the right, small
 orange cones before the start line and two large orange cones each side of it (in 60 % of the
-frames). Cones are kept from 3 to 25 m range and within +-40 degrees of bearing, plus the track's
-cones out to the frame edge that a border cuts.
+frames), and in half the frames another section of the track beside this one. Cones are kept from
+3 to 25 m range and within +-40 degrees of bearing, plus those further out that are still in the
+frame (out to its edge at +-50 degrees), some cut by the border.
 
 Cone geometry (Formula Student rules, FSAE DD.1.3.2 / FS DS 1.3): small cones 228 x 228 x 325 mm,
 large orange 285 x 285 x 505 mm; a square base plate turned at random on the ground, a round
@@ -75,6 +76,8 @@ NOISE_SIGMA = 2.4  # grey levels: adding one half and subtracting another gives 
 _NOISE_MARGIN = 64
 MIN_RANGE, MAX_RANGE, MAX_BEARING = 3.0, 25.0, math.radians(40.0)
 START_P = 0.6  # the share of frames that show the start line
+NEIGHBOUR_P = 0.5  # the share that show another section of the track beside this one
+BORDER_P = 0.6  # the share with a cone astride a side border of the frame
 
 # Detector model (see the module docstring).
 BOX_JITTER = 0.025
@@ -240,6 +243,7 @@ class Scene:
     exposure: float
     track: np.ndarray  # (N, 2) world centre line
     track_width: float
+    neighbour: tuple[np.ndarray, float] | None  # another section's centre line and width
     asphalt: float  # grey level
     grass: tuple[float, float, float]
     sky: tuple[tuple[float, float, float], tuple[float, float, float]]  # horizon, zenith RGB
@@ -297,9 +301,11 @@ def make_scene(rng: np.random.Generator, camera: StereoCamera = ZED2_HD) -> Scen
     seg -= seg[np.argmin(np.linalg.norm(line, axis=1))]
     start = rng.uniform(5.0, 20.0) if rng.random() < START_P else None
 
-    def at(s: float, side: float) -> tuple[float, float]:
+    def at(s: float, side: float, offset: float = 0.0) -> tuple[float, float]:
+        """A cone `side` half-widths (+ `offset` m) left of the centre line at arc length s."""
         i = int(np.clip(np.searchsorted(seg, s), 0, len(seg) - 1))
-        p = line[i] + side * normal[i] * width / 2 + rng.normal(0.0, 0.04, 2)
+        lateral = side * width / 2 + offset
+        p = line[i] + lateral * normal[i] + rng.normal(0.0, 0.04, 2)
         return float(p[0]), float(p[1])
 
     placed: list[tuple[str, float, float]] = []
@@ -315,6 +321,29 @@ def make_scene(rng: np.random.Generator, camera: StereoCamera = ZED2_HD) -> Scen
         if start is not None:
             for ds in (-0.35, 0.35):
                 placed.append(("large_orange_cone", *at(start + ds, side * 1.15)))
+    neighbour = None
+    if rng.random() < NEIGHBOUR_P:
+        # A section of the track coming back beside this one (autocross tracks wind): its
+        # near edge has this side's colour (it runs the other way), its far edge the other.
+        side = float(rng.choice([-1.0, 1.0]))
+        gap, width2 = rng.uniform(2.0, 3.5), rng.uniform(3.0, 4.0)
+        near, far = ("blue_cone", "yellow_cone") if side > 0 else ("yellow_cone", "blue_cone")
+        for offset, kind in ((gap, near), (gap + width2, far)):
+            s = rng.uniform(-4.0, 0.0)
+            while s < 40.0:
+                placed.append((kind, *at(s, side, side * offset)))
+                s += rng.uniform(3.0, 5.0)
+        neighbour = line + normal * side * (width / 2 + gap + width2 / 2), float(width2)
+    if rng.random() < BORDER_P:
+        # An edge cone astride a side of the frame (the camera has no yaw: body and world
+        # bearings agree): blue on the left, yellow on the right.
+        side = float(rng.choice([-1.0, 1.0]))
+        r = rng.uniform(MIN_RANGE + 0.2, 9.0)
+        edge = math.atan((camera.cx if side > 0 else camera.width - camera.cx) / camera.fx)
+        bearing = edge + rng.uniform(-0.8, 0.8) * SMALL_CONE.half_base / r
+        x, y = r * math.cos(bearing), side * r * math.sin(bearing)
+        if all(math.hypot(x - px, y - py) > 0.5 for _, px, py in placed):
+            placed.append(("blue_cone" if side > 0 else "yellow_cone", x, y))
     cones: list[PlacedCone] = []
     for color, x, y in placed:
         rng_yaw = float(rng.uniform(0, math.pi / 2))
@@ -336,10 +365,11 @@ def make_scene(rng: np.random.Generator, camera: StereoCamera = ZED2_HD) -> Scen
         axes=axes,
         centre=centre,
         sun=sun,
-        ambient=float(rng.uniform(0.45, 0.6)),
+        ambient=float(rng.uniform(0.55, 0.7)),
         exposure=float(rng.uniform(0.8, 1.1)),
         track=line,
         track_width=width,
+        neighbour=neighbour,
         asphalt=float(rng.uniform(70, 120)),
         grass=grass,
         sky=((hr, hg, hb), zenith),
@@ -357,18 +387,20 @@ def make_scene(rng: np.random.Generator, camera: StereoCamera = ZED2_HD) -> Scen
 
 
 def _keep(scene: Scene, camera: StereoCamera, cone: PlacedCone) -> bool:
-    """In range and bearing, or cut by a border of either view (the track's edge cones)."""
+    """In range and within MAX_BEARING, or further out but still (partly) in either frame: the
+    track's edge cones out to the border, some cut by it."""
     b = scene.to_body(np.array([[cone.x, cone.y, 0.0]]))[0]
-    rng_ = math.hypot(b[0], b[1])
-    if not MIN_RANGE <= rng_ <= MAX_RANGE or b[0] <= 0.5:
+    if not MIN_RANGE <= math.hypot(b[0], b[1]) <= MAX_RANGE or b[0] <= 0.5:
         return False
-    if abs(math.atan2(b[1], b[0])) <= MAX_BEARING:
+    bearing = abs(math.atan2(b[1], b[0]))
+    if bearing <= MAX_BEARING:
         return True
+    if bearing > math.radians(70.0):
+        return False
     shape = cone_shape(cone.color)
     for view in ("left", "right"):
         pts = camera.project_view(scene.to_body(_plate_corners(cone, shape)), view)
-        x0, x1 = pts[:, 0].min(), pts[:, 0].max()
-        if x0 < 0 < x1 or x0 < camera.width < x1:
+        if pts[:, 0].max() > 0 and pts[:, 0].min() < camera.width:
             return True
     return False
 
@@ -425,7 +457,7 @@ def _shade(scene: Scene, normals: np.ndarray) -> np.ndarray:
     n = normals / np.linalg.norm(normals, axis=-1, keepdims=True)
     sun = np.maximum(0.0, n @ scene.sun)
     sky = 0.5 * (1.0 + n[..., 2])
-    return scene.ambient * (0.75 + 0.35 * sky) + (1.0 - scene.ambient) * 1.0 * sun
+    return scene.ambient * (0.9 + 0.3 * sky) + (1.0 - scene.ambient) * 0.9 * sun
 
 
 _UP = np.array([[0.0, 0.0, 1.0]])
@@ -619,19 +651,14 @@ def _noise_bank(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
 def _frame_textures(scene: Scene, camera: StereoCamera, rng: np.random.Generator) -> _Frame:
     n = _N
     track = np.zeros((n, n), np.uint8)
-    # World (X, Y) -> colour-map pixel centre (col = (Y0 - Y)/res - .5, row = (X - X0)/res - .5).
-    pts = (
-        np.stack([(_Y0 - scene.track[:, 1]) / _RES, (scene.track[:, 0] - _X0) / _RES], axis=1) - 0.5
-    )
-    cv2.polylines(
-        track,
-        [np.round(pts * 16).astype(np.int32)],
-        False,
-        255,
-        int(round((scene.track_width + 1.5) / _RES)),
-        cv2.LINE_AA,
-        4,
-    )
+    lines = [(scene.track, scene.track_width)] + ([scene.neighbour] if scene.neighbour else [])
+    for line, width in lines:
+        # World (X, Y) -> colour-map pixel centre (col = (Y0 - Y)/res - .5, row = (X - X0)/res - .5).
+        pts = np.stack([(_Y0 - line[:, 1]) / _RES, (line[:, 0] - _X0) / _RES], axis=1) - 0.5
+        thick = int(round((width + 1.5) / _RES))
+        cv2.polylines(
+            track, [np.round(pts * 16).astype(np.int32)], False, 255, thick, cv2.LINE_AA, 4
+        )
     t = cv2.GaussianBlur(track.astype(np.float32) / 255.0, (0, 0), 1.5)[..., None]
     asphalt = np.float32(scene.asphalt) * np.array([1.04, 1.0, 1.0], np.float32)  # BGR
     asphalt = asphalt * (1.0 + 0.07 * _lowfreq(rng, (n, n), (20, 20)))[..., None]
