@@ -86,8 +86,8 @@ def test_disparities_match_fx_t_over_z(frames: list[StereoFrame]) -> None:
         lv, rv = f.views[cone.id]["left"], f.views[cone.id]["right"]
         z = f.scene.to_body(lv.keypoints3d)[:, 0]
         disparity = lv.keypoints[:, 0] - rv.keypoints[:, 0]
-        # Each view sees its own silhouette points, a few mm apart on the body: sub-pixel close.
-        assert np.abs(disparity - CAM.fx * CAM.baseline / z).max() < 0.25
+        # Each view sees its own silhouette points, a few mm apart on the body: within 0.05 px.
+        assert np.abs(disparity - CAM.fx * CAM.baseline / z).max() < 0.05
         # The same 3D point in both views: exactly fx*T/Z, on the same row.
         left, right = CAM.project(f.scene.to_body(lv.keypoints3d))
         assert np.abs(left[:, 0] - right[:, 0] - CAM.fx * CAM.baseline / z).max() < 1e-9
