@@ -125,13 +125,16 @@ def verify(store: Store, results: list[dict[str, Any]], settle: float) -> bool:
     claims = [k[len(CLAIMS):-5] for k in store.list(CLAIMS)]
     held_at_end = {img for r in results for img, _, _, status, _ in r["handouts"]
                    if status not in (200, 201)}
-    litter = sum(1 for name in claims if "cone_img/" + name in annotated
-                 and "cone_img/" + name not in held_at_end)
+    littered = [name for name in claims if "cone_img/" + name in annotated
+                and "cone_img/" + name not in held_at_end]
+    litter = len(littered)
     ok = not (lost or changed or tasks.held_by_two or tasks.surplus or false or litter)
     print(f"  store: {len(annotated)} annotations, {len(acked)} acknowledged saves; lost {lost}, "
           f"changed {changed}, false conflicts {false}; {settle:g} s after the load: "
           f"{len(claims)} claims left, {litter} of them on labelled crops")
     print(f"  tasks: {tasks.line()}: {'OK' if ok else 'FAILED'}")
+    if littered:
+        print(f"    claims left on labelled crops: {littered[:5]}")
     if tasks.held_by_two or tasks.surplus:
         print(f"    held at once: {tasks.held_by_two[:5]}; beyond need: {tasks.surplus[:5]}")
     return ok
