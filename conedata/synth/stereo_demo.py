@@ -12,7 +12,8 @@ encoded at its quality, named `<frame>_<i>.jpg` with i the box's line in boxes/<
 the `crops/<name>.json` record `conedata crop` writes: `conedata crop` on the frames and boxes gives
 the same crops. Each crop's annotation is the truth mapped into the crop (augment.crop): labelled,
 or rejected `not_a_cone` for a false positive, `occluded` when under 35 % of the cone is visible,
-`truncated` when fewer than 3 of its keypoints are in the crop.
+`truncated` when fewer than 3 of its keypoints are in the crop; a crop under 10 px a side (too
+small to label: `validate`'s too_small) is left unlabelled.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from tqdm import tqdm
 from conedata import augment
 from conedata.calib import ZED2_HD, StereoCamera, write_zed_conf
 from conedata.crop import Box, crop_box
+from conedata.images import MIN_SIDE
 from conedata.layout import annotation_key, crop_info_key, image_key
 from conedata.schema import NOT_IN_CROP, Annotation, CropInfo, place_not_in_crop
 from conedata.storage import open_store
@@ -52,6 +54,7 @@ class StereoDemoCounts:
     false_positives: int = 0
     labeled: int = 0
     rejected: int = 0
+    unlabelled: int = 0
     reasons: dict[str, int] = field(default_factory=dict)
 
     def summary(self) -> str:
@@ -61,6 +64,11 @@ class StereoDemoCounts:
             f"{self.missed} cones missed, {self.false_positives} false positives; store: "
             f"{self.labeled} crops labelled, {self.rejected} rejected"
             + (f" ({why})" if why else "")
+            + (
+                f", {self.unlabelled} under {MIN_SIDE} px left unlabelled"
+                if self.unlabelled
+                else ""
+            )
         )
 
 
@@ -190,6 +198,9 @@ def write_stereo_demo(
                     }
                 )
                 store.put(crop_info_key(crop_name), info.to_json(), if_none_match=True)
+                if min(x1 - x0, y1 - y0) < MIN_SIDE:
+                    counts.unlabelled += 1  # too small to label (validate's too_small)
+                    continue
                 ann = crop_annotation(crop_name, (x1 - x0, y1 - y0), cone, pts)
                 store.put(annotation_key(crop_name), ann.to_json(), if_none_match=True)
                 if ann.status == "labeled":
