@@ -254,8 +254,9 @@ def _load_zed(text: str, size: tuple[int, int]) -> StereoCamera:
     ty, tz = _number(stereo, "ty", 0.0) / 1000.0, _number(stereo, "tz", 0.0) / 1000.0
     rvec = np.array([_number(stereo, f"{key}_{res.lower()}", 0.0) for key in ("rx", "cv", "rz")])
     r, _ = cv2.Rodrigues(rvec)
-    # The right camera's centre in the left frame is (B, TY, TZ); OpenCV's T is -R·centre.
-    t = -r @ np.array([baseline, ty, tz])
+    # As a ZED reader in use does (rtabmap's CameraStereoZedOC): R from the rotation vector
+    # (RX, CV, RZ), OpenCV's T = -(Baseline, TY, TZ) in metres (the right camera at +x).
+    t = -np.array([baseline, ty, tz])
     return _from_raw(size, mats[0], mats[1], mats[2], mats[3], r, t)
 
 
