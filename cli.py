@@ -81,7 +81,8 @@ def demo(out: str, count: int, seed: int, stereo: bool, frames: int,
         from conedata.synth.stereo_demo import write_stereo_demo
 
         try:
-            click.echo(f"stereo demo {out}: " + write_stereo_demo(out, frames, seed).summary())
+            made = write_stereo_demo(out, frames, seed, workers=os.cpu_count() or 1)
+            click.echo(f"stereo demo {out}: " + made.summary())
         except DemoError as e:
             raise BadInput(str(e)) from None
         return

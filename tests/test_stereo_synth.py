@@ -292,3 +292,20 @@ def test_demo_stereo_builds(tmp_path: Path) -> None:
     again_res = runner.invoke(main, ["demo", "--stereo", "--frames", "1", "--out", str(out)])
     assert again_res.exit_code == 2 and "is not empty" in again_res.output
     assert len(again_res.output.strip().splitlines()) == 1
+
+
+def test_demo_stereo_same_bytes_in_processes(tmp_path: Path) -> None:
+    from conedata.synth.stereo_demo import write_stereo_demo
+
+    one = write_stereo_demo(tmp_path / "one", 4, 21, progress=False)
+    two = write_stereo_demo(tmp_path / "two", 4, 21, progress=False, workers=2)
+    assert one == two
+
+    def files(root: Path) -> dict[str, bytes]:
+        return {
+            str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
+        }
+
+    a, b = files(tmp_path / "one"), files(tmp_path / "two")
+    assert a.keys() == b.keys() and len(a) > 20
+    assert all(a[k] == b[k] for k in a)

@@ -18,6 +18,10 @@ small to label: `validate`'s too_small) is left unlabelled.
 
 from __future__ import annotations
 
+import contextlib
+import multiprocessing
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,7 +38,7 @@ from conedata.schema import NOT_IN_CROP, Annotation, CropInfo, place_not_in_crop
 from conedata.storage import open_store
 
 from .demo import DEMO_TIME, DemoError
-from .stereo import ConeTruth, detector_boxes, render_frame, truth_line, yolo_text
+from .stereo import ConeTruth, FrameTruth, detector_boxes, render_frame, truth_line, yolo_text
 
 FRAME_QUALITY = 92
 CROP_QUALITY = 95  # crop_frames' default
@@ -128,14 +132,84 @@ def crop_annotation(
     return Annotation.model_validate({"status": "rejected", "reject_reason": reason, **common})
 
 
+@dataclass(frozen=True)
+class DemoFrame:
+    """Everything one stereo frame adds to the demo folder, encoded (made in a worker)."""
+
+    name: str
+    left: bytes
+    right: bytes
+    boxes: str
+    truth: FrameTruth
+    crops: list[tuple[str, bytes, bytes, Annotation | None]]  # name, JPEG, crops/ record, label
+    false_positives: int
+
+
+def make_frame(seed: int, i: int, camera: StereoCamera = ZED2_HD) -> DemoFrame:
+    """Frame i of seed `seed`: the pair, boxes, truth and crops; depends only on (seed, i)."""
+    name = frame_name(seed, i)
+    frame = render_frame(np.random.default_rng([seed, 29, i]), camera)
+    encoded = {}
+    for side, img in (("left", frame.left), ("right", frame.right)):
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, FRAME_QUALITY])
+        if not ok:
+            raise DemoError(f"cannot encode {side} frame {name}")
+        encoded[side] = buf.tobytes()
+    dets = detector_boxes(frame, np.random.default_rng([seed, 30, i]), camera)
+    truth = frame.truth(name, {d.cone: k for k, d in enumerate(dets) if d.cone is not None})
+    # Crops from the decoded JPEG, as `conedata crop` reads the frame.
+    left = cv2.imdecode(np.frombuffer(encoded["left"], np.uint8), cv2.IMREAD_COLOR)
+    if left is None:
+        raise DemoError(f"cannot decode the left frame {name}")
+    crops = []
+    for k, det in enumerate(dets):
+        rect, clipped = crop_box(Box(*det.box, det.color), camera.width, camera.height, CROP_PAD)
+        x0, y0, x1, y1 = rect
+        if x1 <= x0 or y1 <= y0:
+            continue
+        crop_name = f"{name}_{k}.jpg"
+        cone = next((c for c in truth.cones if c.id == det.cone), None)
+        kps = np.array(cone.left.keypoints if cone is not None else [(0.0, 0.0)] * 6)
+        # augment.crop: the one place for coordinate maths moves the points with the crop.
+        pixels, pts = augment.crop(left, kps, rect)
+        ok, buf = cv2.imencode(".jpg", pixels, [cv2.IMWRITE_JPEG_QUALITY, CROP_QUALITY])
+        if not ok:
+            raise DemoError(f"cannot encode crop {crop_name}")
+        info = CropInfo.model_validate(
+            {
+                "source": name,
+                "color": det.color,
+                "frame": f"{name}.jpg",
+                "box": rect,
+                "frame_size": (camera.width, camera.height),
+                "truncated": bool(clipped) or bool(cone is not None and cone.left.truncated),
+            }
+        )
+        # Under MIN_SIDE a side a crop is too small to label (validate's too_small): unlabelled.
+        small = min(x1 - x0, y1 - y0) < MIN_SIDE
+        ann = None if small else crop_annotation(crop_name, (x1 - x0, y1 - y0), cone, pts)
+        crops.append((crop_name, buf.tobytes(), info.to_json(), ann))
+    fps = sum(d.cone is None for d in dets)
+    return DemoFrame(
+        name, encoded["left"], encoded["right"], yolo_text(dets, camera), truth, crops, fps
+    )
+
+
+def _make(args: tuple[int, int, StereoCamera]) -> DemoFrame:
+    return make_frame(*args)
+
+
 def write_stereo_demo(
     out: str | Path,
     frames: int,
     seed: int,
     camera: StereoCamera = ZED2_HD,
     progress: bool = True,
+    *,
+    workers: int = 1,
 ) -> StereoDemoCounts:
-    """Render `frames` stereo frames of seed `seed` into the new or empty folder `out`."""
+    """Render `frames` stereo frames of seed `seed` into the new or empty folder `out`, in
+    `workers` processes (the bytes are the same for any number)."""
     _check_out(Path(str(out)))
     root = Path(out)
     for sub in ("left", "right", "boxes"):
@@ -143,65 +217,35 @@ def write_stereo_demo(
     write_zed_conf(camera, root / "calib.conf", serial=seed)
     store = open_store(str(root / "store"))
     counts = StereoDemoCounts()
-    jpeg = [cv2.IMWRITE_JPEG_QUALITY, FRAME_QUALITY]
-    crop_params = [cv2.IMWRITE_JPEG_QUALITY, CROP_QUALITY]
-    with open(root / "truth.jsonl", "w", encoding="utf-8") as truth_file:
-        for i in tqdm(range(frames), desc="stereo", unit="frame", disable=not progress):
-            name = frame_name(seed, i)
-            frame = render_frame(np.random.default_rng([seed, 29, i]), camera)
-            encoded = {}
-            for side, img in (("left", frame.left), ("right", frame.right)):
-                ok, buf = cv2.imencode(".jpg", img, jpeg)
-                if not ok:
-                    raise DemoError(f"cannot encode {side} frame {name}")
-                encoded[side] = buf.tobytes()
-                (root / side / f"{name}.jpg").write_bytes(encoded[side])
-            dets = detector_boxes(frame, np.random.default_rng([seed, 30, i]), camera)
-            (root / "boxes" / f"{name}.txt").write_text(yolo_text(dets, camera))
-            truth = frame.truth(name, {d.cone: k for k, d in enumerate(dets) if d.cone is not None})
-            truth_file.write(truth_line(truth) + "\n")
+    jobs = [(seed, i, camera) for i in range(frames)]
+    with contextlib.ExitStack() as stack:
+        made: Iterator[DemoFrame]
+        if workers > 1 and frames >= 2 * workers:
+            # Spawned, not forked: a fork of a process that ran OpenCV threads can hang.
+            ctx = multiprocessing.get_context("spawn")
+            pool = stack.enter_context(ProcessPoolExecutor(workers, mp_context=ctx))
+            made = pool.map(_make, jobs)
+        else:
+            made = map(_make, jobs)
+        truth_file = stack.enter_context(open(root / "truth.jsonl", "w", encoding="utf-8"))
+        for fr in tqdm(made, total=frames, desc="stereo", unit="frame", disable=not progress):
+            (root / "left" / f"{fr.name}.jpg").write_bytes(fr.left)
+            (root / "right" / f"{fr.name}.jpg").write_bytes(fr.right)
+            (root / "boxes" / f"{fr.name}.txt").write_text(fr.boxes)
+            truth_file.write(truth_line(fr.truth) + "\n")
             counts.frames += 1
-            counts.cones += len(truth.cones)
-            counts.boxes += len(dets)
-            counts.false_positives += sum(d.cone is None for d in dets)
+            counts.cones += len(fr.truth.cones)
+            counts.boxes += fr.boxes.count("\n")
+            counts.false_positives += fr.false_positives
             counts.missed += sum(
-                c.left.box is not None and c.detection is None for c in truth.cones
+                c.left.box is not None and c.detection is None for c in fr.truth.cones
             )
-            # Crops from the decoded JPEG, as `conedata crop` reads the frame.
-            left = cv2.imdecode(np.frombuffer(encoded["left"], np.uint8), cv2.IMREAD_COLOR)
-            if left is None:
-                raise DemoError(f"cannot decode the left frame {name}")
-            for k, det in enumerate(dets):
-                box = Box(*det.box, det.color)
-                rect, clipped = crop_box(box, camera.width, camera.height, CROP_PAD)
-                x0, y0, x1, y1 = rect
-                if x1 <= x0 or y1 <= y0:
+            for crop_name, data, info, ann in fr.crops:
+                store.put(image_key(crop_name), data, if_none_match=True)
+                store.put(crop_info_key(crop_name), info, if_none_match=True)
+                if ann is None:
+                    counts.unlabelled += 1
                     continue
-                crop_name = f"{name}_{k}.jpg"
-                cone = next((c for c in truth.cones if c.id == det.cone), None)
-                kps = np.array(cone.left.keypoints if cone is not None else [(0.0, 0.0)] * 6)
-                # augment.crop: the one place for coordinate maths moves the points with the crop.
-                pixels, pts = augment.crop(left, kps, rect)
-                ok, buf = cv2.imencode(".jpg", pixels, crop_params)
-                if not ok:
-                    raise DemoError(f"cannot encode crop {crop_name}")
-                store.put(image_key(crop_name), buf.tobytes(), if_none_match=True)
-                info = CropInfo.model_validate(
-                    {
-                        "source": name,
-                        "color": det.color,
-                        "frame": f"{name}.jpg",
-                        "box": rect,
-                        "frame_size": (camera.width, camera.height),
-                        "truncated": bool(clipped)
-                        or bool(cone is not None and cone.left.truncated),
-                    }
-                )
-                store.put(crop_info_key(crop_name), info.to_json(), if_none_match=True)
-                if min(x1 - x0, y1 - y0) < MIN_SIDE:
-                    counts.unlabelled += 1  # too small to label (validate's too_small)
-                    continue
-                ann = crop_annotation(crop_name, (x1 - x0, y1 - y0), cone, pts)
                 store.put(annotation_key(crop_name), ann.to_json(), if_none_match=True)
                 if ann.status == "labeled":
                     counts.labeled += 1
