@@ -4,6 +4,8 @@
     paint.py   drawing it: layer coverage, ground, light, paint, blur, noise
     crops.py   crops of a seed: frames, encoding, many at once (in processes)
     demo.py    the demo store: crops and a mix of labels, rejections and unlabelled crops
+    stereo.py  stereo frames of a track rendered from 3D cones, detector boxes, truth.jsonl
+    stereo_demo.py  `demo --stereo`: the frames, calib.conf, boxes, truth and a crop store
 """
 
 from .cone import MAX_SIZE, MIN_SIZE
