@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import math
-import shutil
 from dataclasses import replace
 from pathlib import Path
 
@@ -14,7 +13,6 @@ from click.testing import CliRunner
 
 from cli import main
 from conedata.calib import ZED2_HD, load_calibration
-from conedata.crop import crop_frames
 from conedata.schema import NOT_IN_CROP, OCCLUDED, VISIBLE, parse_annotation
 from conedata.storage import LocalStore
 from conedata.synth import stereo
@@ -262,14 +260,13 @@ def test_demo_stereo_builds(tmp_path: Path) -> None:
         if v:
             assert abs(ax - (tx - x0)) < 1e-3 and abs(ay - (ty - y0)) < 1e-3
 
-    # `conedata crop` on the frames and boxes cuts the same crops, byte for byte.
-    frames_dir = tmp_path / "frames"
-    frames_dir.mkdir()
-    for n in names:
-        shutil.copy(out / "left" / f"{n}.jpg", frames_dir)
-        shutil.copy(out / "boxes" / f"{n}.txt", frames_dir)
+    # `conedata crop` on the left frames (it finds the boxes through DIR/labels) cuts the same
+    # crops, byte for byte.
+    res = runner.invoke(
+        main, ["crop", str(out / "left"), "--labels", "yolo", "--store", str(tmp_path / "again")]
+    )
+    assert res.exit_code == 0, res.output
     again = LocalStore(tmp_path / "again")
-    crop_frames(frames_dir, "yolo", again)
     imgs = sorted(store.list("cone_img/"))
     assert imgs == sorted(again.list("cone_img/"))
     assert all(store.read(k) == again.read(k) for k in imgs)

@@ -3,6 +3,7 @@
     DIR/left/<frame>.jpg, DIR/right/<frame>.jpg   the rectified pair (JPEG quality 92)
     DIR/calib.conf                                the camera as a ZED calibration file
     DIR/boxes/<frame>.txt                         a detector's YOLO boxes for the left frame
+    DIR/labels -> boxes                           a symlink: where `conedata crop DIR/left` looks
     DIR/truth.jsonl                               the ground truth per frame (`stereo.read_truth`)
     DIR/store/                                    the left-view crops of those boxes, cut as
                                                   `conedata crop` cuts them, with true labels
@@ -215,6 +216,8 @@ def write_stereo_demo(
     for sub in ("left", "right", "boxes"):
         (root / sub).mkdir(parents=True, exist_ok=True)
     write_zed_conf(camera, root / "calib.conf", serial=seed)
+    # `conedata crop DIR/left --labels yolo` looks for the boxes in DIR/labels/.
+    (root / "labels").symlink_to("boxes", target_is_directory=True)
     store = open_store(str(root / "store"))
     counts = StereoDemoCounts()
     jobs = [(seed, i, camera) for i in range(frames)]
