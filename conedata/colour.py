@@ -9,9 +9,9 @@ that the points outline, and classify the masked pixels.
   white or black by its luminance against the body's (a ratio, so it holds in sun and shade:
   white over blue or orange is brighter, black over yellow darker).
 - An orange cone is large when its stripe's top edge is wide against its base: the large cone's
-  keypoints sit on its LOWER stripe, low on a body that tapers less (top width / base width about
-  0.72 against 0.49 for a small cone, from conedata.schema's keypoint heights and synth/cone.py's
-  radii); a white band above the stripe (the large cone's second stripe) adds to it.
+  keypoints sit on its LOWER stripe, low on a body that tapers less (top width / base width
+  0.72-0.77 against 0.49-0.57 for a small cone, in synth/cone.py's crops and the stereo
+  renderer's cones); a white band above the stripe (the large cone's second stripe) adds to it.
 
 Probabilities multiply the body's and the stripe's evidence, so a blue body with a black stripe
 (or a yellow one with a white stripe) is doubt, and doubt is `unknown_cone`: a confident call
@@ -32,7 +32,9 @@ SHRINK = 0.2  # each mask's polygon drawn at 80 % of its size about its centre
 # Hue bands in degrees (OpenCV float HSV: 0-360): orange wraps round red.
 HUES = {"orange": (345.0, 34.0), "yellow": (34.0, 75.0), "blue": (185.0, 265.0)}
 MIN_SAT, MIN_VAL = 0.3, 0.15
-LARGE_RATIO = 0.6  # stripe-top width / base width between a small (0.49) and a large (0.72) cone
+# Stripe-top width / base width: small cones 0.49 (synth crops) to 0.57 (the stereo renderer's
+# FS-simulator cone), large ones 0.72 to 0.77; the threshold sits between the two groups.
+LARGE_RATIO = 0.645
 MIN_PIXELS = 4
 
 
@@ -100,10 +102,11 @@ def classify(image: np.ndarray, keypoints: np.ndarray) -> ColourEstimate:
         return _unknown(len(body), len(stripe))
     hsv = cv2.cvtColor(body.reshape(-1, 1, 3).astype(np.float32) / 255, cv2.COLOR_BGR2HSV)[:, 0]
     strong = (hsv[:, 1] >= MIN_SAT) & (hsv[:, 2] >= MIN_VAL)
-    # Votes of the saturated body pixels; doubt gets two votes, a vote per saturated pixel of
-    # no cone hue and a quarter per grey one, so a body of few or grey pixels says little.
+    # Votes of the saturated body pixels; doubt gets half a vote, a vote per saturated pixel of
+    # no cone hue and a quarter per grey one, so a body of grey pixels says little (a far
+    # cone's body of a dozen pixels still does: blue against yellow also needs the stripe).
     votes = {k: float(np.count_nonzero(strong & _in_band(hsv[:, 0], b))) for k, b in HUES.items()}
-    doubt = (2.0 + float(np.count_nonzero(strong)) - sum(votes.values())
+    doubt = (0.5 + float(np.count_nonzero(strong)) - sum(votes.values())
              + 0.25 * float(np.count_nonzero(~strong)))
     total = sum(votes.values()) + doubt
     hue = {k: v / total for k, v in votes.items()}
@@ -129,7 +132,7 @@ def _large_probability(image: np.ndarray, kp: np.ndarray, body: np.ndarray) -> f
     top = float(np.linalg.norm(kp[3] - kp[2]))
     if base <= 1e-6:
         return 0.5
-    score = (top / base - LARGE_RATIO) / 0.04
+    score = (top / base - LARGE_RATIO) / 0.03
     # The band where the upper stripe lies on a large cone: 0.6-0.95 of (stripe top - base)
     # above the stripe top, between the silhouette lines carried on upwards.
     up = (kp[2] + kp[3]) / 2 - (kp[0] + kp[5]) / 2
