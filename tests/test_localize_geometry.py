@@ -115,3 +115,21 @@ def test_the_matcher_finds_a_sub_pixel_shift(d: float) -> None:
     flat = np.full_like(left, 128)
     assert baselines.sift_disparity(flat, flat, box, lo, hi) is None
     assert match_box(left, right, (10.0, 10.0, 12.0, 12.0), lo, hi) is None
+
+
+def test_the_robust_estimate_fuses_an_agreeing_match_and_flags_a_disagreeing_one() -> None:
+    left = np.array([[600.0 + i, 400.0] for i in range(6)])
+    right = left - [6.0, 0.0]
+    s = np.full(6, 0.3)
+    alone = estimate.robust_disparity(left, right, s, s)
+    near = estimate.robust_disparity(left, right, s, s, match=6.1)
+    # Inverse-variance weights: σ_kp = √(2·0.3²/6) = 0.173 px against MATCH_SIGMA 0.06 px.
+    w_kp, w_m = 1 / alone.sigma ** 2, 1 / estimate.MATCH_SIGMA ** 2
+    assert near.value == pytest.approx((6.0 * w_kp + 6.1 * w_m) / (w_kp + w_m))
+    assert near.sigma < min(alone.sigma, estimate.MATCH_SIGMA) and "lr_disagree" not in near.flags
+    far = estimate.robust_disparity(left, right, s, s, match=9.0)
+    assert far.value == pytest.approx(6.0) and "lr_disagree" in far.flags
+    assert far.sigma >= 3.0  # σ covers both estimates
+    # The calibration step scales σ_D by c·(Z/10)^g: at D = 6.36 px, Z = 10 m, just c.
+    d = estimate.calibrated(Disparity(6.36, 0.1, (640, 360)), "robust", CAM)
+    assert d.sigma == pytest.approx(0.1 * estimate.SIGMA_FIT["robust"][0])

@@ -19,12 +19,23 @@ import numpy as np
 
 from conedata.calib import StereoCamera
 
-# Per-keypoint error model, in pixels of the model's S x S input: σ = a + b·(1 − confidence).
-# Fitted on the benchmark's rendered frames (bench/bench_localize.py) and scaled by SIGMA_SCALE
-# so that 60-75 % of range errors fall within 1σ; see docs/design.md.
-KP_SIGMA_A, KP_SIGMA_B = 0.35, 1.5
-SIGMA_SCALE = 1.0
-MIN_SIGMA_D = 0.05  # px: rendering, JPEG and rectification leave at least this much
+# Per-keypoint error model, in pixels of the model's S x S input: σ = a·exp(b·(1 − confidence)),
+# fitted to the default model's x errors on 20 rendered frames (259 cones; median |error| 0.32
+# px at confidence 0.9-1, 0.74 at 0.6-0.8, 1.4 at 0.2-0.4, 5 below 0.2); SIGMA_FIT then
+# calibrates each method's σ_D (bench/bench_localize.py).
+KP_SIGMA_A, KP_SIGMA_B = 0.385, 4.0
+# The patch match's sub-pixel disparity (match.py): median |error| 0.04 px on the same frames
+# against the axis's disparity (it sees the cone's near surface, ~0.1 m in front of the axis).
+MATCH_SIGMA = 0.06
+GATE = 3.0  # the keypoints and the patch match fuse only within this many σ of each other
+# The last step of each method's σ_D: × c·(Z / 10 m)^g, fitted (least squares on log k68 over
+# the 0-20 m bins) so that 68 % of range errors fall within 1σ on the default model's rendered
+# frames. The model's left and right errors are correlated (0.34: the two crops are nearly
+# the same picture), so the six-point σ of independent errors overstates σ_D near (big crops)
+# and the patch match's constant σ understates it far: measured, not assumed.
+SIGMA_FIT = {"keypoints": (0.331, 0.905), "robust": (1.217, 0.442), "box": (0.687, -0.09),
+             "sift": (0.879, -0.156)}
+MIN_SIGMA_D = 0.02  # px: rendering, JPEG and rectification leave at least this much
 OUTLIER_K = 3.0  # a keypoint disparity further than this many robust σ from the median is out
 MIN_DISPARITY = 1.0  # px: below it a cone is beyond ~60 m for the ZED2, and Z is noise
 LOW_CONFIDENCE = 0.5
@@ -80,7 +91,7 @@ def keypoint_sigma(confidence: np.ndarray, scale: np.ndarray | float) -> np.ndar
     """Per-keypoint σ in full-frame px: the error model in input px, times the crop's scale
     (crop px per input px)."""
     conf = np.clip(np.nan_to_num(np.asarray(confidence, np.float64), nan=0.5), 0, 1)
-    return (KP_SIGMA_A + KP_SIGMA_B * (1 - conf)) * np.asarray(scale, np.float64)
+    return KP_SIGMA_A * np.exp(KP_SIGMA_B * (1 - conf)) * np.asarray(scale, np.float64)
 
 
 def paper_disparity(left: np.ndarray, right: np.ndarray, sigma_l: np.ndarray,
@@ -103,9 +114,13 @@ def paper_disparity(left: np.ndarray, right: np.ndarray, sigma_l: np.ndarray,
 
 
 def robust_disparity(left: np.ndarray, right: np.ndarray, sigma_l: np.ndarray,
-                     sigma_r: np.ndarray, visible: np.ndarray | None = None) -> Disparity:
+                     sigma_r: np.ndarray, visible: np.ndarray | None = None,
+                     match: float | None = None) -> Disparity:
     """Per-keypoint disparities weighted by 1/σ² (σ from the confidences of both views), a
-    keypoint whose disparity or row disagreement is an outlier against the others left out."""
+    keypoint whose disparity or row disagreement is an outlier against the others left out;
+    then fused (inverse variance) with the patch match's sub-pixel disparity `match` when the
+    two agree within GATE σ: the keypoints gate the match (a patch that locked onto an occluder
+    or the ground is left out and flagged), the match sharpens the keypoints."""
     vis = np.ones(len(left), bool) if visible is None else np.asarray(visible, bool)
     if not vis.any():
         vis = np.ones(len(left), bool)
@@ -120,24 +135,49 @@ def robust_disparity(left: np.ndarray, right: np.ndarray, sigma_l: np.ndarray,
     keep &= np.abs(d - med) <= OUTLIER_K * scale
     keep &= np.abs(left[:, 1] - right[:, 1]) <= OUTLIER_K * np.sqrt(var) + DISAGREE_PX
     if keep.sum() < 2:
-        return paper_disparity(left, right, sigma_l, sigma_r, vis)
+        keep = vis.copy()
     w = 1 / var[keep]
     value = float(np.sum(w * d[keep]) / w.sum())
     model = float(np.sqrt(1 / w.sum()))
     n = int(keep.sum())
     resid = d[keep] - value
     spread = float(np.sqrt(np.sum(w * resid ** 2) / w.sum() / max(n - 1, 1)))
-    wl = 1 / sigma_l[keep] ** 2
-    xy = np.sum(left[keep] * wl[:, None], axis=0) / wl.sum()
+    # The point is the plain mean of the kept left points: symmetric about the cone's axis
+    # (weights would pull it to one side and cost lateral accuracy).
+    xy = left[keep].mean(axis=0)
     flags = _disagree(left[vis], right[vis], d[vis])
     if keep.sum() < vis.sum() - 1:
         flags = (*flags, "outliers")
-    return Disparity(value, _combine(model, spread), (float(xy[0]), float(xy[1])),
-                     float(np.sqrt(1 / wl.sum())), flags, n)
+    sigma = float(np.hypot(model, spread))
+    if match is not None and np.isfinite(match):
+        if abs(match - value) <= GATE * float(np.hypot(sigma, MATCH_SIGMA)):
+            w_kp, w_m = 1 / sigma ** 2, 1 / MATCH_SIGMA ** 2
+            value = (value * w_kp + match * w_m) / (w_kp + w_m)
+            sigma = float(np.sqrt(1 / (w_kp + w_m)))
+        else:
+            # They disagree: keep the keypoints (unless their D is no depth at all), and let σ
+            # cover both, so the covariance says what is known.
+            if value < MIN_DISPARITY / 2:
+                value = match
+            sigma = float(np.hypot(sigma, match - value))
+            if "lr_disagree" not in flags:
+                flags = (*flags, "lr_disagree")
+    sx = float(np.sqrt(np.sum(sigma_l[keep] ** 2)) / n)
+    return Disparity(value, max(MIN_SIGMA_D, sigma), (float(xy[0]), float(xy[1])), sx, flags, n)
+
+
+def calibrated(disp: Disparity, method: str, camera: StereoCamera) -> Disparity:
+    """`disp` with its σ_D scaled by the method's SIGMA_FIT at its depth."""
+    c, g = SIGMA_FIT.get(method, (1.0, 0.0))
+    if disp.value <= 0:
+        return disp
+    z = camera.fx * camera.baseline / disp.value
+    sigma = max(MIN_SIGMA_D / 4, disp.sigma * c * (z / 10.0) ** g)
+    return Disparity(disp.value, sigma, disp.xy, disp.sigma_x, disp.flags, disp.used)
 
 
 def _combine(model: float, spread: float) -> float:
-    return max(MIN_SIGMA_D, SIGMA_SCALE * float(np.hypot(model, spread)))
+    return max(MIN_SIGMA_D, float(np.hypot(model, spread)))
 
 
 def _disagree(left: np.ndarray, right: np.ndarray, d: np.ndarray) -> tuple[str, ...]:
@@ -172,8 +212,8 @@ class Position:
 def locate(camera: StereoCamera, disp: Disparity, extrinsic: Extrinsic | None = None
            ) -> Position | None:
     """The triangulated point (StereoCamera.triangulate) with its covariance; None when the
-    disparity is not positive."""
-    if not np.isfinite(disp.value) or disp.value <= 0:
+    disparity is below half MIN_DISPARITY (beyond ~120 m on the ZED2: no depth at all)."""
+    if not np.isfinite(disp.value) or disp.value < MIN_DISPARITY / 2:
         return None
     p = camera.triangulate(np.array([disp.xy], np.float64), np.array([disp.value]))[0]
     j_d = -p / disp.value  # every coordinate scales with 1 / D

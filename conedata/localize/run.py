@@ -195,9 +195,11 @@ class Localizer:
                     sl = estimate.keypoint_sigma(lc, kp_scale(b, w, h, self.model))
                     sr = estimate.keypoint_sigma(rc, kp_scale(_shift(b, m.whole if m else 0), w,
                                                               h, self.model))
-                    fn = estimate.paper_disparity if method == "keypoints" else \
-                        estimate.robust_disparity
-                    disp = fn(lk, rk, sl, sr)
+                    if method == "keypoints":
+                        disp = estimate.paper_disparity(lk, rk, sl, sr)
+                    else:
+                        disp = estimate.robust_disparity(lk, rk, sl, sr,
+                                                         match=m.disparity if m else None)
                     conf = float(np.nanmean(np.concatenate([lc, rc])))
                     if m is not None and abs(disp.value - m.disparity) > estimate.DISAGREE_PX \
                             and "lr_disagree" not in disp.flags:
@@ -207,6 +209,8 @@ class Localizer:
                     disp = baselines.box_disparity(box, m)
                 elif method == "sift":
                     disp = baselines.sift_disparity(gl, gr, box, self.dmin, self.dmax)
+                if disp is not None:
+                    disp = estimate.calibrated(disp, method, self.camera)
                 out.append(self._record(name, i, method, box, rbox, disp, col, conf,
                                         kp.get(i) if method in MODEL_METHODS else None))
         return out
