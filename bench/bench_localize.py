@@ -2,8 +2,9 @@
 
     python bench/bench_localize.py [--frames 20] [--train-frames 120] [--model DIR] [--work DIR]
 
-1. `conedata demo --stereo` renders --frames evaluation frames (seed 1) and --train-frames
-   training frames (seed 2, other frames than the evaluated ones).
+1. `conedata demo --stereo` renders --frames evaluation frames (seed 3) and --train-frames
+   training frames (seed 2, other frames than the evaluated ones; the σ calibration of
+   conedata/localize/estimate.py was fitted on seed 1's, so seed 3 checks it out of sample).
 2. `conedata build` + `conedata train` with the default settings on the training frames' crop
    store (DIR/store), unless --model names a trained model folder (then reused; training takes
    several minutes on 2 cores).
@@ -41,8 +42,18 @@ TARGET_FPS = 10.0
 def sh(*args: str, quiet: bool = True) -> float:
     """Run the CLI with `args`; the seconds it took."""
     start = time.perf_counter()
-    subprocess.run([*CLI, *args], check=True, stdout=subprocess.DEVNULL if quiet else None)
+    subprocess.run([*CLI, *args], check=True, stdout=subprocess.DEVNULL if quiet else None,
+                   stderr=subprocess.DEVNULL if quiet else None)
     return time.perf_counter() - start
+
+
+def fps(*args: str) -> tuple[float, float]:
+    """(frames/s of the localize loop as it reports it, wall seconds with start-up)."""
+    start = time.perf_counter()
+    out = subprocess.run([*CLI, *args], check=True, capture_output=True, text=True).stdout
+    wall = time.perf_counter() - start
+    first = out.splitlines()[0]  # "N frames, M cones by robust in S s (F frames/s) -> ..."
+    return float(first.split("(")[1].split(" frames/s")[0]), wall
 
 
 def _load() -> str:
@@ -139,7 +150,7 @@ def main() -> None:
     work = args.work
     work.mkdir(parents=True, exist_ok=True)
     data = work / "eval"
-    render(data, args.frames, 1)
+    render(data, args.frames, 3)
     model = trained(work, args.train_frames, args.model)
     common = ["--frames", str(data), "--calib", str(data / "calib.conf"), "--model", str(model)]
     t = sh("localize", *common, "--truth", str(data / "truth.jsonl"), "--out",
@@ -155,10 +166,12 @@ def main() -> None:
         print(f"{b:>6} " + ", ".join(f"{m} {v:.3f}" for m, v in ms.items()))
     # Frames/s end to end from JPEG, the default method, detector boxes, best of two runs.
     cones = sum(len(r["cones"]) for r in read_truth(data / "truth.jsonl").values()) / args.frames
-    best = min(sh("localize", *common, "--boxes", str(data / "boxes"), "--out",
-                  str(work / "fps.jsonl")) for _ in range(2))
-    print(f"\nframes/s end to end (robust, detector boxes, {cones:.1f} true cones a frame, "
-          f"with start-up): {args.frames / best:.1f} (target >= {TARGET_FPS}; {_load()})")
+    runs = [fps("localize", *common, "--boxes", str(data / "boxes"), "--out",
+                str(work / "fps.jsonl")) for _ in range(2)]
+    loop, wall = max(r[0] for r in runs), min(r[1] for r in runs)
+    print(f"\nframes/s end to end from JPEG (robust, detector boxes, {cones:.1f} true cones a "
+          f"frame): {loop:.1f} (target >= {TARGET_FPS}); {args.frames / wall:.1f} counting the "
+          f"process start and model load ({_load()})")
     print(f"plots: {work / 'plots'}")
 
 

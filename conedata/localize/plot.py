@@ -40,7 +40,9 @@ def error_vs_range(ps: Sequence[Pair], path: str | Path) -> Path:
         if not pts:
             continue
         r, e = np.array(pts).T
-        ax.scatter(r, np.maximum(e, 1e-3), s=9, alpha=0.35, color=col, marker=mark)
+        # Clipped to the plotted range: a wild estimate shows on the top edge, not as a
+        # y axis stretched to 10^5 m.
+        ax.scatter(r, np.clip(e, 1e-3, 9.0), s=9, alpha=0.35, color=col, marker=mark)
         edges = np.arange(0, max(r.max(), 5) + 2.5, 2.5)
         mid, med = [], []
         for lo, hi in zip(edges[:-1], edges[1:], strict=True):
@@ -53,8 +55,9 @@ def error_vs_range(ps: Sequence[Pair], path: str | Path) -> Path:
         ax.hlines(v, lo, hi, colors="k", linestyles="--", lw=1.2,
                   label="target median (issue 29)" if i == 0 else None)
     ax.set_yscale("log")
+    ax.set_ylim(1e-3, 10)
     ax.set_xlabel("true ground range (m)")
-    ax.set_ylabel("|range error| (m, log)")
+    ax.set_ylabel("|range error| (m, log; clipped at 1 mm and 9 m)")
     ax.set_title("Range error against range, per method")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(loc="upper left", fontsize=8)
@@ -87,13 +90,14 @@ def birds_eye(frame: str, truth: dict, records: Sequence[ConeRecord], path: str 
             col, _ = METHOD_STYLE.get(p.method, ("k", "."))
             ax.plot([-p.truth[1], -p.record.point[1]], [p.truth[0], p.record.point[0]],
                     color=col, lw=0.6, alpha=0.7)
-    for m in [*shown, "box"]:
+    for m in ["box", *shown]:  # the baseline first, the shown method drawn over it
         col, _ = METHOD_STYLE.get(m, ("k", "."))
+        top = 5 if m != "box" else 4
         for r in records:
             if r.method != m or r.point is None or r.cov is None:
                 continue
             x, y = r.point[:2]
-            ax.scatter([-y], [x], marker="x", s=30, color=col, zorder=4,
+            ax.scatter([-y], [x], marker="x", s=30, color=col, zorder=top,
                        label=m if r is next(q for q in records if q.method == m and q.point
                                             is not None) else None)
             # The ground block in plot axes (-y, x): swap and flip the covariance to match.
@@ -103,14 +107,15 @@ def birds_eye(frame: str, truth: dict, records: Sequence[ConeRecord], path: str 
             vals = np.maximum(vals, 0)
             ang = np.degrees(np.arctan2(vecs[1, 1], vecs[0, 1]))
             ax.add_patch(Ellipse((-y, x), 2 * np.sqrt(vals[1]), 2 * np.sqrt(vals[0]), angle=ang,
-                                 fill=False, color=col, lw=1, alpha=0.8))
+                                 fill=False, color=col, lw=1.4 if m != "box" else 0.8,
+                                 alpha=0.9, zorder=top))
     ax.scatter([0], [0], marker="^", s=80, color="k", label="left camera")
     ax.set_xlabel("right of the left camera (m)  [= −y]")
     ax.set_ylabel("forward (m)  [= x]")
     ax.set_title(f"Frame {frame}: true cones (dots), estimates (x) with 1σ ellipses")
     ax.set_aspect("equal")
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8)
+    ax.legend(loc="best", fontsize=8)
     out = Path(path)
     fig.tight_layout()
     fig.savefig(out)
