@@ -13,9 +13,11 @@ that the points outline, and classify the masked pixels.
   0.72-0.77 against 0.49-0.57 for a small cone, in synth/cone.py's crops and the stereo
   renderer's cones); a white band above the stripe (the large cone's second stripe) adds to it.
 
-Probabilities multiply the body's and the stripe's evidence, so a blue body with a black stripe
-(or a yellow one with a white stripe) is doubt, and doubt is `unknown_cone`: a confident call
-needs both to agree, which is why it never swaps blue and yellow.
+Probabilities are the body's hue votes, vetoed by a stripe of the wrong paint: a blue body
+with a black stripe (or a yellow one with a white stripe) is doubt, and doubt is
+`unknown_cone`. Blue (hue ~220°) and yellow (~48°) are far apart, and a confident call needs
+80 % of the body's pixels in one band and a stripe that does not contradict it: it never swaps
+blue and yellow.
 """
 
 from __future__ import annotations
@@ -113,7 +115,11 @@ def classify(image: np.ndarray, keypoints: np.ndarray) -> ColourEstimate:
     # Stripe against body luminance: log ratio > 0 is a white stripe, < 0 a black one.
     contrast = float(np.log(_luma(stripe) / _luma(body)))
     white, black = _sigmoid((contrast - 0.15) / 0.06), _sigmoid((-contrast - 0.15) / 0.06)
-    blue, yellow, orange = hue["blue"] * white, hue["yellow"] * black, hue["orange"] * white
+    # The stripe vetoes, it does not vote: a blue or orange body under a black stripe, or a
+    # yellow one under a white stripe, is no cone of the rules; a stripe that is neither
+    # clearly white nor black (shade, blur, a far cone) leaves the call to the body's hue.
+    blue, yellow, orange = hue["blue"] * (1 - black), hue["yellow"] * (1 - white), \
+        hue["orange"] * (1 - black)
     large = _large_probability(image, kp, body)
     probs = {"blue_cone": blue, "yellow_cone": yellow, "orange_cone": orange * (1 - large),
              "large_orange_cone": orange * large}
@@ -132,7 +138,7 @@ def _large_probability(image: np.ndarray, kp: np.ndarray, body: np.ndarray) -> f
     top = float(np.linalg.norm(kp[3] - kp[2]))
     if base <= 1e-6:
         return 0.5
-    score = (top / base - LARGE_RATIO) / 0.03
+    score = (top / base - LARGE_RATIO) / 0.025
     # The band where the upper stripe lies on a large cone: 0.6-0.95 of (stripe top - base)
     # above the stripe top, between the silhouette lines carried on upwards.
     up = (kp[2] + kp[3]) / 2 - (kp[0] + kp[5]) / 2
@@ -144,5 +150,5 @@ def _large_probability(image: np.ndarray, kp: np.ndarray, body: np.ndarray) -> f
         pix = image[m]
         if len(pix) >= MIN_PIXELS:
             contrast = float(np.log(_luma(pix) / _luma(body)))
-            score += float(np.clip((contrast - 0.15) / 0.1, -2, 2))
+            score += float(np.clip((contrast - 0.15) / 0.1, -1, 1))
     return _sigmoid(score)
