@@ -271,7 +271,7 @@ def report_cmd(store_url: str, endpoint_url: str | None, release: str | None,
 @clear_errors
 def restore_cmd(store_url: str, endpoint_url: str | None, image: str, revision: int | None) -> None:
     """Put a kept version of IMAGE's annotation back from history/ (the current one is kept)."""
-    from conedata.history import HistoryError, restore
+    from conedata.labels import Conflict, HistoryError, restore
     from conedata.storage import open_store
 
     try:
@@ -279,6 +279,8 @@ def restore_cmd(store_url: str, endpoint_url: str | None, image: str, revision: 
                            revision).summary())
     except HistoryError as e:
         raise BadInput(str(e)) from None
+    except Conflict as e:  # a save landed meanwhile: nothing was restored
+        raise click.ClickException(e.message) from None
 
 
 @main.group()
@@ -296,11 +298,11 @@ def gold() -> None:
 def gold_add(store_url: str, endpoint_url: str | None, from_accepted: bool,
              from_file: str | None) -> None:
     """Mark crops as gold (gold/<name>.json); existing gold labels are never replaced."""
-    from conedata.gold import GoldError, add
+    from conedata.labels import GoldError, add_gold
     from conedata.storage import open_store
 
     try:
-        click.echo(add(open_store(store_url, endpoint_url, existing=True), from_accepted=from_accepted,
+        click.echo(add_gold(open_store(store_url, endpoint_url, existing=True), from_accepted=from_accepted,
                        from_file=from_file).summary())
     except GoldError as e:
         raise BadInput(str(e)) from None

@@ -4,10 +4,10 @@ The plain queue (app.claims) hands out crops without an annotation. These have o
 found here and claimed like any crop (an exclusive claim file: two labelers never hold one):
 
 - crops a reviewer returned: to their own labeler first, to anyone after `return_grace` seconds
-  (whose save of it the save rules then take: conedata.returns.open_to_anyone);
+  (whose save of it the save rules then take: conedata.labels.returns.open_to_anyone);
 - gold crops, every `1 / gold_rate`-th crop a labeler gets, unannounced (it looks like any crop);
   the save goes to `gold-answers/`, never over the gold label;
-- overlap crops (`overlap` > 0, conedata.overlap): labelled by someone else and not yet twice,
+- overlap crops (`overlap` > 0, conedata.labels.overlap): labelled by someone else and not yet twice,
   handed without the first label; the save goes to `second/`. A gold crop is never an overlap
   crop (gold wins): its saves go to `gold-answers/`, so a second labeling would never come and
   the crop would be handed out without end.
@@ -15,7 +15,7 @@ found here and claimed like any crop (an exclusive claim file: two labelers neve
 A save of a handed-out crop is a first save (`If-None-Match: *`) to the label page, which does not
 know what kind of crop it had; `route` sends it to the right place, in whichever process it lands.
 
-Finding these crops means listing the store: `returned/` (conedata.returns, a marker per
+Finding these crops means listing the store: `returned/` (conedata.labels.returns, a marker per
 returned crop, so the cost is that of the returned crops, not of every annotation), `gold/`, and
 for overlap the annotation index. A request never waits for a listing once its process has a first
 answer: a stale answer is refreshed in the background and the request uses the last one, so a crop
@@ -31,11 +31,10 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from conedata import gold, layout, overlap, returns
+from conedata import layout
+from conedata.labels import Precondition, Returned, Saved, gold, overlap, returns
 from conedata.layout import annotation_key, image_key
 from conedata.pool import bounded_map
-from conedata.returns import Returned
-from conedata.saving import Precondition, Saved
 from conedata.schema import Annotation, SchemaError, parse_annotation
 from conedata.storage import NotFound, Store, StoreError
 

@@ -5,7 +5,7 @@ Seeds N annotations (and N/100 stats batches), then times a fresh AnnotationInde
 reading every file, then from the snapshot, then from a snapshot 1% stale. Prints seconds, GETs,
 the ratio and the snapshot's size; checks that all three answer the same records. Then times a
 warm refresh that finds nothing changed: the listing of every annotation, which is why the app's
-labeling requests list `returned/` instead (conedata.returns).
+labeling requests list `returned/` instead (conedata.labels.returns).
 
     python bench/bench_index.py [--count 20000]
 """

@@ -349,7 +349,8 @@ def seed_quality(store: Any, crops: list[tuple[str, Any]], labelled: float = 0.0
                  gold_crops: int = 20) -> None:
     """Label `labelled` of `crops` as SEED_LABELER and make `gold_crops` of those gold, half of
     them in the overlap set."""
-    from conedata import layout, overlap
+    from conedata import layout
+    from conedata.labels import overlap
     from conedata.schema import parse_annotation
 
     done = crops[:max(50, int(len(crops) * labelled))]

@@ -24,7 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from . import gold, layout, metrics
+from . import layout, metrics
+from .labels import gold
 from .schema import (
     KEYPOINT_NAMES,
     LARGE_CONE_HEIGHTS,

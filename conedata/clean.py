@@ -30,11 +30,13 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any, Literal
 
-from . import agreement, geometry, history, layout, returns
+from . import agreement, geometry, layout
+from .labels import write
+from .labels.refusals import Conflict
+from .labels.saving import iso
 from .pool import bounded_map
-from .saving import iso
 from .schema import REJECT_REASONS, REVIEW_NOTE_MAX, Annotation, SchemaError, parse_annotation
-from .storage import NotFound, PreconditionFailed, Store, StoreError, md5_etag
+from .storage import NotFound, Store, StoreError, md5_etag
 from .validate import Duplicates
 
 BY = "conedata-clean"
@@ -297,12 +299,11 @@ def act(store: Store, items: list[Item], action: Action, *, reason: str | None =
         if etag != item.etag:
             return "skipped: saved since read"
         new = _changed(item, action, reason, note or requeue_note(item, rules))
-        history.keep(store, item.name, data)
         try:
-            returns.write(store, item.name, item.annotation, new,
-                          lambda: store.put(key, new.to_json(), if_match=etag))
-        except PreconditionFailed:
-            return "skipped: saved while cleaning"
+            write.annotation(store, item.name, new, old=data, etag=etag, before=item.annotation,
+                             conflict="saved while cleaning")
+        except Conflict as e:
+            return f"skipped: {e.message}"
         except StoreError as e:
             return f"skipped: {e}"
         return {"requeue": "returned", "reject": "rejected", "accept": "accepted"}[action]

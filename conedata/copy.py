@@ -8,7 +8,8 @@ An object that differs in the destination is replaced only where that loses noth
 crop's pixels (annotations were made on them), never an annotation at least as new as the
 source's (labelers may have saved it there since), and only if it did not change meanwhile
 (`If-Match`). What is left is listed as kept. `history/` is copied like the rest, and never
-rewritten; an annotation the copy replaces in the destination is kept in its history first.
+rewritten; an annotation the copy replaces in the destination is kept in its history first
+(every object is written by conedata.labels.write.copied, the one writer of annotations).
 """
 
 from __future__ import annotations
@@ -18,10 +19,12 @@ import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from conedata import history, layout
+from conedata import layout
+from conedata.labels import write
+from conedata.labels.refusals import Conflict
 from conedata.pool import bounded_map
 from conedata.schema import SchemaError, parse_annotation
-from conedata.storage import Entry, LocalStore, NotFound, PreconditionFailed, Store, StoreError
+from conedata.storage import Entry, LocalStore, NotFound, Store, StoreError
 
 THREADS = 32
 
@@ -113,13 +116,10 @@ def copy(src: Store, dst: Store, *, prefix: str = "", threads: int = THREADS,
                 why = None if have is None else keeps(entry.key, data, have)
                 if why:
                     return f"kept:{why}", 0
-                name = layout.annotation_name(entry.key)
-                if have is not None and name is not None:
-                    history.keep(dst, name, have)
-                try:
-                    dst.put(entry.key, data, if_match=etag, if_none_match=have is None)
+                try:  # an annotation's replaced version kept in history first
+                    write.copied(dst, entry.key, data, old=have, etag=etag)
                     return "copied", len(data)
-                except PreconditionFailed:
+                except Conflict:
                     continue
             return "kept:it changed in the destination while being copied", 0
         except StoreError as e:

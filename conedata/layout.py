@@ -88,6 +88,13 @@ def history_prefix(image_name: str) -> str:
     return f"{HISTORY}{crop_name(image_name)}/"
 
 
+def history_key(image_name: str, revision: int, etag: str | None = None) -> str:
+    """`history/<image file name>/<revision>.json`: a replaced version of the crop's annotation
+    (`<revision>.<etag>.json` for a second file of one revision)."""
+    tail = f"{revision}.{etag}" if etag else str(revision)
+    return f"{history_prefix(image_name)}{tail}{JSON}"
+
+
 def kept_labeling_key(image_name: str, record: str, revision: int, etag: str | None = None) -> str:
     """`history/<image file name>/<record>/<revision>.json`: a replaced version of a labeling kept
     apart from the annotation (`record`: `second`, or `gold-answers/<labeler>`), beside the

@@ -14,7 +14,8 @@ from test_review import User
 from app import create_app
 from app.auth import add_user
 from cli import main
-from conedata import agreement, gold, overlap, synth
+from conedata import agreement, synth
+from conedata.labels import gold, overlap
 from conedata.layout import (
     annotation_key,
     gold_answer_key,

@@ -1,5 +1,5 @@
 """Gold and overlap crops stay blind through the real app: a labeler sees and corrects her own
-labeling only (conedata.blind), agreement figures of others go to reviewers; and what a save keeps
+labeling only (conedata.labels.blind), agreement figures of others go to reviewers; and what a save keeps
 from before (a model draft's record through a reviewer's edit, the source of crops/)
 (issue 24 items 7, 12, 18)."""
 
@@ -13,7 +13,8 @@ import pytest
 from api_users import User, team_app
 from pipeline_data import annotation, put_crop
 
-from conedata import layout, overlap, synth
+from conedata import layout, synth
+from conedata.labels import overlap
 from conedata.layout import annotation_key, gold_answer_key, gold_key, image_key, second_key
 from conedata.schema import parse_annotation
 from conedata.storage import LocalStore

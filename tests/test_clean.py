@@ -10,7 +10,8 @@ from click.testing import CliRunner
 from pipeline_data import annotation, put_crop
 
 from cli import main
-from conedata import clean, gold, history, overlap, synth
+from conedata import clean, synth
+from conedata.labels import gold, history, overlap
 from conedata.layout import annotation_key, gold_key, image_key, prediction_key
 from conedata.schema import parse_annotation
 from conedata.storage import LocalStore, Store

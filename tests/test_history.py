@@ -10,11 +10,12 @@ from pipeline_data import good_store
 from test_api import Labeler, make_app
 
 from cli import main
-from conedata import history
 from conedata.copy import copy
+from conedata.labels import history, write
+from conedata.labels.refusals import Conflict
 from conedata.layout import annotation_key, image_key
 from conedata.schema import parse_annotation
-from conedata.storage import LocalStore, PreconditionFailed, Store
+from conedata.storage import LocalStore, Store
 
 
 def _save(store: Store, name: str, **changes: object) -> bytes:
@@ -22,7 +23,7 @@ def _save(store: Store, name: str, **changes: object) -> bytes:
     old, etag = store.get(annotation_key(name))
     ann = parse_annotation(old)
     new = ann.model_copy(update={"revision": ann.revision + 1, **changes}).to_json()
-    history.keep(store, name, old)
+    write.keep(store, name, old)
     store.put(annotation_key(name), new, if_match=etag)
     return old
 
@@ -52,9 +53,9 @@ def test_keep_versions_and_restore_on_every_store(store: Store) -> None:
 
 def test_keep_never_overwrites_a_different_version_of_one_revision(local_store: LocalStore) -> None:
     name = "a.jpg"
-    k1 = history.keep(local_store, name, b'{"revision": 3, "labeler": "ana"}')
-    k2 = history.keep(local_store, name, b'{"revision": 3, "labeler": "ben"}')
-    again = history.keep(local_store, name, b'{"revision": 3, "labeler": "ana"}')
+    k1 = write.keep(local_store, name, b'{"revision": 3, "labeler": "ana"}')
+    k2 = write.keep(local_store, name, b'{"revision": 3, "labeler": "ben"}')
+    again = write.keep(local_store, name, b'{"revision": 3, "labeler": "ana"}')
     assert k1 == again == "history/a.jpg/3.json" and k2.startswith("history/a.jpg/3.")
     assert k1 != k2 and local_store.get(k2)[0] == b'{"revision": 3, "labeler": "ben"}'
     assert len(history.versions(local_store, name)) == 2
@@ -71,7 +72,7 @@ def test_restore_is_conditional_on_what_it_read(local_store: LocalStore) -> None
         return real_put(key, data, **kw)  # type: ignore[arg-type]
 
     local_store.put = racing_put  # type: ignore[method-assign]
-    with pytest.raises(PreconditionFailed):
+    with pytest.raises(Conflict, match="changed while restoring"):
         history.restore(local_store, name)
     assert local_store.get(annotation_key(name))[0] == b"a labeler's save that landed meanwhile"
 

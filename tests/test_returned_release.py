@@ -15,8 +15,8 @@ from pipeline_data import annotation, put_crop
 
 from cli import main
 from conedata import clean, synth
+from conedata.labels.saving import Precondition, save_annotation
 from conedata.layout import annotation_key
-from conedata.saving import Precondition, save_annotation
 from conedata.storage import LocalStore
 
 BUILD = ["--size", "32", "--formats", "native", "--workers", "1"]

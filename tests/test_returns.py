@@ -17,10 +17,11 @@ from api_users import User, team_app
 from pipeline_data import put_crop
 
 from app import tasks
-from conedata import clean, history, returns, synth
+from conedata import clean, synth
+from conedata.labels import history, returns
+from conedata.labels.review import review_annotation
+from conedata.labels.saving import Precondition, save_annotation
 from conedata.layout import ANNOTATIONS, RETURNED, annotation_key, image_key, returned_key
-from conedata.review import review_annotation
-from conedata.saving import Precondition, save_annotation
 from conedata.schema import parse_annotation
 from conedata.storage import Store
 

@@ -15,7 +15,7 @@ from pipeline_data import annotation, good_store, put_crop
 
 from app import tasks
 from app.refreshed import Refreshed
-from conedata import history, synth
+from conedata import layout, synth
 from conedata.layout import annotation_key, image_key
 from conedata.schema import REVIEW_NOTE_MAX, parse_annotation
 from conedata.storage import LocalStore, Store, StoreUnavailable
@@ -59,7 +59,7 @@ def test_accept_keeps_the_labeler_and_answers_with_the_new_etag(app, review_stor
     assert got["labeler"] == "lara" and got["revision"] == 2
     assert got["review"]["state"] == "accepted" and got["review"]["by"] == "rita"
     assert got["review"]["note"] is None and got["keypoints"] == shown.json["keypoints"]
-    assert review_store.get(history.history_key(crop.name, 1))[0] == before
+    assert review_store.get(layout.history_key(crop.name, 1))[0] == before
 
 
 def test_a_return_needs_a_note_of_bounded_size(app, labelled) -> None:

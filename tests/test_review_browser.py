@@ -12,7 +12,8 @@ from browser_fixtures import LiveServer, log_in
 from pipeline_data import annotation, put_crop
 
 from app.auth import add_user
-from conedata import gold, overlap, synth
+from conedata import synth
+from conedata.labels import gold, overlap
 from conedata.layout import annotation_key, gold_key, image_key
 from conedata.schema import parse_annotation
 from conedata.storage import LocalStore

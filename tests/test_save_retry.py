@@ -6,10 +6,10 @@ from __future__ import annotations
 import pytest
 from test_saving import CREATE, NAME, labeled, save
 
-from conedata import history
+from conedata.labels import history
+from conedata.labels.refusals import Conflict
+from conedata.labels.saving import Precondition
 from conedata.layout import annotation_key
-from conedata.refusals import Conflict
-from conedata.saving import Precondition
 from conedata.storage import Store
 
 

@@ -9,10 +9,10 @@ from datetime import UTC, datetime
 
 import pytest
 
-from conedata import refusals
+from conedata.labels import refusals
+from conedata.labels.refusals import ClaimedByOther, Conflict, NotYours, PreconditionRequired
+from conedata.labels.saving import Precondition, save_annotation
 from conedata.layout import annotation_key
-from conedata.refusals import ClaimedByOther, Conflict, NotYours, PreconditionRequired
-from conedata.saving import Precondition, save_annotation
 from conedata.schema import SchemaError
 from conedata.storage import Store
 

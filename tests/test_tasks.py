@@ -16,11 +16,11 @@ from test_claims import _login, fill, serve
 
 from app import skips
 from conedata import synth
-from conedata.history import history_key
 from conedata.layout import (
     annotation_key,
     gold_answer_key,
     gold_key,
+    history_key,
     image_key,
     returned_key,
     second_key,

@@ -1,6 +1,6 @@
 """A crop's annotation: GET and PUT /api/annotations/<image>, and a model's prediction of it.
 
-The save rules are `conedata.saving`'s; this view parses the request, routes gold answers and
+The save rules are `conedata.labels.saving`'s; this view parses the request, routes gold answers and
 second labelings (app.tasks), calls them and answers.
 """
 
@@ -12,10 +12,15 @@ from typing import Any
 
 from flask import Blueprint, Response, abort, current_app, jsonify, request
 
-from conedata import blind
+from conedata.labels import (
+    ClaimedByOther,
+    Conflict,
+    Precondition,
+    SaveRefused,
+    blind,
+    save_annotation,
+)
 from conedata.layout import image_key, prediction_key
-from conedata.refusals import ClaimedByOther, Conflict, SaveRefused
-from conedata.saving import Precondition, save_annotation
 from conedata.schema import SchemaError, parse_prediction
 from conedata.storage import NotFound, StoreError
 
@@ -32,7 +37,7 @@ bp = Blueprint("annotations", __name__)
 @auth.login_required
 def get_annotation(image: str) -> Any:
     """The crop's annotation; a labeler gets her own labeling of a gold or overlap crop instead
-    (conedata.blind), or a 404 as for an unlabelled crop. `?mine=1`: a reviewer's own too (the
+    (conedata.labels.blind), or a 404 as for an unlabelled crop. `?mine=1`: a reviewer's own too (the
     label page's Back: the crop she just labelled, whatever kind it was)."""
     name = context.crop_name(image)
     labeler, role = auth.logged_in()

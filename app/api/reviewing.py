@@ -9,10 +9,8 @@ from typing import Any
 from flask import Blueprint, abort, current_app, jsonify, request
 
 from conedata.agreement import seen_by
+from conedata.labels import REVIEWER_ROLES, Conflict, SaveRefused, in_overlap, review_annotation
 from conedata.layout import image_key
-from conedata.overlap import in_overlap
-from conedata.refusals import Conflict, SaveRefused
-from conedata.review import REVIEWER_ROLES, review_annotation
 
 from .. import auth, geom, get_store
 from ..bodies import json_body
@@ -101,7 +99,7 @@ def list_annotations() -> Any:
         if a is not None and ((who and a.labeler != who) or (color and a.color != color)):
             continue
         if hidden is not None and (a is None or a.labeler != me) and hidden(rec.name):
-            continue  # another's labeling of a gold or overlap crop (conedata.blind)
+            continue  # another's labeling of a gold or overlap crop (conedata.labels.blind)
         if warned is not None and bool(rec.warnings) != warned:
             continue
         if review is not None and (a is None or (a.review.state if a.review else "none") != review):

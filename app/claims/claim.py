@@ -7,7 +7,7 @@ import time
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 
-from conedata import gold, overlap
+from conedata.labels import gold, overlap
 from conedata.layout import IMAGES as IMG_PREFIX
 from conedata.layout import annotation_key
 from conedata.schema import Annotation, SchemaError, parse_annotation

@@ -27,9 +27,9 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import replace
 from typing import Any
 
+from conedata.labels import is_returned
 from conedata.layout import IMAGES as IMG_PREFIX
 from conedata.layout import annotation_key, claim_key
-from conedata.returns import is_returned
 from conedata.storage import NotFound, PreconditionFailed, Store, StoreError
 
 from .claim import Claim, ending_save, stored_annotation

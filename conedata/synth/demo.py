@@ -15,7 +15,9 @@ from typing import Any, Protocol
 import numpy as np
 from tqdm import tqdm
 
-from conedata.layout import annotation_key, crop_info_key, image_key
+from conedata.labels import write
+from conedata.labels.refusals import Conflict
+from conedata.layout import crop_info_key, image_key
 from conedata.schema import NOT_IN_CROP, REJECT_REASONS, Annotation, CropInfo
 from conedata.storage import PreconditionFailed
 
@@ -124,6 +126,9 @@ def write_demo_store(
             kind = _demo_kind(rng.random())
             ann = demo_annotation(crop, kind, rng, now)
             if ann is not None:
-                create(annotation_key(crop.name), ann.to_json())
+                try:
+                    write.create(store, crop.name, ann)
+                except Conflict:
+                    counts["kept"] += 1
             counts[kind] += 1
     return counts

@@ -15,10 +15,12 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from . import layout
+from .. import layout
+from ..schema import Annotation, SchemaError, parse_annotation
+from ..storage import NotFound, Store
+from . import write
+from .refusals import Conflict
 from .saving import Saved, create_labeling
-from .schema import Annotation, SchemaError, parse_annotation
-from .storage import NotFound, PreconditionFailed, Store
 
 
 class GoldError(ValueError):
@@ -128,9 +130,10 @@ def add(store: Store, *, from_accepted: bool = False, from_file: str | Path | No
             continue
         data = got.to_json()
         try:
-            store.put(layout.gold_key(name), data, if_none_match=True)
+            write.labeling(store, layout.gold_key(name), got, old=None, etag=None,
+                           conflict=f"{layout.gold_key(name)} exists")
             done.added.append(name)
-        except PreconditionFailed:
+        except Conflict:
             if store.get(layout.gold_key(name))[0] == data:
                 done.same.append(name)
             else:
@@ -144,8 +147,6 @@ def record_answer(store: Store, name: str, body: Mapping[str, Any], *, labeler: 
     return create_labeling(store, layout.gold_answer_key(name, labeler), name, body,
                            labeler=labeler, size=size, now=now,
                            taken=f"was saved by {labeler} already")
-
-
 
 
 def answers(store: Store, name: str) -> dict[str, Annotation]:

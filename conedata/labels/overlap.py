@@ -12,10 +12,10 @@ from collections.abc import Mapping
 from datetime import datetime
 from typing import Any
 
-from . import layout
+from .. import layout
+from ..schema import Annotation, SchemaError, parse_annotation
+from ..storage import NotFound, Store
 from .saving import Saved, create_labeling
-from .schema import Annotation, SchemaError, parse_annotation
-from .storage import NotFound, Store
 
 SALT = b"conedata-overlap-v1"
 

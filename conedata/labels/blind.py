@@ -15,10 +15,11 @@ from datetime import datetime
 from functools import partial
 from typing import Any
 
-from . import gold, layout, overlap
+from .. import layout
+from ..schema import Annotation
+from ..storage import Store
+from . import gold, overlap
 from .saving import Saved, update_labeling
-from .schema import Annotation
-from .storage import Store
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """The typed refusals of a write the rules do not allow (a save, a review, a second labeling).
 
-Each class carries the HTTP status the API answers with; `conedata.saving` and
-`conedata.review` raise them, the views catch `SaveRefused` and answer `status` and `message`.
+Each class carries the HTTP status the API answers with; `conedata.labels.saving` and
+`conedata.labels.review` raise them, the views catch `SaveRefused` and answer `status` and `message`.
 """
 
 from __future__ import annotations

@@ -1,18 +1,21 @@
-"""The save rules of one annotation: who may write it, under which precondition, which fields the
-server sets. Flask-free: the API view parses the request, calls `save_annotation` and answers."""
+"""The save rules of one annotation: who may write it (and edit another's), under which
+precondition, which fields the server sets. Flask-free: the API view parses the request, calls
+`save_annotation` and answers; the write itself is conedata.labels.write's."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any, Protocol
 
-from . import history, returns
-from .layout import annotation_key, crop_info_key, image_key
+from .. import metrics
+from ..layout import annotation_key, crop_info_key, history_key, image_key
+from ..schema import Annotation, SchemaError, parse_annotation, parse_crop_info
+from ..storage import NotFound, Store, TooLarge
+from . import returns, write
 from .refusals import ClaimedByOther, Conflict, NotYours, PreconditionRequired
-from .schema import Annotation, SchemaError, parse_annotation, parse_crop_info
-from .storage import NotFound, PreconditionFailed, Store, TooLarge
 
 # Fields only the server writes; a client's values for them are ignored.
 SERVER_FIELDS = ("labeler", "updated_at", "revision", "width", "height", "image",
@@ -23,8 +26,40 @@ SERVER_FIELDS = ("labeler", "updated_at", "revision", "width", "height", "image"
 CROP_INFO_MAX = 64 * 1024
 
 
+# Who may edit another labeler's crop (and review one): conedata.labels.review builds on this.
+REVIEWER_ROLES = ("reviewer", "admin")
+
+
 def iso(ts: datetime) -> str:
     return ts.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+def moved_px(before: Annotation, after: Mapping[str, Any],
+             size: tuple[int, int]) -> list[float | None] | None:
+    """How far each point of `after` is from `before`'s, in px (None where either has no point)."""
+    points, vis = after.get("keypoints"), after.get("visibility")
+    if before.keypoints is None or before.visibility is None or points is None or vis is None:
+        return None
+    try:
+        got = metrics.compare([points], [before.keypoints], [before.visibility], size,
+                              found_visibility=[vis])
+    except ValueError:  # no point placed in both, or a body the schema will refuse anyway
+        return None
+    return [None if math.isnan(d) else round(float(d), 3) for d in got.distances[0]]
+
+
+def edit_fields(previous: Annotation | None, body: Mapping[str, Any], user: str, role: str,
+                size: tuple[int, int]) -> dict[str, Any]:
+    """The `labeler`, `edited_by` and `edit_px` of a save by `user` replacing `previous`.
+
+    A reviewer saving another labeler's crop is recorded as its editor; the labeler keeps the
+    name (and the crop in their figures). The labeler's own saves clear both edit fields.
+    """
+    if (previous is not None and previous.labeler and previous.labeler != user
+            and role in REVIEWER_ROLES):
+        return {"labeler": previous.labeler, "edited_by": user,
+                "edit_px": moved_px(previous, body, size), "review": None}
+    return {"labeler": user, "edited_by": None, "edit_px": None, "review": None}
 
 
 def crop_source(store: Store, name: str) -> str | None:
@@ -137,22 +172,20 @@ def save_annotation(store: Store, name: str, body: Mapping[str, Any], *, labeler
         # later edits, a reviewer's or the labeler's own, which send none.
         fields["prelabel"] = previous.prelabel.model_dump(mode="json")
     width, height = size
-    # A reviewer's edit of another labeler's crop stays that labeler's work (review.edit_fields);
+    # A reviewer's edit of another labeler's crop stays that labeler's work (edit_fields);
     # any save clears the review, which was of the version it replaces.
-    from .review import edit_fields  # review builds on this module's Saved
-
     fields.update(edit_fields(previous, fields, labeler, role, size))
     fields.update(image=key, width=width, height=height,
                   updated_at=iso(now or datetime.now(UTC)),
                   revision=(previous.revision if previous else 0) + 1)
     ann = parse_annotation(fields)
-    if not precondition.create:
-        history.keep(store, name, cur_bytes)  # before the write that replaces it
     try:
-        etag = returns.write(store, name, previous, ann, lambda: store.put(
-            annotation_key(name), ann.to_json(), if_match=cur_etag,
-            if_none_match=precondition.create))
-    except PreconditionFailed:
+        written = write.annotation(
+            store, name, ann, old=None if precondition.create else cur_bytes,
+            etag=None if precondition.create else cur_etag, before=previous,
+            conflict=f"{key} was saved by someone else meanwhile" if precondition.create
+            else f"{key} changed while saving")
+    except Conflict:
         if precondition.create:
             try:
                 again = _saved_before(store, name, body, labeler, precondition, size,
@@ -161,9 +194,8 @@ def save_annotation(store: Store, name: str, body: Mapping[str, Any], *, labeler
                 again = None
             if again is not None:
                 return again
-        raise Conflict(f"{key} was saved by someone else meanwhile" if precondition.create
-                       else f"{key} changed while saving") from None
-    return Saved(ann, etag, precondition.create, previous)
+        raise
+    return Saved(ann, written.etag, precondition.create, previous)
 
 
 def _saved_before(store: Store, name: str, body: Mapping[str, Any], labeler: str,
@@ -197,8 +229,8 @@ def _saved_before(store: Store, name: str, body: Mapping[str, Any], labeler: str
     else:
         before = current.revision - 1
         replaced = precondition.if_match is not None and (
-            store.etag(history.history_key(name, before)) == precondition.if_match
-            or store.etag(history.history_key(name, before, precondition.if_match)) is not None)
+            store.etag(history_key(name, before)) == precondition.if_match
+            or store.etag(history_key(name, before, precondition.if_match)) is not None)
     return Saved(current, cur_etag, precondition.create) if replaced else None
 
 
@@ -216,8 +248,9 @@ def create_labeling(store: Store, key: str, name: str, body: Mapping[str, Any], 
                   labeler=labeler, updated_at=iso(now or datetime.now(UTC)), revision=1)
     ann = parse_annotation(fields)
     try:
-        etag = store.put(key, ann.to_json(), if_none_match=True)
-    except PreconditionFailed:
+        etag = write.labeling(store, key, ann, old=None, etag=None,
+                              conflict=f"{image_key(name)} {taken}")
+    except Conflict:
         try:
             data, etag = store.get(key)
             there = parse_annotation(data)
@@ -225,7 +258,7 @@ def create_labeling(store: Store, key: str, name: str, body: Mapping[str, Any], 
             there = None
         if there is not None and there == ann.model_copy(update={"updated_at": there.updated_at}):
             return Saved(there, etag, True)
-        raise Conflict(f"{image_key(name)} {taken}") from None
+        raise
     return Saved(ann, etag, True)
 
 
@@ -256,17 +289,6 @@ def update_labeling(store: Store, key: str, name: str, body: Mapping[str, Any], 
         if again == previous and store.etag(kept_at(previous.revision - 1, None)) == if_match:
             return Saved(previous, cur_etag, False)
         raise Conflict(f"{image_key(name)} changed since you loaded it")
-    for kept in (kept_at(previous.revision, None), kept_at(previous.revision, cur_etag)):
-        try:
-            store.put(kept, cur_bytes, if_none_match=True)  # before the write that replaces it
-            break
-        except PreconditionFailed:
-            if store.get(kept)[0] == cur_bytes:
-                break
-    else:  # both taken by other bytes (a hand edit): write nothing rather than lose a version
-        raise Conflict(f"{image_key(name)}: the version it replaces cannot be kept")
-    try:
-        etag = store.put(key, ann.to_json(), if_match=cur_etag)
-    except PreconditionFailed:
-        raise Conflict(f"{image_key(name)} changed while saving") from None
+    etag = write.labeling(store, key, ann, old=cur_bytes, etag=cur_etag, kept_at=kept_at,
+                          conflict=f"{image_key(name)} changed while saving")
     return Saved(ann, etag, False, previous)

@@ -1,8 +1,8 @@
 """The crops a reviewer returned, one small marker each under `returned/`, so that the app finds
 them by listing that prefix rather than every annotation.
 
-The annotation's review is the truth and the marker only a hint. Every write of an annotation goes
-through `write`, which puts the marker before an annotation that is returned (a crash in between
+The annotation's review is the truth and the marker only a hint. The one writer of annotations
+(conedata.labels.write) puts the marker before an annotation that is returned (a crash in between
 leaves a marker whose annotation says otherwise, which the app drops when it looks) and deletes it
 after a write that ends a return (a labeler's fix, a reviewer's acceptance).
 """
@@ -12,16 +12,13 @@ from __future__ import annotations
 import contextlib
 import json
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import TypeVar
 
-from .layout import RETURNED, json_name, returned_key
-from .pool import bounded_map
-from .schema import Annotation
-from .storage import NotFound, PreconditionFailed, Store
-
-T = TypeVar("T")
+from ..layout import RETURNED, json_name, returned_key
+from ..pool import bounded_map
+from ..schema import Annotation
+from ..storage import NotFound, PreconditionFailed, Store
 
 
 @dataclass(frozen=True)
@@ -57,17 +54,6 @@ def unmark(store: Store, name: str, etag: str | None = None) -> None:
     """Delete the marker of crop `name` (only the version `etag`, if given)."""
     with contextlib.suppress(NotFound, PreconditionFailed):
         store.delete(returned_key(name), if_match=etag)
-
-
-def write(store: Store, name: str, before: Annotation | None, after: Annotation,
-          put: Callable[[], T]) -> T:
-    """Run `put`, the write of `after` over `before`, with the marker kept in step."""
-    if is_returned(after):
-        mark(store, name, after)
-    result = put()
-    if is_returned(before) and not is_returned(after):
-        unmark(store, name)
-    return result
 
 
 def listed(store: Store) -> set[str]:

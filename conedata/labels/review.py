@@ -1,19 +1,21 @@
-"""Review states: a reviewer accepts or returns a labelled crop; a reviewer's edit stays the labeler's.
+"""Review states: a reviewer accepts or returns a labelled crop.
 
-The review is part of the annotation file (`review: {state, by, at, note}`), written like a save:
-the version it replaces is kept in history, and the write is conditional on the ETag the reviewer
-saw. Flask-free: the API view parses the request, calls `review_annotation` and answers.
+The review is part of the annotation file (`review: {state, by, at, note}`), written like a save
+(conedata.labels.write): the version it replaces is kept in history, and the write is conditional
+on the ETag the reviewer saw. Who may review, and a reviewer's edit (which stays the labeler's),
+are the save rules' (conedata.labels.saving). Flask-free: the API view parses the request, calls
+`review_annotation` and answers.
 """
 
 from __future__ import annotations
 
-import math
-from collections.abc import Mapping
 from datetime import UTC, datetime
 from typing import Any
 
-from . import history, metrics, returns
-from .layout import annotation_key, image_key
+from ..layout import annotation_key, image_key
+from ..schema import REVIEW_NOTE_MAX, REVIEW_STATES, SchemaError, parse_annotation
+from ..storage import NotFound, Store
+from . import write
 from .refusals import (
     BadReview,
     Conflict,
@@ -23,45 +25,7 @@ from .refusals import (
     OwnLabeling,
     PreconditionRequired,
 )
-from .saving import Saved, iso
-from .schema import (
-    REVIEW_NOTE_MAX,
-    REVIEW_STATES,
-    Annotation,
-    SchemaError,
-    parse_annotation,
-)
-from .storage import NotFound, PreconditionFailed, Store
-
-REVIEWER_ROLES = ("reviewer", "admin")
-
-
-def moved_px(before: Annotation, after: Mapping[str, Any],
-             size: tuple[int, int]) -> list[float | None] | None:
-    """How far each point of `after` is from `before`'s, in px (None where either has no point)."""
-    points, vis = after.get("keypoints"), after.get("visibility")
-    if before.keypoints is None or before.visibility is None or points is None or vis is None:
-        return None
-    try:
-        got = metrics.compare([points], [before.keypoints], [before.visibility], size,
-                              found_visibility=[vis])
-    except ValueError:  # no point placed in both, or a body the schema will refuse anyway
-        return None
-    return [None if math.isnan(d) else round(float(d), 3) for d in got.distances[0]]
-
-
-def edit_fields(previous: Annotation | None, body: Mapping[str, Any], user: str, role: str,
-                size: tuple[int, int]) -> dict[str, Any]:
-    """The `labeler`, `edited_by` and `edit_px` of a save by `user` replacing `previous`.
-
-    A reviewer saving another labeler's crop is recorded as its editor; the labeler keeps the
-    name (and the crop in their figures). The labeler's own saves clear both edit fields.
-    """
-    if (previous is not None and previous.labeler and previous.labeler != user
-            and role in REVIEWER_ROLES):
-        return {"labeler": previous.labeler, "edited_by": user,
-                "edit_px": moved_px(previous, body, size), "review": None}
-    return {"labeler": user, "edited_by": None, "edit_px": None, "review": None}
+from .saving import REVIEWER_ROLES, Saved, iso
 
 
 def parse_request(body: Any) -> tuple[str, str | None]:
@@ -117,10 +81,6 @@ def review_annotation(store: Store, name: str, body: Any, *, by: str, role: str,
                           "note": note},
                   revision=current.revision + 1)
     reviewed = parse_annotation(fields)
-    history.keep(store, name, data)
-    try:
-        new_etag = returns.write(store, name, current, reviewed,
-                                 lambda: store.put(key, reviewed.to_json(), if_match=etag))
-    except PreconditionFailed:
-        raise Conflict(f"{image_key(name)} changed while saving the review") from None
-    return Saved(reviewed, new_etag, False, current)
+    written = write.annotation(store, name, reviewed, old=data, etag=etag, before=current,
+                               conflict=f"{image_key(name)} changed while saving the review")
+    return Saved(reviewed, written.etag, False, current)
