@@ -29,11 +29,12 @@ KP_SIGMA_A, KP_SIGMA_B = 0.385, 4.0
 MATCH_SIGMA = 0.06
 GATE = 3.0  # the keypoints and the patch match fuse only within this many σ of each other
 # The last step of each method's σ_D: × c·(Z / 10 m)^g, fitted (least squares on log k68 over
-# the 0-20 m bins) so that 68 % of range errors fall within 1σ on the default model's rendered
-# frames. The model's left and right errors are correlated (0.34: the two crops are nearly
+# the 0-20 m bins) so that 68 % of range errors fall within 1σ: the default model trained by
+# bench/bench_localize.py (demo --stereo seed 2) on 20 frames of seed 1; the bench checks it on
+# seed 3's. The model's left and right errors are correlated (0.34: the two crops are nearly
 # the same picture), so the six-point σ of independent errors overstates σ_D near (big crops)
 # and the patch match's constant σ understates it far: measured, not assumed.
-SIGMA_FIT = {"keypoints": (0.331, 0.905), "robust": (1.217, 0.442), "box": (0.687, -0.09),
+SIGMA_FIT = {"keypoints": (0.166, 1.249), "robust": (1.256, 0.37), "box": (0.687, -0.09),
              "sift": (0.879, -0.156)}
 MIN_SIGMA_D = 0.02  # px: rendering, JPEG and rectification leave at least this much
 OUTLIER_K = 3.0  # a keypoint disparity further than this many robust σ from the median is out

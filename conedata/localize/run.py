@@ -258,6 +258,10 @@ class Localizer:
         probs = col.probabilities if col is not None else {"unknown_cone": 1.0}
         pos = estimate.locate(self.camera, disp, self.extrinsic) if disp is not None else None
         flags = estimate.flags_of(disp, box, self.camera, conf) if disp is not None else ["failed"]
+        if pos is not None and "border" in flags and "lr_disagree" in flags:
+            # Cut by the frame's edge and the views disagree: the other view holds another
+            # part of the cone (or none), so neither keypoints nor match are a depth.
+            pos = None
         if disp is not None and pos is None:
             flags.append("failed")
         rec = ConeRecord(
