@@ -37,9 +37,12 @@ def test_the_papers_estimate_by_hand() -> None:
     np.testing.assert_allclose(pos.point, [10.0, 0.5, -0.3], atol=1e-9)
     assert pos.range == pytest.approx(math.hypot(10, 0.5))
     assert pos.bearing == pytest.approx(math.atan2(0.5, 10))
-    # σ_Z = Z² / (fx·T) · σ_D = 100 / 63.6 · 0.1 = 0.1572 m, and every coordinate scales with Z.
-    assert math.sqrt(pos.cov[0, 0]) == pytest.approx(100 / 63.6 * 0.1)
-    assert pos.cov[1, 1] == pytest.approx(pos.cov[0, 0] * 0.05 ** 2)
+    # σ_Z = Z² / (fx·T) · σ_D = 100 / 63.6 · 0.1 = 0.1572 m, and every coordinate scales with Z
+    # (plus the floor's variance on the diagonal).
+    floor = estimate.SIGMA_FLOOR_M ** 2
+    assert math.sqrt(pos.cov[0, 0] - floor) == pytest.approx(100 / 63.6 * 0.1)
+    assert pos.cov[1, 1] - floor == pytest.approx((pos.cov[0, 0] - floor) * 0.05 ** 2)
+    assert pos.cov[0, 1] == pytest.approx((pos.cov[0, 0] - floor) * 0.05)  # along the ray
     assert pos.sigma_range == pytest.approx(math.sqrt(pos.cov[0, 0]), rel=2e-3)
     assert np.allclose(pos.cov, pos.cov.T) and (np.linalg.eigvalsh(pos.cov) >= -1e-12).all()
 
@@ -85,7 +88,9 @@ def test_flags_and_an_extrinsic() -> None:
     pos = estimate.locate(CAM, Disparity(6.36, 0.1, (640.0, 360.0), 0.0), ext)
     assert pos is not None
     np.testing.assert_allclose(pos.point, [1.5, 10.0, 1.0], atol=1e-9)
-    assert pos.cov[1, 1] == pytest.approx((100 / 63.6 * 0.1) ** 2) and pos.cov[0, 0] < 1e-12
+    floor = estimate.SIGMA_FLOOR_M ** 2
+    assert pos.cov[1, 1] == pytest.approx((100 / 63.6 * 0.1) ** 2 + floor)
+    assert pos.cov[0, 0] == pytest.approx(floor)
     with pytest.raises(ValueError, match="x,y,z"):
         Extrinsic.parse("1,2")
 

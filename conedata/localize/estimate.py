@@ -8,7 +8,7 @@ The error model: every coordinate of the triangulated point scales with Z = fx·
 point's derivative along the disparity is dp/dD = −p / D (|dZ/dD| = Z² / (fx·T)), and along
 the image column it is dy'/dx = −Z / fx. The covariance is J·diag(σ_D², σ_x²)·Jᵀ with σ_D from the
 keypoints (their confidences, and how much the six per-point disparities agree) and σ_x the
-column error of the mean left point.
+column error of the mean left point, plus a floor of SIGMA_FLOOR_M on each axis.
 """
 
 from __future__ import annotations
@@ -42,6 +42,9 @@ MIN_DISPARITY = 1.0  # px: below it a cone is beyond ~60 m for the ZED2, and Z i
 LOW_CONFIDENCE = 0.5
 DISAGREE_PX = 3.0  # left/right rows or keypoint disparities this far apart: the views disagree
 BORDER_PX = 2.0
+# m: a floor under every σ, for what no disparity error describes (the render, the cone's
+# surface against its axis); without it the nearest cones' 1σ held 45-63 % of their errors.
+SIGMA_FLOOR_M = 0.008
 
 
 @dataclass(frozen=True)
@@ -219,7 +222,8 @@ def locate(camera: StereoCamera, disp: Disparity, extrinsic: Extrinsic | None = 
     p = camera.triangulate(np.array([disp.xy], np.float64), np.array([disp.value]))[0]
     j_d = -p / disp.value  # every coordinate scales with 1 / D
     j_x = np.array([0.0, -p[0] / camera.fx, 0.0])
-    cov = np.outer(j_d, j_d) * disp.sigma ** 2 + np.outer(j_x, j_x) * disp.sigma_x ** 2
+    cov = (np.outer(j_d, j_d) * disp.sigma ** 2 + np.outer(j_x, j_x) * disp.sigma_x ** 2
+           + np.eye(3) * SIGMA_FLOOR_M ** 2)
     if extrinsic is not None:
         p, cov = extrinsic.apply(p, cov)
     return Position(p, cov, float(np.hypot(p[0], p[1])), float(np.arctan2(p[1], p[0])))
