@@ -12,6 +12,8 @@ from typing import Any, cast
 import click
 
 from conedata import __version__
+from conedata.roles import LABELER, ROLES
+from conedata.split import SPLITS
 from conedata.storage import NotAStore, StoreError
 
 
@@ -475,7 +477,7 @@ def train(release: str, out: str, keypoints: str | None, **options: Any) -> None
 @click.option("--release", type=click.Path(exists=True, file_okay=False), help="A release folder.")
 @click.option("--model", "model_dir", type=click.Path(exists=True, file_okay=False),
               help="A model folder (model.onnx).")
-@click.option("--split", type=click.Choice(["train", "val", "test"]), default="test",
+@click.option("--split", type=click.Choice(SPLITS), default="test",
               show_default=True)
 @store_option
 @endpoint_option
@@ -571,7 +573,7 @@ users_file_option = click.option(
 
 @users.command("add")
 @click.argument("name")
-@click.option("--role", type=click.Choice(["labeler", "reviewer", "admin"]), default="labeler",
+@click.option("--role", type=click.Choice(ROLES), default=LABELER,
               show_default=True)
 @users_file_option
 @click.password_option(envvar="CONEDATA_PASSWORD", help="Prompted for when not given.")

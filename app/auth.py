@@ -22,10 +22,11 @@ from typing import Any
 from flask import Flask, abort, current_app, request, session
 from werkzeug.security import check_password_hash, generate_password_hash
 
+from conedata.roles import ROLES
+
 from .errors import ConfigError
 from .throttle import LoginThrottle
 
-ROLES = ("labeler", "reviewer", "admin")
 NAME_RE = re.compile(r"^[\w][\w.\- ]{0,39}$")
 SAFE_METHODS = {"GET", "HEAD", "OPTIONS"}
 

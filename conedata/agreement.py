@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from . import layout, metrics
+from .bounded_json import load_json
 from .labels import gold
 from .schema import (
     KEYPOINT_NAMES,
@@ -180,12 +181,13 @@ def max_px(found: Annotation | dict[str, Any], truth: Annotation) -> float | Non
     return None if np.isnan(d).all() else float(np.nanmax(d))
 
 
-def _prediction(store: Store, name: str) -> dict[str, Any] | None:
-    import json
-
+def prediction_json(store: Store, name: str) -> dict[str, Any] | None:
+    """Crop `name`'s prediction as the distance figures take it (`max_px`): any JSON object, its
+    `keypoints` and optional `visibility` (a hand-made file as well as `conedata predict`'s);
+    None if there is none. conedata.predict.read_prediction is the schema's reading."""
     try:
-        data = json.loads(store.get(layout.prediction_key(name))[0])
-    except (NotFound, ValueError):
+        data = load_json(store.get(layout.prediction_key(name))[0])
+    except (NotFound, ValueError, UnicodeDecodeError):
         return None
     return data if isinstance(data, dict) else None
 
@@ -200,7 +202,7 @@ def disagreements(store: Store) -> dict[str, dict[str, float]]:
     for key in store.list(layout.PREDICTIONS):
         name = layout.json_name(layout.PREDICTIONS, key)
         ann = _read(store, layout.annotation_key(name)) if name else None
-        pred = _prediction(store, name) if name and _labeled(ann) else None
+        pred = prediction_json(store, name) if name and _labeled(ann) else None
         if name and ann is not None and pred is not None and (d := max_px(pred, ann)) is not None:
             out["model"][name] = round(d, 3)
     return out

@@ -31,11 +31,10 @@ from datetime import UTC, datetime
 from typing import Any, Literal
 
 from . import agreement, geometry, layout
-from .labels import write
+from .labels import overlap, write
 from .labels.refusals import Conflict
-from .labels.saving import iso
 from .pool import bounded_map
-from .schema import REJECT_REASONS, REVIEW_NOTE_MAX, Annotation, SchemaError, parse_annotation
+from .schema import REJECT_REASONS, REVIEW_NOTE_MAX, Annotation, SchemaError, iso, parse_annotation
 from .storage import NotFound, Store, StoreError, md5_etag
 from .validate import Duplicates
 
@@ -157,15 +156,6 @@ def _read_all(store: Store, threads: int) -> list[Item]:
     return [i for i in bounded_map(one, names, threads) if i is not None]
 
 
-def _get_json(store: Store, key: str) -> Any:
-    import json
-
-    try:
-        return json.loads(store.get(key)[0])
-    except (NotFound, ValueError):
-        return None
-
-
 def _matcher(store: Store, rule: Rule, items: list[Item],
              threads: int) -> Callable[[Item], str | None]:
     """A function saying why an item matches `rule` (None: it does not)."""
@@ -179,19 +169,18 @@ def _matcher(store: Store, rule: Rule, items: list[Item],
         return geometry_rule
     if rule.name in ("overlap", "model"):
         k = float(rule.arg or 0)
-        key = layout.second_key if rule.name == "overlap" else layout.prediction_key
 
         def distance_rule(i: Item) -> str | None:
             if i.annotation.status != "labeled":
                 return None
-            other = _get_json(store, key(i.name))
-            if not isinstance(other, dict):
-                return None
+            other: Annotation | dict[str, Any] | None
             if rule.name == "overlap":
-                try:
-                    other = parse_annotation(other)
-                except SchemaError:
-                    return None
+                second = overlap.read_second(store, i.name)
+                other = second[0] if second is not None else None
+            else:
+                other = agreement.prediction_json(store, i.name)
+            if other is None:
+                return None
             d = agreement.max_px(other, i.annotation)
             return f"{rule.name}: {d:.2f} px > {k:g}" if d is not None and d > k else None
         return distance_rule

@@ -19,8 +19,8 @@ import numpy as np
 
 from conedata import export
 from conedata.schema import KEYPOINT_NAMES
+from conedata.split import SPLITS
 
-SPLITS = ("train", "val", "test")
 _ROTATION_ID = re.compile(r"_r(\d{3})(?:_|$)")
 
 

@@ -173,6 +173,14 @@ def to_crop(points: np.ndarray, size: int, width: int, height: int) -> list[tupl
     return [(round(float(x), 4), round(float(y), 4)) for x, y in back]
 
 
+def read_prediction(store: Store, name: str) -> Prediction | None:
+    """Crop `name`'s stored prediction; None if it has none or one the schema refuses."""
+    try:
+        return parse_prediction(store.read(prediction_key(name)), prediction_key(name))
+    except (NotFound, SchemaError):
+        return None
+
+
 def _existing(store: Store, key: str) -> tuple[Prediction | None, str | None]:
     """(the stored prediction or None if unreadable, its etag); (None, None) when there is none."""
     try:
@@ -329,9 +337,8 @@ def uncertain_order(store: Store, names: list[str], threads: int = 16) -> list[s
     predicted = {n for k in store.list(PREDICTIONS) if (n := layout.json_name(PREDICTIONS, k))}
 
     def score(name: str) -> float | None:
-        try:
-            pred = parse_prediction(store.read(prediction_key(name)), prediction_key(name))
-        except (NotFound, SchemaError):
+        pred = read_prediction(store, name)
+        if pred is None:
             return None
         known = [c for c in pred.confidence if c is not None]
         return min(known) if known else None

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import operator
 from collections.abc import Sequence
-from datetime import datetime
+from datetime import UTC, datetime
 from typing import Any, Final, Literal
 
 from pydantic import (
@@ -28,6 +28,14 @@ from conedata import layout
 from conedata.bounded_json import MAX_INT, load_json
 
 SCHEMA_VERSION: Final = 1
+
+
+def iso(ts: datetime | float) -> str:
+    """A time as every stored record and API answer writes it: UTC to the microsecond, with a
+    `Z` (`ts` a datetime in UTC, or epoch seconds)."""
+    if not isinstance(ts, datetime):
+        ts = datetime.fromtimestamp(ts, UTC)
+    return ts.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 # The authors' order (their public loader's): up the left silhouette, then down the right one.
 KEYPOINT_NAMES: tuple[str, ...] = (

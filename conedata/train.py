@@ -34,6 +34,7 @@ from pydantic import BaseModel, ConfigDict, Field  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from conedata import augment, dataset, evaluate, metrics, predict, train_model  # noqa: E402
+from conedata.split import SPLITS  # noqa: E402
 
 SPREAD_WEIGHT = 0.05  # px^2 of heatmap spread per px^2 of point error: sharpens, never leads
 ONNX_TOLERANCE = 1e-4
@@ -220,7 +221,7 @@ def run(release: str | Path, out: str | Path, cfg: TrainConfig, progress: bool =
     """Train on `release`, write the model folder `out`; returns evaluate's JSON on test."""
     release, out = Path(release), Path(out)
     manifest = dataset.manifest(release)
-    splits = {s: dataset.load_split(release, s, cfg.keypoints) for s in dataset.SPLITS}
+    splits = {s: dataset.load_split(release, s, cfg.keypoints) for s in SPLITS}
     train = splits["train"]
     if cfg.limit:
         keep = np.arange(min(cfg.limit, len(train)))

@@ -15,13 +15,14 @@ from api_users import User, team_app
 from pipeline_data import put_crop
 from test_claims import _login, fill, serve
 
-from app.claims import Claim, ClaimQueue, TooManyClaims, claim_key, housekeeping, iso
+from app.claims import Claim, ClaimQueue, TooManyClaims, claim_key, housekeeping
 from app.claims.housekeeping import LEFTOVER_SECONDS, ClaimSweeper
 from app.claims.protocol import MAX_LIVE
 from conedata import synth
 from conedata.labels import overlap
 from conedata.labels.review import review_annotation
 from conedata.layout import annotation_key, image_key
+from conedata.schema import iso
 from conedata.storage import LocalStore, Store
 
 

@@ -19,8 +19,9 @@ from typing import Any
 import pytest
 import requests
 
-from app.claims import Claim, ClaimQueue, TooManyClaims, claim_key, iso
+from app.claims import Claim, ClaimQueue, TooManyClaims, claim_key
 from conedata.layout import annotation_key
+from conedata.schema import iso
 from conedata.storage import LocalStore, S3Store, Store, s3_client
 from s3servers import stop
 

@@ -21,12 +21,11 @@ from conedata.labels import (
     save_annotation,
 )
 from conedata.layout import image_key, prediction_key
-from conedata.schema import SchemaError, parse_prediction
+from conedata.schema import SchemaError, iso, parse_prediction
 from conedata.storage import NotFound, StoreError
 
 from .. import auth, geom, get_store
 from ..bodies import json_body
-from ..claims import iso
 from ..errors import error_response, log
 from . import context
 

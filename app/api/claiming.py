@@ -8,11 +8,13 @@ from typing import Any
 from flask import Blueprint, Response, abort, current_app, jsonify, request
 
 from conedata.layout import image_key
+from conedata.roles import ADMIN
+from conedata.schema import iso
 from conedata.storage import NotFound
 
 from .. import auth, get_store, skips
 from ..bodies import json_body
-from ..claims import TooManyClaims, iso
+from ..claims import TooManyClaims
 from ..errors import error_response
 from . import context
 from .image_cache import ImageCache
@@ -77,7 +79,7 @@ def release_claim(image: str) -> Any:
     claim = context.queue().current(name)
     if claim is None:
         abort(404, f"no claim on {image_key(name)}")
-    if claim.labeler != labeler and claim.live() and role != "admin":
+    if claim.labeler != labeler and claim.live() and role != ADMIN:
         return error_response(409, f"{image_key(name)} is claimed by {claim.labeler}",
                               claimed_by=claim.labeler, claim_expires_at=iso(claim.expires))
     context.queue().release(name, claim, skipped=request.args.get("skip") == "1")

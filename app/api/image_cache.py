@@ -11,9 +11,9 @@ from typing import Any
 from flask import abort
 from PIL import Image, UnidentifiedImageError
 
-from conedata.layout import image_key, prediction_key
-from conedata.schema import SchemaError, parse_prediction
-from conedata.storage import NotFound, md5_etag
+from conedata.layout import image_key
+from conedata.predict import read_prediction
+from conedata.storage import md5_etag
 
 from ..colors import guess_color
 
@@ -85,8 +85,5 @@ class ImageCache:
 
 def _predicted_points(store: Any, name: str) -> list[tuple[float, float]] | None:
     """The six points of the crop's prediction in its own pixels, or None without a readable one."""
-    try:
-        pred = parse_prediction(store.read(prediction_key(name)), prediction_key(name))
-    except (NotFound, SchemaError):
-        return None
-    return list(pred.keypoints) if len(pred.keypoints) == 6 else None
+    pred = read_prediction(store, name)
+    return list(pred.keypoints) if pred is not None and len(pred.keypoints) == 6 else None

@@ -8,7 +8,7 @@ queue itself (claim, resume, claim ahead, renew, release) and `housekeeping` wha
 
 from conedata.layout import claim_key
 
-from .claim import Claim, iso
+from .claim import Claim
 from .protocol import ClaimQueue, TooManyClaims
 
-__all__ = ["Claim", "ClaimQueue", "TooManyClaims", "claim_key", "iso"]
+__all__ = ["Claim", "ClaimQueue", "TooManyClaims", "claim_key"]

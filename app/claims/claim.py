@@ -5,17 +5,12 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 
 from conedata.labels import gold, overlap
 from conedata.layout import IMAGES as IMG_PREFIX
 from conedata.layout import annotation_key
-from conedata.schema import Annotation, SchemaError, parse_annotation
+from conedata.schema import Annotation, SchemaError, iso, parse_annotation
 from conedata.storage import NotFound, Store
-
-
-def iso(ts: float) -> str:
-    return datetime.fromtimestamp(ts, UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
 @dataclass(frozen=True)

@@ -172,10 +172,6 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
     return summary
 
 
-def _csv(v: str) -> str:
-    return '"' + v.replace('"', '""') + '"' if any(c in v for c in ',"\n') else v
-
-
 def _rows(problems: Iterable[Problem]) -> Iterator[tuple[str, str, str]]:
     return ((p.reason, p.key, p.message) for p in problems)
 

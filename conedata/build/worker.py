@@ -25,6 +25,7 @@ from conedata import augment, export, filters, images, layout, pool, synth, vali
 from conedata.build.chunks import INPUTS, MANIFEST_STAGE, ChunkResult, Done, Task
 from conedata.build.config import BuildConfig
 from conedata.build.manifest import entry_text
+from conedata.export.text import cell
 from conedata.ledger import Annotated
 from conedata.ledger import stem as name_stem
 from conedata.schema import CropInfo, parse_crop_info
@@ -190,7 +191,7 @@ def process_chunk(task: Task, store: Store | None = None) -> ChunkResult:
         if res.outs and crop is not None:
             recs = export.crop_records(res.outs, cfg.formats, res.rgbs)
             recs[MANIFEST_STAGE] = "".join([entry_text(*e) for e in res.entries]).encode()
-            recs[INPUTS] = (f"{_csv(crop.name)},{_csv(res.group)},{res.bucket},{res.split},"
+            recs[INPUTS] = (f"{cell(crop.name)},{cell(res.group)},{res.bucket},{res.split},"
                             f"{res.size[0]},{res.size[1]},{res.digest},"
                             f"{crop.annotation_sha256}\n").encode()
         for rel, data in recs.items():
@@ -294,10 +295,6 @@ def _write(path: str, data: bytes | memoryview) -> None:
         write_all(fd, data)
     finally:
         os.close(fd)
-
-
-def _csv(v: str) -> str:
-    return '"' + v.replace('"', '""') + '"' if any(c in v for c in ',"\n') else v
 
 
 def pool_of(store: Store, workers: int) -> ProcessPoolExecutor | None:

@@ -9,6 +9,7 @@ overlap; blind. `app/` and `cli.py` import what they need from here.
 
 from __future__ import annotations
 
+from ..roles import REVIEWER_ROLES
 from . import blind, gold, history, overlap, refusals, returns, review, saving, write
 from .gold import GoldError
 from .gold import add as add_gold
@@ -17,7 +18,7 @@ from .overlap import in_overlap
 from .refusals import ClaimedByOther, Conflict, SaveRefused
 from .returns import Returned, is_returned
 from .review import review_annotation
-from .saving import REVIEWER_ROLES, Precondition, Saved, save_annotation
+from .saving import Precondition, Saved, save_annotation
 
 __all__ = [
     "REVIEWER_ROLES", "ClaimedByOther", "Conflict", "GoldError", "HistoryError", "Precondition",

@@ -13,8 +13,9 @@ from datetime import UTC, datetime
 from typing import Any
 
 from ..layout import annotation_key, image_key
-from ..schema import REVIEW_NOTE_MAX, REVIEW_STATES, SchemaError, parse_annotation
-from ..storage import NotFound, Store
+from ..roles import REVIEWER_ROLES
+from ..schema import REVIEW_NOTE_MAX, REVIEW_STATES, SchemaError, iso, parse_annotation
+from ..storage import NotFound, Store, norm_etag
 from . import write
 from .refusals import (
     BadReview,
@@ -25,7 +26,7 @@ from .refusals import (
     OwnLabeling,
     PreconditionRequired,
 )
-from .saving import REVIEWER_ROLES, Saved, iso
+from .saving import Saved
 
 
 def parse_request(body: Any) -> tuple[str, str | None]:
@@ -59,7 +60,7 @@ def review_annotation(store: Store, name: str, body: Any, *, by: str, role: str,
     if role not in REVIEWER_ROLES:
         raise NotReviewer(f"only reviewers may accept or return crops; {by} is a {role}")
     state, note = parse_request(body)
-    if_match = (if_match or "").strip().removeprefix("W/").strip('"') or None
+    if_match = norm_etag(if_match) or None
     if not if_match:
         raise PreconditionRequired("send If-Match: <the annotation's ETag> as you saw it")
     key = annotation_key(name)

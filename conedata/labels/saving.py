@@ -12,8 +12,9 @@ from typing import Any, Protocol
 
 from .. import metrics
 from ..layout import annotation_key, crop_info_key, history_key, image_key
-from ..schema import Annotation, SchemaError, parse_annotation, parse_crop_info
-from ..storage import NotFound, Store, TooLarge
+from ..roles import REVIEWER_ROLES
+from ..schema import Annotation, SchemaError, iso, parse_annotation, parse_crop_info
+from ..storage import NotFound, Store, TooLarge, norm_etag
 from . import returns, write
 from .refusals import ClaimedByOther, Conflict, NotYours, PreconditionRequired
 
@@ -26,12 +27,6 @@ SERVER_FIELDS = ("labeler", "updated_at", "revision", "width", "height", "image"
 CROP_INFO_MAX = 64 * 1024
 
 
-# Who may edit another labeler's crop (and review one): conedata.labels.review builds on this.
-REVIEWER_ROLES = ("reviewer", "admin")
-
-
-def iso(ts: datetime) -> str:
-    return ts.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
 def moved_px(before: Annotation, after: Mapping[str, Any],
@@ -94,20 +89,11 @@ class Precondition:
     @classmethod
     def from_headers(cls, if_match: str | None, if_none_match: str | None) -> Precondition:
         create = (if_none_match or "").strip() == "*"
-        etag = _unquote(if_match)
+        etag = norm_etag(if_match) or None
         if not etag and not create:
             raise PreconditionRequired(
                 "send If-None-Match: * for a first save, If-Match: <etag> for later ones")
         return cls(if_match=etag, create=create)
-
-
-def _unquote(value: str | None) -> str | None:
-    if value is None:
-        return None
-    value = value.strip()
-    if value.startswith("W/"):
-        value = value[2:]
-    return value.strip('"') or None
 
 
 @dataclass(frozen=True)
@@ -134,7 +120,7 @@ def save_annotation(store: Store, name: str, body: Mapping[str, Any], *, labeler
     key = image_key(name)
     if claim is not None and claim.live() and claim.labeler != labeler:
         raise ClaimedByOther(f"{key} is claimed by {claim.labeler} until "
-                             f"{iso(datetime.fromtimestamp(claim.expires, UTC))}",
+                             f"{iso(claim.expires)}",
                              claimed_by=claim.labeler, expires=claim.expires)
     previous = None
     cur_etag = None

@@ -27,6 +27,7 @@ from conedata.storage.protocol import (
     TooLarge,
     check_key,
     md5_etag,
+    norm_etag,
     write_all,
 )
 from conedata.storage.s3 import S3_POOL_SIZE, WRITE_TOKEN, S3Store, s3_client
@@ -34,8 +35,8 @@ from conedata.storage.s3 import S3_POOL_SIZE, WRITE_TOKEN, S3Store, s3_client
 __all__ = [
     "MAX_KEY_LENGTH", "MAX_SEGMENT_BYTES", "S3_POOL_SIZE", "WRITE_TOKEN", "Entry", "InvalidKey",
     "LocalStore", "NotAStore", "NotFound", "PreconditionFailed", "S3Store", "Store", "StoreError",
-    "StoreUnavailable", "TooLarge", "check_key", "md5_etag", "open_store", "require_data",
-    "s3_client", "write_all",
+    "StoreUnavailable", "TooLarge", "check_key", "md5_etag", "norm_etag", "open_store",
+    "require_data", "s3_client", "write_all",
 ]
 
 

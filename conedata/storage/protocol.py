@@ -156,8 +156,9 @@ def md5_etag(data: bytes) -> str:
 
 
 def norm_etag(etag: str | None) -> str | None:
-    """An ETag without its quotes and spaces, as stores compare them."""
-    return etag.strip().strip('"') if etag else etag
+    """An ETag without its quotes, spaces and weak `W/` mark, as stores compare them (and as an
+    `If-Match` header's value, quoted or not, names a stored version)."""
+    return etag.strip().removeprefix("W/").strip().strip('"') if etag else etag
 
 
 def write_all(fd: int, data: bytes | memoryview) -> None:
