@@ -10,9 +10,6 @@ from collections.abc import Iterable
 
 from conedata.validate import Problem
 
-DROPS = ("errors", "warnings")  # the values of --drop
-KEPT_STATUS = "labeled"
-
 
 def drops(severity: str, drop: str) -> bool:
     """Whether a problem of `severity` keeps its crop out of a release built with `--drop`."""

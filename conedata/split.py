@@ -17,18 +17,6 @@ DEFAULT_RATIOS = (70, 20, 10)
 DEFAULT_SALT = "conedata-v1"
 
 
-def parse_ratios(text: str | Sequence[int]) -> tuple[int, int, int]:
-    """`"70,20,10"` -> (70, 20, 10); three non-negative integers summing to 100."""
-    items = text.split(",") if isinstance(text, str) else list(text)
-    try:
-        parts = [int(p) for p in items]
-    except (TypeError, ValueError):
-        raise ValueError(f"split must be three whole percentages summing to 100, got {text!r}") from None
-    if len(parts) != 3 or any(p < 0 for p in parts) or sum(parts) != 100:
-        raise ValueError(f"split must be three percentages summing to 100, got {text!r}")
-    return parts[0], parts[1], parts[2]
-
-
 def bucket(group: str, salt: str = DEFAULT_SALT) -> int:
     """The group's bucket in [0, 100)."""
     digest = hashlib.sha256(f"{salt}:{group}".encode()).digest()

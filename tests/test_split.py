@@ -9,6 +9,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from conedata import split
+from conedata.build import BuildConfig, BuildError
 
 
 def crops(n: int, seed: int = 0) -> list[tuple[str, str]]:
@@ -89,5 +90,6 @@ def test_buckets_cover_the_ratios(train, val) -> None:
 
 @pytest.mark.parametrize("bad", ["70,20", "70,20,20", "a,b,c", "-10,100,10"])
 def test_bad_ratios_are_refused(bad) -> None:
-    with pytest.raises(ValueError):
-        split.parse_ratios(bad)
+    """What --split takes is the build's to check (BuildConfig), one line each."""
+    with pytest.raises(BuildError, match="split"):
+        BuildConfig.load(None, split=bad)
