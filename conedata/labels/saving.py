@@ -12,7 +12,7 @@ from typing import Any, Protocol
 
 from .. import metrics
 from ..layout import annotation_key, crop_info_key, history_key, image_key
-from ..roles import REVIEWER_ROLES
+from ..roles import LABELER, REVIEWER_ROLES
 from ..schema import Annotation, SchemaError, iso, parse_annotation, parse_crop_info
 from ..storage import NotFound, Store, TooLarge, norm_etag
 from . import returns, write
@@ -123,7 +123,8 @@ def save_annotation(store: Store, name: str, body: Mapping[str, Any], *, labeler
                              f"{iso(claim.expires)}",
                              claimed_by=claim.labeler, expires=claim.expires)
     previous = None
-    cur_etag = None
+    cur_bytes: bytes | None = None  # the version this save replaces (None: a first save)
+    cur_etag: str | None = None
     if not precondition.create:
         # A first save needs no read: the conditional create below fails if a file exists.
         try:
@@ -139,7 +140,7 @@ def save_annotation(store: Store, name: str, body: Mapping[str, Any], *, labeler
             previous = parse_annotation(cur_bytes)
         except SchemaError:
             previous = None  # a hand-edited file the schema refuses: this save replaces it
-    if (previous is not None and role == "labeler" and previous.labeler
+    if (previous is not None and role == LABELER and previous.labeler
             and previous.labeler != labeler
             and not returns.open_to_anyone(previous, return_grace,
                                            now.timestamp() if now else None)):
@@ -167,8 +168,7 @@ def save_annotation(store: Store, name: str, body: Mapping[str, Any], *, labeler
     ann = parse_annotation(fields)
     try:
         written = write.annotation(
-            store, name, ann, old=None if precondition.create else cur_bytes,
-            etag=None if precondition.create else cur_etag, before=previous,
+            store, name, ann, old=cur_bytes, etag=cur_etag, before=previous,
             conflict=f"{key} was saved by someone else meanwhile" if precondition.create
             else f"{key} changed while saving")
     except Conflict:

@@ -79,6 +79,8 @@ def annotation(store: Store, name: str, new: Annotation, *, old: bytes | None,
     """Write `new` as crop `name`'s annotation over `old`, the bytes read with ETag `etag` (both
     None: there was none, and there must still be none); `before` is `old` parsed (None if it
     is not a valid annotation). `Conflict(conflict)` if the file changed since."""
+    if (old is None) != (etag is None):  # an update without its ETag would be unconditional
+        raise ValueError("give the bytes read and their ETag, or neither (a first save)")
     kept = keep(store, name, old) if old is not None else None
     if returns.is_returned(new):
         returns.mark(store, name, new)
