@@ -267,7 +267,7 @@ def test_one_writer_of_annotations() -> None:
 
 def _caller_of_store() -> Path:
     """The file of the first frame outside conedata/storage/ and this test: who wrote."""
-    for frame in inspect.stack()[2:]:
+    for frame in inspect.stack(0)[2:]:
         path = Path(frame.filename).resolve()
         if "storage" not in path.parts and path != Path(__file__).resolve():
             return path
@@ -279,11 +279,11 @@ class OneWriterStore(LocalStore):
 
     def __init__(self, root: Path) -> None:
         super().__init__(root)
-        self.writers: set[str] = set()
+        self.writers: list[str] = []
 
     def _saw(self, key: str) -> None:
         if layout.annotation_name(key) is not None:
-            self.writers.add(str(_caller_of_store().relative_to(ROOT)))
+            self.writers.append(str(_caller_of_store().relative_to(ROOT)))
 
     def put(self, key: str, data: bytes, **kw: Any) -> str:
         self._saw(key)
@@ -300,10 +300,19 @@ class OneWriterStore(LocalStore):
 
 
 def test_every_writer_goes_through_the_one(tmp_path: Path) -> None:
-    """Demo, save, review, clean, restore and copy, run for real: each annotation write comes
-    from the one writer (copy's keys come from a listing, out of any scan's sight)."""
-    store = OneWriterStore(tmp_path / "a")
+    """Demo, save, review, clean, restore and copy, run for real: each writes annotations, and
+    each write comes from the one writer (copy's keys come from a listing, out of any scan's
+    sight)."""
+    store, dst = OneWriterStore(tmp_path / "a"), OneWriterStore(tmp_path / "b")
+    seen = 0
+
+    def wrote(step: str) -> None:
+        nonlocal seen
+        assert len(store.writers) + len(dst.writers) > seen, f"{step} wrote no annotation"
+        seen = len(store.writers) + len(dst.writers)
+
     write_demo_store(store, 8, 0, progress=False)
+    wrote("demo")
     names = sorted(n for k in store.list(layout.ANNOTATIONS) if (n := layout.annotation_name(k)))
     first, second = names[0], names[1]
     data, etag = store.get(layout.annotation_key(first))
@@ -311,12 +320,17 @@ def test_every_writer_goes_through_the_one(tmp_path: Path) -> None:
     saved = save_annotation(store, first, body, labeler="rita", role="reviewer",
                             precondition=Precondition(if_match=etag),
                             size=(body["width"], body["height"]))
+    wrote("save")
     review_annotation(store, first, {"state": "returned", "note": "the tip"}, by="rita",
                       role="reviewer", if_match=saved.etag)
-    scanned, items = clean.find(store, [clean.parse_rule("labeler:synth")])
-    clean.act(store, [i for i in items if i.name == second], "requeue", rules=["labeler:synth"])
+    wrote("review")
+    _, items = clean.find(store, [clean.parse_rule("labeler:synth")])
+    picked = [i for i in items if i.name == second]
+    clean.act(store, picked, "requeue", rules=["labeler:synth"])
+    assert picked[0].done == "returned"
+    wrote("clean")
     history.restore(store, first)
-    dst = OneWriterStore(tmp_path / "b")
+    wrote("restore")
     copy(store, dst)
-    assert layout.annotation_name(layout.annotation_key(second)) and saved.created is False
-    assert store.writers | dst.writers == {str(WRITER)}
+    wrote("copy")
+    assert set(store.writers) | set(dst.writers) == {str(WRITER)}
