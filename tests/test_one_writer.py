@@ -249,19 +249,13 @@ def _sources() -> Iterator[Path]:
     yield ROOT / "cli.py"
 
 
-# The one writer still to be reached, and why. stereo_demo.py was being changed by the
-# localization work (issue 29) while the writer was made; its put is a create into an empty
-# store, which `write.create` does (as synth/demo.py now calls it). Named here so the exception
-# ends when it does: the test fails once the file writes no annotation key of its own.
-NOT_YET = {Path("conedata/synth/stereo_demo.py")}
 
 
 def test_one_writer_of_annotations() -> None:
     found = {path.relative_to(ROOT): writes_in(path.read_text()) for path in _sources()}
     offenders = [f"{path}:{line}" for path, lines in found.items()
-                 if path != WRITER and path not in NOT_YET for line in lines]
+                 if path != WRITER for line in lines]
     assert offenders == []
-    assert all(found.get(path) for path in NOT_YET), "an exception no longer needed: remove it"
     assert found[WRITER], "the scan finds the writer's own puts"
 
 

@@ -34,7 +34,8 @@ from conedata import augment
 from conedata.calib import ZED2_HD, StereoCamera, write_zed_conf
 from conedata.crop import Box, crop_box
 from conedata.images import MIN_SIDE
-from conedata.layout import annotation_key, crop_info_key, image_key
+from conedata.labels import write
+from conedata.layout import crop_info_key, image_key
 from conedata.schema import NOT_IN_CROP, Annotation, CropInfo, place_not_in_crop
 from conedata.storage import open_store
 
@@ -249,7 +250,7 @@ def write_stereo_demo(
                 if ann is None:
                     counts.unlabelled += 1
                     continue
-                store.put(annotation_key(crop_name), ann.to_json(), if_none_match=True)
+                write.create(store, crop_name, ann)
                 if ann.status == "labeled":
                     counts.labeled += 1
                 else:
