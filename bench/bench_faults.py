@@ -15,7 +15,7 @@ crops with no task left they are litter; the others are the claims in hand and p
 the load stopped, which expire).
 
     python bench/bench_faults.py [--labelers 50] [--seconds 30] [--crops 5000]
-                                 [--stores local,s3] [--outage 10] [--settle 10]
+                                 [--stores local,s3] [--outage 10] [--settle 70]
 """
 
 from __future__ import annotations
@@ -46,6 +46,7 @@ from loadgen import (  # noqa: E402
     task_check,
 )
 
+from app.claims.housekeeping import LEFTOVER_SECONDS  # noqa: E402
 from conedata import layout  # noqa: E402
 from conedata.layout import ANNOTATIONS, CLAIMS  # noqa: E402
 from conedata.schema import SchemaError, parse_annotation  # noqa: E402
@@ -143,7 +144,9 @@ def verify(store: Store, results: list[dict[str, Any]], settle: float) -> bool:
 def main() -> int:
     p = arguments(__doc__ or "", labelers=50, seconds=30, crops=5000)
     p.add_argument("--outage", type=float, default=10)
-    p.add_argument("--settle", type=float, default=10)
+    # A killed worker's claims on saved crops wait for another process's sweep, which leaves a
+    # claim ended by a save alone for LEFTOVER_SECONDS (the saving process's cleaner owns it).
+    p.add_argument("--settle", type=float, default=LEFTOVER_SECONDS + 10)
     return over_stores(p.parse_args(), run_faults, extra=QUALITY_SERVE, seed=seed_quality)
 
 
