@@ -176,3 +176,26 @@ def test_a_second_build_of_the_same_release_meanwhile_is_refused(reference, tmp_
     finally:
         os.close(fd)
     assert not (tmp_path / "out").exists()
+
+
+AFTER_OPENCV = """
+import sys, cv2, numpy as np
+from conedata.build import BuildConfig, build
+from conedata.storage import LocalStore
+img = np.random.default_rng(0).integers(0, 255, (1500, 1500, 3), np.uint8)
+for _ in range(3):  # OpenCV's thread pool is up and busy in this process before the fork
+    cv2.GaussianBlur(img, (31, 31), 5)
+build(LocalStore(sys.argv[1]), sys.argv[2], BuildConfig(), workers=2)
+print(cv2.getNumThreads())
+"""
+
+
+def test_a_build_with_workers_after_opencv_ran_threads_does_not_hang(tmp_path) -> None:
+    """A process that ran OpenCV in parallel (a notebook, a localization) then builds with
+    workers: its forked workers once hung on OpenCV's thread pool."""
+    good_store(LocalStore(tmp_path / "store"), count=12)
+    done = subprocess.run([sys.executable, "-c", AFTER_OPENCV, str(tmp_path / "store"),
+                           str(tmp_path / "rel")], capture_output=True, text=True, timeout=90)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert (tmp_path / "rel" / "manifest.json").is_file()
+    assert int(done.stdout.split()[-1]) > 1  # the parent's own threads are given back

@@ -102,7 +102,6 @@ def _init_worker(spec: tuple[Any, ...], parent: int) -> None:
     global _STORE
     _die_with(parent)
     _STORE = _open_spec(spec)
-    cv2.setNumThreads(1)
     gc.set_threshold(*GC_THRESHOLD)
 
 
@@ -303,9 +302,17 @@ def pool_of(store: Store, workers: int) -> ProcessPoolExecutor | None:
     if workers <= 1:
         return None
     ctx = multiprocessing.get_context("fork")
-    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                               initargs=(store_spec(store), os.getpid()))
-    pool.submit(int).result()  # fork start method: every worker is started on the first task
+    # One OpenCV thread per worker, inherited: a forked child that reconfigures OpenCV's thread
+    # pool waits forever on the parent's pool threads (a process that ran OpenCV in parallel
+    # before the build: a notebook, a test session), while one that inherits 1 never touches it.
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+                                   initargs=(store_spec(store), os.getpid()))
+        pool.submit(int).result()  # fork start method: every worker is started on the first task
+    finally:
+        cv2.setNumThreads(threads)
     return pool
 
 
