@@ -5,15 +5,12 @@ concurrent guess and cannot be used to lock someone else out."""
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
 import threading
-import time
 from collections import Counter
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
+from contextlib import AbstractContextManager
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +19,7 @@ import requests
 from api_users import User, team_app
 from click.testing import CliRunner
 from pipeline_data import put_crop
+from test_claims import serve
 
 from app import create_app, throttle
 from app.auth import add_user
@@ -29,7 +27,6 @@ from cli import main
 from conedata import synth
 from conedata.layout import image_key
 from conedata.storage import LocalStore
-from s3servers import free_port, stop
 
 SECRET = "access-defects-secret-0123456789ab"
 CONEDATA = str(Path(sys.executable).parent / "conedata")
@@ -162,33 +159,10 @@ def test_a_reviewer_cannot_accept_her_own_labeling(review_app: Any) -> None:
 # --- item 4: the login throttle, on a real server -------------------------------------------------
 
 
-@contextmanager
-def serve_users(store: Path, users: Path, *, workers: int = 2, threads: int = 8) -> Iterator[str]:
-    """`conedata serve --users --behind-proxy` on a free loopback port (the tests tell each
-    client's address in X-Forwarded-For, as a proxy would); yield its URL."""
-    port = free_port()
-    cmd = [CONEDATA, "serve", "--store", str(store), "--users", str(users), "--port", str(port),
-           "--workers", str(workers), "--threads", str(threads), "--behind-proxy"]
-    env = {**os.environ, "CONEDATA_SECRET_KEY": SECRET}
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            start_new_session=True)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 30
-        while True:
-            if proc.poll() is not None:
-                raise RuntimeError(f"serve exited: {proc.stdout.read().decode()[-3000:]}")  # type: ignore[union-attr]
-            try:
-                if requests.get(url + "/api/session", timeout=5).status_code == 200:
-                    break
-            except requests.RequestException:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError("serve did not start in 30 s")
-            time.sleep(0.1)
-        yield url
-    finally:
-        stop(proc)
+def serve_users(store: Path, users: Path) -> AbstractContextManager[str]:
+    """`conedata serve --users --behind-proxy` (the tests tell each client's address in
+    X-Forwarded-For, as a proxy would)."""
+    return serve(str(store), auth=("--users", str(users), "--behind-proxy"))
 
 
 class Client:

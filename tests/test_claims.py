@@ -217,10 +217,10 @@ def _port() -> int:
 
 @contextmanager
 def serve(store_url: str, endpoint: str | None = None, workers: int = 2,
-          extra: tuple[str, ...] = ()) -> Iterator[str]:
+          extra: tuple[str, ...] = (), auth: tuple[str, ...] = ("--no-auth",)) -> Iterator[str]:
     """`conedata serve` (gunicorn) on a free port, with `extra` options; yield its URL."""
     port = _port()
-    cmd = [CONEDATA, "serve", "--store", store_url, "--no-auth", "--port", str(port),
+    cmd = [CONEDATA, "serve", "--store", store_url, *auth, "--port", str(port),
            "--workers", str(workers), "--threads", "8", *extra]
     if endpoint:
         cmd += ["--endpoint-url", endpoint]
