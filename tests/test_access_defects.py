@@ -5,7 +5,6 @@ concurrent guess and cannot be used to lock someone else out."""
 from __future__ import annotations
 
 import json
-import sys
 import threading
 from collections import Counter
 from collections.abc import Iterator
@@ -29,7 +28,6 @@ from conedata.layout import image_key
 from conedata.storage import LocalStore
 
 SECRET = "access-defects-secret-0123456789ab"
-CONEDATA = str(Path(sys.executable).parent / "conedata")
 
 
 def _login(app: Any, name: str, password: str) -> tuple[Any, Any]:
