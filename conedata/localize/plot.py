@@ -61,6 +61,10 @@ def error_vs_range(ps: Sequence[Pair], path: str | Path) -> Path:
     ax.set_title("Range error against range, per method")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(loc="upper left", fontsize=8)
+    return _save(plt, fig, path)
+
+
+def _save(plt: Any, fig: Any, path: str | Path) -> Path:
     out = Path(path)
     fig.tight_layout()
     fig.savefig(out)
@@ -116,11 +120,7 @@ def birds_eye(frame: str, truth: dict, records: Sequence[ConeRecord], path: str 
     ax.set_aspect("equal")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8)
-    out = Path(path)
-    fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return _save(plt, fig, path)
 
 
 def draw(ps: Sequence[Pair], truth: Mapping[str, dict],
