@@ -542,10 +542,12 @@ def evaluate(release: str | None, model_dir: str | None, split: str, store_url: 
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="The evaluation.")
 @click.option("--plot", "plot_dir", type=click.Path(file_okay=False), help="Plots go here.")
 @click.option("--extrinsic", help="The left camera in the vehicle: x,y,z[,roll,pitch,yaw] (m, deg).")
+@click.option("--overwrite", is_flag=True, help="Replace outputs of an earlier run.")
 @clear_errors
 def localize_cmd(frames: str, calib_file: str, model_dir: str | None, boxes: str | None,
                  method: str, out: str, csv_path: str | None, truth: str | None,
-                 json_path: str | None, plot_dir: str | None, extrinsic: str | None) -> None:
+                 json_path: str | None, plot_dir: str | None, extrinsic: str | None,
+                 overwrite: bool) -> None:
     """Cones in 3D from stereo frames: a ConeArrayWithCovariance-shaped line per frame."""
     from conedata.calib import CalibrationError
     from conedata.localize import command
@@ -555,7 +557,7 @@ def localize_cmd(frames: str, calib_file: str, model_dir: str | None, boxes: str
         try:
             _, text = command.run(frames, calib_file, model_dir, boxes=boxes, method=method,
                                   out=out, csv_path=csv_path, truth=truth, json_path=json_path,
-                                  plot_dir=plot_dir, extrinsic=extrinsic)
+                                  plot_dir=plot_dir, extrinsic=extrinsic, overwrite=overwrite)
         except (LocalizeError, CalibrationError) as e:
             raise BadInput(str(e)) from None
     click.echo(text)

@@ -153,12 +153,12 @@ def main() -> None:
     render(data, args.frames, 3)
     model = trained(work, args.train_frames, args.model)
     common = ["--frames", str(data), "--calib", str(data / "calib.conf"), "--model", str(model)]
-    t = sh("localize", *common, "--truth", str(data / "truth.jsonl"), "--out",
+    t = sh("localize", "--overwrite", *common, "--truth", str(data / "truth.jsonl"), "--out",
            str(work / "all.jsonl"), "--csv", str(work / "all.csv"), "--json",
            str(work / "metrics.json"), "--plot", str(work / "plots"))
     print(f"localize --truth, every method, truth boxes: {t:.1f} s ({_load()})")
     report(json.loads((work / "metrics.json").read_text()), "truth boxes")
-    sh("localize", *common, "--boxes", str(data / "boxes"), "--truth", str(data / "truth.jsonl"),
+    sh("localize", "--overwrite", *common, "--boxes", str(data / "boxes"), "--truth", str(data / "truth.jsonl"),
        "--out", str(work / "det.jsonl"), "--json", str(work / "metrics_det.json"))
     report(json.loads((work / "metrics_det.json").read_text()), "detector boxes (jitter, misses)")
     print("\n== the estimators on TRUE keypoints (σ 0.1 px): median |range error| m")
@@ -166,7 +166,7 @@ def main() -> None:
         print(f"{b:>6} " + ", ".join(f"{m} {v:.3f}" for m, v in ms.items()))
     # Frames/s end to end from JPEG, the default method, detector boxes, best of two runs.
     cones = sum(len(r["cones"]) for r in read_truth(data / "truth.jsonl").values()) / args.frames
-    runs = [fps("localize", *common, "--boxes", str(data / "boxes"), "--out",
+    runs = [fps("localize", "--overwrite", *common, "--boxes", str(data / "boxes"), "--out",
                 str(work / "fps.jsonl")) for _ in range(2)]
     loop, wall = max(r[0] for r in runs), min(r[1] for r in runs)
     print(f"\nframes/s end to end from JPEG (robust, detector boxes, {cones:.1f} true cones a "

@@ -23,6 +23,7 @@ from conedata.schema import CONE_COLORS, CropInfo
 from conedata.storage import PreconditionFailed, Store
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")
+PAD = 0.1  # of the box on each side: the default crop (`conedata crop --pad`)
 # FSOCO's class titles; YOLO exports number them in this order unless told otherwise.
 FSOCO_CLASSES = CONE_COLORS
 
@@ -132,7 +133,7 @@ def _frames(root: Path, labels: str) -> Iterator[tuple[Path, Path | None]]:
         yield f, next((c for c in candidates if c.exists()), None)
 
 
-def crop_frames(root: str | Path, labels: str, store: Store, *, pad: float = 0.1,
+def crop_frames(root: str | Path, labels: str, store: Store, *, pad: float = PAD,
                 classes: Sequence[str] = FSOCO_CLASSES, quality: int = 95,
                 progress: bool = False) -> CropStats:
     """Cut every labelled box of every frame under `root` into `store`."""

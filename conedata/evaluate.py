@@ -12,9 +12,10 @@ from typing import Any
 
 import numpy as np
 
-from conedata import augment, dataset, layout, metrics, predict
+from conedata import augment, crop, dataset, layout, metrics, predict
+from conedata.labels.saving import crop_source
 from conedata.layout import annotation_key
-from conedata.schema import SchemaError, parse_annotation, parse_crop_info, parse_prediction
+from conedata.schema import SchemaError, parse_annotation, parse_prediction
 from conedata.split import group_of
 from conedata.storage import NotFound, Store
 from conedata.trained_on import TrainedOn
@@ -93,7 +94,7 @@ def evaluate_store(store: Store, seen: TrainedOn | None = None) -> tuple[dict[st
             continue
         where = "unseen"
         if seen is not None:
-            how = seen.seen(name, group_of(name, ann.source or _crop_source(store, name)))
+            how = seen.seen(name, group_of(name, ann.source or crop_source(store, name)))
             frames += how == "frame"
             where = "train" if how else "unseen"
         pairs[where].append((pred.keypoints, ann.keypoints, ann.visibility,
@@ -134,20 +135,10 @@ def evaluate_store(store: Store, seen: TrainedOn | None = None) -> tuple[dict[st
     return out, "\n".join(lines)
 
 
-def _crop_source(store: Store, name: str) -> str | None:
-    """The source frame `conedata crop` (or `demo`) recorded for a crop, as the build reads it."""
-    try:
-        info = parse_crop_info(store.read(layout.crop_info_key(name)))
-    except NotFound:
-        return None
-    return info.source if info is not None else None
-
-
 # ---- what a pixel costs in metres (`evaluate --calib`) ----------------------------------------
 
 SMALL_CONE_M = (0.228, 0.325)  # width, height of a small cone (Formula Student rules)
 COST_DEPTHS = (5.0, 10.0, 15.0, 20.0)
-CROP_PAD = 0.1  # conedata crop's default pad on each side
 
 
 def depth_cost(rmse_px: float, camera: Any, size: int | None,
@@ -167,7 +158,7 @@ def depth_cost(rmse_px: float, camera: Any, size: int | None,
              f"baseline {camera.baseline:.4f} m:",
              f"{'depth m':>8} {'crop px':>8} {'σ_kp px':>8} {'σ_D px':>7} {'dZ m':>7} {'dZ/Z %':>7}"]
     for z in depths:
-        crop_w = (1 + 2 * CROP_PAD) * camera.fx * SMALL_CONE_M[0] / z
+        crop_w = (1 + 2 * crop.PAD) * camera.fx * SMALL_CONE_M[0] / z
         frame_sigma = sigma * crop_w / size if size else sigma
         sigma_d = float(np.sqrt(2 / 6) * frame_sigma)
         dz = float(camera.depth_per_px(np.array(z)) * sigma_d)

@@ -57,11 +57,17 @@ def _run(*args: str) -> tuple[int, str]:
 
 
 def test_localize_with_truth_writes_cones_csv_bins_and_plots(scene: Path, tmp_path: Path) -> None:
-    code, out = _run("localize", "--frames", str(scene), "--calib", str(scene / "calib.conf"),
-                     "--model", str(scene / "model"), "--truth", str(scene / "truth.jsonl"),
-                     "--out", str(tmp_path / "c.jsonl"), "--csv", str(tmp_path / "c.csv"),
-                     "--json", str(tmp_path / "m.json"), "--plot", str(tmp_path / "plots"))
+    args = ["localize", "--frames", str(scene), "--calib", str(scene / "calib.conf"),
+            "--model", str(scene / "model"), "--truth", str(scene / "truth.jsonl"),
+            "--out", str(tmp_path / "c.jsonl"), "--csv", str(tmp_path / "c.csv"),
+            "--json", str(tmp_path / "m.json"), "--plot", str(tmp_path / "plots")]
+    code, out = _run(*args)
     assert code == 0, out
+    # A second run keeps the first one's outputs unless told to replace them.
+    before = (tmp_path / "c.jsonl").read_bytes()
+    code, again = _run(*args)
+    assert code == 2 and "--overwrite" in again and len(again.strip().splitlines()) == 1
+    assert (tmp_path / "c.jsonl").read_bytes() == before
     lines = [json.loads(x) for x in (tmp_path / "c.jsonl").read_text().splitlines()]
     assert [x["frame"] for x in lines] == [f"f{i}" for i in range(FRAMES)]
     lists = ("blue_cones", "yellow_cones", "orange_cones", "big_orange_cones",

@@ -13,7 +13,6 @@
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import cv2
 import numpy as np
@@ -27,10 +26,6 @@ MIN_MATCHES = 3
 MIN_SIFT_PX = 96
 BOX_SIGMA = 0.5  # px: a whole-pixel box centre, ±0.5 px of rounding and a bit of peak error
 
-_sift: Any = None
-_flann: Any = None
-
-
 def box_disparity(box: tuple[float, float, float, float], match: Match) -> Disparity:
     """The box-centre estimate: the left box's centre, the whole-pixel disparity of its match."""
     cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
@@ -40,10 +35,8 @@ def box_disparity(box: tuple[float, float, float, float], match: Match) -> Dispa
 def sift_disparity(left: np.ndarray, right: np.ndarray, box: tuple[float, float, float, float],
                    dmin: int, dmax: int) -> Disparity | None:
     """The SIFT + FLANN estimate for a left box (grey frames); None when it fails."""
-    global _sift, _flann
-    if _sift is None or _flann is None:
-        _sift = cv2.SIFT_create()  # type: ignore[attr-defined]
-        _flann = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 32})
+    sift = cv2.SIFT_create()  # type: ignore[attr-defined]
+    flann = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 32})
     h, w = left.shape[:2]
     x0, y0 = max(0, math.floor(box[0])), max(0, math.floor(box[1]))
     x1, y1 = min(w, math.ceil(box[2])), min(h, math.ceil(box[3]))
@@ -53,12 +46,12 @@ def sift_disparity(left: np.ndarray, right: np.ndarray, box: tuple[float, float,
     k = max(1.0, MIN_SIFT_PX / (y1 - y0))
     a = cv2.resize(left[y0:y1, x0:x1], None, fx=k, fy=k, interpolation=cv2.INTER_CUBIC)
     b = cv2.resize(right[y0:y1, s0:s1], None, fx=k, fy=k, interpolation=cv2.INTER_CUBIC)
-    ka, da = _sift.detectAndCompute(a, None)
-    kb, db = _sift.detectAndCompute(b, None)
+    ka, da = sift.detectAndCompute(a, None)
+    kb, db = sift.detectAndCompute(b, None)
     if da is None or db is None or len(ka) < 2 or len(kb) < 2:
         return None
     disp = []
-    for pair in _flann.knnMatch(da, db, k=2):
+    for pair in flann.knnMatch(da, db, k=2):
         if len(pair) < 2 or pair[0].distance >= RATIO * pair[1].distance:
             continue
         pa, pb = ka[pair[0].queryIdx].pt, kb[pair[0].trainIdx].pt

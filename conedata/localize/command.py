@@ -31,9 +31,14 @@ def run(frames: str | Path, calib_file: str | Path, model_dir: str | Path | None
         boxes: str | Path | None = None, method: str = DEFAULT_METHOD, out: str | Path,
         csv_path: str | Path | None = None, truth: str | Path | None = None,
         json_path: str | Path | None = None, plot_dir: str | Path | None = None,
-        extrinsic: str | None = None, progress: bool = True) -> tuple[dict[str, Any], str]:
+        extrinsic: str | None = None, overwrite: bool = False,
+        progress: bool = True) -> tuple[dict[str, Any], str]:
     """(summary, printed text) of a localize run; LocalizeError, CalibrationError or ModelError
-    (one line each) on input it cannot use."""
+    (one line each) on input it cannot use, or on an output already there without `overwrite`."""
+    made = [Path(p) for p in (out, csv_path, json_path) if p]
+    made += [Path(plot_dir) / f for f in plot.FILES] if plot_dir else []
+    if not overwrite and (there := next((p for p in made if p.exists()), None)):
+        raise LocalizeError(f"{there} exists already: give --overwrite to replace it")
     pairs = pair_frames(frames)
     first = cv2.imread(str(pairs[0].left), cv2.IMREAD_COLOR)
     if first is None:

@@ -123,14 +123,17 @@ def birds_eye(frame: str, truth: dict, records: Sequence[ConeRecord], path: str 
     return _save(plt, fig, path)
 
 
+FILES = ("error_vs_range.png", "birds_eye.png")  # what `draw` writes into its folder
+
+
 def draw(ps: Sequence[Pair], truth: Mapping[str, dict],
          records: Mapping[str, Sequence[ConeRecord]], folder: str | Path) -> list[Path]:
     """Both plots into `folder`: error_vs_range.png, birds_eye.png (the frame with most cones)."""
     d = Path(folder)
     d.mkdir(parents=True, exist_ok=True)
-    out = [error_vs_range(ps, d / "error_vs_range.png")]
+    out = [error_vs_range(ps, d / FILES[0])]
     if truth:
         frame = max(truth, key=lambda f: (len(truth[f]["cones"]), f))
-        out.append(birds_eye(frame, truth[frame], records.get(frame, []), d / "birds_eye.png",
+        out.append(birds_eye(frame, truth[frame], records.get(frame, []), d / FILES[1],
                              matched=[p for p in ps if p.frame == frame]))
     return out

@@ -19,14 +19,13 @@ import numpy as np
 
 from conedata import colour, predict
 from conedata.calib import StereoCamera
-from conedata.crop import IMAGE_EXTS, Box, crop_box, read_yolo
+from conedata.crop import IMAGE_EXTS, PAD, Box, crop_box, read_yolo
 from conedata.localize import baselines, estimate
 from conedata.localize.estimate import Disparity, Extrinsic
 from conedata.localize.match import disparity_range, match_box
 
 METHODS = ("keypoints", "robust", "box", "sift")
 MODEL_METHODS = ("keypoints", "robust")
-PAD = 0.1  # conedata crop's default
 
 
 class LocalizeError(ValueError):

@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from conedata import augment
 from conedata.calib import ZED2_HD, StereoCamera, write_zed_conf
-from conedata.crop import Box, crop_box
+from conedata.crop import PAD, Box, crop_box
 from conedata.images import MIN_SIDE
 from conedata.labels import write
 from conedata.layout import crop_info_key, image_key
@@ -44,7 +44,6 @@ from .stereo import ConeTruth, FrameTruth, detector_boxes, render_frame, truth_l
 
 FRAME_QUALITY = 92
 CROP_QUALITY = 95  # crop_frames' default
-CROP_PAD = 0.1  # `conedata crop`'s default
 MIN_VISIBLE_SHARE = 0.35
 MIN_POINTS_IN_CROP = 3
 
@@ -165,7 +164,7 @@ def make_frame(seed: int, i: int, camera: StereoCamera = ZED2_HD) -> DemoFrame:
         raise DemoError(f"cannot decode the left frame {name}")
     crops = []
     for k, det in enumerate(dets):
-        rect, clipped = crop_box(Box(*det.box, det.color), camera.width, camera.height, CROP_PAD)
+        rect, clipped = crop_box(Box(*det.box, det.color), camera.width, camera.height, PAD)
         x0, y0, x1, y1 = rect
         if x1 <= x0 or y1 <= y0:
             continue
