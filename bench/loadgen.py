@@ -350,25 +350,27 @@ def seed_quality(store: Any, crops: list[tuple[str, Any]], labelled: float = 0.0
     """Label `labelled` of `crops` as SEED_LABELER and make `gold_crops` of those gold, half of
     them in the overlap set."""
     from conedata import layout
-    from conedata.labels import overlap
-    from conedata.schema import parse_annotation
+    from conedata.labels import overlap, write
+    from conedata.schema import Annotation, parse_annotation
 
     done = crops[:max(50, int(len(crops) * labelled))]
 
-    def ann(name: str, crop: Any, labeler: str) -> bytes:
+    def ann(name: str, crop: Any, labeler: str) -> Annotation:
         return parse_annotation({
             "schema_version": 1, "image": layout.image_key(name), "width": crop.width,
             "height": crop.height, "status": "labeled",
             "keypoints": [list(p) for p in crop.keypoints], "visibility": list(crop.visibility),
-            "color": crop.color, "labeler": labeler, "source": name, "revision": 1}).to_json()
+            "color": crop.color, "labeler": labeler, "source": name, "revision": 1})
 
     inside = [nc for nc in done if overlap.in_overlap(nc[0], OVERLAP)][:gold_crops // 2]
     outside = [nc for nc in done if not overlap.in_overlap(nc[0], OVERLAP)]
     gold = inside + outside[:gold_crops - len(inside)]
     with ThreadPoolExecutor(32) as pool:
-        list(pool.map(lambda nc: store.put(layout.annotation_key(nc[0]),
-                                           ann(*nc, SEED_LABELER)), done))
-        list(pool.map(lambda nc: store.put(layout.gold_key(nc[0]), ann(*nc, "gold")), gold))
+        # Through the one writer, as the demos write their ground truth.
+        list(pool.map(lambda nc: write.create(store, nc[0], ann(*nc, SEED_LABELER)), done))
+        list(pool.map(lambda nc: write.labeling(
+            store, layout.gold_key(nc[0]), ann(*nc, "gold"), old=None, etag=None,
+            conflict=f"{layout.gold_key(nc[0])} exists"), gold))
     print(f"  seeded {len(done)} labels ({SEED_LABELER}), {len(gold)} gold crops "
           f"({len(inside)} of them in the overlap set); served with {' '.join(QUALITY_SERVE)}")
 
