@@ -191,7 +191,7 @@ def sourceless(store: Store, result: Scan, threads: int = THREADS) -> list[Probl
     land in another split than its frame-mates (a store where no crop has one is split per
     crop throughout, and says nothing)."""
     missing = [c for c in result.crops if not c.source]
-    if not missing or len(missing) == len(result.crops):
+    if not missing:
         return []
     recorded = [c for c in missing if c.name in result.crop_meta]
     infos = bounded_map(lambda c: fetch(store, layout.crop_info_key(c.name)), recorded, threads)

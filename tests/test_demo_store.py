@@ -14,7 +14,7 @@ from click.testing import CliRunner
 
 from cli import main
 from conedata.layout import annotation_key, crop_info_key
-from conedata.schema import parse_crop_info
+from conedata.schema import CropInfo, parse_crop_info
 from conedata.storage import LocalStore
 
 COUNT, SEED = 60, 3
@@ -132,6 +132,11 @@ def test_no_warning_where_no_crop_has_a_frame(tmp_path: Path) -> None:
     res = CliRunner().invoke(main, ["validate", "--store", str(tmp_path / "s")])
     assert res.exit_code == 0, res.output
     assert "no_source" not in res.output
+    # No annotation names a frame, but one crop's crops/ record does: the others are warned of.
+    store.put(crop_info_key(crops[0].name), CropInfo(source="frame_a").to_json())
+    res = CliRunner().invoke(main, ["validate", "--store", str(tmp_path / "s")])
+    assert res.exit_code == 0, res.output
+    assert "no_source" in res.output and "0 errors, 5 warnings" in res.output
 
 
 @pytest.mark.parametrize("already", ["demo", "other_file"])
