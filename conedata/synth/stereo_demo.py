@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from conedata import augment
 from conedata.calib import ZED2_HD, StereoCamera, write_zed_conf
-from conedata.crop import PAD, Box, crop_box
+from conedata.crop import PAD, Box, crop_box, read_yolo
 from conedata.images import MIN_SIDE
 from conedata.labels import write
 from conedata.layout import crop_info_key, image_key
@@ -163,8 +163,12 @@ def make_frame(seed: int, i: int, camera: StereoCamera = ZED2_HD) -> DemoFrame:
     if left is None:
         raise DemoError(f"cannot decode the left frame {name}")
     crops = []
-    for k, det in enumerate(dets):
-        rect, clipped = crop_box(Box(*det.box, det.color), camera.width, camera.height, PAD)
+    # The boxes as `conedata crop` reads them back from the YOLO text, rounding included, so
+    # that it cuts these very crops from the frames.
+    text = yolo_text(dets, camera)
+    boxes = [b for b in read_yolo(text, camera.width, camera.height) if isinstance(b, Box)]
+    for k, (det, box) in enumerate(zip(dets, boxes, strict=True)):
+        rect, clipped = crop_box(box, camera.width, camera.height, PAD)
         x0, y0, x1, y1 = rect
         if x1 <= x0 or y1 <= y0:
             continue
@@ -191,9 +195,7 @@ def make_frame(seed: int, i: int, camera: StereoCamera = ZED2_HD) -> DemoFrame:
         ann = None if small else crop_annotation(crop_name, (x1 - x0, y1 - y0), cone, pts)
         crops.append((crop_name, buf.tobytes(), info.to_json(), ann))
     fps = sum(d.cone is None for d in dets)
-    return DemoFrame(
-        name, encoded["left"], encoded["right"], yolo_text(dets, camera), truth, crops, fps
-    )
+    return DemoFrame(name, encoded["left"], encoded["right"], text, truth, crops, fps)
 
 
 def _make(args: tuple[int, int, StereoCamera]) -> DemoFrame:
