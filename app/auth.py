@@ -140,18 +140,12 @@ class Users:
             return str(user["role"])
         return None
 
-    def role(self, name: str) -> str | None:
+    def standing(self, name: str) -> tuple[str, int, str | None] | None:
+        """(role, session generation, epoch) of `name`, None if there is no such user. The
+        epoch is the random value drawn when the name was added (None in files from before
+        epochs)."""
         user = self._load().get(name)
-        return str(user["role"]) if user else None
-
-    def generation(self, name: str) -> int:
-        user = self._load().get(name)
-        return _generation(user) if user else 0
-
-    def epoch(self, name: str) -> str | None:
-        """The random value drawn when `name` was added (None in files from before epochs)."""
-        user = self._load().get(name)
-        return _epoch(user) if user else None
+        return (str(user["role"]), _generation(user), _epoch(user)) if user else None
 
     def end_sessions(self, name: str) -> None:
         """End every session of `name` (on every device), by raising their generation."""
@@ -265,13 +259,12 @@ def current_user() -> tuple[str | None, str | None]:
     if current_app.config["NO_AUTH"]:
         return name, "reviewer"
     users: Users = current_app.extensions["users"]
-    role = users.role(name)
+    standing = users.standing(name)
     # Removed from the users file (and perhaps added again: a new epoch), logged out or given a
     # new password since logging in.
-    if (role is None or session.get("gen") != users.generation(name)
-            or session.get("epoch") != users.epoch(name)):
+    if standing is None or (session.get("gen"), session.get("epoch")) != standing[1:]:
         return None, None
-    return name, role
+    return name, standing[0]
 
 
 def log_in(name: str, role: str | None) -> None:
@@ -279,9 +272,8 @@ def log_in(name: str, role: str | None) -> None:
     session["labeler"] = name
     session["csrf"] = secrets.token_urlsafe(32)
     if not current_app.config["NO_AUTH"]:
-        users: Users = current_app.extensions["users"]
-        session["gen"] = users.generation(name)
-        session["epoch"] = users.epoch(name)
+        standing = current_app.extensions["users"].standing(name)
+        session["gen"], session["epoch"] = standing[1:] if standing else (0, None)
     session.permanent = True
 
 
