@@ -49,10 +49,6 @@ class ColourEstimate:
     body_pixels: int
     stripe_pixels: int
 
-    @property
-    def confidence(self) -> float:
-        return self.probabilities[self.color]
-
 
 def _unknown(body: int = 0, stripe: int = 0) -> ColourEstimate:
     probs = {c: 0.0 for c in CONE_COLORS}

@@ -21,6 +21,7 @@ from conedata.labels import (
     save_annotation,
 )
 from conedata.layout import image_key, prediction_key
+from conedata.roles import LABELER
 from conedata.schema import SchemaError, iso, parse_prediction
 from conedata.storage import NotFound, StoreError
 
@@ -42,10 +43,10 @@ def get_annotation(image: str) -> Any:
     labeler, role = auth.logged_in()
     got = context.read_annotation(name)
     if got is None or got[0].get("labeler") != labeler:
-        mine = role == "labeler" or request.args.get("mine") == "1"
+        mine = role == LABELER or request.args.get("mine") == "1"
         if mine and (own := blind.own_labeling(get_store(), name, labeler)):
             return _uncached(own.annotation.model_dump(mode="json"), own.etag)
-        if got is not None and role == "labeler" and _blind(name):
+        if got is not None and role == LABELER and _blind(name):
             got = None  # another's labeling of a compared crop: as if there were none
     if got is None:
         abort(404, f"no annotation for {image_key(name)}")
@@ -60,7 +61,7 @@ def _blind(name: str) -> bool:
 def _conflict(name: str, message: str, labeler: str, role: str) -> Response:
     """The 412 of a save: with the version stored now, which for a labeler on a gold or overlap
     crop is her own labeling of it or nothing (never another's, nor the gold label)."""
-    if role == "labeler" and _blind(name):
+    if role == LABELER and _blind(name):
         own = blind.own_labeling(get_store(), name, labeler)
         current = own.annotation.model_dump(mode="json") if own else None
         resp = error_response(412, message, current=current, etag=own.etag if own else None)

@@ -8,8 +8,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import cv2
-
 from conedata import calib, predict
 from conedata.localize import evaluation, output, plot
 from conedata.localize.estimate import Extrinsic
@@ -19,6 +17,7 @@ from conedata.localize.run import (
     LocalizeError,
     Localizer,
     check_sizes,
+    frame_size,
     localize,
     pair_frames,
     read_truth,
@@ -40,11 +39,7 @@ def run(frames: str | Path, calib_file: str | Path, model_dir: str | Path | None
     if not overwrite and (there := next((p for p in made if p.exists()), None)):
         raise LocalizeError(f"{there} exists already: give --overwrite to replace it")
     pairs = pair_frames(frames)
-    first = cv2.imread(str(pairs[0].left), cv2.IMREAD_COLOR)
-    if first is None:
-        raise LocalizeError(f"{pairs[0].left} is not an image OpenCV can read")
-    h, w = first.shape[:2]
-    camera = calib.load_calibration(calib_file, (w, h))
+    camera = calib.load_calibration(calib_file, frame_size(pairs[0].left))
     check_sizes(pairs, camera.width, camera.height)
     methods = list(METHODS) if truth else [method]
     model = None

@@ -87,18 +87,23 @@ def pair_frames(frames: str | Path) -> list[FramePair]:
     return [FramePair(s, left[s], right[s]) for s in sorted(left)]
 
 
-def check_sizes(pairs: Sequence[FramePair], width: int, height: int) -> None:
-    """Every frame's header against the calibration's size, before any work: LocalizeError."""
+def frame_size(path: Path) -> tuple[int, int]:
+    """(width, height) of a frame from its header; LocalizeError if it is not an image."""
     from conedata.images import image_size
 
+    with open(path, "rb") as f:
+        head = f.read(1 << 18)
+    size = image_size(head) or image_size(path.read_bytes())
+    if size is None:
+        raise LocalizeError(f"{path} is not an image OpenCV can read")
+    return size
+
+
+def check_sizes(pairs: Sequence[FramePair], width: int, height: int) -> None:
+    """Every frame's header against the calibration's size, before any work: LocalizeError."""
     for pair in pairs:
         for path in (pair.left, pair.right):
-            with open(path, "rb") as f:
-                head = f.read(1 << 18)
-            size = image_size(head) or image_size(path.read_bytes())
-            if size is None:
-                raise LocalizeError(f"{path} is not an image OpenCV can read")
-            if size != (width, height):
+            if (size := frame_size(path)) != (width, height):
                 raise LocalizeError(f"frame {pair.name} ({path.parent.name}) is {size[0]} x "
                                     f"{size[1]}, the calibration is for {width} x {height}")
 
@@ -293,7 +298,6 @@ def localize(pairs: Sequence[FramePair], localizer: Localizer, boxes_of: BoxSour
 
     for pair in tqdm(pairs, desc="localize", unit="frame", disable=not progress):
         left, right = read_image(pair.left), read_image(pair.right)
-        localizer.check_size(pair.name, left)
         yield pair.name, localizer.frame(pair.name, left, right, boxes_of(pair.name))
 
 
