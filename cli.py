@@ -108,7 +108,7 @@ def schema() -> None:
     click.echo()
 
 
-# ---- dataset pipeline: validate, build, copy, crop, report (issue 4) ------------------------
+# ---- the dataset pipeline: validate, build, copy, crop, report -----------------------------
 
 
 @main.command()
@@ -262,7 +262,7 @@ def report_cmd(store_url: str, endpoint_url: str | None, release: str | None,
     click.echo(f"wrote {report.write(data, out)}")
 
 
-# ---- the quality loop: restore, gold, clean (issue 19) --------------------------------------
+# ---- the quality loop: restore, gold, clean ------------------------------------------------
 
 
 @main.command("restore")
@@ -349,10 +349,7 @@ def clean_cmd(store_url: str, endpoint_url: str | None, rules: tuple[str, ...], 
             click.echo(f"JSON: {json_path}")
 
 
-# ---- end of the quality loop ----------------------------------------------------------------
-
-
-# ---- end of dataset pipeline ----------------------------------------------------------------
+# ---- the model: predict, train, evaluate, localize -----------------------------------------
 
 
 @main.command()
@@ -377,61 +374,6 @@ def predict(store_url: str, endpoint_url: str | None, model_dir: str, only: str,
         summary = prediction.predict_store(open_store(store_url, endpoint_url), model, only=only,
                                            batch=batch or prediction.BATCH)
     click.echo(summary.line(model.model_id))
-
-
-# ---- labeling app: serve, users (issue 3) ---------------------------------------------------
-
-
-@main.command()
-@store_option
-@endpoint_option
-@click.option("--host", default="127.0.0.1", show_default=True, envvar="CONEDATA_HOST",
-              help="Address to bind.")
-@click.option("--port", type=click.IntRange(0, 65535), default=5000, show_default=True,
-              envvar="CONEDATA_PORT")
-@click.option("--users", "users_file", type=click.Path(dir_okay=False, readable=False),
-              envvar="CONEDATA_USERS", help="Users file made by `conedata users add`.")
-@click.option("--no-auth", is_flag=True, envvar="CONEDATA_NO_AUTH",
-              help="No logins, labelers type a name (loopback only).")
-@click.option("--workers", type=click.IntRange(1, 64), default=2, show_default=True,
-              envvar="CONEDATA_WORKERS")
-@click.option("--threads", type=click.IntRange(1, 256),
-              help="Threads per worker [default: 2 on a folder store, 16 on S3].")
-@click.option("--behind-proxy", is_flag=True, envvar="CONEDATA_BEHIND_PROXY",
-              help="A TLS proxy in front: trust its X-Forwarded-* headers, Secure cookies.")
-@click.option("--overlap", type=click.FloatRange(0, 1), default=0.0, show_default=True,
-              help="Fraction of crops (stable, by hash) labelled a second time, blind.")
-@click.option("--gold-rate", type=click.FloatRange(0, 1), default=0.05, show_default=True,
-              help="Share of each labeler's crops that are gold crops (when gold/ has any).")
-@click.option("--access-log", is_flag=True, help="Log every request to stdout.")
-@click.option("--debug", is_flag=True, help="Flask's development server instead of gunicorn.")
-@click.option("--order", type=click.Choice(["name", "uncertain"]), default="name",
-              show_default=True, help="uncertain: crops with the least confident predictions first.")
-@clear_errors
-def serve(store_url: str, endpoint_url: str | None, host: str, port: int,
-          users_file: str | None, no_auth: bool, workers: int, threads: int | None,
-          behind_proxy: bool, overlap: float, gold_rate: float, access_log: bool,
-          debug: bool, order: str) -> None:
-    """Serve the labeling app on http://HOST:PORT (gunicorn, WORKERS processes)."""
-    from pathlib import Path
-
-    from app.errors import ConfigError
-    from app.serve import app_config, default_threads, run
-    from conedata.storage import open_store
-
-    try:
-        config = app_config(store=store_url, endpoint_url=endpoint_url, users=Path(users_file) if users_file else None,
-                            no_auth=no_auth, host=host, behind_proxy=behind_proxy)
-    except ConfigError as e:
-        raise BadInput(str(e)) from None
-    open_store(store_url, endpoint_url, existing=True)  # before any worker starts
-    config.update(OVERLAP=overlap, GOLD_RATE=gold_rate, ORDER=order)
-    threads = threads or default_threads(store_url)
-    click.echo(f"serving {store_url} on http://{host}:{port} "
-               f"({'debug' if debug else f'{workers} workers x {threads} threads'}, "
-               f"{'no auth' if no_auth else f'users from {users_file}'})")
-    run(config, host=host, port=port, workers=workers, threads=threads, debug=debug,
-        access_log=access_log)
 
 
 @contextmanager
@@ -563,6 +505,61 @@ def localize_cmd(frames: str, calib_file: str, model_dir: str | None, boxes: str
     click.echo(text)
 
 
+# ---- the labeling app: serve, users --------------------------------------------------------
+
+
+@main.command()
+@store_option
+@endpoint_option
+@click.option("--host", default="127.0.0.1", show_default=True, envvar="CONEDATA_HOST",
+              help="Address to bind.")
+@click.option("--port", type=click.IntRange(0, 65535), default=5000, show_default=True,
+              envvar="CONEDATA_PORT")
+@click.option("--users", "users_file", type=click.Path(dir_okay=False, readable=False),
+              envvar="CONEDATA_USERS", help="Users file made by `conedata users add`.")
+@click.option("--no-auth", is_flag=True, envvar="CONEDATA_NO_AUTH",
+              help="No logins, labelers type a name (loopback only).")
+@click.option("--workers", type=click.IntRange(1, 64), default=2, show_default=True,
+              envvar="CONEDATA_WORKERS")
+@click.option("--threads", type=click.IntRange(1, 256),
+              help="Threads per worker [default: 2 on a folder store, 16 on S3].")
+@click.option("--behind-proxy", is_flag=True, envvar="CONEDATA_BEHIND_PROXY",
+              help="A TLS proxy in front: trust its X-Forwarded-* headers, Secure cookies.")
+@click.option("--overlap", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Fraction of crops (stable, by hash) labelled a second time, blind.")
+@click.option("--gold-rate", type=click.FloatRange(0, 1), default=0.05, show_default=True,
+              help="Share of each labeler's crops that are gold crops (when gold/ has any).")
+@click.option("--access-log", is_flag=True, help="Log every request to stdout.")
+@click.option("--debug", is_flag=True, help="Flask's development server instead of gunicorn.")
+@click.option("--order", type=click.Choice(["name", "uncertain"]), default="name",
+              show_default=True, help="uncertain: crops with the least confident predictions first.")
+@clear_errors
+def serve(store_url: str, endpoint_url: str | None, host: str, port: int,
+          users_file: str | None, no_auth: bool, workers: int, threads: int | None,
+          behind_proxy: bool, overlap: float, gold_rate: float, access_log: bool,
+          debug: bool, order: str) -> None:
+    """Serve the labeling app on http://HOST:PORT (gunicorn, WORKERS processes)."""
+    from pathlib import Path
+
+    from app.errors import ConfigError
+    from app.serve import app_config, default_threads, run
+    from conedata.storage import open_store
+
+    try:
+        config = app_config(store=store_url, endpoint_url=endpoint_url, users=Path(users_file) if users_file else None,
+                            no_auth=no_auth, host=host, behind_proxy=behind_proxy)
+    except ConfigError as e:
+        raise BadInput(str(e)) from None
+    open_store(store_url, endpoint_url, existing=True)  # before any worker starts
+    config.update(OVERLAP=overlap, GOLD_RATE=gold_rate, ORDER=order)
+    threads = threads or default_threads(store_url)
+    click.echo(f"serving {store_url} on http://{host}:{port} "
+               f"({'debug' if debug else f'{workers} workers x {threads} threads'}, "
+               f"{'no auth' if no_auth else f'users from {users_file}'})")
+    run(config, host=host, port=port, workers=workers, threads=threads, debug=debug,
+        access_log=access_log)
+
+
 @main.group()
 def users() -> None:
     """Manage the labeling app's users file."""
@@ -622,9 +619,6 @@ def users_list(users_file: str) -> None:
                                f"`conedata users add NAME --users {users_file}`")
     for name, user in sorted(read_users(path).items()):
         click.echo(f"{name}\t{user['role']}")
-
-
-# ---- end of labeling app --------------------------------------------------------------------
 
 
 if __name__ == "__main__":
