@@ -6,6 +6,7 @@ import csv
 import hashlib
 import json
 import os
+import re
 from dataclasses import replace
 from pathlib import Path
 
@@ -378,6 +379,22 @@ def test_a_config_file_is_checked_by_the_model_of_the_flags(tmp_path, name, text
                                     str(tmp_path / "r"), "--config", str(tmp_path / name)])
     assert res.exit_code == 2 and message in res.output, res.output
     assert len(res.output.strip().splitlines()) == 1 and "Traceback" not in res.output
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"size": 1}, "--size must be 0 (native) or a side of 16-4096 px, got 1"),
+    ({"rotations": (90, 90)}, "--rotations names 90 more than once"),
+    ({"size": 0}, "npz needs one image size"),
+    ({"archive": "zip"}, "give --kaggle-id OWNER/SLUG"),
+])
+def test_a_config_made_in_code_is_checked_by_the_same_validators(kwargs, message) -> None:
+    """No bad BuildConfig exists: the constructor and `replace` run the flags' validators."""
+    with pytest.raises(ValueError, match=re.escape(message)):
+        BuildConfig(**kwargs)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        replace(FAST, **kwargs)
+    with pytest.raises(BuildError, match=re.escape(message)):
+        BuildConfig.load(None, **kwargs)
 
 
 def test_a_config_number_given_as_text_is_read_as_the_number(tmp_path) -> None:

@@ -1,5 +1,5 @@
-"""The build's settings: one frozen dataclass, checked by its pydantic model from flags and
-config files alike, each bad setting one line."""
+"""The build's settings: one frozen pydantic dataclass whose validators check flags, config
+files and direct construction alike, each bad setting one line."""
 
 from __future__ import annotations
 
@@ -8,11 +8,13 @@ import json
 import os
 import re
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any
 
-from pydantic import TypeAdapter, ValidationError
+from pydantic import TypeAdapter, ValidationError, ValidationInfo, field_validator, model_validator
+from pydantic.dataclasses import dataclass
+from pydantic_core import PydanticCustomError
 
 from conedata import augment, export
 from conedata.split import DEFAULT_SALT, SPLITS
@@ -29,6 +31,14 @@ KAGGLE_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*/[a-z0-9][a-z0-9-]{5,49}")
 
 class BuildError(ValueError):
     """A build that cannot start: bad settings or an output folder in the way."""
+
+
+def _bad(message: str) -> PydanticCustomError:
+    """A bad setting, told as `message` alone (no pydantic prefix)."""
+    return PydanticCustomError(_BAD, "{message}", {"message": message})
+
+
+_BAD = "bad_build_setting"
 
 
 @dataclass(frozen=True)
@@ -54,6 +64,132 @@ class BuildConfig:
     title: str = "Cone keypoints (Formula Student)"
     archive: str | None = None
 
+    @field_validator("rotations", "augment_splits", "formats")
+    @classmethod
+    def _once(cls, values: tuple[Any, ...], info: ValidationInfo) -> tuple[Any, ...]:
+        twice = sorted({str(v) for v in values if values.count(v) > 1})
+        if twice:
+            raise _bad(f"--{str(info.field_name).replace('_', '-')} names {', '.join(twice)} "
+                       "more than once: each value may appear once")
+        return values
+
+    @field_validator("rotations")
+    @classmethod
+    def _rotations(cls, v: tuple[int, ...]) -> tuple[int, ...]:
+        if not v or any(r not in augment.ROTATIONS for r in v):
+            raise _bad(f"--rotations takes values from 0,90,180,270, got {v}")
+        return v
+
+    @field_validator("augment_splits")
+    @classmethod
+    def _augment_splits(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        if not set(v) <= set(SPLITS):
+            raise _bad(f"--augment-splits takes train,val,test, got {v}")
+        return v
+
+    @field_validator("formats")
+    @classmethod
+    def _formats(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        if not v or not set(v) <= set(export.FORMATS):
+            raise _bad(f"--formats takes {','.join(export.FORMATS)}, got {v}")
+        return v
+
+    @field_validator("split")
+    @classmethod
+    def _split(cls, v: tuple[int, ...]) -> tuple[int, ...]:
+        if len(v) != 3 or any(p < 0 for p in v) or sum(v) != 100:
+            raise _bad("--split must be three percentages train,val,test summing to 100, "
+                       f"got {','.join(str(p) for p in v)}")
+        return v
+
+    @field_validator("size")
+    @classmethod
+    def _size(cls, v: int) -> int:
+        if not (v == 0 or MIN_SIZE <= v <= 4096):
+            raise _bad(f"--size must be 0 (native) or a side of {MIN_SIZE}-4096 px, got {v}")
+        return v
+
+    @field_validator("keypoints")
+    @classmethod
+    def _keypoints(cls, v: str) -> str:
+        if v not in ("all", "stripe"):
+            raise _bad(f"--keypoints is all or stripe, got {v!r}")
+        return v
+
+    @field_validator("drop")
+    @classmethod
+    def _drop(cls, v: str) -> str:
+        if v not in ("errors", "warnings"):
+            raise _bad(f"--drop is errors or warnings, got {v!r}")
+        return v
+
+    @field_validator("crop_jitter")
+    @classmethod
+    def _crop_jitter(cls, v: float) -> float:
+        if not 0 <= v < 0.5:
+            raise _bad(f"--crop-jitter is a fraction in [0, 0.5), got {v}")
+        return v
+
+    @field_validator("crop_variants")
+    @classmethod
+    def _crop_variants(cls, v: int) -> int:
+        if not 0 <= v <= 20:
+            raise _bad(f"--crop-variants is 0-20, got {v}")
+        return v
+
+    @field_validator("quality")
+    @classmethod
+    def _quality(cls, v: int) -> int:
+        if not 1 <= v <= 100:
+            raise _bad(f"--quality is 1-100, got {v}")
+        return v
+
+    @field_validator("kaggle_id")
+    @classmethod
+    def _kaggle_id(cls, v: str) -> str:
+        if not KAGGLE_ID.fullmatch(v):
+            raise _bad("--kaggle-id must be OWNER/SLUG, the slug 6-50 characters of a-z, 0-9 "
+                       f"and '-' (Kaggle's rule), got {v!r}")
+        return v
+
+    @field_validator("license")
+    @classmethod
+    def _license(cls, v: str) -> str:
+        if v not in KAGGLE_LICENSES:
+            raise _bad(f"--license must be one of {', '.join(KAGGLE_LICENSES)}")
+        return v
+
+    @field_validator("title")
+    @classmethod
+    def _title(cls, v: str) -> str:
+        if not 6 <= len(v) <= 50:
+            raise _bad("the title must be 6-50 characters (Kaggle)")
+        return v
+
+    @field_validator("archive")
+    @classmethod
+    def _archive(cls, v: str | None) -> str | None:
+        if v not in (None, "zip"):
+            raise _bad(f"--archive is zip, got {v!r}")
+        return v
+
+    @model_validator(mode="after")
+    def _together(self) -> BuildConfig:
+        """The settings that are each good alone but not with one another."""
+        if "npz" in self.formats and not self.size:
+            raise _bad("npz needs one image size: give --size, or drop npz from --formats")
+        if self.keypoints == "stripe" and "legacy" in self.formats:
+            raise _bad("legacy needs --keypoints all: the authors' loader expects six points")
+        if self.include_returned and self.reviewed_only:
+            raise _bad("--reviewed-only releases accepted labels only: it cannot also "
+                       "--include-returned")
+        if self.crop_variants and not self.crop_jitter:
+            raise _bad("--crop-variants needs a --crop-jitter above 0")
+        if self.archive and self.kaggle_id == PLACEHOLDER_KAGGLE_ID:
+            raise _bad("--archive packs the release for Kaggle: give --kaggle-id OWNER/SLUG "
+                       "(the default is a placeholder that cannot upload)")
+        return self
+
     @classmethod
     def load(cls, path: str | os.PathLike[str] | None, **overrides: Any) -> BuildConfig:
         """Defaults, then a JSON or TOML file, then the non-None overrides (CLI flags), each
@@ -71,64 +207,9 @@ class BuildConfig:
     def _with(self, values: dict[str, Any]) -> BuildConfig:
         merged = asdict(self) | {k: _LISTS.get(k, _same)(v) for k, v in values.items()}
         try:
-            cfg = _settings().validate_python(merged)
+            return _settings().validate_python(merged)
         except ValidationError as e:
             raise BuildError(_one_line(e)) from None
-        cfg.check()
-        return cfg
-
-    def check(self) -> None:
-        """Raise BuildError naming the first bad setting."""
-        for name in ("rotations", "augment_splits", "formats"):
-            values = getattr(self, name)
-            twice = sorted({str(v) for v in values if values.count(v) > 1})
-            if twice:
-                raise BuildError(f"--{name.replace('_', '-')} names {', '.join(twice)} more than "
-                                 "once: each value may appear once")
-        bad = [r for r in self.rotations if r not in augment.ROTATIONS]
-        if bad or not self.rotations:
-            raise BuildError(f"--rotations takes values from 0,90,180,270, got {self.rotations}")
-        if not set(self.augment_splits) <= set(SPLITS):
-            raise BuildError(f"--augment-splits takes train,val,test, got {self.augment_splits}")
-        if not self.formats or not set(self.formats) <= set(export.FORMATS):
-            raise BuildError(f"--formats takes {','.join(export.FORMATS)}, got {self.formats}")
-        if len(self.split) != 3 or any(p < 0 for p in self.split) or sum(self.split) != 100:
-            raise BuildError("--split must be three percentages train,val,test summing to 100, "
-                             f"got {','.join(str(p) for p in self.split)}")
-        if not (self.size == 0 or MIN_SIZE <= self.size <= 4096):
-            raise BuildError(f"--size must be 0 (native) or a side of {MIN_SIZE}-4096 px, got "
-                             f"{self.size}")
-        if "npz" in self.formats and not self.size:
-            raise BuildError("npz needs one image size: give --size, or drop npz from --formats")
-        if self.keypoints not in ("all", "stripe"):
-            raise BuildError(f"--keypoints is all or stripe, got {self.keypoints!r}")
-        if self.keypoints == "stripe" and "legacy" in self.formats:
-            raise BuildError("legacy needs --keypoints all: the authors' loader expects six points")
-        if self.drop not in ("errors", "warnings"):
-            raise BuildError(f"--drop is errors or warnings, got {self.drop!r}")
-        if self.include_returned and self.reviewed_only:
-            raise BuildError("--reviewed-only releases accepted labels only: it cannot also "
-                             "--include-returned")
-        if not 0 <= self.crop_jitter < 0.5:
-            raise BuildError(f"--crop-jitter is a fraction in [0, 0.5), got {self.crop_jitter}")
-        if not 0 <= self.crop_variants <= 20:
-            raise BuildError(f"--crop-variants is 0-20, got {self.crop_variants}")
-        if self.crop_variants and not self.crop_jitter:
-            raise BuildError("--crop-variants needs a --crop-jitter above 0")
-        if not 1 <= self.quality <= 100:
-            raise BuildError(f"--quality is 1-100, got {self.quality}")
-        if not KAGGLE_ID.fullmatch(self.kaggle_id):
-            raise BuildError("--kaggle-id must be OWNER/SLUG, the slug 6-50 characters of "
-                             f"a-z, 0-9 and '-' (Kaggle's rule), got {self.kaggle_id!r}")
-        if self.license not in KAGGLE_LICENSES:
-            raise BuildError(f"--license must be one of {', '.join(KAGGLE_LICENSES)}")
-        if not 6 <= len(self.title) <= 50:
-            raise BuildError("the title must be 6-50 characters (Kaggle)")
-        if self.archive not in (None, "zip"):
-            raise BuildError(f"--archive is zip, got {self.archive!r}")
-        if self.archive and self.kaggle_id == PLACEHOLDER_KAGGLE_ID:
-            raise BuildError("--archive packs the release for Kaggle: give --kaggle-id "
-                             "OWNER/SLUG (the default is a placeholder that cannot upload)")
 
     @property
     def placeholder_id(self) -> bool:
@@ -203,6 +284,8 @@ def _settings() -> TypeAdapter[BuildConfig]:
 
 def _one_line(e: ValidationError) -> str:
     err = e.errors()[0]
+    if err["type"] == _BAD:  # the validators' own words name the flag
+        return err["msg"]
     name, *rest = err["loc"] or ("settings",)
     where = f"--{str(name).replace('_', '-')}" + "".join(f"[{p}]" for p in rest)
     more = f" (and {e.error_count() - 1} more)" if e.error_count() > 1 else ""

@@ -47,7 +47,6 @@ def build(store: Store, out: str | os.PathLike[str], cfg: BuildConfig, *, worker
     the way leaves a journal of the swap, which the next build of `out` finishes."""
     from tqdm import tqdm
 
-    cfg.check()
     workers = workers or os.cpu_count() or 1
     out = Path(out).resolve()
     with staging.only_build_of(out):
