@@ -45,8 +45,9 @@ def evaluate_release(release: str | Path, model_dir: str | Path, split: str = "t
         raise predict.ModelError(f"model {model.model_id} takes {model.size} px crops, the "
                                  f"release's are {data.size} px")
     size = (data.size, data.size)
-    found, _ = predict.run_batched(model, data.images, batch)
-    result = metrics.compare(found, data.keypoints, data.visibility, size, names=data.names)
+    found, conf = predict.run_batched(model, data.images, batch)
+    result = metrics.compare(found, data.keypoints, data.visibility, size, names=data.names,
+                             confidence=conf if model.has_confidence else None)
     out = result.as_json()
     out["size"] = data.size  # the px the figures are in (evaluate --calib scales them)
     texts = [f"{split} split, {len(data)} crops, model {model.model_id}, px at "
@@ -54,12 +55,14 @@ def evaluate_release(release: str | Path, model_dir: str | Path, split: str = "t
     out["rotated"] = {}
     for angle in ROTATED:
         images, truth = _rotated(data, angle)
-        found, _ = predict.run_batched(model, images, batch)
-        rot = metrics.compare(found, truth, data.visibility, size, names=data.names)
+        found, conf = predict.run_batched(model, images, batch)
+        rot = metrics.compare(found, truth, data.visibility, size, names=data.names,
+                              confidence=conf if model.has_confidence else None)
         out["rotated"][str(angle)] = rot.as_json()
         o = rot.overall
         texts.append(f"rotated {angle:>3}: mean {o.mean:.3f} px, RMSE {o.rmse:.3f}, within 3 px "
-                     f"{o.within_3px:.3f}, OKS AP {o.oks_ap:.3f}")
+                     f"{o.within_3px:.3f}, OKS AP {metrics.cell(o.oks_ap, 3)}, OKS AR "
+                     f"{o.oks_ar:.3f}")
     return out, "\n".join(texts)
 
 
@@ -69,7 +72,8 @@ def evaluate_store(store: Store, seen: TrainedOn | None = None) -> tuple[dict[st
     With `seen` (the train split of the model's release, `trained_on`), the crops the model was
     trained on, and the other crops of their frames, are left out of the figures and scored
     apart; without it the output says that they may be in."""
-    pairs: dict[str, list[Any]] = {"unseen": [], "train": []}  # (found, truth, vis, size)
+    # (found, truth, vis, size, confidence): scored by metrics.compare
+    pairs: dict[str, list[Any]] = {"unseen": [], "train": []}
     models: set[str] = set()
     frames = other_models = 0
     keys = list(store.list(predict.PREDICTIONS))
@@ -98,7 +102,7 @@ def evaluate_store(store: Store, seen: TrainedOn | None = None) -> tuple[dict[st
             frames += how == "frame"
             where = "train" if how else "unseen"
         pairs[where].append((pred.keypoints, ann.keypoints, ann.visibility,
-                             (pred.width, pred.height)))
+                             (pred.width, pred.height), pred.confidence))
         models.add(pred.model)
     unseen, train = pairs["unseen"], pairs["train"]
     if seen is not None and not unseen:
@@ -108,7 +112,7 @@ def evaluate_store(store: Store, seen: TrainedOn | None = None) -> tuple[dict[st
             "frames): nothing unseen to score")
     if not unseen:
         raise predict.ModelError(f"none of the {len(keys)} predictions has a labelled annotation")
-    result = metrics.compare(*(list(col) for col in zip(*unseen, strict=True)))
+    result = _compare(unseen)
     out: dict[str, Any] = result.as_json()
     head = (f"{len(unseen)} predicted crops with labels ({len(keys)} predictions), model "
             f"{', '.join(sorted(models))}, px of each crop:")
@@ -127,12 +131,20 @@ def evaluate_store(store: Store, seen: TrainedOn | None = None) -> tuple[dict[st
                                              if frames else "") + ")"
                      + (f"; {other_models} predictions of other models" if other_models else ""))
         if train:
-            apart = metrics.compare(*(list(col) for col in zip(*train, strict=True)))
+            apart = _compare(train)
             out["trained_on"]["figures"] = apart.as_json()
             o = apart.overall
             lines.append(f"on those seen crops, apart (not a measure of the model): mean "
                          f"{o.mean:.3f} px, RMSE {o.rmse:.3f}, within 3 px {o.within_3px:.3f}")
     return out, "\n".join(lines)
+
+
+def _compare(pairs: list[Any]) -> metrics.Comparison:
+    """metrics.compare of (found, truth, vis, size, confidence) rows; oks_ap only when every
+    prediction has its confidences."""
+    found, truth, vis, size, conf = (list(col) for col in zip(*pairs, strict=True))
+    known = all(c is not None for row in conf for c in row)
+    return metrics.compare(found, truth, vis, size, confidence=conf if known else None)
 
 
 # ---- what a pixel costs in metres (`evaluate --calib`) ----------------------------------------

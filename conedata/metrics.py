@@ -6,25 +6,38 @@ release's size; a store's annotations: the crop's own pixels). Only the points w
 d_ik = || found_ik - truth_ik ||_2 (Euclidean, in pixels) and s_i = sqrt(W_i * H_i) the size of
 cone i's crop:
 
-    mse        = mean over S of d_ik^2                       (px^2: squared distance, not per axis)
-    rmse       = sqrt(mse)                                    (px)
-    norm_me    = mean over S of d_ik / s_i                    (unitless; at 80x80, mean px / 80)
-    std        = population standard deviation of d_ik over S (px, ddof = 0)
-    within_3px = |{d_ik <= 3}| / |S|                          (the paper's "mAP")
-    pck[r]     = |{d_ik <= r}| / |S|  for r in 1, 2, 3, 5 px
-    oks_ap     = mean over t in {0.50, 0.55, ..., 0.95} of |{OKS >= t}| / |cones|
-    points     = |S|
+    mse          = mean over S of d_ik^2       (px^2: the squared Euclidean distance, not per axis)
+    mse_per_axis = mse / 2                     (px^2: the mean over S and both coordinates of the
+                                                squared coordinate error, what torch's nn.MSELoss
+                                                gives on (x, y) pairs, the paper's code's figure)
+    rmse         = sqrt(mse)                                    (px)
+    norm_me      = mean over S of d_ik / s_i                    (unitless; at 80x80, mean px / 80)
+    std          = population standard deviation of d_ik over S (px, ddof = 0)
+    mean         = mean over S of d_ik                          (px)
+    within_3px   = |{d_ik <= 3}| / |S|                          (the paper's "mAP")
+    pck[r]       = |{d_ik <= r}| / |S|  for r in 1, 2, 3, 5 px
+    oks_ar       = mean over t in T of |{OKS_i >= t}| / |cones|          (COCO's average recall)
+    oks_ap       = COCO's average precision over T, the cones ranked by the model's score
+    points       = |S|
 
-COCO's object keypoint similarity with the whole crop as the box (area s_i^2, as the COCO export
-writes it) and kappa_k = 2 * sigma_k:
+T = {0.50, 0.55, ..., 0.95}. COCO's object keypoint similarity with the whole crop as the box
+(area s_i^2, as the COCO export writes it) and kappa_k = 2 * sigma_k:
 
     OKS_i = mean over k with (i, k) in S of exp(-d_ik^2 / (2 * s_i^2 * kappa_k^2))
 
-Each crop holds one cone and one prediction, so nothing is ranked: at a threshold t the precision
-equals the recall, the share of cones whose OKS reaches t, and oks_ap is that share averaged over
-COCO's ten thresholds. Per keypoint, OKS_i is the similarity of that one point. sigma defaults to
-0.025 for every point (COCO's sigma for an eye; no redundant labelings of cones exist yet to
-measure it): on an 80 px crop a 4 px error then scores exp(-1/2) = 0.61.
+Each crop holds one cone and one prediction. oks_ar is the share of cones whose OKS reaches t,
+averaged over T: it ignores the model's scores and is an upper bound of oks_ap, reached only when
+every cone the model scores higher has the higher OKS. oks_ap is pycocotools' COCOeval on these
+crops (one image, one ground truth and one detection per crop, maxDets 20, area "all"): at each
+t the cones are sorted by score, high first (a stable sort: ties keep the cones' order), precision
+is made monotone and read at the 101 recall levels 0, 0.01, ..., 1 (0 beyond the last reached);
+oks_ap is the mean over those levels and T. A cone's score is the mean of its points'
+confidences (a keypoint's own figures: that point's); without confidences (a second labeling, a
+model that gives none) oks_ap is None. Cones with no counted point are left out of both (COCO
+ignores a ground truth with no labelled keypoint). Per keypoint, OKS_i is the similarity of that
+one point. sigma defaults to 0.025 for every point (COCO's sigma for an eye; no redundant
+labelings of cones exist yet to measure it): on an 80 px crop a 4 px error then scores
+exp(-1/2) = 0.61.
 """
 
 from __future__ import annotations
@@ -39,11 +52,14 @@ import numpy as np
 from conedata.schema import KEYPOINT_NAMES
 
 PCK_RADII: tuple[int, ...] = (1, 2, 3, 5)
-OKS_THRESHOLDS: tuple[float, ...] = tuple(round(0.5 + 0.05 * i, 2) for i in range(10))
+# COCOeval's own thresholds (np.linspace: 0.9 is 0.8999999999999999 there too) and recall levels.
+OKS_THRESHOLDS: tuple[float, ...] = tuple(float(t) for t in np.linspace(0.5, 0.95, 10))
+RECALL_LEVELS = np.linspace(0.0, 1.0, 101)
 DEFAULT_SIGMA = 0.025
 # The figures' names as scripts read them in `--json` output; each formula is in the docstring.
 FIGURE_KEYS: tuple[str, ...] = (
-    "mse", "rmse", "norm_me", "std", "within_3px", "pck", "oks_ap", "points",
+    "mse", "mse_per_axis", "rmse", "norm_me", "std", "mean", "within_3px", "pck", "oks_ap",
+    "oks_ar", "points",
 )
 
 
@@ -53,6 +69,7 @@ class Figures:
 
     points: int
     mse: float | None = None
+    mse_per_axis: float | None = None
     rmse: float | None = None
     norm_me: float | None = None
     std: float | None = None
@@ -61,7 +78,7 @@ class Figures:
         default_factory=lambda: {str(r): None for r in PCK_RADII}
     )
     oks_ap: float | None = None
-    # The mean distance in px: printed beside the table, not one of the paper's figures.
+    oks_ar: float | None = None
     mean: float | None = None
 
     def as_json(self) -> dict[str, Any]:
@@ -94,8 +111,28 @@ def _as_array(name: str, value: Any, shape_tail: tuple[int, ...]) -> np.ndarray:
     return arr
 
 
-def _figures(d: np.ndarray, scale: np.ndarray, similarity: np.ndarray, cones: int) -> Figures:
-    """Figures of counted distances `d` (px) with their crop sizes and similarities."""
+def average_precision(similarity: np.ndarray, scores: np.ndarray) -> float:
+    """COCOeval's AP of one detection per ground truth: `similarity` (M,) OKS, `scores` (M,)."""
+    m = len(similarity)
+    order = np.argsort(-scores, kind="mergesort")  # COCOeval's sort: ties keep their order
+    ranked = similarity[order]
+    per_threshold = []
+    for t in OKS_THRESHOLDS:
+        tp = np.cumsum(ranked >= t, dtype=np.float64)
+        fp = np.arange(1, m + 1) - tp
+        recall = tp / m
+        precision = tp / (tp + fp + np.spacing(1))
+        precision = np.maximum.accumulate(precision[::-1])[::-1]  # monotone, as COCOeval
+        at = np.searchsorted(recall, RECALL_LEVELS, side="left")
+        reached = at < m
+        per_threshold.append(np.where(reached, precision[np.minimum(at, m - 1)], 0.0).mean())
+    return float(np.mean(per_threshold))
+
+
+def _figures(d: np.ndarray, scale: np.ndarray, similarity: np.ndarray,
+             scores: np.ndarray | None) -> Figures:
+    """Figures of counted distances `d` (px) with their crop sizes, and the cones' similarities
+    with their scores (None: no AP)."""
     if d.size == 0:
         return Figures(points=0)
     sq = d * d
@@ -103,12 +140,14 @@ def _figures(d: np.ndarray, scale: np.ndarray, similarity: np.ndarray, cones: in
     return Figures(
         points=int(d.size),
         mse=mse,
+        mse_per_axis=mse / 2,
         rmse=math.sqrt(mse),
         norm_me=float((d / scale).mean()),
         std=float(d.std()),
         within_3px=float((d <= 3).mean()),
         pck={str(r): float((d <= r).mean()) for r in PCK_RADII},
-        oks_ap=float(np.mean([(similarity >= t).sum() / cones for t in OKS_THRESHOLDS])),
+        oks_ap=None if scores is None else average_precision(similarity, scores),
+        oks_ar=float(np.mean([(similarity >= t).mean() for t in OKS_THRESHOLDS])),
         mean=float(d.mean()),
     )
 
@@ -122,12 +161,14 @@ def compare(
     names: Sequence[str] | None = None,
     sigmas: Sequence[float] | float = DEFAULT_SIGMA,
     found_visibility: Any = None,
+    confidence: Any = None,
 ) -> Comparison:
     """Compare `found` (N, K, 2) with `truth` (N, K, 2) where `visibility` (N, K) of truth is > 0.
 
     `size` is one (W, H) for every cone or (N, 2), in the points' pixels. `found_visibility`, when
-    `found` is a second labeling, also leaves out the points it did not place (v = 0). `names`
-    defaults to the schema's six keypoints. Raises ValueError when no point counts.
+    `found` is a second labeling, also leaves out the points it did not place (v = 0).
+    `confidence` (N, K), the model's per point, ranks the cones for oks_ap (None: no oks_ap).
+    `names` defaults to the schema's six keypoints. Raises ValueError when no point counts.
     """
     truth_arr = np.asarray(truth, dtype=np.float64)
     if truth_arr.ndim != 3 or truth_arr.shape[2] != 2:
@@ -152,6 +193,9 @@ def compare(
         counted &= _as_array("found_visibility", found_visibility, (k,)) > 0
     if not counted.any():
         raise ValueError("no point with visibility > 0 to compare")
+    conf = None if confidence is None else _as_array("confidence", confidence, (k,))
+    if conf is not None and (conf.shape[0] != n or not np.isfinite(conf).all()):
+        raise ValueError(f"confidence must be finite, one row per cone ({n}), got {conf.shape}")
 
     dist = np.linalg.norm(found_arr - truth_arr, axis=2)
     scale = np.sqrt(sizes[:, 0] * sizes[:, 1])  # (N,)
@@ -162,11 +206,12 @@ def compare(
         oks = np.where(per_cone > 0, (sim * counted).sum(axis=1) / np.maximum(per_cone, 1), np.nan)
     scale_nk = np.broadcast_to(scale[:, None], (n, k))
     has_cone = per_cone > 0
-    overall = _figures(dist[counted], scale_nk[counted], oks[has_cone], int(has_cone.sum()))
+    cone_score = None if conf is None else conf.mean(axis=1)[has_cone]
+    overall = _figures(dist[counted], scale_nk[counted], oks[has_cone], cone_score)
     per_keypoint = {
         name: _figures(
             dist[counted[:, j], j], scale[counted[:, j]], sim[counted[:, j], j],
-            int(counted[:, j].sum()),
+            None if conf is None else conf[counted[:, j], j],
         )
         for j, name in enumerate(names)
     }
@@ -178,28 +223,39 @@ def compare(
     )
 
 
-def _cell(value: float | None, digits: int) -> str:
+def cell(value: float | None, digits: int) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
+
+
+# (header, width, digits, the figure): the printed table; every figure is a key of as_json too.
+COLUMNS: tuple[tuple[str, int, int, str], ...] = (
+    ("MSE", 8, 3, "mse"), ("MSE/axis", 8, 3, "mse_per_axis"), ("RMSE", 7, 3, "rmse"),
+    ("NormME", 7, 4, "norm_me"), ("Std", 7, 3, "std"), ("mean", 7, 3, "mean"),
+    ("<=3px", 6, 3, "within_3px"), ("PCK@1", 6, 3, "pck.1"), ("@2", 6, 3, "pck.2"),
+    ("@5", 6, 3, "pck.5"), ("OKS AP", 6, 3, "oks_ap"), ("OKS AR", 6, 3, "oks_ar"),
+)
+
+
+def figure(f: Figures, key: str) -> float | None:
+    """One figure of `f` by its JSON name; "pck.r" is pck[r]."""
+    if key.startswith("pck."):
+        return f.pck[key[4:]]
+    return getattr(f, key)
 
 
 def table(result: Comparison, unit: str = "px") -> str:
     """The paper's table as text, one row per keypoint and one overall, formulas named below it."""
-    head = (
-        f"{'keypoint':<20} {'points':>6} {'MSE':>8} {'RMSE':>7} {'NormME':>7} {'Std':>7} "
-        f"{'mean':>7} {'<=3px':>6} {'PCK@1':>6} {'@2':>6} {'@5':>6} {'OKS AP':>6}"
-    )
-    rows = [head]
+    rows = [f"{'keypoint':<20} {'points':>6} " + " ".join(f"{h:>{w}}" for h, w, _, _ in COLUMNS)]
     for name, f in [*result.per_keypoint.items(), ("overall", result.overall)]:
-        rows.append(
-            f"{name:<20} {f.points:>6} {_cell(f.mse, 3):>8} {_cell(f.rmse, 3):>7} "
-            f"{_cell(f.norm_me, 4):>7} {_cell(f.std, 3):>7} {_cell(f.mean, 3):>7} "
-            f"{_cell(f.within_3px, 3):>6} {_cell(f.pck['1'], 3):>6} {_cell(f.pck['2'], 3):>6} "
-            f"{_cell(f.pck['5'], 3):>6} {_cell(f.oks_ap, 3):>6}"
-        )
+        rows.append(f"{name:<20} {f.points:>6} " + " ".join(
+            f"{cell(figure(f, key), digits):>{w}}" for _, w, digits, key in COLUMNS))
     rows.append(
-        f"d = Euclidean distance in {unit}, points with v > 0 only; MSE = mean d^2, RMSE = sqrt(MSE), "
+        f"d = Euclidean distance in {unit}, points with v > 0 only; MSE = mean d^2 (the squared "
+        "distance), MSE/axis = MSE / 2 (per coordinate, as torch's nn.MSELoss), RMSE = sqrt(MSE), "
         "NormME = mean d / sqrt(W*H), Std = population std of d, <=3px and PCK@r = share with "
-        "d <= r, OKS AP = mean over t = 0.50:0.05:0.95 of the share of cones with OKS >= t "
-        f"(sigma {DEFAULT_SIGMA}, box = whole crop)"
+        "d <= r; OKS with sigma "
+        f"{DEFAULT_SIGMA} for every point, box = whole crop, t = 0.50:0.05:0.95: OKS AR = mean "
+        "over t of the share of cones with OKS >= t, OKS AP = COCOeval's average precision with "
+        "the cones ranked by mean point confidence (- without confidences)"
     )
     return "\n".join(rows)

@@ -31,6 +31,11 @@ def test_two_cones_each_figure_by_hand():
     o = r.overall
     assert o.points == 12
     assert o.mse == pytest.approx((25 + 1 + 4 + 1 + 36) / 12)  # 67 / 12
+    # Per coordinate (torch's nn.MSELoss on the (x, y) pairs): half the squared distance.
+    import torch
+
+    per_axis = float(torch.nn.MSELoss()(torch.tensor(found), torch.tensor(truth)))
+    assert o.mse_per_axis == pytest.approx(per_axis) == pytest.approx(67 / 24)
     assert o.rmse == pytest.approx(math.sqrt(67 / 12))
     assert o.mean == pytest.approx(15 / 12)
     assert o.norm_me == pytest.approx(15 / 12 / 80)
@@ -55,11 +60,23 @@ def test_oks_and_its_ap_by_hand():
     oks0 = (math.exp(-0.5) + 5) / 6  # 0.934
     oks1 = math.exp(-2)  # 0.135
     np.testing.assert_allclose(r.oks, [oks0, oks1])
-    # Cone 0 reaches every threshold up to 0.90 (9 of 10), cone 1 none: AP = (9 / 10) / 2.
-    assert r.overall.oks_ap == pytest.approx(0.45)
+    # Cone 0 reaches every threshold up to 0.90 (9 of 10), cone 1 none: AR = (9 / 10) / 2.
+    assert r.overall.oks_ar == pytest.approx(0.45)
     # base_left alone: cone 0 scores 0.607 (thresholds 0.50..0.60: 3 of 10), cone 1 0.135.
-    assert r.per_keypoint["base_left"].oks_ap == pytest.approx(0.3 / 2)
-    assert r.per_keypoint["stripe_top_left"].oks_ap == pytest.approx(0.5)
+    assert r.per_keypoint["base_left"].oks_ar == pytest.approx(0.3 / 2)
+    assert r.per_keypoint["stripe_top_left"].oks_ar == pytest.approx(0.5)
+    assert r.overall.oks_ap is None  # no confidences, nothing to rank by
+    # Ranked with the good cone first, precision is 1 up to recall 0.5 at the 9 thresholds it
+    # reaches (51 of 101 recall levels), then 1/2 at most: AP = 0.9 * 51 / 101.
+    good_first = metrics.compare(found, truth, np.full((2, 6), 2), (40, 40),
+                                 confidence=[[0.9] * 6, [0.1] * 6])
+    assert good_first.overall.oks_ap == pytest.approx(0.9 * 51 / 101)
+    # The bad cone ranked first: precision 1/2 at recall 1/2 and nothing beyond: AP = AR's
+    # upper bound is missed, 0.9 * 0.5 * 51 / 101.
+    bad_first = metrics.compare(found, truth, np.full((2, 6), 2), (40, 40),
+                                confidence=[[0.1] * 6, [0.9] * 6])
+    assert bad_first.overall.oks_ap == pytest.approx(0.9 * 0.5 * 51 / 101)
+    assert bad_first.overall.oks_ar == good_first.overall.oks_ar == pytest.approx(0.45)
 
 
 def test_only_visible_points_count_and_empty_keypoints_are_null():
@@ -95,7 +112,8 @@ def test_json_has_exactly_the_issue_keys():
     out = metrics.compare(found, truth, np.full((1, 6), 2), (80, 80)).as_json()
     assert set(out) == {"overall", "per_keypoint"}
     assert list(out["per_keypoint"]) == list(KEYPOINT_NAMES)
-    keys = {"mse", "rmse", "norm_me", "std", "within_3px", "pck", "oks_ap", "points"}
+    keys = {"mse", "mse_per_axis", "rmse", "norm_me", "std", "mean", "within_3px", "pck",
+            "oks_ap", "oks_ar", "points"}
     assert set(out["overall"]) == keys
     assert all(set(f) == keys for f in out["per_keypoint"].values())
     assert out["overall"]["pck"] == {"1": 1.0, "2": 1.0, "3": 1.0, "5": 1.0}
@@ -128,3 +146,65 @@ def test_table_names_the_formulas():
     text = metrics.table(metrics.compare(found, truth, np.full((1, 6), 2), (80, 80)))
     assert "base_left" in text and "overall" in text
     assert "MSE = mean d^2" in text and "NormME = mean d / sqrt(W*H)" in text
+
+
+def test_the_table_and_the_json_hold_the_same_figures():
+    found, truth = _cones([[(1, 0), (0, 2), (3, 4), (0, 0), (1, 1), (2, 0)]])
+    r = metrics.compare(found, truth, np.full((1, 6), 2), (80, 80), confidence=np.full((1, 6), .5))
+    out = r.as_json()["overall"]
+    last = metrics.table(r).splitlines()[-2].split()  # the overall row
+    assert last[0] == "overall" and int(last[1]) == out["points"]
+    for (_, _, digits, key), printed in zip(metrics.COLUMNS, last[2:], strict=True):
+        value = out["pck"][key[4:]] if key.startswith("pck.") else out[key]
+        assert printed == f"{value:.{digits}f}", key
+    assert "mean" in out and out["mean"] == pytest.approx(np.mean([1, 2, 5, 0, 2 ** 0.5, 2]))
+
+
+def _coco_eval(found, truth, vis, size, conf, sigmas):  # noqa: ANN001, ANN202
+    """pycocotools' COCOeval keypoint AP and AR on one cone (image) per crop."""
+    import contextlib
+    import io
+
+    from pycocotools.coco import COCO
+    from pycocotools.cocoeval import COCOeval
+
+    n, k = vis.shape
+    gt = COCO()
+    images, anns, dts = [], [], []
+    for i in range(n):
+        w, h = size[i]
+        images.append({"id": i + 1, "width": w, "height": h})
+        kp = np.column_stack([truth[i], vis[i]]).ravel().tolist()
+        anns.append({"id": i + 1, "image_id": i + 1, "category_id": 1, "iscrowd": 0,
+                     "bbox": [0, 0, w, h], "area": float(w * h), "keypoints": kp,
+                     "num_keypoints": int((vis[i] > 0).sum())})
+        dts.append({"image_id": i + 1, "category_id": 1, "score": float(conf[i].mean()),
+                    "keypoints": np.column_stack([found[i], np.ones(k)]).ravel().tolist()})
+    gt.dataset = {"images": images, "annotations": anns,
+                  "categories": [{"id": 1, "name": "cone", "keypoints": [str(j) for j in range(k)]}]}
+    with contextlib.redirect_stdout(io.StringIO()):
+        gt.createIndex()
+        ev = COCOeval(gt, gt.loadRes(dts), "keypoints")
+        ev.params.kpt_oks_sigmas = np.asarray(sigmas, dtype=np.float64)
+        ev.evaluate()
+        ev.accumulate()
+        ev.summarize()
+    return ev.stats[0], ev.stats[5]
+
+
+@pytest.mark.parametrize("sigmas", [[0.025] * 6, [0.02, 0.03, 0.025, 0.025, 0.03, 0.02]])
+def test_oks_ap_and_ar_match_pycocotools_cocoeval(sigmas):
+    rng = np.random.default_rng(7)
+    n = 120
+    truth = rng.uniform(5, 75, (n, 6, 2))
+    # Errors from sharp to lost; the confidence follows the error only loosely, with ties.
+    scale = rng.choice([0.3, 1, 2, 4, 8], n)[:, None, None]
+    found = truth + rng.normal(0, 1, (n, 6, 2)) * scale
+    conf = np.clip(1 / scale[:, :, 0] + rng.normal(0, 0.3, (n, 6)), 0, 1).round(1)
+    vis = np.where(rng.random((n, 6)) < 0.1, 0, 2)
+    size = rng.choice([40, 80, 120], (n, 2))
+    r = metrics.compare(found, truth, vis, size, sigmas=sigmas, confidence=conf)
+    ap, ar = _coco_eval(found, truth, vis, size, conf, sigmas)
+    assert r.overall.oks_ap == pytest.approx(ap, abs=1e-3)
+    assert r.overall.oks_ar == pytest.approx(ar, abs=1e-3)
+    assert r.overall.oks_ap < r.overall.oks_ar  # an imperfect ranking costs precision

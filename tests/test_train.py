@@ -22,7 +22,8 @@ from conedata.train_data import ReleaseDataset
 
 SIZE = 32
 TINY = train.TrainConfig(width=4, epochs=2, batch=16, seed=3)
-FIGURE_KEYS = {"mse", "rmse", "norm_me", "std", "within_3px", "pck", "oks_ap", "points"}
+FIGURE_KEYS = {"mse", "mse_per_axis", "rmse", "norm_me", "std", "mean", "within_3px", "pck",
+               "oks_ap", "oks_ar", "points"}
 
 
 @pytest.fixture(scope="module")
