@@ -21,6 +21,8 @@ from typing import Any
 from conedata.layout import STATS as PREFIX
 from conedata.storage import NotFound, Store, StoreError
 
+from .refreshed import Refreshed
+
 FLUSH_SECONDS = 3.0
 log = logging.getLogger("conedata.app")
 
@@ -89,35 +91,24 @@ def read_batch(store: Store, key: str) -> Iterator[tuple[str, str, float]]:
 
 
 class AgreementCache:
-    """`conedata.agreement.report` of the store, worked out at most every AGREEMENT_SECONDS."""
+    """`conedata.agreement`'s report and per-crop disagreements of the store, each recomputed
+    every AGREEMENT_SECONDS in the background (app.refreshed) while requests get the last one."""
 
     def __init__(self, store: Store) -> None:
-        self.store = store
-        self._lock = threading.Lock()
-        self._at = -AGREEMENT_SECONDS
-        self._data: dict[str, Any] = {}
-        self._crops_at = -AGREEMENT_SECONDS
-        self._crops: dict[str, dict[str, float]] = {}
+        from conedata import agreement  # numpy and the metrics, only once a page asks
+
+        self._report = Refreshed(lambda: agreement.report(store), AGREEMENT_SECONDS,
+                                 "agreement report")
+        self._apart = Refreshed(lambda: agreement.disagreements(store), AGREEMENT_SECONDS,
+                                "disagreements")
 
     def get(self) -> dict[str, Any]:
-        from conedata.agreement import report
-
-        with self._lock:  # one computation at a time; the others wait for its answer
-            if time.monotonic() - self._at >= AGREEMENT_SECONDS:
-                self._data = report(self.store)
-                self._at = time.monotonic()
-            return self._data
-
+        return self._report.get()
 
     def disagreements(self) -> dict[str, dict[str, float]]:
-        """`conedata.agreement.disagreements`, as fresh as `get`."""
-        from conedata.agreement import disagreements
-
-        with self._lock:
-            if time.monotonic() - self._crops_at >= AGREEMENT_SECONDS:
-                self._crops = disagreements(self.store)
-                self._crops_at = time.monotonic()
-            return self._crops
+        """Per crop, how far apart its two labelings (`overlap`) or label and prediction
+        (`model`) are, as fresh as `get`."""
+        return self._apart.get()
 
 
 # It reads every gold and twice-labelled crop: fresh enough for a page that refreshes itself.

@@ -244,3 +244,37 @@ def test_old_files_load_and_keep_their_bytes(local_store: LocalStore) -> None:
     assert ann.to_json() == data and b"review" not in data
     legacy = parse_annotation({"keypoints": annotation(crop)["keypoints"]})
     assert legacy.review is None and b"review" not in legacy.to_json()
+
+
+def test_the_agreement_figures_never_keep_a_request_waiting_once_known(monkeypatch) -> None:
+    """AgreementCache is two Refreshed values: stale figures are answered at once while one
+    background thread works out the new ones (it used to compute them under a lock, in the
+    request, with every other request waiting)."""
+    from app import stats
+    from conedata import agreement
+
+    gate, calls = threading.Event(), []
+
+    def slow(kind: str) -> Any:
+        def compute(store: Any) -> dict[str, Any]:
+            calls.append(kind)
+            if len(calls) > 2:
+                assert gate.wait(10)
+            return {"n": len(calls)}
+        return compute
+
+    monkeypatch.setattr(agreement, "report", slow("report"))
+    monkeypatch.setattr(agreement, "disagreements", slow("apart"))
+    monkeypatch.setattr(stats, "AGREEMENT_SECONDS", 0.0)
+    cache = stats.AgreementCache(LocalStore(Path("/nonexistent")))
+    first = cache.get(), cache.disagreements()
+    assert first == ({"n": 1}, {"n": 2})
+    started = time.monotonic()
+    for _ in range(5):  # stale at once: each is answered from the last value
+        assert (cache.get(), cache.disagreements()) == first
+    assert time.monotonic() - started < 1.0
+    gate.set()
+    deadline = time.monotonic() + 10
+    while cache.get() == first[0] or cache.disagreements() == first[1]:
+        assert time.monotonic() < deadline, "the figures were never refreshed"
+        time.sleep(0.01)
