@@ -16,7 +16,6 @@ from collections import deque
 from collections.abc import Iterable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
-from typing import Any
 
 import cv2
 import numpy as np
@@ -30,23 +29,17 @@ from conedata.ledger import Annotated
 from conedata.ledger import stem as name_stem
 from conedata.schema import CropInfo, parse_crop_info
 from conedata.split import SPLITS, bucket, group_of, split_of_bucket
-from conedata.storage import LocalStore, S3Store, Store, TooLarge, s3_client, write_all
+from conedata.storage import LocalStore, S3Store, Store, TooLarge, open_store, write_all
 from conedata.validate import Crop, Problem
 
 
-def store_spec(store: Store) -> tuple[Any, ...]:
-    """What a worker process needs to open the same store itself."""
-    if isinstance(store, LocalStore):
-        return ("local", str(store.root))
+def _reopened(store: Store) -> tuple[str, str | None]:
+    """The URL and endpoint from which a worker process opens the same store (open_store)."""
     if isinstance(store, S3Store):
-        return ("s3", store.bucket, store.prefix, store.endpoint)
+        return store.url, store.endpoint
+    if isinstance(store, LocalStore):
+        return store.url, None
     raise TypeError(f"cannot hand {store!r} to a worker process")
-
-
-def _open_spec(spec: tuple[Any, ...]) -> Store:
-    if spec[0] == "local":
-        return LocalStore(spec[1])
-    return S3Store(s3_client(spec[3]), spec[1], spec[2])
 
 
 @dataclass
@@ -98,10 +91,10 @@ def _die_with(parent: int) -> None:
         os._exit(1)
 
 
-def _init_worker(spec: tuple[Any, ...], parent: int) -> None:
+def _init_worker(url: str, endpoint: str | None, parent: int) -> None:
     global _STORE
     _die_with(parent)
-    _STORE = _open_spec(spec)
+    _STORE = open_store(url, endpoint)
     gc.set_threshold(*GC_THRESHOLD)
 
 
@@ -309,7 +302,7 @@ def pool_of(store: Store, workers: int) -> ProcessPoolExecutor | None:
     cv2.setNumThreads(1)
     try:
         pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                                   initargs=(store_spec(store), os.getpid()))
+                                   initargs=(*_reopened(store), os.getpid()))
         pool.submit(int).result()  # fork start method: every worker is started on the first task
     finally:
         cv2.setNumThreads(threads)
