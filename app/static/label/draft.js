@@ -1,8 +1,8 @@
 // Pre-labels: a model's prediction for the crop on screen, shown as a draft the labeler accepts
 // with Enter, corrects by dragging a point or pressing its number and clicking, or clears with
-// Backspace. Hooked into the label page through its `labeler` interface (label.js).
-import { labeler } from "./label.js";
-import { api, svgEl } from "./common.js";
+// Backspace. Hooked into the label page through its `labeler` interface (api.js).
+import { labeler } from "./api.js";
+import { api, svgEl } from "../common.js";
 
 const $ = (id) => document.getElementById(id);
 const SAME_PX = 0.01;  // a saved point this close to the predicted one was accepted as it was
@@ -72,7 +72,7 @@ function points() {
   return D.prediction.keypoints.map(([x, y]) => ({ x, y, v: 2 }));
 }
 
-// The labeler starts correcting: the draft becomes the page's own points, then label.js goes on.
+// The labeler starts correcting: the draft becomes the page's own points, then the page goes on.
 function adopt() {
   if (!active()) return;
   D.adopted = true;
@@ -130,7 +130,7 @@ function onKey(e) {
     e.stopImmediatePropagation();
     clear();
   } else if (/^[1-6]$/.test(e.key)) {
-    adopt();  // then label.js selects the point; the next click re-places it
+    adopt();  // then keys.js selects the point; the next click re-places it
   }
 }
 
@@ -152,13 +152,14 @@ function beforeSave(body, crop) {
   };
 }
 
-function start() {
+/** Hook the draft into the label page. */
+export function startDraft() {
   labeler.onCropShown(load);
   labeler.onBeforeSave(beforeSave);
-  window.addEventListener("keydown", onKey, true);  // before label.js's own keys
+  window.addEventListener("keydown", onKey, true);  // before keys.js's own keys
   // A press on the crop starts a correction: the draft's points are there to be dragged.
   $("stage").addEventListener("pointerdown", (e) => { if (e.button === 0) adopt(); }, true);
-  // The toolbar's Save is the touch screen's Enter: on a draft it accepts it (before label.js).
+  // The toolbar's Save is the touch screen's Enter: on a draft it accepts it (before keys.js).
   $("toolbar").addEventListener("click", (e) => {
     if (!active() || !e.target.closest("#tb-save")) return;
     e.stopPropagation();
@@ -169,4 +170,3 @@ function start() {
   new ResizeObserver(() => draw()).observe($("crop"));
 }
 
-start();
