@@ -19,6 +19,8 @@ from flask import (
     url_for,
 )
 
+from conedata.roles import REVIEWER_ROLES
+
 from . import auth
 from .throttle import Throttled
 
@@ -37,9 +39,21 @@ def page_login_required(fn: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
+def home(role: str | None) -> str:
+    """Where a person lands: a reviewer or an admin on the review page, a labeler (and the
+    no-auth name, which the label page asks for) on the label page. Neither claims a crop by
+    being opened from here: the review page claims none, the label page is the ask."""
+    if role in REVIEWER_ROLES and not current_app.config["NO_AUTH"]:
+        return url_for("pages.review")
+    return url_for("pages.label")
+
+
 @bp.get("/")
 def index() -> Any:
-    return redirect(url_for("pages.label"))
+    name, role = auth.current_user()
+    if name is None and not current_app.config["NO_AUTH"]:
+        return redirect(url_for("pages.login"))  # no `next`: the login lands by role
+    return redirect(home(role))
 
 
 @bp.get("/label")
@@ -65,11 +79,12 @@ def progress() -> Any:
 _SAFE_PATH = re.compile(r"/(?![/\\])[\x21-\x7e]*")
 
 
-def _safe_next(target: str | None) -> str:
-    """Where to go after logging in: `target` if it is a path on this site, else the queue."""
+def _safe_next(target: str | None, role: str) -> str:
+    """Where to go after logging in: `target` if it is a path on this site, else the role's
+    home page."""
     if not target or not _SAFE_PATH.fullmatch(target) or "\\" in target \
             or urlparse(target).netloc:
-        return url_for("pages.label")
+        return home(role)
     return target
 
 
@@ -90,7 +105,7 @@ def login() -> Any:
                 resp.headers["Retry-After"] = str(e.seconds)
             return resp
         auth.log_in(name, role)
-        return redirect(_safe_next(request.args.get("next")))
+        return redirect(_safe_next(request.args.get("next"), role))
     return render_template("login.html", page="login", username="")
 
 

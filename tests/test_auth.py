@@ -164,7 +164,7 @@ def test_pages_redirect_to_login_and_form_login(app: Any) -> None:
     r = c.post("/login?next=//evil.example/x", data={"username": "rita",
                                                       "password": "reviewer-pass",
                                                       "csrf_token": token})
-    assert r.status_code == 302 and r.headers["Location"] == "/label"  # no open redirect
+    assert r.status_code == 302 and r.headers["Location"] == "/review"  # no open redirect: her home
     assert c.get("/review").status_code == 200
 
 

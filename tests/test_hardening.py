@@ -95,7 +95,8 @@ def test_next_with_control_characters_or_hosts_goes_to_the_queue(tmp_path: Path,
     token = c.get("/api/session").json["csrf_token"]
     r = c.post(f"/login?next={target}", data={"username": "rita", "password": "reviewer-pass",
                                               "csrf_token": token})
-    assert r.status_code == 302 and r.headers["Location"] == "/label", r.headers.get("Location")
+    # rita reviews: without a usable `next` she lands on the review page (issue 27 item 9)
+    assert r.status_code == 302 and r.headers["Location"] == "/review", r.headers.get("Location")
 
 
 def test_a_safe_next_is_followed(tmp_path: Path, local_store: LocalStore) -> None:

@@ -185,3 +185,28 @@ def test_serve_honours_the_secure_cookie_switch(tmp_path: Path, users_file: Path
                         no_auth=False, host="127.0.0.1")
     _, r = login(create_app({**config, "CLAIM_AHEAD": False, "STATS_AT_EXIT": False}), "lara", "labeler-pass")
     assert "Secure" in r.headers["Set-Cookie"]
+
+
+def test_a_login_lands_each_role_on_its_page(local_store: LocalStore, users_file: Path) -> None:
+    """A reviewer or an admin lands on the review page, a labeler on the label page, from the
+    login form without `next`, from `/`, and as the JSON login's `home` (issue 27 item 9)."""
+    add_user(users_file, "adam", "admin-pass", "admin")
+    app = make_app(local_store, users_file)
+    anon = app.test_client()
+    assert anon.get("/").headers["Location"] == "/login"  # not /login?next=/label
+    for name, password, home in (("rita", "reviewer-pass", "/review"),
+                                 ("adam", "admin-pass", "/review"),
+                                 ("lara", "labeler-pass", "/label")):
+        c = app.test_client()
+        token = c.get("/api/session").json["csrf_token"]
+        r = c.post("/login", data={"username": name, "password": password, "csrf_token": token})
+        assert r.status_code == 302 and r.headers["Location"] == home, (name, r.headers)
+        assert c.get("/").headers["Location"] == home
+        assert c.get("/api/session").json["home"] == home
+        token = c.get("/api/session").json["csrf_token"]
+        r = c.post("/login?next=/progress", data={"username": name, "password": password,
+                                                  "csrf_token": token})
+        assert r.headers["Location"] == "/progress"  # where she asked to go, whoever she is
+    assert not list(local_store.list("claims/"))  # no page claimed a crop on the way
+    assert make_app(local_store, users_file, NO_AUTH=True).test_client().get("/") \
+        .headers["Location"] == "/label"  # no-auth: the label page asks for the name

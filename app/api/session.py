@@ -8,6 +8,7 @@ from flask import Blueprint, abort, current_app, jsonify
 
 from .. import auth
 from ..bodies import json_body
+from ..pages import home
 
 bp = Blueprint("session", __name__)
 
@@ -15,7 +16,8 @@ bp = Blueprint("session", __name__)
 def _session_body() -> dict[str, Any]:
     name, role = auth.current_user()
     return {"labeler": name, "role": role, "csrf_token": auth.csrf_token(),
-            "auth": not current_app.config["NO_AUTH"]}
+            "auth": not current_app.config["NO_AUTH"],
+            "home": home(role) if name else None}  # the page a login lands on
 
 
 @bp.get("/session")
