@@ -542,21 +542,23 @@ def serve(store_url: str, endpoint_url: str | None, host: str, port: int,
     from pathlib import Path
 
     from app.errors import ConfigError
-    from app.serve import app_config, default_threads, run
+    from app.serve import app_config, bind, default_threads, run
     from conedata.storage import open_store
 
     try:
         config = app_config(store=store_url, endpoint_url=endpoint_url, users=Path(users_file) if users_file else None,
                             no_auth=no_auth, host=host, behind_proxy=behind_proxy)
+        open_store(store_url, endpoint_url, existing=True)  # before any worker starts
+        listener = bind(host, port)  # a busy port in one line; --port 0: the port it got
     except ConfigError as e:
         raise BadInput(str(e)) from None
-    open_store(store_url, endpoint_url, existing=True)  # before any worker starts
     config.update(OVERLAP=overlap, GOLD_RATE=gold_rate, ORDER=order)
     threads = threads or default_threads(store_url)
+    port = listener.getsockname()[1]
     click.echo(f"serving {store_url} on http://{host}:{port} "
                f"({'debug' if debug else f'{workers} workers x {threads} threads'}, "
                f"{'no auth' if no_auth else f'users from {users_file}'})")
-    run(config, host=host, port=port, workers=workers, threads=threads, debug=debug,
+    run(config, listener=listener, workers=workers, threads=threads, debug=debug,
         access_log=access_log)
 
 

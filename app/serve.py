@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+import errno
 import os
+import signal
+import socket
+import sys
 from pathlib import Path
 from typing import Any
 
+from gunicorn import sock as gsock
 from gunicorn.app.base import BaseApplication
+from gunicorn.arbiter import Arbiter
 
 from . import SERVING
 from .auth import is_loopback, read_users, secret_key_for
@@ -27,11 +33,42 @@ def default_threads(store_url: str) -> int:
 KEEPALIVE = 5
 
 
+class _Arbiter(Arbiter):
+    """gunicorn's master, stopping on Ctrl-C as on SIGTERM: each worker finishes the requests
+    it is answering (a save completes) and closes idle connections within gunicorn's 2 s linger.
+    gunicorn's own SIGINT is a quick stop by SIGQUIT, and a worker that also got the terminal's
+    SIGINT ran its quit handler twice, re-entering the thread pool's lock: it hung until SIGKILL
+    ("Perhaps out of memory?") 10 s later."""
+
+    def handle_int(self) -> None:
+        raise StopIteration  # what handle_term does: run() halts, gracefully
+
+
+def _worker_ignores_sigint(worker: Any) -> None:
+    """The terminal's Ctrl-C reaches the workers too; only the master's SIGTERM stops them."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 class _Gunicorn(BaseApplication):
-    def __init__(self, config: dict[str, Any], options: dict[str, Any]) -> None:
+    def __init__(self, config: dict[str, Any], options: dict[str, Any],
+                 listener: socket.socket) -> None:
         self.app_config = config
         self.options = options
+        self.listener = listener
         super().__init__()
+
+    def run(self) -> None:
+        arbiter = _Arbiter(self)
+        kind = gsock.TCP6Socket if self.listener.family == socket.AF_INET6 else gsock.TCPSocket
+        # The socket the CLI bound (and printed the port of): gunicorn listens on it as given.
+        arbiter.LISTENERS = [kind(self.listener.getsockname(), arbiter.cfg, arbiter.log,
+                                  fd=os.dup(self.listener.fileno()))]
+        self.listener.close()
+        try:
+            arbiter.run()
+        except RuntimeError as e:
+            print(f"\nError: {e}\n", file=sys.stderr)
+            sys.exit(1)
 
     def load_config(self) -> None:
         for key, value in self.options.items():
@@ -97,16 +134,48 @@ def check_users_file(users: Path) -> None:
                          f"server (uid {os.getuid()}): logouts and failed logins are kept there")
 
 
-def run(config: dict[str, Any], *, host: str, port: int, workers: int, threads: int,
+def bind(host: str, port: int) -> socket.socket:
+    """A socket bound to host:port (port 0: a free one, getsockname() says which), not yet
+    listening; ServeError in one line if that cannot be (a busy port above all)."""
+    if os.environ.get("WERKZEUG_RUN_MAIN") and os.environ.get("WERKZEUG_SERVER_FD"):
+        # --debug's reloaded child: its parent bound the port and hands its socket down.
+        return socket.socket(fileno=os.dup(int(os.environ["WERKZEUG_SERVER_FD"])))
+    try:
+        family = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0][0]
+    except socket.gaierror:
+        raise ServeError(f"cannot serve on {host!r}: not an address or a known host name "
+                         "(--host)") from None
+    listener = socket.socket(family, socket.SOCK_STREAM)
+    listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        listener.bind((host, port))
+    except OSError as e:
+        listener.close()
+        if e.errno == errno.EADDRINUSE:
+            raise ServeError(f"port {port} is in use on {host}: stop what serves there or pass "
+                             "another --port (0 picks a free one)") from None
+        if e.errno == errno.EACCES:
+            raise ServeError(f"port {port} needs root on this machine: pass a --port above 1023")\
+                from None
+        if e.errno == errno.EADDRNOTAVAIL:
+            raise ServeError(f"cannot serve on {host}: not an address of this machine (--host)")\
+                from None
+        raise ServeError(f"cannot serve on {host}:{port}: {e.strerror}") from None
+    return listener
+
+
+def run(config: dict[str, Any], *, listener: socket.socket, workers: int, threads: int,
         debug: bool, access_log: bool = False) -> None:
-    """Serve until interrupted."""
+    """Serve on `listener` (from `bind`) until interrupted."""
+    host, port = listener.getsockname()[:2]
     if debug:
         from . import create_app
 
+        listener.close()  # Flask's server binds its own (its reloader's child inherits that)
         create_app(config).run(host=host, port=port, debug=True)
         return
     _Gunicorn(config, gunicorn_options(host=host, port=port, workers=workers, threads=threads,
-                                       access_log=access_log)).run()
+                                       access_log=access_log), listener).run()
 
 
 def gunicorn_options(*, host: str, port: int, workers: int, threads: int,
@@ -131,4 +200,5 @@ def gunicorn_options(*, host: str, port: int, workers: int, threads: int,
         "loglevel": "info",
         "accesslog": "-" if access_log else None,
         "proc_name": "conedata",
+        "post_worker_init": _worker_ignores_sigint,
     }
