@@ -278,3 +278,49 @@ def test_the_agreement_figures_never_keep_a_request_waiting_once_known(monkeypat
     while cache.get() == first[0] or cache.disagreements() == first[1]:
         assert time.monotonic() < deadline, "the figures were never refreshed"
         time.sleep(0.01)
+
+
+def test_a_returned_then_fixed_crop_is_listed_as_such_with_its_return(app, labelled) -> None:
+    """The fix clears the review; the list still says who returned it, the note and the points
+    then, and the review filters tell returned now, fixed since, and ever returned apart."""
+    rita, lara = User(app, "rita"), User(app, "lara")
+    fixed_crop, still, other = labelled[0], labelled[1], labelled[2]
+    for crop, note in ((fixed_crop, "base_right is off the cone"), (still, "swap L/R")):
+        r = rita.review(image(crop), {"state": "returned", "note": note},
+                        rita.get(image(crop)).headers["ETag"])
+        assert r.status_code == 200, r.json
+    before = rita.get(image(fixed_crop)).json
+    got = lara.next()
+    while got.json["image"] != image(fixed_crop):  # her two returned crops come first
+        lara.c.delete(f"/api/claims/{got.json['image']}", headers=lara.h())
+        got = lara.next([image(still)])
+    body = {k: before[k] for k in ("status", "keypoints", "visibility", "color")}
+    body["keypoints"] = [*before["keypoints"][:5], [before["keypoints"][5][0] - 2.0,
+                                                    before["keypoints"][5][1]]]
+    assert lara.put(image(fixed_crop), body,
+                    **{"If-Match": f'"{got.json["etag"]}"'}).status_code == 200
+
+    def listed(q: str) -> dict[str, Any]:
+        r = rita.c.get(f"/api/annotations?review={q}")
+        assert r.status_code == 200, r.json
+        return {i["name"]: i for i in r.json["items"]}
+
+    assert set(listed("returned")) == {still.name}  # returned now, waiting for the fix
+    assert set(listed("fixed")) == {fixed_crop.name}
+    assert set(listed("was_returned")) == {fixed_crop.name, still.name}
+    item = listed("none")[fixed_crop.name]  # not reviewed since the fix: in the queue too
+    assert item["annotation"]["review"] is None and item["annotation"]["revision"] == 3
+    ret = item["last_return"]
+    assert ret["by"] == "rita" and ret["note"] == "base_right is off the cone"
+    assert ret["revision"] == 2 and ret["labeler"] == "lara"
+    assert ret["keypoints"] == before["keypoints"] != item["annotation"]["keypoints"]
+    assert listed("none")[other.name]["last_return"] is None
+    # ...and a process that did not see the fix finds it in history/ (a new app, same store).
+    again = User(team_app(app.config["STORE"], Path(app.config["USERS_FILE"]).parent), "rita")
+    items = again.c.get("/api/annotations?review=fixed").json["items"]
+    assert [i["name"] for i in items] == [fixed_crop.name]
+    assert items[0]["last_return"]["note"] == "base_right is off the cone"
+    r = rita.review(image(fixed_crop), {"state": "accepted"},
+                    rita.get(image(fixed_crop)).headers["ETag"])
+    assert r.status_code == 200
+    assert set(listed("fixed")) == set() and fixed_crop.name in listed("was_returned")

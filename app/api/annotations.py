@@ -25,7 +25,7 @@ from conedata.roles import LABELER
 from conedata.schema import SchemaError, iso, parse_prediction
 from conedata.storage import NotFound, StoreError
 
-from .. import auth, geom, get_store
+from .. import auth, geom, get_store, returned_history
 from ..bodies import json_body
 from ..errors import error_response, log
 from . import context
@@ -141,6 +141,7 @@ def put_annotation(image: str) -> Any:
     seconds = _seconds(mine)
     if routed is None:
         _after_save(name, ann, etag, mine, seconds, report["warnings"])
+        returned_history.of_app().saw(name, saved.previous)  # a fix shows as one at once
     elif mine is not None:
         queue.saved(name, mine)  # the crop's annotation is not this save: the index stays
     resp = jsonify({"annotation": ann.model_dump(mode="json"), "etag": etag,

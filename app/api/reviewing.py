@@ -12,14 +12,16 @@ from conedata.agreement import seen_by
 from conedata.labels import REVIEWER_ROLES, Conflict, SaveRefused, in_overlap, review_annotation
 from conedata.layout import image_key
 
-from .. import auth, geom, get_store
+from .. import auth, geom, get_store, returned_history
 from ..bodies import json_body
 from . import context
 
 bp = Blueprint("reviewing", __name__)
 
 MAX_LIST = 500
-REVIEW_FILTERS = ("accepted", "returned", "none")
+# returned: returned now, waiting for the labeler's fix; fixed: fixed after a return and not
+# reviewed since; was_returned: returned at some time, whatever came after (app.returned_history).
+REVIEW_FILTERS = ("accepted", "returned", "none", "fixed", "was_returned")
 DISAGREE_PX = 3.0
 
 
@@ -65,7 +67,8 @@ def list_annotations() -> Any:
         abort(400, "status must be labeled, rejected or invalid")
     review = args.get("review") or None
     if review not in (None, *REVIEW_FILTERS):
-        abort(400, "review must be accepted, returned or none (not reviewed yet)")
+        abort(400, "review must be accepted, returned (now), fixed (after a return), "
+                   "was_returned (ever) or none (not reviewed yet)")
     # Crops whose two labelings, or whose label and a model's prediction, are more than
     # DISAGREE_PX apart at some point (conedata.agreement).
     disagree = _flag(args.get("disagreement"), "disagreement")
@@ -83,6 +86,7 @@ def list_annotations() -> Any:
         limit = min(max(int(args.get("limit", 100)), 1), MAX_LIST)
     except ValueError:
         abort(400, "limit must be an integer")
+    returns = returned_history.of_app().last()
     items: list[dict[str, Any]] = []
     matched = 0
     labelers: set[str] = set()
@@ -102,7 +106,8 @@ def list_annotations() -> Any:
             continue  # another's labeling of a gold or overlap crop (conedata.labels.blind)
         if warned is not None and bool(rec.warnings) != warned:
             continue
-        if review is not None and (a is None or (a.review.state if a.review else "none") != review):
+        last = returned_history.shown(returns.get(rec.name), a)
+        if review is not None and not _review_matches(review, a, last):
             continue
         if disagree is not None and (apart["overlap"].get(rec.name, 0) > DISAGREE_PX) != disagree:
             continue
@@ -124,9 +129,21 @@ def list_annotations() -> Any:
             "warnings": rec.warnings,
             "disagreement_px": apart["overlap"].get(rec.name),
             "model_px": apart["model"].get(rec.name),
+            "last_return": last,
         })
     return jsonify({"items": items, "matched": matched, "next": more,
                     "labelers": sorted(labelers), "has_predictions": bool(apart["model"])})
+
+
+def _review_matches(review: str, a: Any, last: dict[str, Any] | None) -> bool:
+    if a is None:
+        return False
+    state = a.review.state if a.review else "none"
+    if review == "fixed":
+        return state == "none" and last is not None
+    if review == "was_returned":
+        return state == "returned" or last is not None
+    return state == review
 
 
 @bp.get("/agreement")
@@ -159,5 +176,30 @@ def _agreement() -> Any:
 @auth.login_required
 def progress() -> Any:
     current_app.extensions["stats"].flush()  # this process's latest timings count too
-    total = context.index().total_images()
-    return jsonify(context.index().progress(total))
+    index = context.index()
+    body = index.progress(index.total_images())
+    per, overall = review_counts(index.records())
+    for row in body["labelers"]:
+        row["review"] = per.get(row["labeler"], _no_reviews())
+    body["review"] = overall
+    return jsonify(body)
+
+
+def _no_reviews() -> dict[str, int]:
+    return {"accepted": 0, "returned": 0, "awaiting": 0}
+
+
+def review_counts(records: Any) -> tuple[dict[str, dict[str, int]], dict[str, int]]:
+    """Per labeler and overall: saved crops accepted, returned (waiting for the labeler's fix)
+    and awaiting review (no review on the version stored: new, fixed or edited since)."""
+    per: dict[str, dict[str, int]] = {}
+    overall = _no_reviews()
+    for rec in records:
+        a = rec.annotation
+        if a is None:
+            continue
+        state = a.review.state if a.review else "awaiting"
+        row = per.setdefault(a.labeler or "(unknown)", _no_reviews())
+        row[state] += 1
+        overall[state] += 1
+    return per, overall

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..layout import annotation_key, crop_name, history_prefix
+from ..layout import HISTORY, annotation_key, crop_name, history_prefix
 from ..schema import SchemaError, parse_annotation
 from ..storage import NotFound, Store
 from . import write
@@ -31,12 +31,25 @@ class Version:
 def versions(store: Store, image: str) -> list[Version]:
     """The kept versions of `image`, oldest revision first."""
     prefix = history_prefix(image)
-    out = []
-    for key in store.list(prefix):
-        head = key[len(prefix):].split(".", 1)[0]
-        if key.endswith(".json") and head.isdigit():
-            out.append(Version(int(head), key))
+    out = [v for key in store.list(prefix) if (v := _version(prefix, key))]
     return sorted(out, key=lambda v: (v.revision, v.key))
+
+
+def every_version(store: Store) -> dict[str, list[Version]]:
+    """The kept versions of every crop, by crop name, oldest revision first: one listing."""
+    out: dict[str, list[Version]] = {}
+    for key in store.list(HISTORY):
+        name = key[len(HISTORY):].split("/", 1)[0]
+        if (v := _version(history_prefix(name), key)) is not None:
+            out.setdefault(name, []).append(v)
+    return {name: sorted(vs, key=lambda v: (v.revision, v.key)) for name, vs in out.items()}
+
+
+def _version(prefix: str, key: str) -> Version | None:
+    head = key[len(prefix):].split(".", 1)[0]
+    if key.startswith(prefix) and key.endswith(".json") and head.isdigit():
+        return Version(int(head), key)
+    return None
 
 
 @dataclass(frozen=True)
