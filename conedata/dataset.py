@@ -8,6 +8,7 @@ rotation come from native/<split>/labels.jsonl; a release without native/ reads 
 
 from __future__ import annotations
 
+import csv
 import hashlib
 import json
 import re
@@ -40,6 +41,9 @@ class Split:
     rotations: list[int]
     names: tuple[str, ...]
     flip_idx: tuple[int, ...]
+    # Each item's crop in the store (native/ rows name it; () when the release has no native/):
+    # what hard_cases reads the crops/ records of.
+    crops: tuple[str, ...] = ()
 
     @property
     def size(self) -> int:
@@ -61,12 +65,24 @@ def manifest(release: str | Path) -> dict:
     return meta
 
 
-def _labels(root: Path, split: str) -> dict[str, dict]:
-    path = root / "native" / split / "labels.jsonl"
+def rows(release: str | Path, split: str) -> dict[str, dict]:
+    """native/<split>/labels.jsonl by output id ({} for a release without native/)."""
+    path = Path(release) / "native" / split / "labels.jsonl"
     if not path.exists():
         return {}
     rows = (json.loads(line) for line in path.read_text().splitlines() if line.strip())
     return {r["id"]: r for r in rows}
+
+
+def inputs(release: str | Path) -> list[dict[str, str]]:
+    """The rows of inputs.csv: every crop in the release, its group, split and size."""
+    with open(Path(release) / "inputs.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def validation(release: str | Path) -> dict:
+    """validation.json: the store's problems when it was built, every crop left out among them."""
+    return json.loads((Path(release) / "validation.json").read_bytes())
 
 
 def _rotation_of(ident: str) -> int:
@@ -80,7 +96,7 @@ def load_split(release: str | Path, split: str, keypoints: int | None = None) ->
     if split not in SPLITS:
         raise ReleaseError(f"unknown split {split!r}: use one of {', '.join(SPLITS)}")
     names = tuple(manifest(root).get("keypoints") or KEYPOINT_NAMES)
-    labels = _labels(root, split)
+    labels = rows(root, split)
     npz = root / "npz" / f"{split}.npz"
     if npz.exists():
         with np.load(npz, allow_pickle=False) as d:
@@ -121,4 +137,5 @@ def load_split(release: str | Path, split: str, keypoints: int | None = None) ->
         rotations=[int(labels[i]["rotation"]) if i in labels else _rotation_of(i) for i in ids],
         names=tuple(names),
         flip_idx=tuple(flip),
+        crops=tuple(labels.get(i, {}).get("crop", "") for i in ids) if labels else (),
     )

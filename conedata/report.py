@@ -9,8 +9,7 @@ JPEGs, all embedded as base64, so the file can be mailed or attached to a pull r
 from __future__ import annotations
 
 import base64
-import csv
-import html
+import functools
 import io
 import json
 import random
@@ -21,10 +20,11 @@ from pathlib import Path
 from typing import Any
 
 import cv2
+import jinja2
 import numpy as np
 
-from conedata import geometry, layout, pool, validate
-from conedata.schema import CONE_COLORS, KEYPOINT_COLORS, KEYPOINT_NAMES, SKELETON
+from conedata import dataset, geometry, layout, pool, validate
+from conedata.schema import CONE_COLORS, KEYPOINT_COLORS, SKELETON, point_name
 from conedata.split import DEFAULT_SALT, SPLITS, assign, group_of
 from conedata.storage import Store, StoreError
 
@@ -127,44 +127,37 @@ def build_errors(rep: dict[str, Any]) -> dict[str, str]:
 
 
 def from_release(root: str | Path) -> Data:
-    """Read a release folder's native CSVs, inputs.csv, manifest and validation report."""
+    """A release as `conedata.dataset` reads it: the native labels, inputs.csv, the manifest
+    and the validation report."""
     root = Path(root)
-    if not (root / "manifest.json").exists():
-        raise ValueError(f"{root} is not a release folder (no manifest.json)")
-    if not (root / "native").is_dir():
+    manifest = dataset.manifest(root)
+    cfg = manifest["config"]
+    if "native" not in cfg["formats"]:
         raise ValueError(f"{root} has no native format; rebuild with --formats native,...")
-    manifest = json.loads((root / "manifest.json").read_text())
-    k = len(manifest["keypoints"])
     images, entries = [], []
     for split in SPLITS:
-        with open(root / f"native/{split}/labels.csv", newline="") as f:
-            for r in csv.DictReader(f):
-                path = root / f"native/{split}" / r["image"]
-                e = Entry(r["id"], split, "labeled", color=r["color"], labeler=r["labeler"] or None,
-                          width=int(r["width"]), height=int(r["height"]),
-                          points=[(float(r[f"kp{i}_x"]), float(r[f"kp{i}_y"])) for i in range(k)],
-                          visibility=[int(r[f"v{i}"]) for i in range(k)],
-                          rotation=int(r["rotation"]), load=path.read_bytes)
-                images.append(e)
-                if r["rotation"] == "0" and r["variant"] == "0" and r["mirrored"] == "false":
-                    entries.append(e)
-    rep = json.loads((root / "validation.json").read_text())
-    for p in rep["problems"]:
+        for r in dataset.rows(root, split).values():
+            e = Entry(r["id"], split, "labeled", color=r["color"], labeler=r["labeler"] or None,
+                      width=r["width"], height=r["height"],
+                      points=[(float(x), float(y)) for x, y in r["keypoints"]],
+                      visibility=list(r["visibility"]), rotation=r["rotation"],
+                      load=(root / "native" / split / r["image"]).read_bytes)
+            images.append(e)
+            if r["rotation"] == 0 and r["variant"] == 0 and not r["mirrored"]:
+                entries.append(e)
+    for p in dataset.validation(root)["problems"]:
         if p["reason"].startswith("rejected:"):
             entries.append(Entry(p["key"], "-", "rejected", reason=p["reason"].split(":", 1)[1]))
         elif p["reason"] == "unlabelled":
             entries.append(Entry(p["key"], "-", "unlabelled"))
         elif p["severity"] == "error":
             entries.append(Entry(p["key"], "-", "dropped", reason=p["reason"]))
-    sizes = []
-    with open(root / "inputs.csv", newline="") as f:
-        for r in csv.DictReader(f):
-            if r.get("width") and r.get("height"):
-                sizes.append((int(r["width"]), int(r["height"])))
-    cfg = manifest["config"]
-    return Data(title=f"Release {root.name}", subtitle=f"{manifest['tool']}: size {cfg['size']}, "
-                f"rotations {cfg['rotations']} on {', '.join(cfg['augment_splits'])}, split "
-                f"{cfg['split']} (salt {cfg['salt']!r})", entries=entries, images=images,
+    sizes = [(int(r["width"]), int(r["height"])) for r in dataset.inputs(root)
+             if r.get("width") and r.get("height")]
+    # The folder's full path: the title of a folder named "release" read "Release release".
+    return Data(title=f"Release {root.resolve()}", subtitle=f"{manifest['tool']}: size "
+                f"{cfg['size']}, rotations {cfg['rotations']} on {', '.join(cfg['augment_splits'])}"
+                f", split {cfg['split']} (salt {cfg['salt']!r})", entries=entries, images=images,
                 sizes=sizes)
 
 
@@ -234,8 +227,8 @@ def shape_plot(data: Data) -> str | None:
     if not pts:
         return None
     k = len(pts[0][0])
-    names = KEYPOINT_NAMES if k == 6 else KEYPOINT_NAMES[1:5]
-    colors = KEYPOINT_COLORS if k == 6 else KEYPOINT_COLORS[1:5]
+    which = range(6) if k == 6 else (1, 2, 3, 4)  # a stripe release keeps points 2-5
+    colors = [KEYPOINT_COLORS[j] for j in which]
     fig, ax = plt.subplots(figsize=(5.2, 6))
     means = []
     for i in range(k):
@@ -249,8 +242,8 @@ def shape_plot(data: Data) -> str | None:
         ax.add_patch(plt.matplotlib.patches.Ellipse(m, 2 * sd[0], 2 * sd[1], fill=False,
                                                     color=colors[i], lw=1.5))
         ax.scatter([m[0]], [m[1]], s=60, color=colors[i], edgecolor="black", zorder=3,
-                   label=f"{i} {names[i]}  (sd {sd[0]:.3f}, {sd[1]:.3f})")
-    idx = {kk: j for j, kk in enumerate(range(6) if k == 6 else (1, 2, 3, 4))}
+                   label=f"{point_name(which[i])}  (sd {sd[0]:.3f}, {sd[1]:.3f})")
+    idx = {kk: j for j, kk in enumerate(which)}
     for a, b in SKELETON:
         if a in idx and b in idx:
             (x0, y0), (x1, y1) = means[idx[a]], means[idx[b]]
@@ -298,12 +291,14 @@ def draw(e: Entry, tile: int = TILE) -> str | None:
     return base64.b64encode(cv2.imencode(".jpg", canvas, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()).decode()
 
 
-def _tile(e: Entry, caption: str) -> str:
-    img = draw(e)
-    if img is None:
-        return ""
-    return (f'<figure><img src="data:image/jpeg;base64,{img}" width="{TILE}" height="{TILE}" '
-            f'alt="{html.escape(e.name)}"><figcaption>{caption}</figcaption></figure>')
+def _tile(e: Entry, caption: str) -> dict[str, str] | None:
+    """A crop's tile for the page's sheets (None for one that does not decode)."""
+    jpeg = draw(e)
+    return None if jpeg is None else {"jpeg": jpeg, "name": e.name, "caption": caption}
+
+
+def _tiles(pairs: Sequence[tuple[Entry, str]]) -> list[dict[str, str]]:
+    return [t for t in (_tile(e, caption) for e, caption in pairs) if t is not None]
 
 
 def worst(data: Data, n: int = WORST) -> list[Entry]:
@@ -319,21 +314,12 @@ def worst(data: Data, n: int = WORST) -> list[Entry]:
     return scored[:n]
 
 
-CSS = """
-body{font:14px/1.45 system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:0;color:#222;background:#f6f7f9}
-header{background:#1f2a38;color:#fff;padding:18px 32px}header h1{margin:0;font-size:22px}
-header p{margin:4px 0 0;color:#c9d3df}main{padding:8px 32px 40px;max-width:1320px}
-section{background:#fff;border-radius:8px;padding:16px 20px;margin:18px 0;box-shadow:0 1px 3px #0001}
-h2{font-size:17px;margin:0 0 10px}.cards{display:flex;gap:12px;flex-wrap:wrap}
-.card{background:#fff;border-radius:8px;padding:12px 18px;box-shadow:0 1px 3px #0001;min-width:120px}
-.card b{display:block;font-size:24px}.card span{color:#667;font-size:12px}
-.sheet{display:flex;flex-wrap:wrap;gap:8px}figure{margin:0;width:120px}
-figure img{border-radius:4px;display:block;image-rendering:pixelated}
-figcaption{font-size:10.5px;color:#556;word-break:break-all;margin-top:2px}
-.legend span{display:inline-block;margin-right:14px;font-size:12px}.legend i{display:inline-block;
-width:10px;height:10px;border-radius:50%;margin-right:4px;vertical-align:-1px}
-.note{color:#667;font-size:12px}
-"""
+@functools.cache
+def _pages() -> jinja2.Environment:
+    """The report's templates, shipped in the package (conedata/templates/report/)."""
+    return jinja2.Environment(loader=jinja2.PackageLoader("conedata", "templates/report"),
+                              autoescape=True, trim_blocks=True, lstrip_blocks=True,
+                              undefined=jinja2.StrictUndefined)
 
 
 def render(data: Data, *, seed: int = 0) -> str:
@@ -347,49 +333,25 @@ def render(data: Data, *, seed: int = 0) -> str:
         cards.append(("release images", len(data.images)))
     if status.get("dropped") or status.get("invalid"):
         cards.append(("dropped / invalid", status.get("dropped", 0) + status.get("invalid", 0)))
-    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(data.title)}"
-             f"</title><style>{CSS}</style></head><body><header><h1>{html.escape(data.title)}</h1>"
-             f"<p>{html.escape(data.subtitle)}</p></header><main>"]
-    parts.append('<div class="cards" style="margin-top:18px">' + "".join(
-        f'<div class="card"><b>{v}</b><span>{html.escape(k)}</span></div>' for k, v in cards) + "</div>")
-    parts.append(f'<section><h2>Counts</h2><img src="data:image/png;base64,{counts_plot(data)}" '
-                 'style="max-width:100%"></section>')
-    shape = shape_plot(data)
-    if shape:
-        parts.append(f'<section><h2>Mean cone shape</h2><img src="data:image/png;base64,{shape}" '
-                     'style="max-width:100%"><p class="note">Each dot is one labelled point, '
-                     'normalised to its crop; large orange cones are labelled on their lower '
-                     'stripe, so their stripe points sit lower.</p></section>')
     rng = random.Random(seed)
+    sheets = []
     for s in SPLITS:
         pool = [e for e in data.images if e.split == s]
         if not pool:
             continue
         sample = sorted(rng.sample(pool, min(SHEET, len(pool))), key=lambda e: e.name)
-        tiles = "".join(_tile(e, html.escape(f"{e.name} · {e.color or '?'}")) for e in sample)
-        parts.append(f"<section><h2>Random {s} crops ({len(sample)} of {len(pool)})</h2>"
-                     f"<div class='sheet'>{tiles}</div></section>")
-    bad = worst(data)
-    if bad:
-        tiles = "".join(_tile(e, html.escape(f"{e.score:.2f} · {', '.join(e.warnings)} · {e.name}"))
-                        for e in bad)
-        parts.append(f"<section><h2>Worst geometry scores</h2><p class='note'>Lowest "
-                     f"<code>conedata.geometry</code> scores among labelled crops (1 = plausible)."
-                     f"</p><div class='sheet'>{tiles}</div></section>")
-    else:
-        parts.append("<section><h2>Worst geometry scores</h2><p>No labelled crop has a geometry "
-                     "warning.</p></section>")
+        sheets.append({"split": s, "of": len(pool),
+                       "tiles": _tiles([(e, f"{e.name} · {e.color or '?'}") for e in sample])})
+    bad = _tiles([(e, f"{e.score:.2f} · {', '.join(e.warnings)} · {e.name}") for e in worst(data)])
+    agreement = None
     if data.agreement is not None:
         from conedata.agreement import table
 
-        parts.append("<section><h2>Labeler precision</h2><p class='note'>Mean distance per "
-                     "keypoint against gold crops and between the two labelings of overlap crops."
-                     f"</p><pre>{html.escape(table(data.agreement))}</pre></section>")
-    if data.notes:
-        parts.append("<section><h2>Notes</h2><ul>" + "".join(
-            f"<li>{html.escape(n)}</li>" for n in data.notes[:50]) + "</ul></section>")
-    parts.append("</main></body></html>\n")
-    return "".join(parts)
+        agreement = table(data.agreement)
+    return _pages().get_template("dataset.html").render(
+        title=data.title, subtitle=data.subtitle, cards=cards, counts=counts_plot(data),
+        shape=shape_plot(data), sheets=sheets, worst=bad, tile=TILE, agreement=agreement,
+        notes=data.notes[:50])
 
 
 def write(data: Data, out: str | Path) -> Path:
@@ -413,19 +375,13 @@ def localization(metrics: str | Path, out: str | Path) -> tuple[Path, str]:
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise ValueError(f"{path} is not a localize --json evaluation ({type(e).__name__})") from None
     run = result.get("run", {})
-    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>Localization</title>"
-             f"<style>{CSS}</style></head><body><header><h1>Localization: {html.escape(path.name)}"
-             f"</h1><p>{run.get('frames', '?')} frames, {run.get('frames_per_second', '?')} "
-             "frames/s (all methods); range error = estimated minus true ground range, "
-             "lateral across the line of sight, in metres</p></header><main>",
-             f"<section><h2>Per 5 m bin and method</h2><pre>{html.escape(text)}</pre></section>"]
-    for name in result.get("plots", []):
-        png = path.parent / name
-        if png.is_file():
-            data = base64.b64encode(png.read_bytes()).decode()
-            parts.append(f"<section><h2>{html.escape(png.stem.replace('_', ' '))}</h2><img "
-                         f"src=\"data:image/png;base64,{data}\" style=\"max-width:100%\"></section>")
-    parts.append("</main></body></html>\n")
+    plots = [(png.stem.replace("_", " "), base64.b64encode(png.read_bytes()).decode())
+             for png in (path.parent / name for name in result.get("plots", [])) if png.is_file()]
+    page = _pages().get_template("localization.html").render(
+        title=f"Localization: {path.name}", table=text, plots=plots,
+        subtitle=f"{run.get('frames', '?')} frames, {run.get('frames_per_second', '?')} frames/s "
+        "(all methods); range error = estimated minus true ground range, lateral across the "
+        "line of sight, in metres")
     target = Path(out)
-    target.write_text("".join(parts))
+    target.write_text(page)
     return target, text
