@@ -14,22 +14,36 @@ import click
 from conedata import __version__
 from conedata.roles import LABELER, ROLES
 from conedata.split import SPLITS
-from conedata.storage import NotAStore, StoreError
+from conedata.storage import InvalidKey, NotAStore, StoreError
 
 
 def clear_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
-    """Turn library errors into one-line messages and exit 1, never a traceback."""
+    """Turn library errors into one-line messages, never a traceback: exit 2 for bad input (a
+    store, file or value that cannot work), 1 for a failure of something that should have."""
 
     @wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return fn(*args, **kwargs)
-        except NotAStore as e:  # a missing or mistyped store is bad input
+        except StoreError as e:
+            # The base StoreError is a store that cannot be opened as named (its URL, the
+            # credentials, access, TLS): bad input like a missing folder (NotAStore).
+            # StoreUnavailable, a lost condition or a missing object fail a store that works.
+            bad = type(e) is StoreError or isinstance(e, (NotAStore, InvalidKey))
+            raise (BadInput if bad else click.ClickException)(str(e)) from None
+        except OSError as e:
+            raise (BadInput if isinstance(e, BAD_PATHS) else click.ClickException)(
+                f"{e.filename}: {(e.strerror or str(e)).lower()}" if e.filename
+                else e.strerror or str(e)) from None
+        except ValueError as e:  # a value or file that cannot work (schema.SchemaError too)
             raise BadInput(str(e)) from None
-        except (StoreError, OSError, ValueError) as e:  # ValueError: also schema.SchemaError
-            raise click.ClickException(f"{type(e).__name__}: {e}") from None
 
     return wrapper
+
+
+# A path given that cannot be used as given (a disk that fails is not bad input).
+BAD_PATHS = (FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError,
+             PermissionError)
 
 
 class BadInput(click.ClickException):
@@ -190,11 +204,12 @@ def copy_cmd(src: str, dst: str, endpoint_url: str | None, dst_endpoint_url: str
     in DST is replaced only if that loses nothing (never a crop's pixels or newer labels)."""
     from tqdm import tqdm
 
-    from conedata.copy import copy
+    from conedata.copy import check_apart, copy
     from conedata.storage import open_store
 
     source = open_store(src, endpoint_url, existing=True)
     target = open_store(dst, dst_endpoint_url or endpoint_url)
+    check_apart(source, target)  # before the progress bar
     with tqdm(desc="copy", unit="obj") as bar:
         def listed(n: int) -> None:
             bar.total = n
@@ -294,7 +309,7 @@ def gold() -> None:
 @store_option
 @endpoint_option
 @click.option("--from-accepted", is_flag=True, help="Every reviewer-accepted labelled crop.")
-@click.option("--from", "from_file", type=click.Path(dir_okay=False),
+@click.option("--from", "from_file", type=click.Path(exists=True, dir_okay=False),
               help="A file of crop names (their current label is right) or annotation JSON lines.")
 @clear_errors
 def gold_add(store_url: str, endpoint_url: str | None, from_accepted: bool,
@@ -370,8 +385,9 @@ def predict(store_url: str, endpoint_url: str | None, model_dir: str, only: str,
     from conedata.storage import open_store
 
     with model_errors():
+        store = open_store(store_url, endpoint_url, existing=True)  # mistyped: "does not exist"
         model = prediction.load_model(model_dir)
-        summary = prediction.predict_store(open_store(store_url, endpoint_url), model, only=only,
+        summary = prediction.predict_store(store, model, only=only,
                                            batch=batch or prediction.BATCH)
     click.echo(summary.line(model.model_id))
 
@@ -453,7 +469,8 @@ def evaluate(release: str | None, model_dir: str | None, split: str, store_url: 
             from conedata.trained_on import trained_on
 
             # --model (its card names its release) or --release: leave its train crops out.
-            result, text = evaluation.evaluate_store(open_store(store_url, endpoint_url),
+            result, text = evaluation.evaluate_store(open_store(store_url, endpoint_url,
+                                                                existing=True),
                                                      trained_on(model_dir, release))
         elif release and model_dir:
             result, text = evaluation.evaluate_release(release, model_dir, split)
@@ -577,10 +594,12 @@ users_file_option = click.option(
 @click.option("--role", type=click.Choice(ROLES), default=LABELER,
               show_default=True)
 @users_file_option
-@click.password_option(envvar="CONEDATA_PASSWORD", help="Prompted for when not given.")
+@click.password_option(envvar="CONEDATA_PASSWORD", prompt="Password (at least 8 characters)",
+                       help="At least 8 characters; prompted for when not given.")
 @clear_errors
 def users_add(name: str, role: str, users_file: str, password: str) -> None:
-    """Add a user (or set their role and password); passwords are stored hashed."""
+    """Add a user (or set their role and password of at least 8 characters); passwords are
+    stored hashed."""
     from pathlib import Path
 
     from app.auth import add_user

@@ -82,16 +82,21 @@ def identical(src: Store, dst: Store, entry: Entry, have: Entry | None) -> bool:
     return bool(entry.etag and entry.etag == have.etag)
 
 
+def check_apart(src: Store, dst: Store) -> None:
+    """ValueError if one folder store is inside the other: each run would copy the earlier copy
+    again, one folder deeper."""
+    if isinstance(src, LocalStore) and isinstance(dst, LocalStore) and src.root != dst.root and (
+            dst.root.is_relative_to(src.root) or src.root.is_relative_to(dst.root)):
+        raise ValueError(f"{dst.root} and {src.root} are one inside the other: copy to a "
+                         "folder outside the store")
+
+
 def copy(src: Store, dst: Store, *, prefix: str = "", threads: int = THREADS,
          progress: Callable[[int], None] | None = None,
          listed: Callable[[int], None] | None = None) -> CopyResult:
     """Copy every object under `prefix` from src to dst (claims and the index snapshot excluded);
     `listed(n)` is told how many objects there are to look at, `progress(1)` after each."""
-    if isinstance(src, LocalStore) and isinstance(dst, LocalStore) and src.root != dst.root and (
-            dst.root.is_relative_to(src.root) or src.root.is_relative_to(dst.root)):
-        # Each run would copy the earlier copy again, one folder deeper.
-        raise ValueError(f"{dst.root} and {src.root} are one inside the other: copy to a "
-                         "folder outside the store")
+    check_apart(src, dst)
     existing = {e.key: e for e in dst.entries(prefix)}
     entries = [e for e in src.entries(prefix) if not e.key.startswith(layout.APP_STATE)]
     if listed:

@@ -85,6 +85,11 @@ def fetch(store: Store, key: str, limit: int | None = None) -> bytes | Exception
         return e
 
 
+# JSON's names for what a JSON text that is not an object holds (not Python's "list", "str").
+_JSON_TYPES = {list: "array", str: "string", int: "number", float: "number", bool: "boolean",
+               type(None): "null"}
+
+
 def parse(key: str, data: bytes) -> Annotation | Problem:
     """The annotation, or the problem that names why it is not one."""
     try:  # pydantic's own JSON parser is a quarter cheaper; a refusal is retold below
@@ -96,7 +101,8 @@ def parse(key: str, data: bytes) -> Annotation | Problem:
     except (ValueError, UnicodeDecodeError) as e:
         return Problem("invalid_json", key, f"not valid JSON: {e}")
     if not isinstance(raw, dict):
-        return Problem("invalid_json", key, f"a JSON {type(raw).__name__}, not an object")
+        return Problem("invalid_json", key, f"a JSON {_JSON_TYPES.get(type(raw), 'value')}, "
+                       "not an object")
     try:
         return Annotation.model_validate(raw)
     except ValidationError as e:

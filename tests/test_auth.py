@@ -61,7 +61,7 @@ def test_adding_to_a_file_that_is_not_a_users_file_changes_nothing(tmp_path, tex
     assert path.read_text() == text
     res = CliRunner().invoke(main, ["users", "add", "nina", "--users", str(path),
                                     "--password", "a-long-pass"])
-    assert res.exit_code == 1 and "not a users file" in res.output and "Traceback" not in res.output
+    assert res.exit_code == 2 and "not a users file" in res.output and "Traceback" not in res.output
     assert path.read_text() == text
 
 
@@ -133,7 +133,7 @@ def test_cli_users_add_and_list(tmp_path: Path) -> None:
     r = runner.invoke(main, ["users", "list", "--users", str(path)])
     assert r.exit_code == 0 and "masha\treviewer" in r.output
     r = runner.invoke(main, ["users", "add", "x", "--users", str(path)], input="short\nshort\n")
-    assert r.exit_code == 1 and "at least 8" in r.output and "Traceback" not in r.output
+    assert r.exit_code == 2 and "at least 8" in r.output and "Traceback" not in r.output
 
 
 def test_login_roles_and_logout(app: Any) -> None:

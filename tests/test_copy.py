@@ -125,7 +125,7 @@ def test_a_folder_is_not_copied_into_itself(tmp_path, inner) -> None:
     before = contents(outer)
     args = [str(tmp_path / "data"), nested] if inner == "dst" else [nested, str(tmp_path / "data")]
     res = CliRunner().invoke(main, ["copy", *args])
-    assert res.exit_code == 1 and "one inside the other" in res.output
+    assert res.exit_code == 2 and "one inside the other" in res.output
     assert contents(outer) == before
     assert (tmp_path / "data" / "backup").exists() == (inner == "src")
 

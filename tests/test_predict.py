@@ -194,7 +194,7 @@ def test_bad_input_is_one_line_exit_2(case: str, model_dir: Path, tmp_path: Path
         args[-1], want = str(tmp_path / "m4"), "pre-labels need all 6"
     elif case == "empty_store":
         (tmp_path / "empty").mkdir()
-        args[2], want = str(tmp_path / "empty"), "holds no crops"
+        args[2], want = str(tmp_path / "empty"), "not a conedata store"
     else:
         predict.predict_store(store, predict.load_model(model_dir), progress=False)
         key = sorted(store.list(predict.PREDICTIONS))[0]

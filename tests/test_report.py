@@ -96,4 +96,4 @@ def test_report_on_something_that_is_not_a_release(tmp_path) -> None:
     (tmp_path / "x").mkdir()
     res = CliRunner().invoke(main, ["report", "--release", str(tmp_path / "x"), "--out",
                                     str(tmp_path / "r.html")])
-    assert res.exit_code == 1 and "not a release" in res.output
+    assert res.exit_code == 2 and "not a release" in res.output
