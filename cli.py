@@ -414,21 +414,45 @@ def model_errors() -> Iterator[None]:
 @click.option("--epochs", type=click.IntRange(1, 10_000), help="[12]")
 @click.option("--batch", type=click.IntRange(1, 4096), help="[32]")
 @click.option("--lr", type=click.FloatRange(0, 1, min_open=True), help="AdamW's. [0.003]")
+@click.option("--schedule", type=click.Choice(["cosine", "exponential"]),
+              help="After a one-epoch warm-up: cosine to zero, or x --lr-decay per epoch. [cosine]")
+@click.option("--lr-decay", type=click.FloatRange(0, 1, min_open=True),
+              help="Per epoch, with --schedule exponential (the paper's 0.99). [0.99]")
+@click.option("--weight-decay", type=click.FloatRange(0), help="AdamW's. [0.0001]")
+@click.option("--loss", type=click.Choice(["l2", "l1", "smooth-l1"]),
+              help="Position loss (plus the heatmap term): squared distance, L1, smooth L1. [l2]")
+@click.option("--dropout", type=click.FloatRange(0, 1, max_open=True),
+              help="UNet bottleneck / ResNet head. [0.3 UNet, 0 ResNet]")
+@click.option("--best", type=click.Choice(["error", "loss"]),
+              help="Keep the epoch of lowest val mean error (px) or val loss (the paper's). [error]")
+@click.option("--patience", type=click.IntRange(1), help="Stop after N epochs without a better best.")
+@click.option("--threads", type=click.IntRange(1, 256),
+              help="CPU threads; the weights depend on it, so it is fixed and recorded. [2]")
 @click.option("--seed", type=int, help="[0]")
-@click.option("--keypoints", type=click.Choice(["6", "4"]), help="4 = the stripe points only. [6]")
+@click.option("--keypoints", type=click.Choice(["all", "stripe", "6", "4"]),
+              help="all (six points) or stripe (the four stripe points), as build's; 6 and 4 "
+                   "too. [all]")
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), help="[cpu]")
 @click.option("--mirror/--no-mirror", default=None, help="Mirror half the crops on the fly. [yes]")
+@click.option("--resume", is_flag=True, help="Continue the training in --out from its last.pt.")
+@click.option("--overwrite", is_flag=True, help="Replace the model already in --out.")
 @clear_errors
-def train(release: str, out: str, keypoints: str | None, **options: Any) -> None:
+def train(release: str, out: str, keypoints: str | None, resume: bool, overwrite: bool,
+          **options: Any) -> None:
     """Train the paper's UNet (or the ResNet baseline) on a release; write model.pt, model.onnx,
-    metrics.json and card.md."""
+    metrics.json and card.md (last.pt and best.pt as it goes)."""
     from conedata import train as training
 
+    if resume and overwrite:
+        raise BadInput("give --resume (continue the training in --out) or --overwrite (start "
+                       "again), not both")
     if keypoints:
-        options["keypoints"] = int(keypoints)
-    cfg = training.TrainConfig(**{k: v for k, v in options.items() if v is not None})
+        options["keypoints"] = {"all": 6, "stripe": 4}.get(keypoints) or int(keypoints)
+    given = {k: v for k, v in options.items() if v is not None}
     with model_errors():
-        training.run(release, out, cfg, echo=click.echo)
+        cfg = (training.resume_config(out, given) if resume
+               else training.TrainConfig(**given))
+        training.run(release, out, cfg, echo=click.echo, overwrite=overwrite, resume=resume)
 
 
 @main.command()

@@ -2,11 +2,13 @@
 
 Reads only the release (train split to fit, val to pick the best epoch, test for the card), never
 the store. Writes model.pt (weights + config), model.onnx (checked against torch), metrics.json
-(`evaluate`'s JSON on the test split) and card.md. Choices the paper leaves open are named in
-the card: AdamW with a one-epoch linear warm-up, then a cosine decay to zero over the run (or,
-with `schedule="exponential"`, the paper's x0.99 per epoch),
-MSE on the soft-argmax points plus a small heatmap-spread term (the paper's "heatmap-based and
-position-based losses"), batch norm, mirroring with flip_idx on the fly.
+(`evaluate`'s JSON on the test split and the curve per epoch), curve.png and card.md; while it trains, last.pt (everything a resume
+needs: weights, optimizer, schedule and random states, the curve) and best.pt after every epoch.
+Choices the paper leaves open are named in the card: AdamW with a one-epoch linear warm-up, then
+a cosine decay to zero over the run (or, with `schedule="exponential"`, the paper's x0.99 per
+epoch), a position loss on the soft-argmax points (squared distance, L1 or smooth L1) plus a small
+heatmap-spread term (the paper's "heatmap-based and position-based losses"), batch norm,
+mirroring with flip_idx on the fly, a fixed number of CPU threads (results differ with it).
 """
 
 from __future__ import annotations
@@ -30,7 +32,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from pydantic import BaseModel, ConfigDict, Field  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
+from pydantic import BaseModel, ConfigDict, Field, model_validator  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from conedata import augment, dataset, evaluate, metrics, predict, train_model  # noqa: E402
@@ -38,6 +41,11 @@ from conedata.split import SPLITS  # noqa: E402
 
 SPREAD_WEIGHT = 0.05  # px^2 of heatmap spread per px^2 of point error: sharpens, never leads
 ONNX_TOLERANCE = 1e-4
+SMOOTH_L1_BETA = 1.0  # px: smooth L1 is quadratic below, linear above (torch's default)
+DEFAULT_THREADS = 2  # the same weights need the same count: fixed, not the machine's cores
+# What a training writes into --out: a folder holding any of them holds our work.
+MODEL_FILES = ("model.pt", "model.onnx", "metrics.json", "card.md", "curve.png", "last.pt",
+               "best.pt")
 
 
 class TrainConfig(BaseModel):
@@ -46,7 +54,7 @@ class TrainConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     arch: Literal["unet", "resnet"] = "unet"
-    width: int = Field(12, ge=1, le=512)
+    width: int = Field(train_model.DEFAULT_WIDTH, ge=1, le=512)
     epochs: int = Field(12, ge=1, le=10_000)
     batch: int = Field(32, ge=1, le=4096)
     lr: float = Field(3e-3, gt=0, le=1)
@@ -61,12 +69,28 @@ class TrainConfig(BaseModel):
     device: Literal["cpu", "cuda"] = "cpu"
     mirror: bool = True
     limit: int | None = Field(None, ge=1)  # train on the first N crops only (tests, benches)
+    # The position loss per counted point: l2 = squared distance (px^2), l1 = |dx| + |dy|,
+    # smooth-l1 = torch's smooth L1 (beta 1 px) summed over x and y; the spread term is added to each.
+    loss: Literal["l2", "l1", "smooth-l1"] = "l2"
+    dropout: float | None = Field(None, ge=0, lt=1)  # None: the arch's (UNet 0.3, ResNet 0)
+    # The epoch kept: the lowest val mean error in px, or the lowest val loss (the paper's).
+    best: Literal["error", "loss"] = "error"
+    patience: int | None = Field(None, ge=1)  # stop after N epochs without a better best
+    threads: int = Field(DEFAULT_THREADS, ge=1, le=256)
+
+    @model_validator(mode="after")
+    def _arch_dropout(self) -> TrainConfig:
+        if self.dropout is None:
+            self.dropout = train_model.UNET_DROPOUT if self.arch == "unet" else 0.0
+        return self
 
 
 class EpochRow(BaseModel):
     epoch: int
     loss: float
+    val_loss: float
     val_mean_px: float
+    lr: float  # at the epoch's end
     seconds: float
 
 
@@ -94,11 +118,18 @@ def to_tensor(images: np.ndarray, device: str = "cpu") -> torch.Tensor:
 
 
 def point_loss(pred: torch.Tensor, spread: torch.Tensor, truth: torch.Tensor,
-               vis: torch.Tensor) -> torch.Tensor:
-    """Mean over points with v > 0 of the squared distance (px^2) plus the weighted spread."""
+               vis: torch.Tensor, kind: str = "l2") -> torch.Tensor:
+    """Mean over points with v > 0 of the position loss `kind` plus the weighted spread."""
     mask = (vis > 0).float()
-    sq = ((pred - truth) ** 2).sum(-1) + SPREAD_WEIGHT * spread
-    return (sq * mask).sum() / mask.sum().clamp(min=1)
+    if kind == "l2":
+        per = ((pred - truth) ** 2).sum(-1)
+    elif kind == "l1":
+        per = (pred - truth).abs().sum(-1)
+    elif kind == "smooth-l1":
+        per = F.smooth_l1_loss(pred, truth, reduction="none", beta=SMOOTH_L1_BETA).sum(-1)
+    else:
+        raise ValueError(f"unknown loss {kind!r}: use l2, l1 or smooth-l1")
+    return ((per + SPREAD_WEIGHT * spread) * mask).sum() / mask.sum().clamp(min=1)
 
 
 @torch.no_grad()
@@ -114,10 +145,22 @@ def predict_points(net: torch.nn.Module, images: np.ndarray, device: str = "cpu"
     return np.concatenate(pts), np.concatenate(conf)
 
 
-def mean_error(net: torch.nn.Module, split: dataset.Split, device: str) -> float:
-    pts, _ = predict_points(net, split.images, device)
-    return metrics.compare(pts, split.keypoints, split.visibility, (split.size, split.size),
-                           names=split.names).overall.mean or 0.0
+@torch.no_grad()
+def validate(net: torch.nn.Module, split: dataset.Split, cfg: TrainConfig,
+             batch: int = 256) -> tuple[float, float]:
+    """(val loss, val mean error px) of `split` as released (no mirroring), in eval mode."""
+    net.eval()
+    pts, spreads = [], []
+    for i in range(0, len(split), batch):
+        p, spread, _ = net(to_tensor(split.images[i:i + batch], cfg.device))
+        pts.append(p.cpu())
+        spreads.append(spread.cpu())
+    pred = torch.cat(pts)
+    loss = point_loss(pred, torch.cat(spreads), torch.from_numpy(split.keypoints).float(),
+                      torch.from_numpy(split.visibility), cfg.loss)
+    mean = metrics.compare(pred.numpy(), split.keypoints, split.visibility,
+                           (split.size, split.size), names=split.names).overall.mean
+    return float(loss), mean or 0.0
 
 
 def seed_everything(seed: int) -> None:
@@ -126,12 +169,27 @@ def seed_everything(seed: int) -> None:
     torch.use_deterministic_algorithms(True, warn_only=True)
 
 
+def _save(obj: dict, path: Path) -> None:
+    """torch.save through a temporary file: a kill mid-write leaves the previous file whole."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _state(net: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}
+
+
 def fit(cfg: TrainConfig, train: dataset.Split, val: dataset.Split, progress: bool = True,
-        echo: Callable[[str], None] = print) -> tuple[torch.nn.Module, list[EpochRow]]:
-    """Train from a seeded start; returns the network at its best val epoch and the curve."""
+        echo: Callable[[str], None] = print, folder: Path | None = None,
+        resume: dict | None = None, release_sha: str = ""
+        ) -> tuple[torch.nn.Module, list[EpochRow]]:
+    """Train from a seeded start (or from `resume`, a last.pt); returns the network at its best
+    epoch and the curve. With `folder`, last.pt and best.pt are written there after each epoch."""
+    torch.set_num_threads(cfg.threads)
     seed_everything(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    net = train_model.build(cfg.arch, len(train.names), cfg.width).to(cfg.device)
+    net = train_model.build(cfg.arch, len(train.names), cfg.width, cfg.dropout).to(cfg.device)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps = -(-len(train) // cfg.batch)
     # A linear warm-up over the first epoch keeps batch norm's early statistics from blowing up
@@ -145,8 +203,24 @@ def fit(cfg: TrainConfig, train: dataset.Split, val: dataset.Split, progress: bo
         return warm * 0.5 * (1 + math.cos(math.pi * min(s, run_steps) / run_steps))
 
     sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
-    best, best_state, curve = float("inf"), None, []
-    for epoch in range(1, cfg.epochs + 1):
+    curve: list[EpochRow] = []
+    best, best_epoch, best_state, first, stopped = float("inf"), 0, None, 1, False
+    if resume is not None:
+        net.load_state_dict(resume["state_dict"])
+        opt.load_state_dict(resume["optimizer"])
+        sched.load_state_dict(resume["scheduler"])
+        rng.bit_generator.state = resume["rng"]["numpy"]
+        torch.set_rng_state(resume["rng"]["torch"])
+        random.setstate(resume["rng"]["python"])
+        curve = [EpochRow.model_validate(r) for r in resume["curve"]]
+        best, best_epoch, stopped = resume["best"], resume["best_epoch"], resume["stopped"]
+        best_state = resume["best_state"]
+        first = resume["epoch"] + 1
+        echo(f"resumed after epoch {resume['epoch']} of {cfg.epochs} "
+             f"(best so far: epoch {best_epoch}, val {_BEST_NAME[cfg.best]} {best:.4f})")
+    for epoch in range(first, cfg.epochs + 1):
+        if stopped:
+            break
         start = time.perf_counter()
         net.train()
         total, seen = 0.0, 0
@@ -157,7 +231,7 @@ def fit(cfg: TrainConfig, train: dataset.Split, val: dataset.Split, progress: bo
             images, pts, vis = _mirrored(train, idx, flips)
             pred, spread, _ = net(to_tensor(images, cfg.device))
             loss = point_loss(pred, spread, torch.from_numpy(pts).float().to(cfg.device),
-                              torch.from_numpy(vis).to(cfg.device))
+                              torch.from_numpy(vis).to(cfg.device), cfg.loss)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -165,20 +239,39 @@ def fit(cfg: TrainConfig, train: dataset.Split, val: dataset.Split, progress: bo
             total += float(loss.detach()) * len(idx)
             seen += len(idx)
             bar.set_postfix(loss=f"{total / seen:.3f}")
-        val_px = mean_error(net, val, cfg.device)
-        row = EpochRow(epoch=epoch, loss=total / seen, val_mean_px=val_px,
-                       seconds=time.perf_counter() - start)
+        val_loss, val_px = validate(net, val, cfg)
+        row = EpochRow(epoch=epoch, loss=total / seen, val_loss=val_loss, val_mean_px=val_px,
+                       lr=float(sched.get_last_lr()[0]), seconds=time.perf_counter() - start)
         curve.append(row)
-        # The bar closed with its batches; the epoch's val error gets a line of its own.
-        echo(f"epoch {epoch}/{cfg.epochs}: loss {row.loss:.3f}, val mean error {val_px:.3f} px, "
-             f"{row.seconds:.1f} s")
-        if val_px < best:
-            best = val_px
-            best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+        # The bar closed with its batches; the epoch's val figures get a line of their own.
+        echo(f"epoch {epoch}/{cfg.epochs}: loss {row.loss:.3f}, val loss {val_loss:.3f}, "
+             f"val mean error {val_px:.3f} px, {row.seconds:.1f} s")
+        value = val_px if cfg.best == "error" else val_loss
+        if value < best:
+            best, best_epoch, best_state = value, epoch, _state(net)
+            if folder is not None:
+                _save({"epoch": epoch, "state_dict": best_state, "config": cfg.model_dump(),
+                       "best": cfg.best, "value": value}, folder / "best.pt")
+        if cfg.patience and epoch - best_epoch >= cfg.patience:
+            stopped = True
+            echo(f"early stop: no better val {_BEST_NAME[cfg.best]} for {cfg.patience} epochs "
+                 f"(best: epoch {best_epoch})")
+        if folder is not None:
+            _save({"epoch": epoch, "config": cfg.model_dump(), "release_sha256": release_sha,
+                   "state_dict": _state(net), "optimizer": opt.state_dict(),
+                   "scheduler": sched.state_dict(),
+                   "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(),
+                           "python": random.getstate()},
+                   "curve": [r.model_dump() for r in curve], "best": best,
+                   "best_epoch": best_epoch, "best_state": best_state, "stopped": stopped,
+                   "torch": torch.__version__}, folder / "last.pt")
     assert best_state is not None
     net.load_state_dict(best_state)
     net.eval()
     return net, curve
+
+
+_BEST_NAME = {"error": "mean error (px)", "loss": "loss"}
 
 
 def export_onnx(net: torch.nn.Module, path: Path, size: int, meta: dict[str, str]) -> None:
@@ -216,9 +309,55 @@ def check_onnx(net: torch.nn.Module, path: Path, images: np.ndarray) -> float:
     return diff
 
 
+def prepare_out(out: Path, overwrite: bool, resume: bool) -> dict | None:
+    """Check --out before training: a folder holding a model or an unfinished training is
+    replaced only with `overwrite` (its MODEL_FILES removed first), continued only with
+    `resume`; returns the last.pt to resume from. ModelError (one line) otherwise."""
+    have = [f for f in MODEL_FILES if (out / f).exists()]
+    if resume:
+        if not (out / "last.pt").is_file():
+            raise predict.ModelError(f"{out} holds no last.pt to resume from")
+        if (out / "model.onnx").exists():
+            raise predict.ModelError(f"the training in {out} has finished (model.onnx): "
+                                     "nothing to resume; --overwrite trains it again")
+        try:
+            return torch.load(out / "last.pt", weights_only=False, map_location="cpu")
+        except Exception as e:  # a file torch cannot read: its own error types
+            raise predict.ModelError(f"{out}/last.pt is not a checkpoint torch can read "
+                                     f"({str(e).splitlines()[0][:120] if str(e) else ''})") from None
+    if have and not overwrite:
+        what = ("a model (model.onnx)" if "model.onnx" in have or "model.pt" in have
+                else f"an unfinished training ({have[0]}; --resume continues it)")
+        raise predict.ModelError(f"{out} holds {what}: give --overwrite to replace it")
+    for f in have:
+        (out / f).unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    return None
+
+
+def resume_config(out: str | Path, given: dict) -> TrainConfig:
+    """The config of the training in `out`/last.pt; options in `given` must repeat it."""
+    path = Path(out) / "last.pt"
+    if not path.is_file():
+        raise predict.ModelError(f"{out} holds no last.pt to resume from")
+    saved = TrainConfig.model_validate(torch.load(path, weights_only=False,
+                                                  map_location="cpu")["config"])
+    merged = TrainConfig.model_validate({**saved.model_dump(), **given})
+    differ = [k for k, v in merged.model_dump().items() if v != getattr(saved, k)]
+    if differ:
+        k = differ[0]
+        raise predict.ModelError(
+            f"--resume continues the training in {out} as it was set up: "
+            f"--{k.replace('_', '-')} {given.get(k)} differs from its {getattr(saved, k)}")
+    return saved
+
+
 def run(release: str | Path, out: str | Path, cfg: TrainConfig, progress: bool = True,
-        echo: Callable[[str], None] = print) -> dict:
-    """Train on `release`, write the model folder `out`; returns evaluate's JSON on test."""
+        echo: Callable[[str], None] = print, overwrite: bool = False,
+        resume: bool = False) -> dict:
+    """Train on `release`, write the model folder `out`; returns evaluate's JSON on test.
+
+    `out` holding a model is refused without `overwrite`; `resume` continues its last.pt."""
     release, out = Path(release), Path(out)
     manifest = dataset.manifest(release)
     splits = {s: dataset.load_split(release, s, cfg.keypoints) for s in SPLITS}
@@ -230,13 +369,20 @@ def run(release: str | Path, out: str | Path, cfg: TrainConfig, progress: bool =
                               [train.rotations[i] for i in keep], train.names, train.flip_idx)
     if cfg.device == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda: no CUDA device here")
+    checkpoint = prepare_out(out, overwrite, resume)
+    if checkpoint is not None:
+        if checkpoint.get("release_sha256") != manifest["sha256"]:
+            raise predict.ModelError(f"{out}/last.pt was trained on another release than "
+                                     f"{release} (manifest sha256 differs)")
+        if checkpoint["config"] != cfg.model_dump():
+            raise predict.ModelError(f"{out}/last.pt was trained with another config")
     echo(f"train {len(train)} crops, val {len(splits['val'])}, test {len(splits['test'])}, "
          f"{train.size} x {train.size} px, {len(train.names)} keypoints, {cfg.arch} width "
-         f"{cfg.width}")
+         f"{cfg.width}, {cfg.threads} threads")
     started = time.perf_counter()
-    net, curve = fit(cfg, train, splits["val"], progress, echo)
+    net, curve = fit(cfg, train, splits["val"], progress, echo, folder=out, resume=checkpoint,
+                     release_sha=manifest["sha256"])
     seconds = time.perf_counter() - started
-    out.mkdir(parents=True, exist_ok=True)
     params = sum(p.numel() for p in net.parameters())
     state = {k: v.cpu() for k, v in net.state_dict().items()}
     digest = hashlib.sha256()
@@ -250,7 +396,8 @@ def run(release: str | Path, out: str | Path, cfg: TrainConfig, progress: bool =
         "release": {"path": str(release), "manifest_sha256": manifest["sha256"],
                     "name": manifest.get("name")},
         "curve": [r.model_dump() for r in curve], "parameters": params,
-        "train_seconds": seconds, "torch": torch.__version__,
+        "train_seconds": seconds, "torch": torch.__version__, "threads": cfg.threads,
+        "resumed_after": checkpoint["epoch"] if checkpoint else None,
     }
     torch.save({"state_dict": state, **info}, out / "model.pt")
     export_onnx(net, out / "model.onnx", train.size, {
@@ -261,6 +408,8 @@ def run(release: str | Path, out: str | Path, cfg: TrainConfig, progress: bool =
     test = splits["test"]
     diff = check_onnx(net, out / "model.onnx", test.images[:64])
     result, text = evaluate.evaluate_release(release, out, "test", keypoints=cfg.keypoints)
+    # evaluate's JSON on test, and the curve: per epoch the train and val loss, val mean error.
+    result["curve"] = info["curve"]
     (out / "metrics.json").write_text(json.dumps(result, indent=2, allow_nan=False) + "\n")
     _curve_png(curve, out / "curve.png")
     (out / "card.md").write_text(card(info, text, diff))
@@ -271,21 +420,28 @@ def run(release: str | Path, out: str | Path, cfg: TrainConfig, progress: bool =
 
 
 def _curve_png(curve: list[EpochRow], path: Path) -> None:
+    """The losses (train and val, left axis) and the val mean error (right), legend below."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
-    fig, ax = plt.subplots(figsize=(5, 3), dpi=100)
+    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=100, layout="constrained")
     epochs = [r.epoch for r in curve]
-    ax.plot(epochs, [r.val_mean_px for r in curve], "o-", label="val mean error (px)")
+    ax.plot(epochs, [r.loss for r in curve], "s--", color="tab:orange", label="train loss")
+    ax.plot(epochs, [r.val_loss for r in curve], "^-", color="tab:red", label="val loss")
     ax.set_xlabel("epoch")
+    ax.set_ylabel("loss")
     ax.set_yscale("log")
     ax2 = ax.twinx()
-    ax2.plot(epochs, [r.loss for r in curve], "s--", color="tab:orange", label="train loss")
+    ax2.plot(epochs, [r.val_mean_px for r in curve], "o-", color="tab:blue",
+             label="val mean error (px)")
+    ax2.set_ylabel("val mean error (px)")
     ax2.set_yscale("log")
-    fig.legend(loc="upper right")
-    fig.tight_layout()
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    # Below the axes, outside them: inside it covered the curves and the right axis.
+    fig.legend(loc="outside lower center", ncols=3, frameon=False)
     fig.savefig(path)
     plt.close(fig)
 
@@ -295,13 +451,28 @@ def card(info: dict, table: str, onnx_diff: float) -> str:
     cfg = info["config"]
     rel = info["release"]
     rows = "\n".join(f"| {k} | `{v}` |" for k, v in cfg.items())
-    curve = "\n".join(f"| {r['epoch']} | {r['loss']:.4f} | {r['val_mean_px']:.4f} | "
-                      f"{r['seconds']:.1f} |" for r in info["curve"])
+    curve = "\n".join(f"| {r['epoch']} | {r['loss']:.4f} | {r['val_loss']:.4f} | "
+                      f"{r['val_mean_px']:.4f} | {r['lr']:.2e} | {r['seconds']:.1f} |"
+                      for r in info["curve"])
     d = TrainConfig.model_validate({})  # the defaults
     schedule = ("a cosine decay to zero" if cfg.get("schedule", "cosine") == "cosine"
                 else f"x{cfg['lr_decay']} per epoch (the paper's)")
     arch = ("the paper's UNet (heatmap per keypoint, soft-argmax)" if cfg["arch"] == "unet"
             else "the authors' ResNet regression baseline (kpr_nn)")
+    loss = {"l2": "the squared pixel distance (px^2)",
+            "l1": "the L1 distance |dx| + |dy| (px)",
+            "smooth-l1": f"smooth L1 (beta {SMOOTH_L1_BETA} px) summed over x and y"}[cfg["loss"]]
+    best = {"error": "the lowest val mean error (px)",
+            "loss": "the lowest val loss (the paper's choice)"}[cfg["best"]]
+    chosen = min(info["curve"], key=lambda r: r["val_mean_px" if cfg["best"] == "error"
+                                                else "val_loss"])
+    stop = (f"; early stopping after {cfg['patience']} epochs without a better one"
+            if cfg.get("patience") else "")
+    last = info["curve"][-1]["epoch"]
+    ended = (f" It stopped early, after epoch {last} of {cfg['epochs']}."
+             if last < cfg["epochs"] else "")
+    resumed = (f" Resumed from last.pt after epoch {info['resumed_after']} (training time counts "
+               "the resumed part)." if info.get("resumed_after") else "")
     return f"""# Model `{info['model']}`
 
 {arch}, {info['parameters']:,} parameters, input {info['size']} x {info['size']} px RGB in 0..1,
@@ -321,32 +492,37 @@ keypoints {', '.join(info['names'])}.
 
 Choices where the paper is vague: every encoder block opens with a stride-2 convolution (the
 first too: 80 -> 40 px), the decoder upsamples bilinearly and concatenates the encoder's block of
-the same size, dropout {0.3} is channel dropout on the bottleneck, and the "linear prediction
+the same size, dropout (here {cfg['dropout']}; the paper's 0.3 is the UNet's default) is channel
+dropout on the bottleneck, and the "linear prediction
 layer" is a 1x1 convolution to one heatmap per keypoint, softmax-normalised, each point its
-expectation over pixel centres (soft-argmax); confidence = the heatmap's mass within
+expectation over pixel centres (soft-argmax); confidence = the heatmap's mass within (a one-pixel soft edge)
 {train_model.CONFIDENCE_RADIUS} px of the point. (ResNet: the authors' 6x6 stem, four residual
-blocks, average pooling, a linear layer to 2K pixels; no confidence.)
-Loss: mean over points with v > 0 of the squared pixel distance between the soft-argmax point and
+blocks, average pooling, dropout before a linear layer to 2K pixels, none by default.)
+Loss (`{cfg['loss']}`): mean over points with v > 0 of {loss} between the soft-argmax point and
 the label, plus {SPREAD_WEIGHT} x the heatmap's spread (px^2). AdamW (weight decay
 {cfg['weight_decay']}), a linear warm-up over the first epoch, then {schedule};
 horizontal mirroring with flip_idx {info['flip_idx']} on a random half of the crops
-{'(on)' if cfg['mirror'] else '(off)'}; rotations are the release's. The epoch with the lowest
-val mean error is kept. The defaults (width {d.width}, {d.epochs} epochs, batch {d.batch}, lr
-{d.lr:g}, the {d.schedule} schedule) are sized for two CPU cores: minutes of training on the
-demo's 3,000-crop release; `--width 64` is the paper's width, for a GPU. Trained in {info['train_seconds']:.0f} s
-with torch {info['torch']}.
+{'(on)' if cfg['mirror'] else '(off)'}; rotations are the release's. The epoch kept is the one
+with {best}: epoch {chosen['epoch']}{stop}.{ended}{resumed} The defaults (width {d.width},
+{d.epochs} epochs, batch {d.batch}, lr {d.lr:g}, the {d.schedule} schedule, the {d.loss} loss,
+best by val {d.best}) are sized for two CPU cores: minutes of training on the demo's 3,000-crop
+release; `--width 64` is the paper's width, for a GPU. The paper's recipe: `--schedule
+exponential --lr-decay 0.99 --loss l1 --best loss` (or `--loss smooth-l1`). Trained in
+{info['train_seconds']:.0f} s with torch {info['torch']} on {info['threads']} CPU threads
+(`--threads`: the same release, config and thread count give the same weights).
 
 ## Curve
 
 ![curve](curve.png)
 
-| epoch | train loss | val mean error (px) | seconds |
-|---|---|---|---|
+| epoch | train loss | val loss | val mean error (px) | lr | seconds |
+|---|---|---|---|---|---|
 {curve}
 
 ## Test metrics
 
-ONNX (onnxruntime) matches torch within {onnx_diff:.1e}.
+ONNX (onnxruntime) matches torch within {onnx_diff:.1e}. MSE is the mean squared Euclidean
+distance (px^2), twice the per-coordinate MSE of torch's nn.MSELoss, which is MSE/axis.
 
 ```
 {table}

@@ -8,10 +8,12 @@ channels back to W. *Dropout (the paper's 0.3) sits on the bottleneck as channel
 "linear prediction layer" is a 1x1 convolution to one heatmap per keypoint, *normalised by a
 softmax over the pixels; each point is the heatmap's expectation (soft-argmax) over pixel
 centres (j + 0.5, i + 0.5), so points are continuous pixels of the input, the release's
-convention. Confidence is the heatmap's mass within CONFIDENCE_RADIUS px of that point.
+convention. Confidence is the heatmap's mass within CONFIDENCE_RADIUS px of that point (a window
+falling linearly in d^2 from 1 at R - 0.5 px to 0 at R + 0.5 px).
 
 ResNet (the authors' kpr_nn baseline): a 6x6 stride-2 stem, four residual blocks (W, 2W/s2, 4W/s2,
-8W/s2), global average pooling and a linear layer to 2K outputs, read as pixels. No confidence.
+8W/s2), global average pooling, dropout (none by default) and a linear layer to 2K outputs, read
+as pixels. No confidence of its own.
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ import torch.nn.functional as F
 from torch import nn
 
 CONFIDENCE_RADIUS = 2.0  # px of the model's input
+DEFAULT_WIDTH = 12  # channels of the first block: the class's, TrainConfig's and the CLI's
+UNET_DROPOUT = 0.3  # the paper's
 
 
 def _conv_bn_relu(cin: int, cout: int, stride: int = 1) -> list[nn.Module]:
@@ -47,7 +51,12 @@ def soft_argmax(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch
     spread = (px * (xs - x[..., None]) ** 2).sum(-1) + (py * (ys - y[..., None]) ** 2).sum(-1)
     d2 = (xs[None, None, None, :] - x[..., None, None]) ** 2 + (
         ys[None, None, :, None] - y[..., None, None]) ** 2
-    confidence = (prob * (d2 <= CONFIDENCE_RADIUS**2)).sum(dim=(2, 3))
+    # A window that falls from 1 to 0 over the pixel around the radius instead of a hard edge:
+    # with the edge, a pixel centre at the radius flipped in or out on a 1e-5 px difference
+    # (onnxruntime against torch), moving the confidence by a whole pixel's mass.
+    inner, outer = (CONFIDENCE_RADIUS - 0.5) ** 2, (CONFIDENCE_RADIUS + 0.5) ** 2
+    window = ((outer - d2) / (outer - inner)).clamp(0, 1)
+    confidence = (prob * window).sum(dim=(2, 3))
     return torch.stack([x, y], dim=-1), spread, confidence
 
 
@@ -56,7 +65,8 @@ class UNet(nn.Module):
 
     has_confidence = True
 
-    def __init__(self, keypoints: int = 6, width: int = 16, dropout: float = 0.3) -> None:
+    def __init__(self, keypoints: int = 6, width: int = DEFAULT_WIDTH,
+                 dropout: float = UNET_DROPOUT) -> None:
         super().__init__()
         w = width
         # Every encoder block opens with a stride-2 convolution, the first one too (80 -> 40):
@@ -109,10 +119,11 @@ class ResNet(nn.Module):
 
     has_confidence = False
 
-    def __init__(self, keypoints: int = 6, width: int = 64) -> None:
+    def __init__(self, keypoints: int = 6, width: int = DEFAULT_WIDTH, dropout: float = 0.0) -> None:
         super().__init__()
         w = width
         self.keypoints = keypoints
+        self.drop = nn.Dropout(dropout)
         self.features = nn.Sequential(
             nn.Conv2d(3, w, 6, stride=2, padding=3, bias=False), nn.BatchNorm2d(w),
             nn.ReLU(inplace=True),
@@ -121,17 +132,17 @@ class ResNet(nn.Module):
         self.fc = nn.Linear(8 * w, 2 * keypoints)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        pts = self.fc(self.features(x)).reshape(-1, self.keypoints, 2)
+        pts = self.fc(self.drop(self.features(x))).reshape(-1, self.keypoints, 2)
         zeros = torch.zeros(pts.shape[:2], dtype=pts.dtype, device=pts.device)
         return pts, zeros, torch.ones_like(zeros)
 
 
-def build(arch: str, keypoints: int, width: int) -> nn.Module:
-    """The network named by `--arch`."""
+def build(arch: str, keypoints: int, width: int, dropout: float | None = None) -> nn.Module:
+    """The network named by `--arch`; `dropout` None is the arch's own (UNet 0.3, ResNet 0)."""
     if arch == "unet":
-        return UNet(keypoints, width)
+        return UNet(keypoints, width, UNET_DROPOUT if dropout is None else dropout)
     if arch == "resnet":
-        return ResNet(keypoints, width)
+        return ResNet(keypoints, width, 0.0 if dropout is None else dropout)
     raise ValueError(f"unknown arch {arch!r}: use unet or resnet")
 
 

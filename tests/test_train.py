@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -60,7 +61,15 @@ def test_model_folder_holds_weights_onnx_metrics_and_card(release: Path, model_d
     card = (model_dir / "card.md").read_text()
     assert dataset.manifest(release)["sha256"] in card
     assert "| width | `4` |" in card and "| 2 |" in card  # the config and the curve's rows
+    for key, value in TINY.model_dump().items():  # every value of the config, defaults too
+        assert f"| {key} | `{value}` |" in card
+    assert f"torch {torch.__version__} on {train.DEFAULT_THREADS} CPU threads" in card
     assert "MSE = mean d^2" in card  # the test metrics with their formulas
+    assert "twice the per-coordinate MSE of torch's nn.MSELoss" in card
+    # The curve, val loss beside the val error, in metrics.json too.
+    assert [set(r) for r in result["curve"]] == [
+        {"epoch", "loss", "val_loss", "val_mean_px", "lr", "seconds"}] * 2
+    assert result["curve"] == saved["curve"] and all(r["val_loss"] > 0 for r in result["curve"])
     assert (model_dir / "curve.png").read_bytes()[:4] == b"\x89PNG"
 
 
@@ -133,8 +142,9 @@ def test_evaluate_cli_json_has_the_issue_keys(release: Path, model_dir: Path, tm
     for figures in [got["overall"], *got["per_keypoint"].values(), got["rotated"]["90"]["overall"]]:
         assert set(figures) == FIGURE_KEYS
         assert set(figures["pck"]) == {"1", "2", "3", "5"}
-    # The file holds the same figures as the training run's metrics.json.
-    assert got == json.loads((model_dir / "metrics.json").read_text())
+    # The file holds the same figures as the training run's metrics.json (which adds the curve).
+    trained = json.loads((model_dir / "metrics.json").read_text())
+    assert trained.pop("curve") and got == trained
 
 
 def test_rotated_copies_are_scored_against_rotated_points(release: Path, model_dir: Path):
@@ -192,3 +202,150 @@ def test_readme_dataset_lines_run(release: Path, monkeypatch: pytest.MonkeyPatch
     scope = {"my_model": my_model}
     exec(block.replace('"release/"', repr(str(release))), scope)
     assert seen and seen[0][1:] == (3, SIZE, SIZE) and float(scope["loss"]) > 0
+
+
+# ---- the paper's recipe from the command line: flags, checkpoints, resuming ------------------
+
+STEPS = train.TrainConfig(width=4, epochs=2, batch=16, seed=1, limit=16)
+
+
+@pytest.fixture(scope="module")
+def splits(release: Path) -> tuple[dataset.Split, dataset.Split]:
+    return dataset.load_split(release, "train"), dataset.load_split(release, "val")
+
+
+@pytest.fixture(scope="module")
+def baseline(splits: tuple[dataset.Split, dataset.Split]) -> list[train.EpochRow]:
+    train_split, val = splits
+    limited = _limited(train_split, STEPS.limit)
+    return train.fit(STEPS, limited, val, progress=False, echo=lambda s: None)[1]
+
+
+def _limited(split: dataset.Split, n: int | None) -> dataset.Split:
+    keep = np.arange(min(n or len(split), len(split)))
+    return dataset.Split(split.images[keep], split.keypoints[keep], split.visibility[keep],
+                         [split.ids[i] for i in keep], [split.colors[i] for i in keep],
+                         [split.rotations[i] for i in keep], split.names, split.flip_idx)
+
+
+def test_point_losses_by_hand():
+    pred = torch.tensor([[[3.0, 4.0], [0.5, 0.0]]])
+    truth = torch.zeros(1, 2, 2)
+    spread, vis = torch.tensor([[2.0, 0.0]]), torch.tensor([[2, 2]])
+    w = train.SPREAD_WEIGHT
+    assert float(train.point_loss(pred, spread, truth, vis, "l2")) == pytest.approx(
+        (25 + 0.25 + 2 * w) / 2)
+    assert float(train.point_loss(pred, spread, truth, vis, "l1")) == pytest.approx(
+        (7 + 0.5 + 2 * w) / 2)
+    # smooth L1, beta 1: |d| - 0.5 above 1 px, d^2 / 2 below.
+    assert float(train.point_loss(pred, spread, truth, vis, "smooth-l1")) == pytest.approx(
+        (2.5 + 3.5 + 0.125 + 2 * w) / 2)
+
+
+@pytest.mark.parametrize("flags", [
+    {"schedule": "exponential", "lr_decay": 0.8}, {"weight_decay": 0.5}, {"loss": "l1"},
+    {"loss": "smooth-l1"}, {"dropout": 0.0}, {"arch": "resnet", "dropout": 0.5},
+])
+def test_each_recipe_flag_trains_and_changes_the_run(flags: dict, splits, baseline):
+    cfg = train.TrainConfig(**{**STEPS.model_dump(exclude={"dropout"}), **flags})
+    train_split, val = splits
+    net, curve = train.fit(cfg, _limited(train_split, cfg.limit), val, progress=False,
+                           echo=lambda s: None)
+    assert [r.epoch for r in curve] == [1, 2] and all(math.isfinite(r.val_loss) for r in curve)
+    assert [r.val_loss for r in curve] != [r.val_loss for r in baseline]  # it reached training
+    if "lr_decay" in flags:
+        assert [r.lr for r in curve] == pytest.approx([cfg.lr * 0.8, cfg.lr * 0.64])
+    else:
+        assert curve[-1].lr == pytest.approx(0, abs=1e-12)  # cosine: to zero at the end
+    drops = [m.p for m in net.modules() if isinstance(m, torch.nn.Dropout | torch.nn.Dropout2d)]
+    assert drops == [cfg.dropout]
+    assert baseline[-1].lr == pytest.approx(0, abs=1e-12) and STEPS.dropout == 0.3
+
+
+def test_cli_flags_and_build_keypoint_names_reach_the_card(release: Path, tmp_path: Path):
+    out = tmp_path / "m"
+    args = ["train", "--release", str(release), "--out", str(out), "--width", "3", "--epochs",
+            "1", "--batch", "16", "--schedule", "exponential", "--lr-decay", "0.9",
+            "--weight-decay", "0.01", "--loss", "smooth-l1", "--dropout", "0.1", "--best",
+            "loss", "--patience", "3", "--threads", "1", "--keypoints", "stripe"]
+    res = CliRunner().invoke(cli.main, args)
+    assert res.exit_code == 0, res.output
+    card = (out / "card.md").read_text()
+    for row in ["| schedule | `exponential` |", "| lr_decay | `0.9` |", "| weight_decay | `0.01` |",
+                "| loss | `smooth-l1` |", "| dropout | `0.1` |", "| best | `loss` |",
+                "| patience | `3` |", "| threads | `1` |", "| keypoints | `4` |"]:
+        assert row in card
+    assert "on 1 CPU threads" in card and "lowest val loss" in card
+    # A folder that holds a model is not replaced without --overwrite: one line, exit 2.
+    before = (out / "model.onnx").read_bytes()
+    res = CliRunner().invoke(cli.main, args)
+    assert res.exit_code == 2 and len(res.output.strip().splitlines()) == 1, res.output
+    assert "holds a model (model.onnx): give --overwrite" in res.output
+    assert (out / "model.onnx").read_bytes() == before
+    res = CliRunner().invoke(cli.main, [*args[:-2], "--keypoints", "all", "--overwrite"])
+    assert res.exit_code == 0, res.output
+    assert "| keypoints | `6` |" in (out / "card.md").read_text()
+
+
+def test_best_by_val_loss_and_patience_stop_early(splits, tmp_path: Path):
+    # lr 1 makes the tiny net jump about: the val loss stops improving within a few epochs.
+    cfg = train.TrainConfig(width=4, epochs=8, batch=16, seed=1, limit=16, lr=1.0, best="loss",
+                            patience=2)
+    train_split, val = splits
+    echoed: list[str] = []
+    net, curve = train.fit(cfg, _limited(train_split, cfg.limit), val, progress=False,
+                           echo=echoed.append, folder=tmp_path)
+    best = min(curve, key=lambda r: r.val_loss)
+    assert len(curve) == best.epoch + 2 < 8, [r.val_loss for r in curve]
+    assert any(line.startswith("early stop") for line in echoed)
+    kept = torch.load(tmp_path / "best.pt", weights_only=False)
+    assert kept["epoch"] == best.epoch and kept["best"] == "loss"
+    assert all(torch.equal(v, net.state_dict()[k]) for k, v in kept["state_dict"].items())
+    last = torch.load(tmp_path / "last.pt", weights_only=False)
+    assert last["epoch"] == len(curve) and last["stopped"] and {"optimizer", "scheduler", "rng"} <= set(last)
+
+
+def test_a_sigkilled_training_resumes_to_the_same_weights(release: Path, tmp_path: Path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    opts = ["--width", "4", "--epochs", "3", "--batch", "8", "--seed", "2", "--threads", "1"]
+    whole = tmp_path / "whole"
+    cfg = train.TrainConfig(width=4, epochs=3, batch=8, seed=2, threads=1)
+    train.run(release, whole, cfg, progress=False, echo=lambda s: None)
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-c", "import cli; cli.main()", "train",
+                             "--release", str(release), "--out", str(killed), *opts],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while not (killed / "last.pt").exists() and proc.poll() is None:
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
+        proc.send_signal(signal.SIGKILL)  # mid epoch 2: last.pt holds epoch 1
+    finally:
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL and not (killed / "model.onnx").exists()
+    done = torch.load(killed / "last.pt", weights_only=False)["epoch"]
+    assert done < 3
+    # Without --resume the unfinished training is not replaced; other options are refused.
+    run = CliRunner()
+    res = run.invoke(cli.main, ["train", "--release", str(release), "--out", str(killed), *opts])
+    assert res.exit_code == 2 and "an unfinished training (last.pt; --resume continues it)" \
+        in res.output, res.output
+    res = run.invoke(cli.main, ["train", "--release", str(release), "--out", str(killed),
+                                "--resume", "--lr", "0.1"])
+    assert res.exit_code == 2 and "--lr 0.1 differs from its 0.003" in res.output, res.output
+    res = run.invoke(cli.main, ["train", "--release", str(release), "--out", str(killed),
+                                "--resume"])
+    assert res.exit_code == 0, res.output
+    assert f"resumed after epoch {done} of 3" in res.output
+    a = torch.load(whole / "model.pt", weights_only=False)
+    b = torch.load(killed / "model.pt", weights_only=False)
+    assert all(torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in a["state_dict"])
+    assert [r["val_loss"] for r in a["curve"]] == [r["val_loss"] for r in b["curve"]]
+    last_a = torch.load(whole / "last.pt", weights_only=False)["state_dict"]
+    last_b = torch.load(killed / "last.pt", weights_only=False)["state_dict"]
+    assert all(torch.equal(last_a[k], last_b[k]) for k in last_a)
