@@ -109,7 +109,9 @@ def demo(out: str, count: int, seed: int, stereo: bool, frames: int,
     except DemoError as e:
         raise BadInput(str(e)) from None
     kept = counts.pop("kept")
-    click.echo(f"demo store {out}, {count} crops: " + ", ".join(f"{v} {k}" for k, v in counts.items())
+    words = {"labeled": "labelled", "unlabeled": "unlabelled"}  # the text's spelling, as elsewhere
+    click.echo(f"demo store {out}, {count} crops: "
+               + ", ".join(f"{v} {words.get(k, k)}" for k, v in counts.items())
                + (f"; {kept} files already there were left as they were" if kept else ""))
 
 

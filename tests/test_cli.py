@@ -58,6 +58,8 @@ def test_demo_writes_a_store(runner: CliRunner, tmp_path: Path) -> None:
     annotations = list(store.list("annotations/"))
     assert len(images) == 40
     assert 0 < len(annotations) < 40
+    # One spelling in what a person reads, "unlabelled" as the CLI's `predict --only unlabelled`.
+    assert re.search(r": 40 images, \d+ labelled, \d+ rejected, \d+ unlabelled", result.output)
     for key in annotations:
         parse_annotation(store.get(key)[0])
 
