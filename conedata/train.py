@@ -425,7 +425,7 @@ def _curve_png(curve: list[EpochRow], path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.ticker import MaxNLocator
+    from matplotlib.ticker import FormatStrFormatter, MaxNLocator
 
     fig, ax = plt.subplots(figsize=(6, 3.6), dpi=100, layout="constrained")
     epochs = [r.epoch for r in curve]
@@ -440,6 +440,9 @@ def _curve_png(curve: list[EpochRow], path: Path) -> None:
     ax2.set_ylabel("val mean error (px)")
     ax2.set_yscale("log")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    for axis in (ax.yaxis, ax2.yaxis):  # 3, 4 px rather than 3 x 10^0
+        axis.set_major_formatter(FormatStrFormatter("%g"))
+        axis.set_minor_formatter(FormatStrFormatter("%g"))
     # Below the axes, outside them: inside it covered the curves and the right axis.
     fig.legend(loc="outside lower center", ncols=3, frameon=False)
     fig.savefig(path)
@@ -495,8 +498,8 @@ first too: 80 -> 40 px), the decoder upsamples bilinearly and concatenates the e
 the same size, dropout (here {cfg['dropout']}; the paper's 0.3 is the UNet's default) is channel
 dropout on the bottleneck, and the "linear prediction
 layer" is a 1x1 convolution to one heatmap per keypoint, softmax-normalised, each point its
-expectation over pixel centres (soft-argmax); confidence = the heatmap's mass within (a one-pixel soft edge)
-{train_model.CONFIDENCE_RADIUS} px of the point. (ResNet: the authors' 6x6 stem, four residual
+expectation over pixel centres (soft-argmax); confidence = the heatmap's mass within
+{train_model.CONFIDENCE_RADIUS} px of the point (a one-pixel soft edge). (ResNet: the authors' 6x6 stem, four residual
 blocks, average pooling, dropout before a linear layer to 2K pixels, none by default.)
 Loss (`{cfg['loss']}`): mean over points with v > 0 of {loss} between the soft-argmax point and
 the label, plus {SPREAD_WEIGHT} x the heatmap's spread (px^2). AdamW (weight decay

@@ -191,17 +191,19 @@ def test_train_cli_refuses_a_folder_that_is_not_a_release(tmp_path: Path):
 def test_readme_dataset_lines_run(release: Path, monkeypatch: pytest.MonkeyPatch):
     text = (Path(__file__).parent.parent / "README.md").read_text()
     block = text.split("Bring your own model")[1].split("```python\n")[1].split("```")[0]
-    assert len(block.strip().splitlines()) == 5
-    monkeypatch.chdir(release.parent)
-    seen = []
+    monkeypatch.chdir(release.parent)  # where "release/" is
+    scope: dict = {}
+    exec(block, scope)  # as written: it defines everything it uses
+    assert math.isfinite(scope["loss"].item()) and scope["k"] == 6
+    assert scope["optimizer"].state  # it stepped
 
-    def my_model(images: torch.Tensor) -> torch.Tensor:
-        seen.append(images.shape)
-        return torch.zeros(images.shape[0], 6, 2)
 
-    scope = {"my_model": my_model}
-    exec(block.replace('"release/"', repr(str(release))), scope)
-    assert seen and seen[0][1:] == (3, SIZE, SIZE) and float(scope["loss"]) > 0
+def test_one_default_width_for_the_classes_the_config_and_the_cli():
+    w = train_model.DEFAULT_WIDTH
+    assert train_model.UNet().head.in_channels == w == train.TrainConfig().width
+    assert train_model.ResNet().fc.in_features == 8 * w
+    help_text = CliRunner().invoke(cli.main, ["train", "--help"]).output
+    assert f"64 is for a GPU. [{w}]" in " ".join(help_text.split())
 
 
 # ---- the paper's recipe from the command line: flags, checkpoints, resuming ------------------
