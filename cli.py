@@ -199,19 +199,22 @@ def build(store_url: str, endpoint_url: str | None, out: str, config_file: str |
 @endpoint_option
 @click.option("--dst-endpoint-url", default=None, help="S3 endpoint of DST if it differs.")
 @click.option("--prefix", default="", help="Copy only keys under this prefix.")
+@click.option("--create-bucket", is_flag=True, help="Make DST's S3 bucket if it does not exist.")
 @clear_errors
 def copy_cmd(src: str, dst: str, endpoint_url: str | None, dst_endpoint_url: str | None,
-             prefix: str) -> None:
+             prefix: str, create_bucket: bool) -> None:
     """Copy store SRC to store DST (folder or s3://), skipping identical objects; what differs
     in DST is replaced only if that loses nothing (never a crop's pixels or newer labels)."""
     from tqdm import tqdm
 
     from conedata.copy import check_apart, copy
-    from conedata.storage import open_store
+    from conedata.storage import S3Store, open_store
 
     source = open_store(src, endpoint_url, existing=True)
     target = open_store(dst, dst_endpoint_url or endpoint_url)
     check_apart(source, target)  # before the progress bar
+    if create_bucket and isinstance(target, S3Store) and target.create_bucket():
+        click.echo(f"made bucket {target.bucket} at {target.endpoint}")
     with tqdm(desc="copy", unit="obj") as bar:
         def listed(n: int) -> None:
             bar.total = n

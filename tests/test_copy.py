@@ -153,3 +153,23 @@ def test_cli_copy_from_a_missing_bucket_is_a_clear_error(seaweed_endpoint, tmp_p
                                     "--endpoint-url", seaweed_endpoint])
     assert res.exit_code == 2 and "Traceback" not in res.output
     assert "no-such-bucket-xyz" in res.output
+
+
+@pytest.mark.parametrize("kind", ["moto", "seaweed"])
+def test_copy_create_bucket_makes_the_missing_bucket_once(kind, request, tmp_path) -> None:
+    """Without --create-bucket a missing bucket is named with the flag that makes it; with it, the
+    bucket is made (said once), and a second run finds it and skips what is there."""
+    endpoint = request.getfixturevalue(f"{kind}_endpoint")
+    good_store(LocalStore(tmp_path / "src"), 3)
+    bucket = f"made-{tmp_path.name[-8:].lower().replace('_', '-')}"
+    args = ["copy", str(tmp_path / "src"), f"s3://{bucket}/v1", "--endpoint-url", endpoint]
+    runner = CliRunner()
+    res = runner.invoke(main, args)
+    assert res.exit_code == 2, res.output
+    assert res.output.strip().endswith("--create-bucket` or your S3's own tools")
+    res = runner.invoke(main, [*args, "--create-bucket"])
+    assert res.exit_code == 0, res.output
+    assert f"made bucket {bucket} at {endpoint}" in res.output and "copied 6 objects" in res.output
+    res = runner.invoke(main, [*args, "--create-bucket"])
+    assert res.exit_code == 0 and "made bucket" not in res.output and "skipped 6" in res.output
+    assert contents(S3Store(s3_client(endpoint), bucket, "v1")) == contents(LocalStore(tmp_path / "src"))

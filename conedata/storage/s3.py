@@ -92,7 +92,8 @@ class S3Store:
         if code in ("NoSuchKey", "NotFound") or (status == 404 and not code):
             return NotFound(key)
         if code == "NoSuchBucket":
-            return NotAStore(f"bucket {self.bucket!r} does not exist at {self.endpoint}")
+            return NotAStore(f"bucket {self.bucket!r} does not exist at {self.endpoint}: make it "
+                             "with `conedata copy SRC DST --create-bucket` or your S3's own tools")
         if code in ("PreconditionFailed", "ConditionalRequestConflict") or status in (409, 412):
             return PreconditionFailed(f"{key}: {code or status}")
         if code in ("AccessDenied", "InvalidAccessKeyId", "SignatureDoesNotMatch") or status in (
@@ -219,6 +220,25 @@ class S3Store:
             if self.etag(key) is None:
                 raise NotFound(key) from None
             raise
+
+    def create_bucket(self) -> bool:
+        """Make the bucket unless these credentials can already reach it; True if this made it."""
+        status, _, _ = self._http().send("HEAD", None, {}, b"", "", limit=None)
+        if 200 <= status < 300:
+            return False
+        region = self._http().region
+        body = b"" if region == "us-east-1" else (  # AWS wants any other region named
+            '<CreateBucketConfiguration xmlns="http://s3.amazonaws.com/doc/2006-03-01/">'
+            f"<LocationConstraint>{escape(region)}</LocationConstraint>"
+            "</CreateBucketConfiguration>").encode()
+        status, _, data = self._http().send("PUT", None, {}, body, "", limit=None)
+        code = _error_code(data)
+        if 200 <= status < 300 or code == "BucketAlreadyOwnedByYou":  # made meanwhile
+            return 200 <= status < 300
+        if code == "BucketAlreadyExists":
+            raise StoreError(f"bucket {self.bucket!r} at {self.endpoint} belongs to someone "
+                             "else: pick another name")
+        raise self._answer_error(self.prefix, code, status)
 
     def delete_many(self, keys: Sequence[str]) -> None:
         for i in range(0, len(keys), 1000):  # S3's limit per DeleteObjects request
