@@ -1,5 +1,7 @@
-// The progress page: totals, per-labeler counts, reject rate and median time per crop.
-import { api, el, svgEl, requireLabeler } from "./common.js";
+// The progress page: totals, per-labeler counts, review counts, reject rate and median time per
+// crop; the precision and pre-label tables. A column has one name in every table (the keypoint
+// columns are numbered 1-6 as on the label page, with the short name).
+import { api, el, svgEl, requireLabeler, prettyName } from "./common.js";
 
 const $ = (id) => document.getElementById(id);
 
@@ -18,24 +20,39 @@ async function load() {
     $("updated").textContent = `Could not load progress: ${e.message}`;
     return;
   }
-  for (const node of document.querySelectorAll("[data-k]")) node.textContent = fmt(node.dataset.k, p[node.dataset.k]);
+  for (const node of document.querySelectorAll("[data-k]")) {
+    const v = node.dataset.k.split(".").reduce((o, k) => (o == null ? o : o[k]), p);
+    node.textContent = fmt(node.dataset.k, v);
+  }
   const total = Math.max(p.total, 1);
   $("bar-done").style.width = `${(p.labeled / total) * 100}%`;
   $("bar-rej").style.width = `${(p.rejected / total) * 100}%`;
   const body = $("labelers").tBodies[0];
   body.replaceChildren(...p.labelers.map((l) => {
-    const name = el("a", { href: `/review?labeler=${encodeURIComponent(l.labeler)}`, text: l.labeler });
+    const who = encodeURIComponent(l.labeler);
+    const name = el("a", { href: `/review?labeler=${who}`, text: l.labeler });
+    const r = l.review || {};
+    const count = (state, v) => el("td", { class: "num" },
+      v ? el("a", { href: `/review?labeler=${who}&review=${state}`, text: fmt("n", v) }) : fmt("n", v));
     return el("tr", {},
       el("td", {}, name),
       el("td", { class: "num", text: fmt("n", l.labeled) }),
       el("td", { class: "num", text: fmt("n", l.rejected) }),
       el("td", { class: "num", text: fmt("n", l.total) }),
+      count("accepted", r.accepted), count("returned", r.returned), count("none", r.awaiting),
       el("td", { class: "num", text: fmt("reject_rate", l.reject_rate) }),
       el("td", { class: "num", text: fmt("median_seconds", l.median_seconds) }));
   }));
-  if (!p.labelers.length) body.append(el("tr", {}, el("td", { colspan: 6, class: "hint", text: "Nobody has labelled anything yet." })));
+  if (!p.labelers.length) body.append(el("tr", {}, el("td", { colspan: 9, class: "hint", text: "Nobody has labelled anything yet." })));
+  labelCells($("labelers"));
   renderPrelabels(p);
   $("updated").textContent = `Updated ${new Date().toLocaleTimeString()} · refreshes every 10 s`;
+}
+
+// Each cell names its column, for the phone, where a labeler's row is a card (progress.css).
+function labelCells(table) {
+  const heads = [...table.tHead.rows[0].cells].map((th) => th.textContent);
+  for (const row of table.tBodies[0].rows) [...row.cells].forEach((td, i) => { td.dataset.label = heads[i] || ""; });
 }
 
 let tpl = null;
@@ -93,8 +110,8 @@ function renderPrelabels(p) {
     el("td", { text: who }),
     el("td", { class: "num", text: fmt("n", f.as_is) }),
     el("td", { class: "num", text: fmt("n", f.corrected) }),
-    ...Object.entries(f.mean_correction_px).map(([name, v]) =>
-      el("td", { class: "num", title: name, text: v == null ? "–" : `${v.toFixed(2)} px` })));
+    ...tpl.keypoints.map((name) => f.mean_correction_px[name]).map((v, i) =>
+      el("td", { class: "num", title: prettyName(tpl.keypoints[i]), text: v == null ? "–" : `${v.toFixed(2)} px` })));
   const body = $("prelabels").tBodies[0];
   const rows = p.labelers.filter((l) => l.prelabels && l.prelabels.as_is + l.prelabels.corrected)
     .map((l) => row(l.labeler, l.prelabels));
@@ -103,9 +120,25 @@ function renderPrelabels(p) {
   body.replaceChildren(...rows);
 }
 
+// "base_left" -> "bL", "stripe_bottom_left" -> "sbL": the initials, the side in capitals.
+function short(name) {
+  const words = name.split("_");
+  return words.slice(0, -1).map((w) => w[0]).join("") + words[words.length - 1][0].toUpperCase();
+}
+
+function keypointHeads() {
+  for (const table of document.querySelectorAll("table.table")) {
+    table.querySelectorAll("th.kp").forEach((th, i) => {
+      th.textContent = `${i + 1} ${short(tpl.keypoints[i])}`;
+      th.title = `${i + 1}: ${prettyName(tpl.keypoints[i])}`;
+    });
+  }
+}
+
 requireLabeler().then(async (s) => {
   if (!s) return;
   tpl = (await api("GET", "/api/template")).body;
+  keypointHeads();
   load();
   loadAgreement();
   setInterval(load, 10000);

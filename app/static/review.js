@@ -1,18 +1,22 @@
 // The review page: a grid of labelled crops (click to edit), or a queue of one big crop at a time
-// to accept (A), return with a note (R) or edit (E), arrows between crops.
+// to accept (A), return with a note (R) or edit (E), arrows or the Previous/Next buttons between
+// crops. The page's URL names the crop shown (at=), so an Edit that comes back (the label page
+// follows its return=) goes on from that crop. A crop fixed after a return shows the return's
+// note, who returned it, and its points then beside the points now.
 import { api, requireLabeler, el, svgEl, drawCone, pointsOf, prettyName, CONE_COLORS, HttpError } from "./common.js";
 
 const $ = (id) => document.getElementById(id);
 const form = $("filters");
 const FILTERS = ["labeler", "status", "review", "color", "warnings", "disagreement", "model"];
 const NOTE_MAX = 500;
-const R = { tpl: null, me: null, role: null, mode: "grid", next: null, items: [], pos: 0, more: null, busy: false };
+const SEEK_LIMIT = 500;  // pages of this size while finding the crop an Edit came back to
+const R = { tpl: null, me: null, role: null, mode: "grid", next: null, items: [], pos: 0, more: null, busy: false, at: null };
 window.__review = R;
 
-function query(after) {
+function query(after, limit = 120) {
   const q = new URLSearchParams();
   for (const [k, v] of new FormData(form)) if (v) q.set(k, v);
-  q.set("limit", "120");
+  q.set("limit", String(limit));
   if (after) q.set("after", after);
   return q;
 }
@@ -21,15 +25,30 @@ function pageQuery() {
   const q = query();
   q.delete("limit");
   if (R.mode === "queue") q.set("mode", "queue");
+  const item = R.mode === "queue" ? R.items[R.pos] : null;
+  if (item) q.set("at", item.name);
   return q;
+}
+
+function setUrl() {
+  const q = pageQuery().toString();
+  history.replaceState(null, "", q ? `?${q}` : location.pathname);
 }
 
 function canReview() {
   return R.role === "reviewer" || R.role === "admin";
 }
 
+// The label page comes back to `return` once the edit is saved: this page, at this crop.
 function editUrl(item) {
-  return `/label?image=${encodeURIComponent(item.image)}`;
+  const back = pageQuery();
+  back.set("at", item.name);
+  return `/label?image=${encodeURIComponent(item.image)}&return=${encodeURIComponent(`/review?${back}`)}`;
+}
+
+function fixedSince(item) {
+  const a = item.annotation;
+  return Boolean(a && !a.review && item.last_return);
 }
 
 function reviewPill(a) {
@@ -63,6 +82,7 @@ function card(item) {
     if (a.status === "rejected") sub.append(el("span", { class: "pill rej", text: prettyName(a.reject_reason) }));
     const pill = reviewPill(a);
     if (pill) sub.append(pill);
+    if (fixedSince(item)) sub.append(el("span", { class: "pill fixed", text: "fixed", title: `returned by ${item.last_return.by}: ${item.last_return.note}` }));
   } else {
     sub.append(el("span", { class: "pill warn", text: "invalid file" }));
   }
@@ -77,8 +97,8 @@ function addLabelers(names) {
   for (const name of names) if (!have.has(name)) sel.append(el("option", { value: name, text: name }));
 }
 
-async function fetchPage(after) {
-  const r = await api("GET", `/api/annotations?${query(after)}`);
+async function fetchPage(after, limit) {
+  const r = await api("GET", `/api/annotations?${query(after, limit)}`);
   $("count").textContent = `${r.body.matched} crop${r.body.matched === 1 ? "" : "s"}`;
   addLabelers(r.body.labelers);
   if (r.body.has_predictions || form.elements.model.value) $("model-filter").hidden = false;
@@ -97,16 +117,25 @@ async function loadGrid(append = false) {
 // --- queue mode ------------------------------------------------------------------------------
 
 async function loadQueue() {
-  const body = await fetchPage(null);
+  const at = R.at;
+  R.at = null;  // once: a change of filters starts from the first crop
+  const body = await fetchPage(null, at ? SEEK_LIMIT : undefined);
   R.items = body.items;
   R.more = body.next;
   R.pos = 0;
+  if (at) {
+    // The crop the reviewer was on, or the first after it if it no longer matches the filters
+    // (accepted meanwhile); crops before it stay reachable with Previous.
+    while (!R.items.some((it) => it.name >= at) && R.more) await moreQueue(SEEK_LIMIT);
+    const i = R.items.findIndex((it) => it.name >= at);
+    R.pos = i >= 0 ? i : R.items.length;
+  }
   showItem();
 }
 
-async function moreQueue() {
+async function moreQueue(limit) {
   if (!R.more) return false;
-  const body = await fetchPage(R.more);
+  const body = await fetchPage(R.more, limit);
   R.items.push(...body.items);
   R.more = body.next;
   return body.items.length > 0;
@@ -124,11 +153,15 @@ function showItem() {
   $("rq-actions").hidden = !item || !canReview();
   $("rq-readonly").hidden = !item || canReview();
   closeReturn();
+  $("rq-prev").disabled = R.pos <= 0;
+  $("rq-next").disabled = !item;
+  $("rq-fix").hidden = true;
+  if (R.mode === "queue") setUrl();
   if (!item) {
     $("rq-name").textContent = "–";
     $("rq-facts").replaceChildren();
     $("rq-note").hidden = true;
-    $("rq-pos").textContent = "";
+    $("rq-pos").textContent = R.items.length ? `end of ${R.items.length}` : "";
     return;
   }
   const a = item.annotation;
@@ -139,9 +172,11 @@ function showItem() {
   const img = el("img", { src: item.url, width: Math.round(w * s), height: Math.round(h * s), alt: item.name });
   img.style.imageRendering = "pixelated";
   inner.append(img);
-  if (a && a.status === "labeled") {
+  const before = fixedSince(item) ? item.last_return : null;
+  if ((a && a.status === "labeled") || (before && before.keypoints)) {
     const svg = svgEl("svg", { viewBox: `0 0 ${w} ${h}`, preserveAspectRatio: "none" });
-    drawCone(svg, R.tpl, pointsOf(a), { px: s, radius: 5, warned: new Set(item.warnings.flatMap((x) => x.points)) });
+    if (before) drawBefore(svg, before, a, s);
+    if (a && a.status === "labeled") drawCone(svg, R.tpl, pointsOf(a), { px: s, radius: 5, warned: new Set(item.warnings.flatMap((x) => x.points)) });
     inner.append(svg);
   }
   $("rq-name").textContent = item.name;
@@ -149,7 +184,7 @@ function showItem() {
   if (a) {
     facts.push(fact("labeler", a.labeler || "?"), fact("status", a.status === "rejected" ? `rejected: ${prettyName(a.reject_reason)}` : "labelled"),
       fact("colour", prettyName(a.color || "unknown_cone")), fact("revision", `r${a.revision}`),
-      fact("review", a.review ? `${a.review.state} by ${a.review.by}` : "not reviewed"));
+      fact("review", a.review ? `${a.review.state} by ${a.review.by}` : before ? "fixed after a return, not reviewed since" : "not reviewed"));
     if (a.edited_by) facts.push(fact("edited by", a.edited_by));
   } else {
     facts.push(fact("file", "invalid: edit it on the label page"));
@@ -161,9 +196,52 @@ function showItem() {
   const note = $("rq-note");
   note.hidden = !(a && a.review && a.review.note);
   if (!note.hidden) note.replaceChildren(el("div", { text: `Note from ${a.review.by}: ${a.review.note}` }));
+  if (before) showFix(item, before);
   $("rq-pos").textContent = `${R.pos + 1} of ${R.items.length}${R.more ? "+" : ""}`;
   const next = R.items[R.pos + 1];
   if (next) new Image().src = next.url;  // the next crop is ready when A is pressed
+}
+
+// The points the reviewer returned (hollow rings), each joined to where it is now.
+function drawBefore(svg, before, a, s) {
+  const now = a && a.status === "labeled" ? pointsOf(a) : [];
+  pointsOf(before).forEach((p, i) => {
+    if (!p || p.v === 0) return;
+    const q = now[i];
+    if (q && q.v !== 0 && Math.hypot(q.x - p.x, q.y - p.y) > 0.05) {
+      svg.append(svgEl("line", { x1: p.x, y1: p.y, x2: q.x, y2: q.y, class: "moved", "vector-effect": "non-scaling-stroke" }));
+    }
+    svg.append(svgEl("circle", { cx: p.x, cy: p.y, r: 6 / s, class: `pt-before pt-before-${i}`, stroke: R.tpl.keypoint_colors[i], "vector-effect": "non-scaling-stroke" }));
+  });
+}
+
+function moves(before, a) {
+  if (!a || a.status !== "labeled" || !before.keypoints || !a.keypoints) return null;
+  const now = pointsOf(a);
+  return pointsOf(before).map((p, i) => (p && now[i] ? Math.hypot(now[i].x - p.x, now[i].y - p.y) : null));
+}
+
+function showFix(item, before) {
+  const a = item.annotation;
+  const when = new Date(before.at).toLocaleString([], { dateStyle: "medium", timeStyle: "short" });
+  const rows = [
+    el("div", { class: "fix-head", text: `Returned by ${before.by} · ${when} · r${before.revision}` }),
+    el("div", { class: "fix-note", text: before.note }),
+    el("div", { text: `Fixed by ${a.edited_by || a.labeler || "?"} · r${a.revision}` }),
+  ];
+  const d = moves(before, a);
+  if (d) {
+    const moved = d.map((v, i) => [v, i]).filter(([v]) => v != null && v > 0.05);
+    rows.push(el("div", { class: "fix-moves", text: moved.length
+      ? `Moved: ${moved.map(([v, i]) => `${i + 1} ${prettyName(R.tpl.keypoints[i])} ${v.toFixed(1)} px`).join(", ")}`
+      : "No point moved." }));
+    rows.push(el("div", { class: "hint", text: "Rings: the points as returned; dots: the points now." }));
+  } else if (a.status === "rejected") {
+    rows.push(el("div", { text: `Now rejected: ${prettyName(a.reject_reason)}` }));
+  }
+  const box = $("rq-fix");
+  box.replaceChildren(...rows);
+  box.hidden = false;
 }
 
 function toast(text, kind = "") {
@@ -269,7 +347,7 @@ function setMode(mode) {
   if (mode === "queue" && !new URLSearchParams(location.search).has("review") && !form.elements.review.value) {
     form.elements.review.value = "none";  // the queue is of crops nobody reviewed yet
   }
-  history.replaceState(null, "", `?${pageQuery()}`);
+  setUrl();
   return mode === "queue" ? loadQueue() : loadGrid();
 }
 
@@ -289,7 +367,7 @@ async function start() {
     }
   }
   form.addEventListener("change", () => {
-    history.replaceState(null, "", `?${pageQuery()}`);
+    setUrl();
     if (R.mode === "queue") loadQueue(); else loadGrid();
   });
   $("more").addEventListener("click", () => loadGrid(true));
@@ -298,11 +376,14 @@ async function start() {
   $("rq-accept").addEventListener("click", () => review("accepted"));
   $("rq-return").addEventListener("click", openReturn);
   $("rq-edit").addEventListener("click", edit);
+  $("rq-prev").addEventListener("click", () => move(-1));
+  $("rq-next").addEventListener("click", () => move(1));
   $("rq-return-cancel").addEventListener("click", closeReturn);
   $("rq-note-input").addEventListener("input", noteLeft);
   $("rq-return-form").addEventListener("submit", (e) => { e.preventDefault(); submitReturn(); });
   document.addEventListener("keydown", onKey);
   window.addEventListener("resize", () => { if (R.mode === "queue") showItem(); });
+  R.at = params.get("at");
   await setMode(params.get("mode") === "queue" ? "queue" : "grid");
 }
 
