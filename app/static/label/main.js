@@ -56,13 +56,14 @@ async function start() {
   setInterval(() => { if (document.visibilityState === "visible") renewClaim(); }, RENEW_MS);
   flush();
   const image = new URLSearchParams(location.search).get("image");
-  if (image && document.referrer) {
-    const from = new URL(document.referrer);
+  const back = new URLSearchParams(location.search).get("return") || document.referrer;  // review.js's Edit names it
+  if (image && back) {
+    const from = new URL(back, location.origin);
     if (from.origin === location.origin && from.pathname === "/review") S.returnTo = from.pathname + from.search;
   }
   if (image) {
     await openForEdit(image);
-    fill();
+    if (!S.returnTo) fill();  // an edit from Review goes back there: it claims no other crop
   } else {
     await nextCrop();
   }
