@@ -15,7 +15,6 @@ stale snapshot costs reads, never a wrong answer; a broken one is ignored with a
 from __future__ import annotations
 
 import gzip
-import json
 import logging
 import statistics
 import threading
@@ -23,17 +22,17 @@ import time
 import zlib
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError, field_validator, model_validator
 
 from conedata import __version__
 from conedata.layout import ANNOTATIONS as ANN_PREFIX
-from conedata.layout import IMAGES
+from conedata.layout import IMAGES, annotation_key, annotation_name, crop_name
 from conedata.layout import INDEX_SNAPSHOT as SNAPSHOT_KEY
 from conedata.layout import STATS as STATS_PREFIX
 from conedata.schema import KEYPOINT_NAMES, Annotation, Prelabel, SchemaError, parse_annotation
-from conedata.storage import InvalidKey, NotFound, Store, StoreError, check_key, md5_etag
+from conedata.storage import NotFound, Store, StoreError, check_key, md5_etag
 
 from .geom import warnings_for
 from .stats import read_batch
@@ -64,28 +63,100 @@ class Record:
     listed: str | None = field(default=None, compare=False)
 
 
+class SnapshotHead(BaseModel):
+    """The snapshot's first line: what wrote it and how many annotation lines follow."""
+
+    format: str
+    version: int
+    tool: str
+    annotations: int
+    written_at: float | None = None
+
+    @model_validator(mode="after")
+    def _ours(self) -> SnapshotHead:
+        if self.format != SNAPSHOT_FORMAT or self.version != SNAPSHOT_VERSION:
+            raise ValueError(f"format {self.format!r} version {self.version!r}, this version "
+                             f"reads {SNAPSHOT_FORMAT!r} version {SNAPSHOT_VERSION}")
+        if self.tool != __version__:
+            # Warnings are computed by the geometry rules of the version that wrote them.
+            raise ValueError(f"written by conedata {self.tool!r}, this is {__version__}")
+        return self
+
+
+class SnapshotLine(BaseModel):
+    """One annotation: its ETag and, validated only when used, its fields; or why it is broken."""
+
+    name: str
+    etag: str
+    ann: dict[str, Any] | None
+    error: str | None
+    warnings: list[dict[str, Any]]
+
+    @field_validator("name")
+    @classmethod
+    def _a_crop(cls, name: str) -> str:
+        if crop_name(name) != name:
+            raise ValueError(f"names an impossible annotation: {name!r}")
+        check_key(annotation_key(name))  # InvalidKey is a ValueError
+        return name
+
+    @field_validator("etag")
+    @classmethod
+    def _an_etag(cls, etag: str) -> str:
+        if not etag:
+            raise ValueError("a line without an ETag")
+        return etag
+
+    @model_validator(mode="after")
+    def _ann_or_error(self) -> SnapshotLine:
+        if self.ann is None and self.error is None:
+            raise ValueError("neither the annotation nor why it could not be read")
+        return self
+
+
+class SnapshotTail(BaseModel):
+    """The last line: the stats batches read, and the seconds per crop they held."""
+
+    batches: list[str]
+    seconds: list[tuple[str, str, float]]
+
+
 @dataclass
 class Snapshot:
-    """A loaded snapshot: annotation lines by name (validated when used), and the timings."""
+    """A loaded snapshot: annotation lines by name (their fields validated when used), and the
+    timings."""
 
-    lines: dict[str, dict[str, Any]]
+    lines: dict[str, SnapshotLine]
     batches: set[str]
     seconds: list[tuple[str, str, float]]
 
     def record(self, name: str, etag: str | None) -> Record | None:
         """The snapshot's record of `name` if it is of exactly that ETag, else None."""
         line = self.lines.get(name)
-        if line is None or etag is None or line["etag"] != etag:
+        if line is None or etag is None or line.etag != etag:
             return None
         try:
-            ann = None if line["ann"] is None else Annotation.model_validate(line["ann"])
+            ann = None if line.ann is None else Annotation.model_validate(line.ann)
         except ValidationError:
             return None  # fields a newer schema would reject: read the file instead
-        return Record(name, etag, ann, line["error"], line["warnings"])
+        return Record(name, etag, ann, line.error, line.warnings)
 
 
 class BadSnapshot(ValueError):
     """A snapshot this version cannot trust (corrupt, truncated, another format version)."""
+
+
+_M = TypeVar("_M", bound=BaseModel)
+
+
+def _line(model: type[_M], text: bytes, number: int) -> _M:
+    """Line `number` of the snapshot as `model`, or BadSnapshot naming what is wrong in it."""
+    try:
+        return model.model_validate_json(text)
+    except ValidationError as e:
+        err = e.errors(include_url=False)[0]
+        field = "".join(f" {p}" for p in err["loc"][:1]) + "".join(f".{p}" for p in err["loc"][1:])
+        raise BadSnapshot(f"line {number}{field}: {err['msg']}") from None
 
 
 def parse_snapshot(data: bytes) -> Snapshot:
@@ -94,60 +165,31 @@ def parse_snapshot(data: bytes) -> Snapshot:
         text = gzip.decompress(data)
     except (OSError, EOFError, zlib.error) as e:  # not gzip, truncated, bad CRC
         raise BadSnapshot(f"not a whole gzip file: {e}") from None
-    try:
-        rows = [json.loads(line) for line in text.splitlines()]
-    except (ValueError, UnicodeDecodeError) as e:
-        raise BadSnapshot(f"not JSON lines: {e}") from None
-    if len(rows) < 2 or not all(isinstance(r, dict) for r in rows):
-        raise BadSnapshot("no header and tail of JSON objects")
-    head, body, tail = rows[0], rows[1:-1], rows[-1]
-    if head.get("format") != SNAPSHOT_FORMAT or head.get("version") != SNAPSHOT_VERSION:
-        raise BadSnapshot(f"format {head.get('format')!r} version {head.get('version')!r}, "
-                          f"this version reads {SNAPSHOT_FORMAT!r} version {SNAPSHOT_VERSION}")
-    if head.get("tool") != __version__:
-        # Warnings are computed by the geometry rules of the version that wrote them.
-        raise BadSnapshot(f"written by conedata {head.get('tool')!r}, this is {__version__}")
-    if head.get("annotations") != len(body):
-        raise BadSnapshot(f"{len(body)} annotation lines, header says {head.get('annotations')}")
-    lines: dict[str, dict[str, Any]] = {}
-    for line in body:
-        name, etag = line.get("name"), line.get("etag")
-        if not isinstance(name, str) or not isinstance(etag, str) or not etag:
-            raise BadSnapshot(f"a line without name and ETag: {str(line)[:100]}")
-        try:
-            check_key(f"{ANN_PREFIX}{name}.json")
-        except InvalidKey as e:
-            raise BadSnapshot(f"names an impossible annotation: {e}") from None
-        ann, error, warnings = line.get("ann"), line.get("error"), line.get("warnings")
-        if not (isinstance(ann, dict) or (ann is None and isinstance(error, str))) or \
-                not (error is None or isinstance(error, str)) or not isinstance(warnings, list) \
-                or not all(isinstance(w, dict) for w in warnings):
-            raise BadSnapshot(f"a malformed line for {name!r}")
-        lines[name] = line
-    batches, seconds = tail.get("batches"), tail.get("seconds")
-    if not isinstance(batches, list) or not all(isinstance(b, str) for b in batches) or \
-            not isinstance(seconds, list):
-        raise BadSnapshot("no timing tail")
-    try:
-        rows_s = [(str(n), str(w), float(v)) for n, w, v in seconds]
-    except (TypeError, ValueError) as e:
-        raise BadSnapshot(f"malformed timings: {e}") from None
-    return Snapshot(lines, set(batches), rows_s)
+    rows = text.splitlines()
+    if len(rows) < 2:
+        raise BadSnapshot("no header and tail")
+    head = _line(SnapshotHead, rows[0], 1)
+    if head.annotations != len(rows) - 2:
+        raise BadSnapshot(f"{len(rows) - 2} annotation lines, header says {head.annotations}")
+    tail = _line(SnapshotTail, rows[-1], len(rows))
+    lines = {}
+    for number, row in enumerate(rows[1:-1], 2):
+        line = _line(SnapshotLine, row, number)
+        lines[line.name] = line
+    return Snapshot(lines, set(tail.batches), tail.seconds)
 
 
 def snapshot_bytes(records: list[Record], batches: list[str],
                    seconds: list[tuple[str, str, float]]) -> bytes:
     """The snapshot of these records and timings: gzip JSON lines, header first, timings last."""
-    out = [json.dumps({"format": SNAPSHOT_FORMAT, "version": SNAPSHOT_VERSION,
-                       "tool": __version__, "written_at": time.time(),
-                       "annotations": len(records)})]
+    out = [SnapshotHead(format=SNAPSHOT_FORMAT, version=SNAPSHOT_VERSION, tool=__version__,
+                        written_at=time.time(), annotations=len(records)).model_dump_json()]
     for r in records:
-        out.append(json.dumps({
-            "name": r.name, "etag": r.etag,
-            "ann": r.annotation.model_dump(mode="json") if r.annotation is not None else None,
-            "error": r.error, "warnings": r.warnings,
-        }, separators=(",", ":")))
-    out.append(json.dumps({"batches": batches, "seconds": seconds}, separators=(",", ":")))
+        out.append(SnapshotLine.model_construct(
+            name=r.name, etag=r.etag,
+            ann=r.annotation.model_dump(mode="json") if r.annotation is not None else None,
+            error=r.error, warnings=r.warnings).model_dump_json())
+    out.append(SnapshotTail(batches=batches, seconds=seconds).model_dump_json())
     # Level 5: within a few percent of 9's size at a fraction of its CPU, in a served process.
     return gzip.compress("\n".join(out).encode() + b"\n", compresslevel=5, mtime=0)
 
@@ -177,7 +219,7 @@ class AnnotationIndex:
 
     def _read(self, name: str, listed: str | None) -> Record:
         try:
-            data, etag = self.store.get(f"{ANN_PREFIX}{name}.json")
+            data, etag = self.store.get(annotation_key(name))
         except NotFound:
             return Record(name, None, None, "deleted")
         try:
@@ -213,8 +255,8 @@ class AnnotationIndex:
                 if not force and time.monotonic() - self._stamp < self.max_age:
                     return
                 seen = dict(self._records)
-            listed = {e.key[len(ANN_PREFIX):-5]: e for e in self.store.entries(ANN_PREFIX)
-                      if e.key.endswith(".json")}
+            listed = {n: e for e in self.store.entries(ANN_PREFIX)
+                      if (n := annotation_name(e.key)) is not None}
             batches = [k for k in self.store.list(STATS_PREFIX)
                        if k.endswith(".jsonl") and k not in self._batches]
             # Without ETags in the listing (a folder) a snapshot's record could only be checked

@@ -256,6 +256,15 @@ def test_record_the_schema_rejects_is_read_again(s3store: S3Store) -> None:
 
 # --- stores without ETags in the listing ------------------------------------------------------
 
+def test_a_file_in_a_folder_under_annotations_is_no_annotation(local_store: LocalStore) -> None:
+    """The index names annotations as conedata.layout does: annotations/<name>.json only (a
+    nested copy, like validate's stray file, is not a crop of its own in review)."""
+    names = seed(local_store, 4)
+    local_store.put(f"{annotation_key(names[0])[:-5]}/old.json",
+                    local_store.get(annotation_key(names[0]))[0])
+    assert sorted(r.name for r in AnnotationIndex(local_store).records()) == sorted(names)
+
+
 def test_local_store_never_trusts_or_writes_a_snapshot(local_store: LocalStore) -> None:
     names = seed(local_store)
     index = AnnotationIndex(local_store, snapshot_after=1)
