@@ -112,7 +112,12 @@ def login() -> Any:
 @bp.post("/logout")
 def logout() -> Any:
     auth.log_out()
-    return redirect(url_for("pages.login") if not current_app.config["NO_AUTH"] else url_for("pages.label"))
+    if not current_app.config["NO_AUTH"]:
+        return redirect(url_for("pages.login"))
+    # No logins: the page it came from asks for the new name (the label page would claim).
+    back = urlparse(request.referrer or "").path
+    stay = back in (url_for("pages.review"), url_for("pages.progress"))
+    return redirect(back if stay else url_for("pages.label"))
 
 
 @bp.after_app_request

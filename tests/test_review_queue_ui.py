@@ -101,6 +101,25 @@ def page_at(browser: Any, team: Team, name: str, path: str, device: dict[str, An
     return page
 
 
+def test_without_logins_the_review_page_asks_the_name_itself(browser: Any, team: Team) -> None:
+    """Item 9 on a no-auth server: the review page asks for the name where it is, instead of
+    sending the person to the label page (which claims crops once it has a name)."""
+    srv = LiveServer(create_app({"STORE": team.store, "NO_AUTH": True, "SECRET_KEY": SECRET}))
+    srv.start()
+    try:
+        page = new_page(browser, *LAPTOP["viewport"])
+        page.goto(srv.url + "/review?mode=queue")
+        page.fill("#ask-name-input", "rosa")
+        page.click("#ask-name-form button")
+        page.wait_for_selector("#rq-inner img")
+        assert "/review" in page.url and page.inner_text("#who").startswith("rosa")
+        assert team.claims() == []
+        assert not page.errors
+        page.context.close()
+    finally:
+        srv.stop()
+
+
 @pytest.fixture(scope="module")
 def phone(browser: Any, team: Team) -> Iterator[Any]:
     """rita's review queue on the phone, shared by the phone tests of the queue."""

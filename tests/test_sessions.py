@@ -208,5 +208,9 @@ def test_a_login_lands_each_role_on_its_page(local_store: LocalStore, users_file
                                                   "csrf_token": token})
         assert r.headers["Location"] == "/progress"  # where she asked to go, whoever she is
     assert not list(local_store.list("claims/"))  # no page claimed a crop on the way
-    assert make_app(local_store, users_file, NO_AUTH=True).test_client().get("/") \
-        .headers["Location"] == "/label"  # no-auth: the label page asks for the name
+    free = make_app(local_store, users_file, NO_AUTH=True).test_client()
+    assert free.get("/").headers["Location"] == "/label"  # no-auth: the label page asks the name
+    for page, back in (("/review", "/review"), ("/progress", "/progress"), ("/label", "/label")):
+        token = free.get("/api/session").json["csrf_token"]
+        r = free.post("/logout", data={"csrf_token": token}, headers={"Referer": f"http://x{page}"})
+        assert r.headers["Location"] == back  # Change name: asked again where she was

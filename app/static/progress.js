@@ -1,7 +1,8 @@
 // The progress page: totals, per-labeler counts, review counts, reject rate and median time per
 // crop; the precision and pre-label tables. A column has one name in every table (the keypoint
 // columns are numbered 1-6 as on the label page, with the short name).
-import { api, el, svgEl, requireLabeler, prettyName } from "./common.js";
+import { api, el, svgEl, prettyName } from "./common.js";
+import { whoIsHere } from "./ask_name.js";
 
 const $ = (id) => document.getElementById(id);
 
@@ -135,7 +136,7 @@ function keypointHeads() {
   }
 }
 
-requireLabeler().then(async (s) => {
+whoIsHere("Who is looking?").then(async (s) => {
   if (!s) return;
   tpl = (await api("GET", "/api/template")).body;
   keypointHeads();

@@ -3,7 +3,8 @@
 // crops. The page's URL names the crop shown (at=), so an Edit that comes back (the label page
 // follows its return=) goes on from that crop. A crop fixed after a return shows the return's
 // note, who returned it, and its points then beside the points now.
-import { api, requireLabeler, el, svgEl, drawCone, pointsOf, prettyName, CONE_COLORS, HttpError } from "./common.js";
+import { api, el, svgEl, drawCone, pointsOf, prettyName, CONE_COLORS, HttpError } from "./common.js";
+import { whoIsHere } from "./ask_name.js";
 
 const $ = (id) => document.getElementById(id);
 const form = $("filters");
@@ -352,7 +353,7 @@ function setMode(mode) {
 }
 
 async function start() {
-  const session = await requireLabeler();
+  const session = await whoIsHere("Who is reviewing?");
   if (!session) return;
   R.me = session.labeler;
   R.role = session.role;
