@@ -2,11 +2,13 @@
 
 model.onnx takes float32 RGB images (B, 3, S, S) in 0..1 and gives `keypoints` (B, K, 2) in
 pixels of the S x S input and `confidence` (B, K) in 0..1; its metadata names the model, the size
-and the keypoints.
+and the keypoints, and `error_px` maps a confidence to the RMS error (px) that points of that
+confidence had on the val split (train.calibrate_error), which predictions record per point.
 """
 
 from __future__ import annotations
 
+import json
 from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -37,6 +39,15 @@ class OnnxModel:
     size: int
     names: tuple[str, ...]
     has_confidence: bool
+    # (confidence edges, RMS error px of each share) from the val split; None: not calibrated
+    error_bins: tuple[np.ndarray, np.ndarray] | None = None
+
+    def error_px(self, confidence: np.ndarray) -> np.ndarray | None:
+        """Each point's expected error (RMS distance, px of the S x S input) at its confidence."""
+        if self.error_bins is None:
+            return None
+        edges, rmse = self.error_bins
+        return rmse[np.searchsorted(edges, confidence, side="right")]
 
     def run(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(points (N, K, 2) px of the S x S input, confidence (N, K)) of uint8 RGB (N, S, S, 3)."""
@@ -98,7 +109,23 @@ def load_model(model_dir: str | Path, threads: int = 1) -> OnnxModel:
     if len(names) != k:
         raise ModelError(f"{path} gives {k} keypoints but its metadata names {len(names)}")
     return OnnxModel(session=session, model_id=meta.get("model", path.parent.name),
-                     size=size, names=names, has_confidence=meta.get("confidence") == "yes")
+                     size=size, names=names, has_confidence=meta.get("confidence") == "yes",
+                     error_bins=_error_bins(meta.get("error_px"), path))
+
+
+def _error_bins(text: str | None, path: Path) -> tuple[np.ndarray, np.ndarray] | None:
+    """The `error_px` metadata as arrays; None for a model that has none (an older one)."""
+    if not text:
+        return None
+    try:
+        cal = json.loads(text)
+        edges = np.asarray(cal["edges"], np.float64)
+        rmse = np.asarray(cal["rmse_px"], np.float64)
+    except (ValueError, KeyError, TypeError):
+        raise ModelError(f"{path}'s error_px metadata is not readable") from None
+    if edges.ndim != 1 or rmse.shape != (len(edges) + 1,) or not np.isfinite(rmse).all():
+        raise ModelError(f"{path}'s error_px metadata does not hold one error per share")
+    return edges, rmse
 
 
 def run_batched(model: OnnxModel, images: np.ndarray, batch: int = 256
@@ -305,10 +332,14 @@ def _collect(writing: list[Future[tuple[str, str | None, bool]]], summary: Predi
 
 def _record(model: OnnxModel, name: str, pts: np.ndarray, conf: np.ndarray, width: int,
             height: int) -> bytes:
+    error = model.error_px(conf) if model.has_confidence else None
+    # In the crop's own pixels, as the points: the input's px scaled by the resize's mean factor.
+    scale = float(np.sqrt(width * height)) / model.size
     return Prediction(
         image=image_key(name), width=width, height=height,
         keypoints=to_crop(pts, model.size, width, height),
         confidence=[round(float(c), 4) if model.has_confidence else None for c in conf],
+        error_px=None if error is None else [round(float(e) * scale, 4) for e in error],
         model=model.model_id, created_at=datetime.now(UTC).replace(microsecond=0),
     ).to_json()
 

@@ -439,6 +439,9 @@ class Prediction(BaseModel):
     height: int = Field(gt=0)
     keypoints: list[tuple[float, float]] = Field(min_length=NUM_KEYPOINTS, max_length=NUM_KEYPOINTS)
     confidence: list[float | None] = Field(min_length=NUM_KEYPOINTS, max_length=NUM_KEYPOINTS)
+    # Per point, the RMS error (crop px) the model's points of that confidence had on its val
+    # split (conedata.predict); None for a model without that calibration.
+    error_px: list[float] | None = Field(None, min_length=NUM_KEYPOINTS, max_length=NUM_KEYPOINTS)
     model: str = Field(min_length=1, max_length=200)
     created_at: datetime | None = None
 

@@ -42,6 +42,7 @@ from conedata.split import SPLITS  # noqa: E402
 SPREAD_WEIGHT = 0.05  # px^2 of heatmap spread per px^2 of point error: sharpens, never leads
 ONNX_TOLERANCE = 1e-4
 SMOOTH_L1_BETA = 1.0  # px: smooth L1 is quadratic below, linear above (torch's default)
+ERROR_BINS = 8  # confidence shares of the val points, each with its measured RMS error
 DEFAULT_THREADS = 2  # the same weights need the same count: fixed, not the machine's cores
 # What a training writes into --out: a folder holding any of them holds our work.
 MODEL_FILES = ("model.pt", "model.onnx", "metrics.json", "card.md", "curve.png", "last.pt",
@@ -130,19 +131,6 @@ def point_loss(pred: torch.Tensor, spread: torch.Tensor, truth: torch.Tensor,
     else:
         raise ValueError(f"unknown loss {kind!r}: use l2, l1 or smooth-l1")
     return ((per + SPREAD_WEIGHT * spread) * mask).sum() / mask.sum().clamp(min=1)
-
-
-@torch.no_grad()
-def predict_points(net: torch.nn.Module, images: np.ndarray, device: str = "cpu",
-                   batch: int = 256) -> tuple[np.ndarray, np.ndarray]:
-    """(points (N, K, 2), confidence (N, K)) of uint8 RGB images, in eval mode."""
-    net.eval()
-    pts, conf = [], []
-    for i in range(0, len(images), batch):
-        p, _, c = net(to_tensor(images[i:i + batch], device))
-        pts.append(p.cpu().numpy())
-        conf.append(c.cpu().numpy())
-    return np.concatenate(pts), np.concatenate(conf)
 
 
 @torch.no_grad()
@@ -274,8 +262,10 @@ def fit(cfg: TrainConfig, train: dataset.Split, val: dataset.Split, progress: bo
 _BEST_NAME = {"error": "mean error (px)", "loss": "loss"}
 
 
-def export_onnx(net: torch.nn.Module, path: Path, size: int, meta: dict[str, str]) -> None:
-    """Write model.onnx (dynamic batch) with `meta` as its metadata properties."""
+def export_onnx(net: torch.nn.Module, path: Path, size: int, meta: dict[str, str],
+                flip_idx: list[int] | None = None) -> None:
+    """Write model.onnx (dynamic batch) with `meta` as its metadata properties; a net without
+    confidence (the ResNet) needs `flip_idx` for the mirrored copy that gives it one."""
     import onnx
 
     net = net.cpu().eval()
@@ -286,7 +276,8 @@ def export_onnx(net: torch.nn.Module, path: Path, size: int, meta: dict[str, str
     # only paths for `f`, though a file object is documented and works.
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
-        torch.onnx.export(train_model.Exported(net), (dummy,), buf,  # type: ignore[arg-type]
+        torch.onnx.export(train_model.Exported(net, size, flip_idx), (dummy,),
+                          buf,  # type: ignore[arg-type]
                           input_names=["images"],
                           output_names=["keypoints", "confidence"],
                           dynamic_axes={"images": {0: "batch"}, "keypoints": {0: "batch"},
@@ -298,10 +289,53 @@ def export_onnx(net: torch.nn.Module, path: Path, size: int, meta: dict[str, str
     onnx.save(model, str(path))
 
 
-def check_onnx(net: torch.nn.Module, path: Path, images: np.ndarray) -> float:
+def add_metadata(path: Path, meta: dict[str, str]) -> None:
+    """Add metadata properties to the ONNX model at `path`."""
+    import onnx
+
+    model = onnx.load(str(path))
+    for key, value in meta.items():
+        model.metadata_props.add(key=key, value=value)
+    onnx.save(model, str(path))
+
+
+@torch.no_grad()
+def run_exported(exported: torch.nn.Module, images: np.ndarray, batch: int = 256
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(points, confidence) of what model.onnx computes, run in torch on uint8 RGB images."""
+    exported.eval()
+    pts, conf = [], []
+    for i in range(0, len(images), batch):
+        p, c = exported(to_tensor(images[i:i + batch]))
+        pts.append(p.numpy())
+        conf.append(c.numpy())
+    return np.concatenate(pts), np.concatenate(conf)
+
+
+def calibrate_error(model: predict.OnnxModel, split: dataset.Split, bins: int = ERROR_BINS
+                    ) -> dict:
+    """The error a point's confidence predicts, measured on `split` (val) with model.onnx as
+    predict runs it: the counted points cut into `bins` equal shares by confidence, each share's
+    RMS distance to the label (px of the model's input). OnnxModel.error_px looks it up."""
+    pts, conf = predict.run_batched(model, split.images)
+    dist = metrics.compare(pts, split.keypoints, split.visibility, (split.size, split.size),
+                           names=split.names).distances
+    counted = ~np.isnan(dist)
+    c, d = conf[counted].astype(np.float64), dist[counted]
+    edges = np.unique(np.quantile(c, np.linspace(0, 1, bins + 1)[1:-1]))
+    share = np.searchsorted(edges, c, side="right")
+    known = {int(b): float(np.sqrt(np.mean(d[share == b] ** 2))) for b in np.unique(share)}
+    # An empty share (an edge on the lowest confidence) takes its nearest neighbour's figure.
+    rmse = [known.get(b, known[min(known, key=lambda k: abs(k - b))])
+            for b in range(len(edges) + 1)]
+    return {"split": "val", "points": int(d.size), "edges": [float(e) for e in edges],
+            "rmse_px": [round(r, 4) for r in rmse]}
+
+
+def check_onnx(exported: torch.nn.Module, path: Path, images: np.ndarray) -> float:
     """Largest |onnxruntime - torch| on `images` (points and confidence); raises above 1e-4."""
     model = predict.load_model(path.parent)
-    pts, conf = predict_points(net.cpu(), images)
+    pts, conf = run_exported(exported, images)
     got_pts, got_conf = model.run(images)
     diff = float(max(np.abs(got_pts - pts).max(), np.abs(got_conf - conf).max()))
     if diff > ONNX_TOLERANCE:
@@ -399,14 +433,22 @@ def run(release: str | Path, out: str | Path, cfg: TrainConfig, progress: bool =
         "train_seconds": seconds, "torch": torch.__version__, "threads": cfg.threads,
         "resumed_after": checkpoint["epoch"] if checkpoint else None,
     }
-    torch.save({"state_dict": state, **info}, out / "model.pt")
+    net = net.cpu().eval()
+    exported = train_model.Exported(net, train.size, list(train.flip_idx))
+    kind = "mirror" if exported.mirror else "heatmap"
+    info["confidence"] = kind
     export_onnx(net, out / "model.onnx", train.size, {
         "model": model_id, "size": str(train.size), "names": ",".join(train.names),
-        "confidence": "yes" if getattr(net, "has_confidence", False) else "no",
+        "confidence": "yes", "confidence_kind": kind,
         "release_manifest_sha256": manifest["sha256"],
-    })
+    }, list(train.flip_idx))
+    # Calibrated on what predict will see: onnxruntime's confidences, not torch's (a point at a
+    # share's edge could fall either side of it on a 1e-6 difference).
+    info["error_px"] = calibrate_error(predict.load_model(out), splits["val"])
+    add_metadata(out / "model.onnx", {"error_px": json.dumps(info["error_px"])})
+    torch.save({"state_dict": state, **info}, out / "model.pt")
     test = splits["test"]
-    diff = check_onnx(net, out / "model.onnx", test.images[:64])
+    diff = check_onnx(exported, out / "model.onnx", test.images[:64])
     result, text = evaluate.evaluate_release(release, out, "test", keypoints=cfg.keypoints)
     # evaluate's JSON on test, and the curve: per epoch the train and val loss, val mean error.
     result["curve"] = info["curve"]
@@ -447,6 +489,27 @@ def _curve_png(curve: list[EpochRow], path: Path) -> None:
     fig.legend(loc="outside lower center", ncols=3, frameon=False)
     fig.savefig(path)
     plt.close(fig)
+
+
+def _confidence_text(info: dict) -> str:
+    """The card's account of the confidence and of the error each confidence predicts."""
+    kind = info.get("confidence", "heatmap")
+    how = ("the heatmap's mass near the point" if kind == "heatmap" else
+           "the agreement with a mirrored copy of the crop run alongside, 1 / (1 + d^2 / (2 x "
+           f"{train_model.CONFIDENCE_RADIUS}^2)) of the distance d between the two (model.onnx "
+           "runs the net twice)")
+    cal = info["error_px"]
+    lows = [0.0, *cal["edges"]]
+    highs = [*cal["edges"], 1.0]
+    rows = "\n".join(f"| {lo:.4f} - {hi:.4f} | {r:.3f} |"
+                     for lo, hi, r in zip(lows, highs, cal["rmse_px"], strict=True))
+    return f"""Confidence: {how}. Each point's error estimate (`error_px` in predictions, in the crop's
+pixels) is the RMS error that points of its confidence had on the val split ({cal['points']}
+points in {len(cal['rmse_px'])} equal shares; px of the model's input here):
+
+| confidence | RMS error (px) |
+|---|---|
+{rows}"""
 
 
 def card(info: dict, table: str, onnx_diff: float) -> str:
@@ -513,6 +576,10 @@ release; `--width 64` is the paper's width, for a GPU. The paper's recipe: `--sc
 exponential --lr-decay 0.99 --loss l1 --best loss` (or `--loss smooth-l1`). Trained in
 {info['train_seconds']:.0f} s with torch {info['torch']} on {info['threads']} CPU threads
 (`--threads`: the same release, config and thread count give the same weights).
+
+## Confidence and error estimate
+
+{_confidence_text(info)}
 
 ## Curve
 

@@ -13,10 +13,12 @@ falling linearly in d^2 from 1 at R - 0.5 px to 0 at R + 0.5 px).
 
 ResNet (the authors' kpr_nn baseline): a 6x6 stride-2 stem, four residual blocks (W, 2W/s2, 4W/s2,
 8W/s2), global average pooling, dropout (none by default) and a linear layer to 2K outputs, read
-as pixels. No confidence of its own.
+as pixels. No confidence of its own: model.onnx gives it one from a mirrored copy (Exported).
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -147,12 +149,38 @@ def build(arch: str, keypoints: int, width: int, dropout: float | None = None) -
 
 
 class Exported(nn.Module):
-    """What model.onnx computes: (points, confidence) of float32 RGB images (B, 3, S, S) in 0..1."""
+    """What model.onnx computes: (points, confidence) of float32 RGB images (B, 3, S, S) in 0..1.
 
-    def __init__(self, net: nn.Module) -> None:
+    A net without a confidence of its own (the ResNet) gets one from a mirrored copy of each
+    image, run alongside: its points mirrored back (x -> S - x, keypoints by flip_idx, as
+    augment.mirror_points) should land on the first run's; confidence = 1 / (1 + d^2 / (2 R^2))
+    of their distance d, R = CONFIDENCE_RADIUS (1 when they agree, 0.5 at 2 px apart, 0.02 at
+    20 px). The points are the first run's alone, the model as trained.
+    """
+
+    columns: torch.Tensor
+    flip: torch.Tensor
+
+    def __init__(self, net: nn.Module, size: int | None = None,
+                 flip_idx: Sequence[int] | None = None) -> None:
         super().__init__()
         self.net = net
+        self.mirror = not getattr(net, "has_confidence", False)
+        if self.mirror:
+            if size is None or flip_idx is None:
+                raise ValueError("a net without confidence is exported with its size and flip_idx")
+            self.register_buffer("columns", torch.arange(size - 1, -1, -1))
+            self.register_buffer("flip", torch.tensor(list(flip_idx)))
+            self.size = float(size)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         pts, _, conf = self.net(x)
+        if self.mirror:
+            seen, _, _ = self.net(x.index_select(3, self.columns))
+            seen = seen.index_select(1, self.flip)
+            back = torch.stack([self.size - seen[..., 0], seen[..., 1]], dim=-1)
+            d2 = ((pts - back) ** 2).sum(-1)
+            # Heavy-tailed, not exp(-d^2 / 2R^2): that is 0 in float32 past ~26 px, and a crop
+            # the model is lost on should still rank below one it is merely unsure of.
+            conf = 1 / (1 + d2 / (2 * CONFIDENCE_RADIUS**2))
         return pts, conf

@@ -15,7 +15,7 @@ from pipeline_data import good_store
 from torch.utils.data import DataLoader
 
 import cli
-from conedata import dataset, evaluate, train, train_model
+from conedata import augment, dataset, evaluate, predict, train, train_model
 from conedata.build import BuildConfig, build
 from conedata.schema import KEYPOINT_NAMES, STRIPE_IDX
 from conedata.storage import LocalStore
@@ -103,6 +103,47 @@ def test_resnet_on_four_stripe_points(release: Path, tmp_path: Path):
     assert list(result["per_keypoint"]) == [KEYPOINT_NAMES[k] for k in STRIPE_IDX]
     sess = onnxruntime.InferenceSession(str(tmp_path / "model.onnx"))
     assert sess.get_outputs()[0].shape[1:] == [4, 2]
+    # Its confidence: agreement with the mirrored crop's points mirrored back (flip_idx of the
+    # four stripe points), recomputed here with onnxruntime and augment.mirror_points.
+    model = predict.load_model(tmp_path)
+    test = dataset.load_split(release, "test", 4)
+    pts, conf = model.run(test.images)
+    seen, _ = model.run(np.ascontiguousarray(test.images[:, :, ::-1]))
+    back = np.stack([augment.mirror_points(p.astype(np.float64), [2] * 4, SIZE, test.flip_idx)[0]
+                     for p in seen])
+    want = 1 / (1 + ((pts - back) ** 2).sum(-1) / (2 * train_model.CONFIDENCE_RADIUS ** 2))
+    assert model.has_confidence and conf.std() > 0
+    np.testing.assert_allclose(conf, want, atol=1e-4)
+    assert result["overall"]["oks_ap"] is not None  # ranked by that confidence
+
+
+def test_error_estimate_is_calibrated_on_val_and_written_by_predict(release: Path,
+                                                                    model_dir: Path,
+                                                                    tmp_path: Path):
+    model = predict.load_model(model_dir)
+    assert model.error_bins is not None
+    edges, rmse = model.error_bins
+    assert len(rmse) == len(edges) + 1 and (np.diff(edges) > 0).all()
+    # Each confidence share's RMS error on val, measured again with onnxruntime alone.
+    val = dataset.load_split(release, "val")
+    pts, conf = model.run(val.images)
+    counted = val.visibility > 0
+    d = np.linalg.norm(pts - val.keypoints, axis=2)[counted]
+    share = np.searchsorted(edges, conf[counted], side="right")
+    for b in np.unique(share):
+        assert rmse[b] == pytest.approx(np.sqrt(np.mean(d[share == b] ** 2)), abs=1e-3)
+    # predict writes each point's estimate in the crop's own pixels.
+    from conedata.layout import image_key, prediction_key
+    from conedata.schema import parse_prediction
+
+    store = LocalStore(tmp_path / "s")
+    crop = good_store(store, count=1, seed=8)[0]
+    predict.predict_store(store, model, only="all", progress=False)
+    got = parse_prediction(store.read(prediction_key(crop.name)))
+    image, w, h = predict.prepare(store.read(image_key(crop.name)), crop.name, SIZE)
+    _, c = model.run(image[None])
+    want = model.error_px(c[0]) * np.sqrt(w * h) / SIZE
+    assert got.error_px == pytest.approx(want.tolist(), abs=1e-3)
 
 
 def test_mirroring_uses_flip_idx(release: Path):
