@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from conedata import synth
+from conedata.hard_cases import CropTags
 from conedata.schema import CONE_COLORS, NOT_IN_CROP, parse_annotation, parse_crop_info
 from conedata.storage import LocalStore, PreconditionFailed
 from conedata.synth.demo import DemoError
@@ -70,7 +71,7 @@ def test_sizes_log_uniform(crops: list[synth.SynthCrop]) -> None:
     # Log-uniform: half the crops below the geometric mean of the range, a few at each end.
     assert 0.38 < np.mean(heights < math.sqrt(synth.MIN_SIZE * synth.MAX_SIZE)) < 0.62
     assert (heights < 30).sum() >= 10 and (heights > 200).sum() >= 10
-    aspect = np.array([c.width / c.height for c in crops if NOT_IN_CROP not in c.visibility])
+    aspect = np.array([c.width / c.height for c in crops if not c.truncated])
     assert aspect.min() > 0.45 and aspect.max() < 1.05
 
 
@@ -127,11 +128,20 @@ CLEAN_CASES = [
 
 @pytest.mark.parametrize(("height", "color", "seed"), CLEAN_CASES)
 def test_keypoints_sit_on_colour_edges(height: int, color: str, seed: int) -> None:
-    r = _whole_cone(seed, color, height)
+    _check_on_edges(_whole_cone(seed, color, height))
+
+
+def _check_on_edges(r: synth.Rendered) -> int:
+    """Every point in the crop (v > 0) on its colour edge; how many were checked."""
     # A step of 1.5 px inward clears the slanted silhouette's anti-aliased pixel, 2 px
     # vertically clears the stripe edge's sag; anything further off than that fails.
     dx, dy = 1.5, 2.0
+    h, w = r.image.shape[:2]
+    checked = 0
     for k, (x, y) in enumerate(r.keypoints):
+        if not r.visibility[k] or not (dx + 1 <= x <= w - dx - 1 and dy + 1 <= y <= h - dy - 1):
+            continue  # not in the crop, or too near its edge to step around it
+        checked += 1
         inward = 1.0 if k in (0, 1, 2) else -1.0
         if k in (0, 5):
             assert _pixel_class(r, x + inward * dx, y - dy) == "body", k
@@ -141,6 +151,65 @@ def test_keypoints_sit_on_colour_edges(height: int, color: str, seed: int) -> No
         assert _pixel_class(r, x + inward * dx, y + up * dy) == "stripe", k
         assert _pixel_class(r, x + inward * dx, y - up * dy) == "body", k
         assert _pixel_class(r, x - inward * dx, y) not in ("body", "stripe"), k
+    return checked
+
+
+def test_hard_cases_at_their_stated_rates(crops: list[synth.SynthCrop]) -> None:
+    # 300 crops: 8 % truncated and 6 % crowded are 24 and 18, within three sigmas here.
+    sides = Counter(c.cut for c in crops if c.cut)
+    assert 10 <= sum(sides.values()) <= 40 and set(sides) == {"left", "right", "top", "bottom"}
+    assert 6 <= sum(c.crowded for c in crops) <= 32
+    # A cut crop has the size drawn for it like any other (a top or bottom cut keeps the height).
+    assert all(synth.MIN_SIZE <= c.height <= synth.MAX_SIZE for c in crops)
+
+
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_a_side_cut_is_the_whole_crop_less_its_columns(side: str) -> None:
+    """Clean renders of one cone, whole and cut: the same pixels, the points moved exactly."""
+    whole = synth.render_cone(np.random.default_rng(21), clean=True, color="blue_cone", height=120)
+    cut = synth.render_cone(np.random.default_rng(21), clean=True, color="blue_cone", height=120,
+                            cut=(side, 0.4))
+    w, cw = whole.image.shape[1], cut.image.shape[1]
+    drop = w - cw
+    assert cut.cut == side and whole.cut is None and drop == round(0.4 * w)
+    x0 = drop if side == "left" else 0
+    # The same pixels, up to a sub-pixel or two of 16 along an edge (fillPoly clips the polygons
+    # the cut leaves half outside a little differently): 1/8 px, the renderer's own accuracy.
+    diff = np.abs(cut.image.astype(int) - whole.image[:, x0:x0 + cw]).max(axis=2)
+    assert diff.max() <= 255 // 8 and (diff > 0).mean() < 0.03
+    assert np.allclose(np.array(cut.keypoints), np.array(whole.keypoints) - [x0, 0], atol=1e-9)
+    # A 40 % cut takes that side's base point with it: not in the crop, v = 0.
+    k = 0 if side == "left" else 5
+    assert cut.visibility[k] == NOT_IN_CROP and whole.visibility[k] == 2
+
+
+@pytest.mark.parametrize(("side", "gone"), [("top", (2, 3)), ("bottom", (0, 5))])
+def test_a_top_or_bottom_cut_keeps_exact_points(side: str, gone: tuple[int, int]) -> None:
+    for seed in range(3):
+        r = synth.render_cone(np.random.default_rng([seed, 5]), clean=True, color="yellow_cone",
+                              height=150, cut=(side, 0.1))
+        assert r.cut == side and r.image.shape[0] == 150
+        # A top cut always takes the stripe's top corners, a bottom one the base points, and
+        # here 10 % of the cone more; the others stay, on their colour edges.
+        assert [r.visibility[k] for k in gone] == [NOT_IN_CROP] * 2
+        assert _check_on_edges(r) >= 3
+
+
+def test_a_second_cone_in_the_box_leaves_the_labelled_one_as_it_was() -> None:
+    alone = synth.render_cone(np.random.default_rng(8), clean=True, color="orange_cone",
+                              height=140)
+    crowded = synth.render_cone(np.random.default_rng(8), clean=True, color="orange_cone",
+                                height=140, crowd=np.random.default_rng(3))
+    assert crowded.crowded and not alone.crowded
+    assert crowded.keypoints == alone.keypoints and crowded.visibility == alone.visibility
+    background = np.array(alone.palette["background"][::-1])
+    bg = (alone.image == background).all(axis=2)
+    # Where the labelled cone covers a pixel, it is the same pixel; some of the background
+    # now shows the other cone.
+    inner = ~bg & (alone.image == crowded.image).all(axis=2)
+    assert inner.sum() > 0.9 * (~bg).sum()
+    assert ((crowded.image != alone.image).any(axis=2) & bg).sum() > 100
+    assert _check_on_edges(crowded) >= 4
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -233,9 +302,12 @@ def test_every_demo_crop_has_its_crop_record() -> None:
     store = DictStore()
     synth.write_demo_store(store, 50, seed=4, progress=False)
     images = sorted(k for k in store.data if k.startswith("cone_img/"))
+    made = {c.name: c for c in synth.generate(50, seed=4)}
     for key in images:
         name = key.removeprefix("cone_img/")
         info = parse_crop_info(store.data[f"crops/{name}.json"])
+        tags = CropTags.model_validate_json(store.data[f"crops/{name}.json"])
+        assert (tags.truncated, tags.crowded) == (made[name].truncated, made[name].crowded)
         assert info is not None and info.source == name.rsplit("_", 1)[0]
         assert info.source is not None and synth.is_synthetic(info.source)
         assert info.color in CONE_COLORS and info.box is None  # rendered: no camera frame

@@ -10,8 +10,9 @@ shear, fit into the crop) moves polygons and keypoints alike.
 Large orange cones (two white stripes) are labelled on their LOWER stripe: points 1/4 are the
 lower stripe's bottom corners and 2/3 its top corners.
 
-Truncated crops (a few percent) cut the cone at the left, right or bottom edge, as a detector
-box at the image border does.
+Hard cases (`conedata.synth.crops` draws them at TRUNCATE_P and CROWD_P): a crop cut at any
+edge, as a detector box at the frame's border cuts its cone, and a crop with a second cone
+partly in the box, behind the labelled one.
 """
 
 from __future__ import annotations
@@ -26,7 +27,17 @@ from conedata.schema import LARGE_CONE_HEIGHTS, LARGE_CONE_UPPER_STRIPE, SMALL_C
 
 MIN_SIZE, MAX_SIZE = 20, 300  # crop height in pixels, log-uniform between
 _ARC_STEPS = 12
-TRUNCATE_P = 0.06
+# The paper's real failures are about 3 % of its cases; a few per cent each here, so a demo's
+# test split holds enough of either to measure.
+TRUNCATE_P, CROWD_P = 0.08, 0.06
+# Which edge cuts the cone: the frame's sides most often, its bottom (near cones), its top least.
+CUT_SIDES = {"left": 0.3, "right": 0.3, "bottom": 0.25, "top": 0.15}
+# The fraction cut off: of the box's width at a side; at the top or bottom, of the cone's height
+# past its highest or lowest labelled points (the stripe's top corners, the base points), so a
+# top or bottom cut always takes those two: one that left them would leave a crop whose
+# stripe looks too tall for it (geometry's stripe_height), wrongly, as ground truth.
+CUT_RANGE = {"left": (0.15, 0.45), "right": (0.15, 0.45), "bottom": (0.06, 0.22),
+             "top": (0.06, 0.25)}
 
 
 def _parabola(x0: float, x1: float, y: float, bulge: float) -> np.ndarray:
@@ -99,8 +110,14 @@ def build_cone(rng: np.random.Generator, color: str) -> Cone:
     return Cone(polys, kps, (r0, rt, hb, ht))
 
 
-def fit_to_crop(cone: Cone, rng: np.random.Generator, height: int) -> tuple[np.ndarray, int, int, bool]:
-    """The 2x3 affine from cone frame to crop pixels, the crop size and whether it is cut."""
+def fit_to_crop(cone: Cone, rng: np.random.Generator, height: int,
+                cut: tuple[str, float] | None = None) -> tuple[np.ndarray, int, int, str | None]:
+    """The 2x3 affine from cone frame to crop pixels, the crop size and the side it is cut at.
+
+    `cut` (side, fraction) cuts the cone as a detector box at the frame's border does: a left or
+    right cut takes `fraction` of the box's width off, a top or bottom one the cone's height
+    above its stripe's top corners or below its base points and `fraction` more (the crop keeps
+    `height`: the cone is fitted to a taller box, then cut)."""
     roll = math.radians(rng.uniform(-3.0, 3.0))
     shear = rng.uniform(-0.06, 0.06)  # off-axis view: one silhouette steeper than the other
     c, s = math.cos(roll), math.sin(roll)
@@ -109,8 +126,16 @@ def fit_to_crop(cone: Cone, rng: np.random.Generator, height: int) -> tuple[np.n
     pts = np.concatenate([p for polys in cone.polygons.values() for p in polys]) @ lin.T
     (x0, y0), (x1, y1) = pts.min(axis=0), pts.max(axis=0)
     # The detector box hugs the cone to within a few percent, on each side independently.
-    my0, my1 = rng.uniform(-0.01, 0.04, 2) * height
-    scale = (height - my0 - my1) / (y1 - y0)
+    fy0, fy1 = rng.uniform(-0.01, 0.04, 2)
+    side = cut[0] if cut else None
+    box_h = height
+    if side in ("top", "bottom"):
+        assert cut is not None
+        ys = cone.keypoints[:, 1]
+        share = (1.0 - ys.max() if side == "top" else ys.min()) + cut[1]
+        box_h = math.ceil(height / (1.0 - share * (1.0 - fy0 - fy1)))
+    my0, my1 = fy0 * box_h, fy1 * box_h
+    scale = (box_h - my0 - my1) / (y1 - y0)
     box_w = (x1 - x0) * scale * rng.uniform(0.96, 1.04)
     mx0, mx1 = rng.uniform(-0.01, 0.05, 2) * box_w
     width = max(8, round(box_w + mx0 + mx1))
@@ -118,22 +143,27 @@ def fit_to_crop(cone: Cone, rng: np.random.Generator, height: int) -> tuple[np.n
     affine = np.array([[sx, 0.0, mx0 - x0 * sx], [0.0, scale, my0 - y0 * scale]]) @ np.vstack(
         [np.hstack([lin, [[0.0], [0.0]]]), [0.0, 0.0, 1.0]]
     )
-    cut = rng.random() < TRUNCATE_P
-    if cut:
-        side = rng.choice(["left", "right", "bottom"])
-        if side == "bottom":
-            hb = cone.half_width[2]
-            # Always past the base points, so a cut-off bottom never leaves them in the crop.
-            drop = round(rng.uniform(hb + 0.03, 0.32) * (y1 - y0) * scale)
-            cut = height - drop >= MIN_SIZE
-            height -= drop if cut else 0
-        else:
-            drop = round(rng.uniform(0.12, 0.3) * width)
-            cut = width - drop >= 8
-            if cut and side == "left":
-                affine[0, 2] -= drop
-            width -= drop if cut else 0
-    return affine, width, height, cut
+    if cut is None:
+        return affine, width, height, None
+    if side == "top":
+        affine[1, 2] -= box_h - height
+    elif side in ("left", "right"):
+        drop = min(round(cut[1] * width), width - 8)
+        if drop < 1:
+            return affine, width, height, None
+        if side == "left":
+            affine[0, 2] -= drop
+        width -= drop
+    return affine, width, height, side
+
+
+def neighbour_fit(affine: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The 2x3 affine of a second cone a little behind the crop's cone, beside it and partly in
+    the box: smaller (farther), its base higher, its axis beside the first cone's body."""
+    k = rng.uniform(0.55, 0.95)
+    dx = rng.choice([-1.0, 1.0]) * rng.uniform(0.3, 0.5)
+    dy = rng.uniform(0.03, 0.2)
+    return affine @ np.array([[k, 0.0, dx], [0.0, k, dy], [0.0, 0.0, 1.0]])
 
 
 def to_crop(affine: np.ndarray, pts: np.ndarray) -> np.ndarray:

@@ -1,4 +1,9 @@
-"""Synthetic crops: which frame each crop comes from, its encoded bytes, and many at once."""
+"""Synthetic crops: which frame each crop comes from, its encoded bytes, and many at once.
+
+The paper's failure cases are drawn per crop from a generator of their own, so every other
+crop of a seed keeps its pixels: a crop is cut at one edge with probability TRUNCATE_P (8 %;
+left 30 %, right 30 %, bottom 25 %, top 15 % of those) and has a second cone partly in its box
+with probability CROWD_P (6 %), independently (0.5 % are both)."""
 
 from __future__ import annotations
 
@@ -9,6 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .cone import CROWD_P, CUT_RANGE, CUT_SIDES, TRUNCATE_P
 from .paint import render_cone
 
 JPEG_P = 0.8
@@ -26,6 +32,23 @@ class SynthCrop:
     visibility: list[int]
     color: str
     source: str
+    cut: str | None = None  # the edge that cuts the cone, if the box cuts it
+    crowded: bool = False  # a second cone is partly in the box
+
+    @property
+    def truncated(self) -> bool:
+        return self.cut is not None
+
+
+def hard_case(seed: int, i: int) -> tuple[tuple[str, float] | None, np.random.Generator | None]:
+    """Crop `i`'s cut (side, fraction) and its neighbour's generator, each None if it has none."""
+    rng = np.random.default_rng([seed, 4, i])
+    u_cut, u_crowd = rng.random(2)
+    cut = None
+    if u_cut < TRUNCATE_P:
+        side = str(rng.choice(list(CUT_SIDES), p=list(CUT_SIDES.values())))
+        cut = (side, float(rng.uniform(*CUT_RANGE[side])))
+    return cut, (rng if u_crowd < CROWD_P else None)
 
 
 def frame_plan(count: int, seed: int) -> list[tuple[int, int]]:
@@ -50,7 +73,9 @@ def is_synthetic(source: str | None) -> bool:
 def make_crop(seed: int, i: int, frame: int, j: int, *, clean: bool = False) -> SynthCrop:
     """Crop `i` of the set made from `seed`; it depends only on (seed, i, frame)."""
     rng = np.random.default_rng([seed, 0, i])
-    r = render_cone(rng, scene_rng=np.random.default_rng([seed, 1, frame]), clean=clean)
+    cut, crowd = hard_case(seed, i)
+    r = render_cone(rng, scene_rng=np.random.default_rng([seed, 1, frame]), clean=clean,
+                    cut=cut, crowd=crowd)
     source = f"{SOURCE_PREFIX}{frame:05d}"
     if not clean and rng.random() < JPEG_P:
         quality = int(rng.integers(70, 96))
@@ -63,8 +88,8 @@ def make_crop(seed: int, i: int, frame: int, j: int, *, clean: bool = False) -> 
         raise RuntimeError("OpenCV could not encode a synthetic crop")
     h, w = r.image.shape[:2]
     return SynthCrop(
-        f"{source}_{j}.{ext}", buf.tobytes(), w, h, r.keypoints, r.visibility, r.color, source
-    )
+        f"{source}_{j}.{ext}", buf.tobytes(), w, h, r.keypoints, r.visibility, r.color, source,
+        r.cut, r.crowded)
 
 
 def _make_chunk(args: tuple[int, list[tuple[int, int, int]], bool]) -> list[SynthCrop]:

@@ -3,7 +3,12 @@ unlabelled crops, into a new or empty store only.
 
 Every crop gets its `crops/<name>.json` (source frame, colour, whether the crop cuts the cone), as
 `conedata crop` writes it: a save in the app takes the source from there, so a crop labelled
-later still shares its frame's split. A synthetic crop has no camera frame, so no box."""
+later still shares its frame's split. A synthetic crop has no camera frame, so no box.
+
+The paper's failure cases are in it at stated rates (conedata.synth.crops): 8 % of crops cut at
+an edge (`"truncated": true` in the record), 6 % with a second cone partly in the box
+(`"crowded": true`, conedata.hard_cases' tag); `evaluate --store` reads both to score them
+apart. The labelled cone's points stay exact; those the cut leaves outside get v = 0."""
 
 from __future__ import annotations
 
@@ -15,10 +20,11 @@ from typing import Any, Protocol
 import numpy as np
 from tqdm import tqdm
 
+from conedata.hard_cases import CropTags
 from conedata.labels import write
 from conedata.labels.refusals import Conflict
 from conedata.layout import crop_info_key, image_key
-from conedata.schema import NOT_IN_CROP, REJECT_REASONS, Annotation, CropInfo
+from conedata.schema import REJECT_REASONS, Annotation
 from conedata.storage import PreconditionFailed
 
 from .crops import SynthCrop, generate
@@ -51,11 +57,11 @@ def check_empty(store: PutStore) -> None:
                         "a new or empty store; give another --out, or delete this one first")
 
 
-def crop_info(crop: SynthCrop) -> CropInfo:
+def crop_info(crop: SynthCrop) -> CropTags:
     """What `conedata crop` would record of a demo crop: its frame and colour (no box: a
-    synthetic crop is rendered, not cut from a frame)."""
-    return CropInfo.model_validate({"source": crop.source, "color": crop.color,
-                                    "truncated": NOT_IN_CROP in crop.visibility})
+    synthetic crop is rendered, not cut from a frame), and its hard cases."""
+    return CropTags.model_validate({"source": crop.source, "color": crop.color,
+                                    "truncated": crop.truncated, "crowded": crop.crowded})
 
 
 def demo_annotation(
@@ -77,10 +83,9 @@ def demo_annotation(
             {"status": "labeled", "keypoints": points, "visibility": crop.visibility,
              "color": crop.color, **common})
     if kind == "rejected":
-        cut = NOT_IN_CROP in crop.visibility
-        reason = (
-            "truncated" if cut else str(rng.choice([r for r in REJECT_REASONS if r != "truncated"]))
-        )
+        reason = str(rng.choice([r for r in REJECT_REASONS if r != "truncated"]))
+        if crop.truncated or crop.crowded:
+            reason = "truncated" if crop.truncated else "multiple_cones"
         return Annotation.model_validate({"status": "rejected", "reject_reason": reason, **common})
     return None
 
@@ -98,12 +103,14 @@ def write_demo_store(
     store: PutStore, count: int, seed: int, progress: bool = True, *, workers: int = 1
 ) -> dict[str, int]:
     """Write `count` crops, their `crops/` records and a mix of ground-truth labels, rejections
-    and unlabelled crops into an empty store (DemoError otherwise).
+    and unlabelled crops into an empty store (DemoError otherwise). The counts name how many
+    crops are truncated and crowded (drawn at 8 % and 6 %).
 
     Every write is a create: a store that something else fills meanwhile keeps what it got
     (counted as `kept`)."""
     check_empty(store)
-    counts = {"images": 0, "labeled": 0, "rejected": 0, "unlabeled": 0, "kept": 0}
+    counts = {"images": 0, "labeled": 0, "rejected": 0, "unlabeled": 0, "truncated": 0,
+              "crowded": 0, "kept": 0}
 
     def create(key: str, data: bytes) -> None:
         try:
@@ -122,6 +129,8 @@ def write_demo_store(
             create(image_key(crop.name), crop.data)
             create(crop_info_key(crop.name), crop_info(crop).to_json())
             counts["images"] += 1
+            counts["truncated"] += crop.truncated
+            counts["crowded"] += crop.crowded
             rng = np.random.default_rng([seed, 3, i])
             kind = _demo_kind(rng.random())
             ann = demo_annotation(crop, kind, rng, now)

@@ -16,7 +16,7 @@ import numpy as np
 
 from conedata.schema import NOT_IN_CROP, VISIBLE
 
-from .cone import MAX_SIZE, MIN_SIZE, Cone, build_cone, fit_to_crop, to_crop
+from .cone import MAX_SIZE, MIN_SIZE, Cone, build_cone, fit_to_crop, neighbour_fit, to_crop
 
 SUPERSAMPLE = 4  # 4x4 sub-pixels per pixel: edges land within 1/8 px of the vertex
 _SHIFT = 8  # fractional bits of the vertex coordinates handed to cv2.fillPoly
@@ -52,6 +52,8 @@ class Rendered:
     visibility: list[int]
     color: str
     palette: dict[str, tuple[int, int, int]] = field(default_factory=dict)
+    cut: str | None = None  # the edge that cuts the cone (left, right, top, bottom), if any
+    crowded: bool = False  # a second cone is partly in the crop
 
 
 @dataclass(frozen=True)
@@ -143,6 +145,31 @@ def _jitter(rgb: tuple[int, int, int], rng: np.random.Generator, amount: float) 
     return np.clip(np.array(rgb, np.float32) * rng.uniform(1 - amount, 1 + amount, 3), 0, 255)
 
 
+def _pick_color(rng: np.random.Generator) -> str:
+    names = list(COLOR_WEIGHTS)
+    return names[int(rng.choice(len(names), p=list(COLOR_WEIGHTS.values())))]
+
+
+@dataclass(frozen=True)
+class _Neighbour:
+    """A second cone behind the crop's own: its shape, map into the crop, coverage and paint."""
+
+    cone: Cone
+    affine: np.ndarray
+    cover: np.ndarray
+    color: str
+    rng: np.random.Generator
+
+
+def _neighbour(rng: np.random.Generator, color: str, affine: np.ndarray, width: int,
+               height: int) -> _Neighbour:
+    # Cones stand in lines of one colour along a track side: mostly the same colour.
+    other = color if rng.random() < 0.6 else _pick_color(rng)
+    cone = build_cone(rng, other)
+    placed = neighbour_fit(affine, rng)
+    return _Neighbour(cone, placed, _coverage(cone, placed, width, height), other, rng)
+
+
 def render_cone(
     rng: np.random.Generator,
     *,
@@ -150,17 +177,23 @@ def render_cone(
     clean: bool = False,
     color: str | None = None,
     height: int | None = None,
+    cut: tuple[str, float] | None = None,
+    crowd: np.random.Generator | None = None,
 ) -> Rendered:
-    """Draw one cone crop; `clean` gives flat colours, a flat ground and no blur or noise."""
+    """Draw one cone crop; `clean` gives flat colours, a flat ground and no blur or noise.
+
+    `cut` (side, fraction) cuts the cone at that edge (cone.fit_to_crop); `crowd`, a generator
+    of its own (so the crop's cone is the same with or without it), puts a second cone behind
+    it, partly in the crop. Either way the crop's cone keeps its exact points."""
     scene = _scene(scene_rng if scene_rng is not None else rng)
     if color is None:
-        names = list(COLOR_WEIGHTS)
-        color = names[int(rng.choice(len(names), p=list(COLOR_WEIGHTS.values())))]
+        color = _pick_color(rng)
     if height is None:
         height = int(round(math.exp(rng.uniform(math.log(MIN_SIZE), math.log(MAX_SIZE)))))
     cone = build_cone(rng, color)
-    affine, width, height, _ = fit_to_crop(cone, rng, height)
+    affine, width, height, side = fit_to_crop(cone, rng, height, cut)
     cover = _coverage(cone, affine, width, height)
+    behind = None if crowd is None else _neighbour(crowd, color, affine, width, height)
     kps = to_crop(affine, cone.keypoints)
     inside = (kps[:, 0] >= 0) & (kps[:, 0] <= width) & (kps[:, 1] >= 0) & (kps[:, 1] <= height)
     vis = [VISIBLE if ok else NOT_IN_CROP for ok in inside]
@@ -175,15 +208,42 @@ def render_cone(
             "stripe": stripe_rgb,
         }
         colors = [np.array(palette[k], np.float32) for k in LAYERS]
-        img = np.array(palette["background"], np.float32) * (1.0 - cover.sum(axis=2, keepdims=True))
-        for k, col in enumerate(colors):
-            img = img + cover[..., k : k + 1] * col
+        img = np.broadcast_to(np.array(palette["background"], np.float32), (height, width, 3))
+        if behind is not None:
+            body_n, stripe_n = _PAINT[behind.color]
+            img = _over(img, behind.cover, [np.array(c, np.float32) for c in
+                                            (_PLATE_SIDE, _PLATE_TOP, body_n, stripe_n)])
+        img = _over(img, cover, colors)
     else:
         palette = {}
-        img = _paint(rng, scene, cone, affine, cover, body_rgb, stripe_rgb, width, height)
+        img = _paint(rng, scene, cone, affine, cover, body_rgb, stripe_rgb, width, height, behind)
     bgr = np.ascontiguousarray(np.clip(np.round(img), 0, 255).astype(np.uint8)[..., ::-1])
     points = [(float(x), float(y)) for x, y in kps]
-    return Rendered(bgr, points, vis, color, palette)
+    return Rendered(bgr, points, vis, color, palette, side, behind is not None)
+
+
+def _over(under: np.ndarray, cover: np.ndarray, layers: list[np.ndarray]) -> np.ndarray:
+    """A cone's layers over `under` by their coverage (later layers already hide earlier ones)."""
+    img = under * (1.0 - cover.sum(axis=2, keepdims=True))
+    for k, col in enumerate(layers):
+        img = img + cover[..., k : k + 1] * col
+    return img
+
+
+def _cone_layers(rng: np.random.Generator, cone: Cone, affine: np.ndarray, width: int,
+                 height: int, light: float, body_rgb: tuple[int, int, int],
+                 stripe_rgb: tuple[int, int, int]) -> list[np.ndarray]:
+    """The lit colours of plate side, plate top, body and stripe per pixel (RGB)."""
+    shade = _shading(cone, affine, width, height, light)
+    dirt = 1.0 + 0.05 * _lowfreq(rng, height, width, 7)[..., None]
+    body = _jitter(body_rgb, rng, 0.08) * shade * dirt
+    # Retro-reflective tape: brighter and flatter than the paint around it.
+    stripe = _jitter(stripe_rgb, rng, 0.06) * (0.75 + 0.3 * shade) * dirt
+    plate_side = _jitter(_PLATE_SIDE, rng, 0.2)
+    plate_top = _jitter(_PLATE_TOP, rng, 0.2) * (
+        1.0 + 0.1 * _lowfreq(rng, height, width, 5)[..., None]
+    )
+    return [plate_side, plate_top, body, stripe]
 
 
 def _paint(
@@ -196,6 +256,7 @@ def _paint(
     stripe_rgb: tuple[int, int, int],
     width: int,
     height: int,
+    behind: _Neighbour | None = None,
 ) -> np.ndarray:
     """Composite textured ground, lit plate/body/stripe, shadow, blur and sensor noise (RGB)."""
     ground = _background(rng, scene, height, width)
@@ -206,19 +267,13 @@ def _paint(
     shadow = np.exp(-(((xs - foot[0]) / rx) ** 2 + ((ys - foot[1]) / ry) ** 2))
     ground *= (1.0 - rng.uniform(0.15, 0.4) * shadow)[..., None].astype(np.float32)
 
-    shade = _shading(cone, affine, width, height, scene.light)
-    dirt = 1.0 + 0.05 * _lowfreq(rng, height, width, 7)[..., None]
-    body = _jitter(body_rgb, rng, 0.08) * shade * dirt
-    # Retro-reflective tape: brighter and flatter than the paint around it.
-    stripe = _jitter(stripe_rgb, rng, 0.06) * (0.75 + 0.3 * shade) * dirt
-    plate_side = _jitter(_PLATE_SIDE, rng, 0.2)
-    plate_top = _jitter(_PLATE_TOP, rng, 0.2) * (
-        1.0 + 0.1 * _lowfreq(rng, height, width, 5)[..., None]
-    )
-    layers = [plate_side, plate_top, body, stripe]
-    img = ground * (1.0 - cover.sum(axis=2, keepdims=True))
-    for k, col in enumerate(layers):
-        img = img + cover[..., k : k + 1] * col
+    layers = _cone_layers(rng, cone, affine, width, height, scene.light, body_rgb, stripe_rgb)
+    if behind is not None:
+        # Drawn from its own generator: the crop's cone is the same pixels with or without it.
+        body_n, stripe_n = _PAINT[behind.color]
+        ground = _over(ground, behind.cover, _cone_layers(
+            behind.rng, behind.cone, behind.affine, width, height, scene.light, body_n, stripe_n))
+    img = _over(ground, cover, layers)
     img = img * scene.exposure * np.array(scene.tint, np.float32)
     if rng.random() < 0.75:
         sigma = rng.uniform(0.3, 0.6 + 0.4 * min(1.0, height / 150))
