@@ -11,6 +11,10 @@ that convention, so a point on the centre of a pixel stays on the centre of the 
     mirror (left-right)   x' = W - x,  then points re-indexed by flip_idx
     resize to W2 x H2     x' = x * W2 / W,  y' = y * H2 / H
     crop to [x0, x1) x [y0, y1)   x' = x - x0,  y' = y - y0
+    affine [A | t]        x' = A x + t  (OpenCV's warp, in pixel indices: t - h + A h, h = 1/2)
+
+A point a transform moves out of [0, W] x [0, H] becomes v = 0 and is placed on the nearest
+border point (leave_crop), as the release does for a point not in the crop.
 
 Rotations keep point identity: index k of a rotated copy is the same physical point of the cone
 as index k of the original (a rotated "base_left" is still the left base corner of the cone, even
@@ -284,3 +288,65 @@ def apply_xy(
                           mirrored=mirrored)
     return img, [(x, y) for x, y in pts.tolist()], vis
 
+
+
+# ---- training-time jitter: a general affine, points that leave the crop -----------------------
+
+
+def affine_points(points: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """Points after the 2x3 affine `matrix` of continuous coordinates: x' = A x + t."""
+    return points @ matrix[:, :2].T + matrix[:, 2]
+
+
+def affine_image(image: np.ndarray, matrix: np.ndarray, width: int, height: int,
+                 border: int = cv2.BORDER_REPLICATE) -> np.ndarray:
+    """The image moved by the 2x3 affine `matrix` of continuous coordinates onto width x height.
+
+    OpenCV's warp works in pixel indices, whose centre (j, i) is our (j + 0.5, i + 0.5): with
+    h = (0.5, 0.5), x' = A x + t is x'_idx = A x_idx + (A h + t - h) there. Bilinear, so a
+    blob's centre lands where affine_points puts it."""
+    lin, half = matrix[:, :2], np.array([0.5, 0.5])
+    cv = np.hstack([lin, (lin @ half + matrix[:, 2] - half)[:, None]])
+    return cv2.warpAffine(image, cv, (width, height), flags=cv2.INTER_LINEAR, borderMode=border)
+
+
+def shift_scale_matrix(size: tuple[int, int], dx: float, dy: float, scale: float) -> np.ndarray:
+    """The 2x3 affine that scales a W x H image by `scale` about its centre, then shifts it."""
+    w, h = size
+    cx, cy = w / 2, h / 2
+    return np.array([[scale, 0.0, cx - scale * cx + dx], [0.0, scale, cy - scale * cy + dy]])
+
+
+def leave_crop(points: np.ndarray, visibility: Sequence[int], width: int, height: int
+               ) -> tuple[np.ndarray, list[int]]:
+    """Points a transform moved out of [0, W] x [0, H] become v = 0 and, with every other v = 0
+    point, sit on the nearest border point: the datacard's rule for a point not in the crop."""
+    x, y = points[:, 0], points[:, 1]
+    inside = (x >= 0) & (x <= width) & (y >= 0) & (y <= height)
+    vis = [int(v) if ok else NOT_IN_CROP for v, ok in zip(visibility, inside, strict=True)]
+    placed = np.array(clamp_hidden([(float(a), float(b)) for a, b in points], vis, width, height),
+                      dtype=np.float64).reshape(points.shape)
+    return placed, vis
+
+
+def cut_box(width: int, height: int, side: str, fraction: float) -> tuple[int, int, int, int]:
+    """The integer box (x0, y0, x1, y1) that cuts `fraction` of the image off at `side` (left,
+    right, top, bottom), as a detector box at the frame's border cuts its cone; 1 px is kept."""
+    if side in ("left", "right"):
+        drop = min(width - 1, int(round(fraction * width)))
+        return (drop, 0, width, height) if side == "left" else (0, 0, width - drop, height)
+    if side in ("top", "bottom"):
+        drop = min(height - 1, int(round(fraction * height)))
+        return (0, drop, width, height) if side == "top" else (0, 0, width, height - drop)
+    raise ValueError(f"side must be left, right, top or bottom, got {side!r}")
+
+
+def truncate(image: np.ndarray, points: np.ndarray, visibility: Sequence[int], side: str,
+             fraction: float) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """A truncating crop: cut `fraction` off at `side`, resize back to the image's size (the
+    model's input is fixed, as a real cut box is resized), points that left become v = 0."""
+    height, width = image.shape[:2]
+    box = cut_box(width, height, side, fraction)
+    img, pts = crop(image, points, box)
+    img, pts = resize(img, pts, width, height)
+    return img, *leave_crop(pts, visibility, width, height)

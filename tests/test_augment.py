@@ -275,3 +275,61 @@ def test_apply_xy_is_apply_on_plain_floats(w, h, rel, size, mirrored, jitter, se
     assert got_pts == [tuple(p) for p in want_pts.tolist()]  # bit for bit
     assert got_vis == want_vis
     np.testing.assert_array_equal(got_img, want_img)
+
+
+# ---- training-time jitter (issue 26 item 9): shift, scale, truncating crop, colour ------------
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(0.3, 0.7), st.floats(0.3, 0.7), st.floats(-8, 8), st.floats(-8, 8),
+       st.floats(0.85, 1.15))
+def test_blob_follows_the_shifted_and_scaled_point(fx, fy, dx, dy, zoom) -> None:
+    # A wrong convention (OpenCV's index coordinates taken for ours) is off by 0.5 * |1 - s|
+    # px under scaling, and a sign slip by 2 * dx: both far past the tolerance.
+    img = blob(80, 80, fx * 80, fy * 80, 3.0)
+    m = augment.shift_scale_matrix((80, 80), dx, dy, zoom)
+    out = augment.affine_image(img, m, 80, 80, border=0)  # a zero border: the centroid is the blob's
+    want = augment.affine_points(np.array([centroid(img)]), m)[0]
+    cx, cy = centroid(out)
+    assert abs(cx - want[0]) < 0.03 and abs(cy - want[1]) < 0.03
+
+
+def test_a_marked_pixel_moves_by_an_integer_shift_exactly() -> None:
+    img = marked(20, 16, 5, 9)
+    m = augment.shift_scale_matrix((20, 16), 3.0, -4.0, 1.0)
+    out = augment.affine_image(img, m, 20, 16, border=0)
+    col, row = the_marked_pixel(out)
+    x, y = augment.affine_points(np.array([[5.5, 9.5]]), m)[0]
+    assert (col + 0.5, row + 0.5) == (x, y) == (8.5, 5.5)
+
+
+@pytest.mark.parametrize("side", ["left", "right", "top", "bottom"])
+def test_truncate_moves_points_with_the_pixels_and_hides_what_it_cuts(side) -> None:
+    # Two blobs: one well inside, one in the part the cut removes.
+    keep = {"left": (60.0, 40.0), "right": (20.0, 40.0), "top": (40.0, 60.0),
+            "bottom": (40.0, 20.0)}[side]
+    cut = {"left": (6.0, 40.0), "right": (74.0, 40.0), "top": (40.0, 6.0),
+           "bottom": (40.0, 74.0)}[side]
+    img = blob(80, 80, *keep, 2.0)
+    pts = np.array([keep, cut])
+    out, moved, vis = augment.truncate(img, pts, [2, 1], side, 0.25)
+    assert out.shape == img.shape
+    assert vis == [2, 0]  # the cut point is no longer in the crop: v = 0
+    # ... and it sits on the border it left through (the datacard's rule).
+    axis, edge = {"left": (0, 0.0), "right": (0, 80.0), "top": (1, 0.0), "bottom": (1, 80.0)}[side]
+    assert moved[1, axis] == edge
+    cx, cy = centroid(out)
+    assert abs(cx - moved[0, 0]) < 0.03 and abs(cy - moved[0, 1]) < 0.03
+    # The kept point moved by the crop and the resize's formulas, not merely somewhere.
+    s = 80 / 60
+    x, y = keep
+    want = {"left": ((x - 20) * s, y), "right": (x * s, y), "top": (x, (y - 20) * s),
+            "bottom": (x, y * s)}[side]
+    assert np.allclose(moved[0], want)
+
+
+def test_leave_crop_hides_points_outside_and_keeps_the_rest() -> None:
+    pts = np.array([[-0.1, 5.0], [3.0, 10.5], [0.0, 10.0], [4.0, 4.0]])
+    placed, vis = augment.leave_crop(pts, [2, 2, 1, 0], 8, 10)
+    assert vis == [0, 0, 1, 0]
+    assert placed.tolist() == [[0.0, 5.0], [3.0, 10.0], [0.0, 10.0], [4.0, 4.0]]
