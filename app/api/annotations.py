@@ -74,12 +74,16 @@ def _conflict(name: str, message: str, labeler: str, role: str) -> Response:
 @bp.get("/predictions/<path:image>")
 @auth.login_required
 def get_prediction(image: str) -> Any:
-    """The model's pre-label for a crop (`conedata predict`), shown as a draft; 404 if none."""
+    """The model's pre-label for a crop (`conedata predict`), shown as a draft; 204 if none (a
+    crop without one is the usual case, not an error the browser should log), 404 if the crop
+    itself does not exist."""
     name = context.crop_name(image)
     try:
         data, _ = get_store().get(prediction_key(name))
     except NotFound:
-        abort(404, f"no prediction for {image_key(name)}")
+        if get_store().etag(image_key(name)) is None:
+            abort(404, f"no crop {image_key(name)}")
+        return Response(status=204)
     try:
         pred = parse_prediction(data, prediction_key(name))
     except SchemaError as e:

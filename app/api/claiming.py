@@ -6,6 +6,7 @@ import functools
 from typing import Any
 
 from flask import Blueprint, Response, abort, current_app, jsonify, request
+from werkzeug.exceptions import UnprocessableEntity
 
 from conedata.layout import image_key
 from conedata.roles import ADMIN
@@ -45,18 +46,25 @@ def next_crop() -> Any:
             return error_response(429, str(e))
         if claim is None:
             return Response(status=204)
+        unreadable = None
         try:
             width, height = images.size(store, claim.name)
             color = context.crop_info(claim.name).color or images.color(store, claim.name)
         except NotFound:
             queue.release(claim.name, claim)  # listed, then deleted: try another
             continue
+        except UnprocessableEntity as e:
+            # Not an image: handed out all the same, for the page to say so and skip it (a
+            # 422 here would stop the labeler's queue at this crop for good).
+            width = height = color = None
+            unreadable = e.description
         return jsonify({
             "color": color,
             "image": claim.image,
             "url": f"/api/images/{claim.image}",
             "width": width,
             "height": height,
+            "unreadable": unreadable,
             "claim_expires_at": iso(claim.expires),
             **(task.extra if task else {}),
         })

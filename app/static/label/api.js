@@ -1,6 +1,6 @@
 // The interface other code on the page hooks into (the model draft, say), and tests may call.
 import { S } from "./state.js";
-import { render } from "./view.js";
+import { render, renderPanel } from "./view.js";
 import { toast, showBanner, hideBanner } from "./ui.js";
 import { setPoints } from "./edit.js";
 import { finish } from "./save.js";
@@ -19,6 +19,13 @@ export const labeler = {
   select(i) { S.selected = i; render(); },
   /** Redraw the crop, its points and the side panel. */
   draw() { render(); },
+  /** List a model draft's six points ({x, y}) in the panel until the labeler's own replace
+   *  them; null: none on screen. */
+  showDraft(points) {
+    if (JSON.stringify(points) === JSON.stringify(S.draftShown)) return;
+    S.draftShown = points;
+    renderPanel();
+  },
   /** Check the geometry and save, or hold the save for Enter on a warning, as the sixth click
    *  does (the points are the labeler's to confirm, wherever they came from). */
   finish() { return finish(); },

@@ -1,11 +1,11 @@
 // Which crop is on screen: the claimed queue (preloaded ahead), an edit, skip and back.
-import { api, HttpError, pointsOf, prettyName } from "../common.js";
-import { $, S, AHEAD } from "./state.js";
-import { hideBanner, showNote, toast } from "./ui.js";
+import { api, el, HttpError, pointsOf, prettyName } from "../common.js";
+import { $, S, AHEAD, RECENT } from "./state.js";
+import { hideBanner, showBanner, showNote, toast } from "./ui.js";
 import { layout, render, updateInfo } from "./view.js";
 import { drawLoupe } from "./loupe.js";
 import { setOffline, sessionEnded } from "./outbox.js";
-import { liveCheck } from "./save.js";
+import { liveCheck, startReject } from "./save.js";
 
 function heldImages() {
   return [S.crop && S.crop.image, ...S.queue.map((c) => c.image), ...S.outbox.map((i) => i.image),
@@ -90,7 +90,11 @@ export async function show(crop, { points = null, color = null } = {}) {
   showNote(crop);
   const img = $("crop");
   img.src = crop.url;
-  try { await img.decode(); } catch { /* shown when it arrives */ }
+  let decoded = true;
+  try { await img.decode(); } catch { decoded = false; }
+  if (S.crop !== crop) return;  // another crop was asked for meanwhile
+  crop.unreadable = crop.unreadable || (!decoded && !img.naturalWidth);
+  if (crop.unreadable) { showUnreadable(crop); return; }
   crop.width = crop.width || img.naturalWidth;
   crop.height = crop.height || img.naturalHeight;
   $("stage").hidden = false;
@@ -104,6 +108,28 @@ export async function show(crop, { points = null, color = null } = {}) {
     try { fn(crop); } catch (e) { console.error(e); }
   }
   if (crop.mode === "queue" && crop.claim_expires_at && Date.parse(crop.claim_expires_at) - Date.now() < 120000) renewClaim();
+}
+
+// A crop the browser cannot decode: say so, and offer what can be done with it.
+function showUnreadable(crop) {
+  $("stage").hidden = true;
+  const name = crop.image.split("/").pop();
+  // The server sized it (a claim says how big it is): a reject can be saved; else only a skip.
+  const rejectable = Boolean(crop.width) && !crop.readOnly;
+  $("stage-msg").textContent = `${name} cannot be read: the image file does not decode.`;
+  showBanner(`${name} cannot be read, so it cannot be labelled. ${rejectable ? "Reject it (it is not a usable cone crop) or skip it."
+    : "Skip it; whoever keeps the store should replace or remove the file."}`, "", true);
+  const acts = el("div", { class: "reasons" });
+  if (rejectable) {
+    const r = el("button", { class: "reason", type: "button", id: "unreadable-reject", text: "Reject…" });
+    r.addEventListener("click", () => startReject());
+    acts.append(r);
+  }
+  const k = el("button", { class: "reason", type: "button", id: "unreadable-skip", text: "Skip" });
+  k.addEventListener("click", () => skip());
+  acts.append(k);
+  $("banner").append(acts);
+  updateInfo();
 }
 
 export async function renewClaim() {
@@ -133,7 +159,10 @@ export async function openForEdit(image, { mine = false } = {}) {
   } else {
     crop.etag = S.etags[image] || null;
   }
-  if (ann && ann.invalid) ann = null;
+  if (ann && ann.invalid) {
+    crop.invalid = [].concat(ann.invalid);  // the schema's reasons, shown by showNote
+    ann = null;
+  }
   crop.annotation = ann;
   // A labeler may look at another labeler's crop but not change it: the server would refuse.
   crop.readOnly = Boolean(S.role === "labeler" && ann && ann.labeler && ann.labeler !== S.me);
@@ -150,12 +179,45 @@ export async function skip() {
     S.skipped.push(crop.image);
     api("DELETE", `/api/claims/${crop.image}?skip=1`).catch(() => {});
   }
-  toast(`Skipped ${crop.image.split("/").pop()}: released for someone else.`);
-  nextCrop();
+  const name = crop.image.split("/").pop();
+  // A crop already saved keeps its label: nothing is released, nothing handed to anyone.
+  toast(crop.mode === "edit" || crop.annotation ? `Left ${name} as it was saved.` : `Skipped ${name}: released for someone else.`);
+  forward();
 }
 
+/** After a save or a skip: the next newer of the crops Back walked to, else the queue. */
+export function forward() {
+  if (S.walk != null && S.walk + 1 < S.recent.length) {
+    S.walk += 1;
+    return openForEdit(S.recent[S.walk], { mine: true });
+  }
+  S.walk = null;
+  return nextCrop();
+}
+
+/** Back: the crop this labeler saved before the one on screen (her last RECENT saves). */
 export async function back() {
-  if (!S.lastSaved || (S.crop && S.crop.image === S.lastSaved.image)) return;
-  if (S.crop && S.crop.mode === "queue") S.queue.unshift(S.crop);
-  await openForEdit(S.lastSaved.image, { mine: true });
+  let i = (S.walk ?? S.recent.length) - 1;
+  if (S.walk == null && S.crop && S.recent[i] === S.crop.image) i -= 1;  // on screen already
+  if (i < 0) {
+    toast(S.recent.length ? `That is the oldest of the last ${RECENT} crops you saved.` : "No crop saved yet to go back to.");
+    return;
+  }
+  if (S.crop && S.crop.mode === "queue" && !S.crop.done) S.queue.unshift(S.crop);
+  S.walk = i;
+  await openForEdit(S.recent[i], { mine: true });
+}
+
+const recentKey = () => `conedata.recent.v1:${S.me}`;
+
+/** The labeler's last saves as this browser remembers them (they survive a reload). */
+export function loadRecent() {
+  try { S.recent = JSON.parse(localStorage.getItem(recentKey()) || "[]").slice(-RECENT); } catch { S.recent = []; }
+}
+
+/** Remember a save for Back; a crop Back walked to keeps its place in the walk. */
+export function remember(image) {
+  if (S.walk != null && S.recent[S.walk] === image) return;
+  S.recent = S.recent.filter((x) => x !== image).concat([image]).slice(-RECENT);
+  localStorage.setItem(recentKey(), JSON.stringify(S.recent));
 }

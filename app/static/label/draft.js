@@ -1,6 +1,6 @@
 // Pre-labels: a model's prediction for the crop on screen, shown as a draft the labeler accepts
-// with Enter, corrects by dragging a point or pressing its number and clicking, or clears with
-// Backspace. Hooked into the label page through its `labeler` interface (api.js).
+// with Enter or Accept, corrects by dragging a point or pressing its number and clicking, or clears
+// with Backspace or Clear. Hooked into the label page through its `labeler` interface (api.js).
 import { labeler } from "./api.js";
 import { api, svgEl } from "../common.js";
 
@@ -24,17 +24,6 @@ function layer() {
   return svg;
 }
 
-function badge() {
-  let b = $("draft-badge");
-  if (!b) {
-    b = document.createElement("div");
-    b.id = "draft-badge";
-    b.className = "draft-badge";
-    $("stage-wrap").append(b);
-  }
-  return b;
-}
-
 function active() {
   return D.prediction && !D.adopted && labeler.crop === D.crop;
 }
@@ -42,8 +31,8 @@ function active() {
 function draw() {
   const svg = layer();
   svg.replaceChildren();
-  const b = badge();
-  if (!active()) { svg.hidden = true; b.hidden = true; return; }
+  const b = $("draft-badge");
+  if (!active()) { svg.hidden = true; b.hidden = true; labeler.showDraft(null); return; }
   const crop = D.crop;
   svg.hidden = false;
   svg.setAttribute("viewBox", `0 0 ${crop.width} ${crop.height}`);
@@ -65,7 +54,11 @@ function draw() {
   });
   svg.append(ring);
   b.hidden = false;
-  b.innerHTML = "Model draft · <kbd>Enter</kbd> or Save accept · drag or <kbd>1</kbd>–<kbd>6</kbd> to correct · <kbd>Backspace</kbd> clear";
+  // A touch screen has no keys: the hint names the buttons beside it (static markup only).
+  $("draft-hint").innerHTML = matchMedia("(pointer: coarse)").matches
+    ? "Model draft: <b>Accept</b> saves it (checked first) · drag a point to correct it · <b>Clear</b> to place your own"
+    : "Model draft · <kbd>Enter</kbd> or <b>Accept</b> saves it · drag or <kbd>1</kbd>–<kbd>6</kbd> to correct · <kbd>Backspace</kbd> or <b>Clear</b> to place your own";
+  labeler.showDraft(points());
 }
 
 function points() {
@@ -109,8 +102,9 @@ async function load(crop) {
   try {
     ({ body: pred } = await api("GET", `/api/predictions/${crop.image}`));
   } catch {
-    return;  // none (404) or unreadable (422): click six points as before
+    return;  // unreadable (422): click six points as before
   }
+  // No prediction is 204 (not an error); click six points as before.
   if (seq !== D.seq || labeler.crop !== crop || labeler.points.some(Boolean)) return;
   if (!pred || !Array.isArray(pred.keypoints) || pred.keypoints.length !== 6) return;
   D.prediction = pred;
@@ -166,6 +160,9 @@ export function startDraft() {
     e.target.closest("#tb-save").blur();
     accept();
   }, true);
+  for (const [id, fn] of [["draft-accept", accept], ["draft-clear", clear]]) {
+    $(id).addEventListener("click", (e) => { e.currentTarget.blur(); if (active()) fn(); });
+  }
   new MutationObserver(() => { if (active()) draw(); }).observe($("overlay"), { childList: true });
   new ResizeObserver(() => draw()).observe($("crop"));
 }

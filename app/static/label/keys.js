@@ -10,8 +10,17 @@ import { skip, back } from "./crops.js";
 
 function onKey(e) {
   if (e.target instanceof HTMLInputElement || !$("name-modal").hidden || !$("conflict").hidden) return;
-  if (e.ctrlKey || e.metaKey || e.altKey) return;
   const k = e.key;
+  // Ctrl/Cmd+Z and Ctrl/Cmd+Shift+Z (and Ctrl+Y) as in every editor; other chords are the browser's.
+  if ((e.ctrlKey || e.metaKey) && !e.altKey && S.crop && $("help").hidden && !S.rejectMode) {
+    const z = k === "z" || k === "Z", y = k === "y" || k === "Y";
+    if (z || y) {
+      e.preventDefault();
+      if (z && !e.shiftKey) undo(); else redo();
+      return;
+    }
+  }
+  if (e.ctrlKey || e.metaKey || e.altKey) return;
   if (k === "?") { $("help").hidden = !$("help").hidden; e.preventDefault(); return; }
   if (k === " ") { S.spaceDown = true; $("stage-wrap").classList.add("can-pan"); e.preventDefault(); return; }
   if (k === "Escape") {

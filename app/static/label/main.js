@@ -7,7 +7,7 @@ import { $, S, RENEW_MS } from "./state.js";
 import { toast } from "./ui.js";
 import { layout, render } from "./view.js";
 import { loadOutbox, saveOutbox, flush } from "./outbox.js";
-import { fill, nextCrop, openForEdit, renewClaim } from "./crops.js";
+import { fill, nextCrop, openForEdit, renewClaim, loadRecent } from "./crops.js";
 import { attachPointer } from "./pointer.js";
 import { attachKeys } from "./keys.js";
 import { startDraft } from "./draft.js";
@@ -48,6 +48,7 @@ async function start() {
   }
   S.me = session.labeler;
   S.role = session.role;
+  loadRecent();
   if (!$("who")) $("pending").before(el("span", { class: "who", id: "who", text: S.me }));
   attachPointer();
   attachKeys();

@@ -4,7 +4,7 @@ import { $, S, CONFIRM_CODES, nextIndex, snapshot } from "./state.js";
 import { showBanner, hideBanner, toast, coarse } from "./ui.js";
 import { render } from "./view.js";
 import { enqueue, pending } from "./outbox.js";
-import { nextCrop } from "./crops.js";
+import { nextCrop, forward, remember } from "./crops.js";
 
 async function checkGeometry() {
   if (!S.points.every(Boolean)) { S.warnings = []; return { warnings: [], swap: false }; }
@@ -63,7 +63,7 @@ export function whyNotSave() {
   const n = S.points.filter(Boolean).length;
   const i = nextIndex();
   const next = i == null ? "" : `; next is ${i + 1} ${prettyName(S.tpl.keypoints[i])}`;
-  toast(`Not saved: ${n} of 6 points placed${next}. Press X for a point not in the crop, or R to reject the crop.`, "error");
+  toast(`Not saved: ${n} of 6 points placed${next}. ${coarse() ? "Tap Not in crop for a point not in the crop, or Reject" : "Press X for a point not in the crop, or R to reject the crop"}.`, "error");
 }
 
 export function flipLeftRight() {
@@ -110,6 +110,7 @@ function commit(body) {
   crop.done = true;
   delete S.drafts[crop.image];
   enqueue(crop.image, body, elapsed());
+  remember(crop.image);
   S.lastSaved = { ...crop, img: undefined, ready: undefined, etag: S.etags[crop.image] || crop.etag };
   const what = body.status === "rejected" ? `Rejected ${crop.image.split("/").pop()} (${prettyName(body.reject_reason)})` : `Saved ${crop.image.split("/").pop()}`;
   toast($("offline").hidden ? what : `${what}: queued until the server is back`, "ok");
@@ -117,7 +118,7 @@ function commit(body) {
     history.replaceState(null, "", location.pathname);
   }
   if (crop.mode === "edit" && S.returnTo) { backToReview(crop.image); return; }
-  nextCrop();
+  forward();
 }
 
 // An edit opened from Review goes back there once the save is on the server.
@@ -141,7 +142,8 @@ async function backToReview(image) {
 export function startReject() {
   S.rejectMode = true;
   const b = $("banner");
-  b.replaceChildren(el("div", { text: "Reject this crop: press the reason's digit or tap it (Esc cancels)" }));
+  b.replaceChildren(el("div", { text: coarse() ? "Reject this crop: tap the reason, or Cancel"
+    : "Reject this crop: press the reason's digit or click it (Esc or Cancel cancels)" }));
   const reasons = el("div", { class: "reasons" });
   S.tpl.reject_reasons.forEach((r, i) => {
     const k = el("button", { class: "reason", type: "button" });
@@ -149,6 +151,9 @@ export function startReject() {
     k.addEventListener("click", () => { hideBanner(); reject(r); });
     reasons.append(k);
   });
+  const cancel = el("button", { class: "reason cancel", type: "button", id: "reject-cancel", text: "Cancel" });
+  cancel.addEventListener("click", () => hideBanner());
+  reasons.append(cancel);
   b.append(reasons);
   b.classList.add("danger");
   b.hidden = false;

@@ -4,7 +4,10 @@ export const AHEAD = 2;               // crops claimed and preloaded ahead, so a
 export const OUTBOX_KEY = "conedata.outbox.v1";
 export const NUDGE = 0.25;            // arrow keys move the selected point by this many image pixels
 export const HIT_PX = 8;              // grab a placed point within this many screen pixels
+export const TOUCH_HIT_PX = 22;       // ... with a finger (the platforms' 44-48 px target, halved)
 export const DRAG_PX = 3;             // a press on a point that moves less than this is a click
+export const TOUCH_DRAG_PX = 8;       // ... a finger's press, which trembles more
+export const RECENT = 20;             // Back walks this many of the labeler's own last saves
 export const CONFIRM_CODES = new Set(["left_right_swap", "outside_crop", "vertical_order", "points_too_close"]);
 export const RENEW_MS = 4 * 60 * 1000;
 
@@ -39,6 +42,11 @@ export const S = {
   refused: new Set(),  // images whose last save the server refused (not a conflict, not offline)
   loupe: true,
   drag: null,
+  press: null,         // {x, y}: a finger down away from any point; the point goes where it lifts
+  pinch: null,         // two fingers down: {d0, z0, img} (the image point under their midpoint)
+  recent: [],          // the images this labeler saved last, oldest first (at most RECENT)
+  walk: null,          // index into recent of the crop Back shows, or null at the queue
+  draftShown: null,    // a model draft's six points, listed in the panel until it is accepted
   shownAt: 0,
   lastSaved: null,
   etags: {},           // image -> ETag after our last successful save

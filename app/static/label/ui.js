@@ -36,6 +36,10 @@ export function showNote(crop) {
   const lines = [];
   if (a && a.review && a.review.state === "returned") lines.push(`Returned by ${a.review.by}: ${a.review.note}`);
   if (crop.readOnly) lines.push(`Read only: labelled by ${a.labeler}; only reviewers may edit it.`);
+  if (crop.invalid) {
+    lines.push(`The stored annotation is invalid, so it is shown unlabelled: ${crop.invalid.join("; ")}`);
+    lines.push("Label or reject the crop to replace it (the invalid version is kept in its history).");
+  }
   note.replaceChildren(...lines.map((text) => el("div", { text })));
   note.hidden = !lines.length;
 }

@@ -2,6 +2,7 @@
 import { svgEl, el, drawCone, warnSets, prettyName, CONE_COLORS } from "../common.js";
 import { $, S, nextIndex } from "./state.js";
 import { drawLoupe } from "./loupe.js";
+import { coarse } from "./ui.js";
 
 function fitScale() {
   const wrap = $("stage-wrap");
@@ -11,7 +12,7 @@ function fitScale() {
 }
 
 export function layout() {
-  if (!S.crop) return;
+  if (!S.crop || S.crop.unreadable) return;  // none, or one that cannot be read (crops.js says so)
   S.scale = S.zoom || fitScale();
   const img = $("crop");
   img.style.width = `${S.crop.width * S.scale}px`;
@@ -34,7 +35,7 @@ export function placeStage() {
 }
 
 export function render() {
-  if (!S.crop) return;
+  if (!S.crop || S.crop.unreadable) return;
   const svg = $("overlay");
   svg.replaceChildren();
   if (S.scale >= 14) {
@@ -49,14 +50,23 @@ export function render() {
   renderSide(warned);
 }
 
+/** The side panel alone (the points' rows, diagram, colour, warnings). */
+export function renderPanel() {
+  if (S.crop && !S.crop.unreadable) renderSide(warnSets(S.warnings).warned);
+}
+
 function renderSide(warned) {
-  const next = nextIndex();
+  // A model draft on screen: its points fill the rows, and nothing is "next" until it is cleared.
+  const draft = S.draftShown && !S.points.some(Boolean) ? S.draftShown : null;
+  const next = draft ? null : nextIndex();
   const list = $("points");
   list.replaceChildren();
   S.tpl.keypoints.forEach((name, i) => {
     const p = S.points[i];
-    const state = !p ? "" : p.v === 0 ? "not in crop" : p.v === 1 ? "occluded" : `${p.x.toFixed(2)}, ${p.y.toFixed(2)}`;
-    const li = el("li", { class: [p ? "placed" : "", i === next ? "next" : "", warned.has(i) ? "warn" : ""].join(" ") },
+    const d = draft && draft[i];
+    const state = d ? `${d.x.toFixed(2)}, ${d.y.toFixed(2)} draft`
+      : !p ? "" : p.v === 0 ? "not in crop" : p.v === 1 ? "occluded" : `${p.x.toFixed(2)}, ${p.y.toFixed(2)}`;
+    const li = el("li", { class: [p ? "placed" : "", d ? "drafted" : "", i === next ? "next" : "", warned.has(i) ? "warn" : ""].join(" ") },
       el("span", { class: "sw" }), el("span", { text: `${i + 1} ${prettyName(name)}` }), el("span", { class: "st", text: state }));
     li.firstChild.style.background = S.tpl.keypoint_colors[i];
     list.append(li);
@@ -69,6 +79,10 @@ function renderSide(warned) {
   if (pick.value !== S.color) pick.value = S.color;
   $("rule").classList.toggle("active", S.color === "large_orange_cone");
   $("warnings").replaceChildren(...S.warnings.map((w) => el("div", { text: w.message })));
+  const note = $("draft-note");
+  note.hidden = !draft;
+  note.textContent = draft ? (coarse() ? "Model draft: Accept saves these points (checked first); drag one to correct it, Clear to place your own."
+    : "Model draft: Enter or Accept saves these points (checked first); drag one or press 1–6 to correct it, Backspace or Clear to place your own.") : "";
 }
 
 // Where the six points sit on a schematic cone (left side up, right side down).
@@ -95,9 +109,10 @@ function drawDiagram(next, warned) {
 
 export function updateInfo() {
   const c = S.crop;
+  const sized = c && !c.unreadable;
   $("crop-name").textContent = c ? c.image.split("/").pop() : "–";
-  $("crop-size").textContent = c ? `${c.width} × ${c.height} px` : "–";
-  $("zoom").textContent = c ? `${Math.round(S.scale * 100)} %${S.zoom ? "" : " (fit)"}` : "–";
+  $("crop-size").textContent = sized ? `${c.width} × ${c.height} px` : c ? "unreadable" : "–";
+  $("zoom").textContent = sized ? `${Math.round(S.scale * 100)} %${S.zoom ? "" : " (fit)"}` : "–";
   $("queue-info").textContent = c && c.mode === "edit" ? "editing" : `${S.queue.length} ahead`;
 }
 
@@ -115,7 +130,7 @@ export function clampToCrop(p) {
 
 // Zoom by `f` keeping the image point under (clientX, clientY) where it is on screen.
 export function zoomAt(f, clientX, clientY) {
-  if (!S.crop) return;
+  if (!S.crop || S.crop.unreadable) return;
   const before = toImage(clientX, clientY);
   let z = S.scale * f;
   if (z >= 2) z = f > 1 ? Math.max(Math.round(z), Math.floor(S.scale) + 1) : Math.min(Math.round(z), Math.ceil(S.scale) - 1);
