@@ -56,7 +56,7 @@ log = logging.getLogger("conedata.app")
 
 
 @dataclass(frozen=True)
-class Task:
+class Handout:
     """A claimed crop with what the label page shows of it besides the pixels."""
 
     claim: Claim
@@ -102,7 +102,7 @@ class Tasks:
     def _restore(self, have: set[str]) -> None:
         try:
             found = [(r.name, r.annotation) for r in self.index.records() if r.annotation]
-            if count := returns.restore(self.store, found, have):
+            if count := returns.mark_unmarked(self.store, found, have):
                 log.info("marked %d returned crops that had no marker", count)
         except StoreError as e:
             log.warning("could not look for returned crops without a marker: %s", e)
@@ -135,7 +135,7 @@ class Tasks:
 
     # --- handing out ----------------------------------------------------------------------
 
-    def next(self, labeler: str, exclude: Iterable[str]) -> Task | None:
+    def next(self, labeler: str, exclude: Iterable[str]) -> Handout | None:
         """A returned, gold or overlap crop for `labeler`, claimed; None: use the plain queue."""
         skip = set(exclude)
         task = self.returned(labeler, skip)
@@ -148,7 +148,7 @@ class Tasks:
             task = self._overlap_task(labeler, skip)
         return task
 
-    def returned(self, labeler: str, skip: set[str]) -> Task | None:
+    def returned(self, labeler: str, skip: set[str]) -> Handout | None:
         """Claim a returned crop for `labeler`: one of theirs, else one that waited too long."""
         now = time.time()
         marked = self._returned.get()
@@ -168,11 +168,11 @@ class Tasks:
             if ann.labeler != labeler and not returns.open_to_anyone(ann, self.return_grace, now):
                 self.queue.release(r.name, claim)  # returned again since the marker: not yet
                 continue
-            return Task(claim, {"etag": etag, "annotation": ann.model_dump(mode="json"),
+            return Handout(claim, {"etag": etag, "annotation": ann.model_dump(mode="json"),
                                 "returned": ann.review.model_dump(mode="json")})
         return None
 
-    def _gold_task(self, labeler: str, skip: set[str]) -> Task | None:
+    def _gold_task(self, labeler: str, skip: set[str]) -> Handout | None:
         for name in sorted(self.gold_names()):
             if image_key(name) in skip or self.store.etag(layout.gold_answer_key(name, labeler)):
                 continue
@@ -180,10 +180,10 @@ class Tasks:
             if ann is None or ann.labeler == labeler:
                 continue  # not labelled yet (the plain queue hands it out) or labelled by them
             if (claim := self._claim(name, labeler)) is not None:
-                return Task(claim, {})
+                return Handout(claim, {})
         return None
 
-    def _overlap_task(self, labeler: str, skip: set[str]) -> Task | None:
+    def _overlap_task(self, labeler: str, skip: set[str]) -> Handout | None:
         golden = self.gold_names()  # may be newer than the overlap scan
         for rec in self._overlap.get():
             a = rec.annotation
@@ -195,7 +195,7 @@ class Tasks:
                     self._seconds.add(rec.name)
                 continue
             if (claim := self._claim(rec.name, labeler)) is not None:
-                return Task(claim, {})
+                return Handout(claim, {})
         return None
 
     # --- saving ------------------------------------------------------------------------------

@@ -65,7 +65,7 @@ class Pair:
 
 
 @dataclass
-class Figures:
+class LabelerFigures:
     """One labeler's figures on one kind of comparison."""
 
     crops: int = 0
@@ -83,11 +83,11 @@ def _labeled(ann: Annotation | None) -> bool:
     return ann is not None and ann.status == "labeled" and ann.keypoints is not None
 
 
-def figures(pairs: list[Pair], threshold: float = DEFAULT_THRESHOLD) -> Figures:
+def figures(pairs: list[Pair], threshold: float = DEFAULT_THRESHOLD) -> LabelerFigures:
     """Mean distance per keypoint (px and / cone height) and the share of crops over `threshold`."""
     pairs = [p for p in pairs if _labeled(p.found) and _labeled(p.truth)]
     if not pairs:
-        return Figures()
+        return LabelerFigures()
     try:
         got = metrics.compare(
             [p.found.keypoints for p in pairs], [p.truth.keypoints for p in pairs],
@@ -95,7 +95,7 @@ def figures(pairs: list[Pair], threshold: float = DEFAULT_THRESHOLD) -> Figures:
             [(p.truth.width or 1, p.truth.height or 1) for p in pairs],
             found_visibility=[p.found.visibility for p in pairs])
     except ValueError:  # no point placed in both labelings of any pair
-        return Figures(crops=len(pairs))
+        return LabelerFigures(crops=len(pairs))
     d = got.distances  # (N, K), NaN where not counted
     heights = np.array([cone_height(p.truth) for p in pairs])[:, None]
     norm = d / heights
@@ -104,7 +104,7 @@ def figures(pairs: list[Pair], threshold: float = DEFAULT_THRESHOLD) -> Figures:
         a = a[~np.isnan(a)]
         return round(float(a.mean()), 4) if a.size else None
 
-    out = Figures(crops=len(pairs))
+    out = LabelerFigures(crops=len(pairs))
     for j, kp in enumerate(KEYPOINT_NAMES):
         out.mean_px[kp], out.mean_norm[kp] = mean(d[:, j]), mean(norm[:, j])
     out.mean_px["all"], out.mean_norm["all"] = mean(d), mean(norm)
@@ -156,7 +156,7 @@ def overlap_pairs(store: Store) -> list[tuple[Pair, Pair]]:
     return out
 
 
-def by_labeler(pairs: Iterable[Pair], threshold: float) -> dict[str, Figures]:
+def by_labeler(pairs: Iterable[Pair], threshold: float) -> dict[str, LabelerFigures]:
     groups: dict[str, list[Pair]] = defaultdict(list)
     for p in pairs:
         groups[p.labeler].append(p)

@@ -156,8 +156,7 @@ def _read_all(store: Store, threads: int) -> list[Item]:
     return [i for i in bounded_map(one, names, threads) if i is not None]
 
 
-def _matcher(store: Store, rule: Rule, items: list[Item],
-             threads: int) -> Callable[[Item], str | None]:
+def _matcher(store: Store, rule: Rule, threads: int) -> Callable[[Item], str | None]:
     """A function saying why an item matches `rule` (None: it does not)."""
     if rule.name == "geometry":
         def geometry_rule(i: Item) -> str | None:
@@ -211,7 +210,7 @@ def find(store: Store, rules: Iterable[Rule], *, threads: int = THREADS) -> tupl
     items = _read_all(store, threads)
     matched = items
     for rule in rules:
-        match = _matcher(store, rule, matched, threads)
+        match = _matcher(store, rule, threads)
         kept = []
         for i in matched:
             why = match(i)

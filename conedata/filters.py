@@ -27,6 +27,6 @@ def review_hold(key: str, review: str | None, *, include_returned: bool = False,
     return None
 
 
-def keeps(problems: Iterable[Problem], drop: str) -> bool:
+def releasable(problems: Iterable[Problem], drop: str) -> bool:
     """Whether a labelled crop with these problems goes into a release built with `--drop`."""
     return not any(drops(p.severity, drop) for p in problems)

@@ -38,8 +38,8 @@ def entry_text(rel: str, digest: str, size: int) -> str:
     return f',\n    {export.json_str(rel)}: {{"sha256": "{digest}", "size": {size}}}'
 
 
-def _worker_dirs(formats: Sequence[str]) -> set[str]:
-    """Folders only workers write (their files are already in the staged manifest)."""
+def _worker_dirs() -> set[str]:
+    """Folders only workers write, in any format (their files are already in the staged manifest)."""
     dirs = {"legacy/cone_img", "legacy/annotations"}
     for s in SPLITS:
         dirs |= {f"native/{s}/images", f"coco/images/{s}", f"yolo/images/{s}", f"yolo/labels/{s}"}
@@ -48,7 +48,7 @@ def _worker_dirs(formats: Sequence[str]) -> set[str]:
 
 def write_manifest(stage: Path, cfg: BuildConfig, summary: Summary, names: Sequence[str]) -> None:
     staged = stage / MANIFEST_STAGE
-    skip = _worker_dirs(cfg.formats)
+    skip = _worker_dirs()
     extra = []
     for folder, dirs, files in os.walk(stage):
         rel_dir = os.path.relpath(folder, stage)

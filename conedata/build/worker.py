@@ -170,7 +170,7 @@ def process_chunk(task: Task, store: Store | None = None) -> ChunkResult:
         early = checked.get(i)
         errors, warnings = early[1] if early and early[0] == (w, h) else validate.check_crop(crop, w, h)
         res.problems += errors + warnings
-        if not filters.keeps(errors + warnings, cfg.drop):
+        if not filters.releasable(errors + warnings, cfg.drop):
             continue
         _render(crop, res.split, img, plan, res)
     # The text of the whole chunk in a second pass, after its images: the codecs' pixel

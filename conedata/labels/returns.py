@@ -76,7 +76,7 @@ def read(store: Store, name: str) -> Returned | None:
     return Returned(name, labeler if isinstance(labeler, str) else None, at, etag)
 
 
-def restore(store: Store, annotations: Iterable[tuple[str, Annotation]],
+def mark_unmarked(store: Store, annotations: Iterable[tuple[str, Annotation]],
             have: Iterable[str]) -> int:
     """Mark the returned annotations that have no marker (written before markers, or by hand);
     how many were marked."""
