@@ -439,6 +439,14 @@ def model_errors() -> Iterator[None]:
                    "too. [all]")
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), help="[cpu]")
 @click.option("--mirror/--no-mirror", default=None, help="Mirror half the crops on the fly. [yes]")
+@click.option("--aug-truncate", type=click.FloatRange(0, 1), metavar="P",
+              help="Share of crops cut 10-40 % at one edge, as a border box cuts a cone. [0]")
+@click.option("--aug-shift", type=click.FloatRange(0, 1), metavar="P",
+              help="Share of crops shifted up to 10 % of their size. [0]")
+@click.option("--aug-scale", type=click.FloatRange(0, 1), metavar="P",
+              help="Share of crops zoomed by 0.85-1.15. [0]")
+@click.option("--aug-colour", type=click.FloatRange(0, 1), metavar="P",
+              help="Share of crops with brightness, contrast, saturation, hue jittered. [0]")
 @click.option("--resume", is_flag=True, help="Continue the training in --out from its last.pt.")
 @click.option("--overwrite", is_flag=True, help="Replace the model already in --out.")
 @clear_errors
@@ -502,7 +510,14 @@ def evaluate(release: str | None, model_dir: str | None, split: str, store_url: 
                                                                 existing=True),
                                                      trained_on(model_dir, release))
         elif release and model_dir:
-            result, text = evaluation.evaluate_release(release, model_dir, split)
+            from conedata.storage import open_store
+
+            # A --store given (not the default): its crops/ records tag the hard cases.
+            tags = click.get_current_context().get_parameter_source("store_url") \
+                != click.core.ParameterSource.DEFAULT
+            result, text = evaluation.evaluate_release(
+                release, model_dir, split,
+                store=open_store(store_url, endpoint_url, existing=True) if tags else None)
         else:
             raise BadInput("give --release and --model, or --store with --predictions")
     if camera is not None:

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from conedata import augment, crop, dataset, layout, metrics, predict
+from conedata import augment, crop, dataset, hard_cases, layout, metrics, predict
 from conedata.labels.saving import crop_source
 from conedata.layout import annotation_key
 from conedata.schema import SchemaError, parse_annotation, parse_prediction
@@ -32,7 +32,7 @@ def _rotated(split: dataset.Split, angle: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def evaluate_release(release: str | Path, model_dir: str | Path, split: str = "test",
-                     keypoints: int | None = None, batch: int = 256
+                     keypoints: int | None = None, batch: int = 256, store: Store | None = None
                      ) -> tuple[dict[str, Any], str]:
     """(JSON: {"overall", "per_keypoint", "rotated": {"90": {...}, ...}}, the printed tables)."""
     model = predict.load_model(model_dir)
@@ -50,8 +50,11 @@ def evaluate_release(release: str | Path, model_dir: str | Path, split: str = "t
                              confidence=conf if model.has_confidence else None)
     out = result.as_json()
     out["size"] = data.size  # the px the figures are in (evaluate --calib scales them)
+    # Whole, truncated and crowded crops apart (tags from `store`'s crops/ records if given).
+    out["hard_cases"], hard = hard_cases.report(
+        data, found, conf if model.has_confidence else None, store)
     texts = [f"{split} split, {len(data)} crops, model {model.model_id}, px at "
-             f"{data.size} x {data.size}:", metrics.table(result)]
+             f"{data.size} x {data.size}:", metrics.table(result), hard]
     out["rotated"] = {}
     for angle in ROTATED:
         images, truth = _rotated(data, angle)

@@ -36,7 +36,7 @@ import torch.nn.functional as F  # noqa: E402
 from pydantic import BaseModel, ConfigDict, Field, model_validator  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from conedata import augment, dataset, evaluate, metrics, predict, train_model  # noqa: E402
+from conedata import augment, dataset, evaluate, metrics, predict, train_data, train_model  # noqa: E402
 from conedata.split import SPLITS  # noqa: E402
 
 SPREAD_WEIGHT = 0.05  # px^2 of heatmap spread per px^2 of point error: sharpens, never leads
@@ -78,6 +78,11 @@ class TrainConfig(BaseModel):
     best: Literal["error", "loss"] = "error"
     patience: int | None = Field(None, ge=1)  # stop after N epochs without a better best
     threads: int = Field(DEFAULT_THREADS, ge=1, le=256)
+    # Jitter for the paper's failure cases, each step's probability (train_data.Augment).
+    aug_truncate: float = Field(0.0, ge=0, le=1)
+    aug_shift: float = Field(0.0, ge=0, le=1)
+    aug_scale: float = Field(0.0, ge=0, le=1)
+    aug_colour: float = Field(0.0, ge=0, le=1)
 
     @model_validator(mode="after")
     def _arch_dropout(self) -> TrainConfig:
@@ -217,6 +222,7 @@ def fit(cfg: TrainConfig, train: dataset.Split, val: dataset.Split, progress: bo
         for idx in bar:
             flips = rng.random(len(idx)) < 0.5 if cfg.mirror else np.zeros(len(idx), bool)
             images, pts, vis = _mirrored(train, idx, flips)
+            images, pts, vis = train_data.Augment.of(cfg).batch(images, pts, vis, rng)
             pred, spread, _ = net(to_tensor(images, cfg.device))
             loss = point_loss(pred, spread, torch.from_numpy(pts).float().to(cfg.device),
                               torch.from_numpy(vis).to(cfg.device), cfg.loss)
