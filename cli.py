@@ -171,6 +171,8 @@ def validate(store_url: str, endpoint_url: str | None, json_path: str | None, st
 @click.option("--reviewed-only", is_flag=True, default=None,
               help="Release only labels a reviewer accepted.")
 @click.option("--formats", help="Any of native,coco,yolo,legacy,npz. [all]")
+@click.option("--compress/--no-compress", default=None,
+              help="Deflate npz/: about 0.7 of its size on the demo, a slower build. [no]")
 @click.option("--quality", help="JPEG quality, 1-100. [95]")
 @click.option("--kaggle-id", help="OWNER/SLUG for dataset-metadata.json (needed to upload).")
 @click.option("--license", "license_", help="Kaggle license name. [CC-BY-4.0]")

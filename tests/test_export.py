@@ -6,6 +6,7 @@ import csv
 import hashlib
 import json
 import os
+import re
 import zipfile
 from pathlib import Path
 
@@ -86,7 +87,9 @@ def test_coco_keypoints(release) -> None:
             assert ann["num_keypoints"] == int((kp[:, 2] > 0).sum())
             assert ann["bbox"] == [0, 0, img["width"], img["height"]]
             assert ann["area"] == img["width"] * img["height"]
-            np.testing.assert_allclose(kp[:, :2], points(rows[img["file_name"]]))
+            seen = kp[:, 2] > 0  # COCO writes a point not in the crop as 0, 0, 0
+            np.testing.assert_allclose(kp[seen, :2], points(rows[img["file_name"]])[seen])
+            assert not kp[~seen].any()
 
 
 def parse_yaml(text: str) -> dict[str, object]:
@@ -127,7 +130,9 @@ def test_yolo_pose_layout(release) -> None:
             assert vals[1:5] == ["0.5", "0.5", "1", "1"]
             kp = np.array([float(v) for v in vals[5:]]).reshape(6, 3)
             assert ((kp[:, :2] >= 0) & (kp[:, :2] <= 1)).all()
-            np.testing.assert_allclose(kp[:, :2] * 64, points(rows[stem]), atol=1e-3)
+            seen = kp[:, 2] > 0  # as in COCO, a point not in the crop is 0 0 0
+            np.testing.assert_allclose(kp[seen, :2] * 64, points(rows[stem])[seen], atol=1e-3)
+            assert not kp[~seen].any()
 
 
 class AuthorsConeDataset:
@@ -354,3 +359,46 @@ def test_number_texts_are_four_places_without_trailing_zeros(values: list[float]
         assert not t.startswith("-0") or float(t) != 0  # never "-0"
         assert "." not in t or not t.endswith(("0", "."))  # no trailing zeros
     assert texts[20.0] == "20" and texts[-0.00001] == "0"
+
+
+def test_compressed_npz_holds_the_same_arrays_deflated(release, tmp_path) -> None:
+    store = LocalStore(release.parent / "store")
+    build(store, tmp_path / "small", BuildConfig(size=64, formats=("npz",), compress=True),
+          workers=2)
+    for s in SPLITS:
+        plain, small = release / f"npz/{s}.npz", tmp_path / f"small/npz/{s}.npz"
+        assert {i.compress_type for i in zipfile.ZipFile(plain).infolist()} == {zipfile.ZIP_STORED}
+        assert {i.compress_type for i in zipfile.ZipFile(small).infolist()} == {zipfile.ZIP_DEFLATED}
+        with np.load(plain) as a, np.load(small) as b:
+            assert sorted(a.files) == sorted(b.files)
+            for name in a.files:
+                assert np.array_equal(a[name], b[name]), (s, name)
+        assert small.stat().st_size < plain.stat().st_size
+    assert json.loads((tmp_path / "small/manifest.json").read_text())["config"]["compress"] is True
+
+
+def test_a_build_of_several_chunks_tells_its_expected_size_first(tmp_path) -> None:
+    from click.testing import CliRunner
+
+    from cli import main
+
+    good_store(LocalStore(tmp_path / "store"), 150, seed=4)  # a chunk is 128 crops
+    out = tmp_path / "rel"
+    res = CliRunner().invoke(main, ["build", "--store", str(tmp_path / "store"), "--out", str(out),
+                                    "--size", "32", "--formats", "native,npz", "--mirror",
+                                    "--compress", "--workers", "2"])
+    assert res.exit_code == 0, res.output
+    told = re.search(r"expected release size: about ([\d.]+) (kB|MB) for 150 annotations \(from "
+                     r"the first 128\), npz ([\d.]+) (kB|MB) of it before deflating", res.output)
+    assert told, res.output
+    assert res.output.index(told.group(0)) < res.output.index("release: ")  # before the end
+    unit = {"kB": 1e3, "MB": 1e6}
+    expected = float(told.group(1)) * unit[told.group(2)]
+    npz = float(told.group(3)) * unit[told.group(4)]
+    files = [p for p in out.rglob("*") if p.is_file()]
+    actual = sum(p.stat().st_size for p in files)
+    raw = sum(len(np.load(p)[a].tobytes()) for p in out.glob("npz/*.npz") for a in
+              ("images", "keypoints", "visibility"))
+    # An estimate from 128 of 150 crops: near, not exact (the split of the rest differs).
+    assert 0.6 < npz / raw < 1.6, (npz, raw)
+    assert 0.6 < expected / (actual - sum(p.stat().st_size for p in out.glob("npz/*")) + raw) < 1.6

@@ -58,6 +58,7 @@ class BuildConfig:
     include_returned: bool = False  # release labels a reviewer returned, before they are fixed
     reviewed_only: bool = False  # release only labels a reviewer accepted
     formats: tuple[str, ...] = export.FORMATS
+    compress: bool = False  # npz/ deflated: smaller, slower to build and load (export.Writer)
     quality: int = 95
     kaggle_id: str = PLACEHOLDER_KAGGLE_ID
     license: str = "CC-BY-4.0"

@@ -18,6 +18,7 @@ from conedata import export, validate
 from conedata.build import datacard, staging
 from conedata.build.chunks import CHUNK, INPUTS, MANIFEST_STAGE, Task
 from conedata.build.config import BuildConfig
+from conedata.build.estimate import SizeEstimate
 from conedata.build.manifest import write_manifest
 from conedata.build.summary import Summary, tally
 from conedata.build.worker import GC_THRESHOLD, pool_of, run
@@ -107,17 +108,20 @@ def _build_from(ledger: Ledger, store: Store, out: Path, stage: Path, cfg: Build
     crops = ledger.annotated()
     tasks = (Task(chunk, cfg, str(stage), threads)
              for chunk in iter(lambda: list(itertools.islice(crops, CHUNK)), []))
-    writer = export.Writer(stage, cfg.formats, names, cfg.size, cfg.license)
+    writer = export.Writer(stage, cfg.formats, names, cfg.size, cfg.license, compress=cfg.compress)
     dups = validate.Duplicates(ledger)
     mean = datacard.MeanShape(len(names))
     writer.stream(MANIFEST_STAGE)
     writer.stream(INPUTS).write((",".join(export.INPUT_COLUMNS) + "\n").encode())
     bar = tqdm(total=ledger.count_annotated(), desc="build", unit="crop", disable=not progress)
+    size = SizeEstimate(bar.total, stage, cfg)
     # One transaction for the whole run: a commit per chunk wrote out the pages it dirtied
     # each time, and the pages it adds are new, so not journaled.
     with ledger.transaction():
         for task, chunk in run(tasks, store, pool, workers):
             bar.update(len(chunk.crops))
+            if progress and (told := size.line(chunk)):
+                bar.write(told)
             drop, groups, problems = set(), set(), []
             # Bytes only count for crops without errors: a broken one keeps no name.
             hashed = [i for i, done in enumerate(chunk.crops) if done.digest and not any(

@@ -11,9 +11,11 @@ from pathlib import Path
 ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
 
-def zipinfo(name: str, compress: int) -> zipfile.ZipInfo:
+def zipinfo(name: str, compress: int, level: int | None = None) -> zipfile.ZipInfo:
     info = zipfile.ZipInfo(name, ZIP_DATE)
     info.compress_type = compress
+    # What ZipFile.open and writestr compress at (None: zlib's 6); public only from Python 3.13.
+    info._compresslevel = level  # type: ignore[attr-defined]
     info.external_attr = 0o644 << 16
     info.create_system = 3
     return info

@@ -19,6 +19,7 @@ from conedata.schema import CONE_COLORS, FLIP_IDX, KEYPOINT_NAMES, SKELETON, STR
 from .text import cell, json_str, num, number_texts
 
 FORMATS = ("native", "coco", "yolo", "legacy", "npz")
+NPZ_STAGE = ".stage/npz-"  # the npz arrays' raw bytes, staged per split and array until the end
 ROTATION_NOTE = (
     "Rotated copies keep point identity: index k of a copy rotated by 90/180/270 degrees "
     "clockwise is the same physical point of the cone as index k of the original, wherever it "
@@ -174,7 +175,7 @@ def crop_records(outs: Sequence[Output], formats: Sequence[str],
                     ("keypoints", np.asarray(out.keypoints, "<f4").tobytes()),
                     ("visibility", np.asarray(out.visibility, "u1").tobytes()),
                     ("ids", (out.id + "\n").encode())):
-                binary.setdefault(f".stage/npz-{s}-{name}", []).append(data)
+                binary.setdefault(f"{NPZ_STAGE}{s}-{name}", []).append(data)
     recs = {k: "".join(v).encode() for k, v in lines.items()}
     recs.update((k, b"".join(v)) for k, v in binary.items())
     return recs

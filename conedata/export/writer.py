@@ -26,9 +26,13 @@ class Writer:
     """The aggregate files of a release, streamed split by split as outputs arrive."""
 
     def __init__(self, root: Path, formats: Sequence[str], names: Sequence[str], size: int,
-                 license_name: str) -> None:
+                 license_name: str, *, compress: bool = False) -> None:
         self.root, self.formats, self.names, self.size = root, tuple(formats), tuple(names), size
         self.license = license_name
+        # npz/ deflated as np.savez_compressed writes it (np.load reads either). Level 1: the
+        # demo's pixels shrink to 0.70 of their size (zlib's default 6: 0.68) in 57 % of the time.
+        self.npz_method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+        self.npz_level: int | None = 1 if compress else None
         self.counts: dict[str, int] = {}  # output images per split, given to finish()
         self._files: dict[str, BinaryIO] = {}
 
@@ -110,9 +114,10 @@ class Writer:
         ]
         path = self.root / f"npz/{s}.npz"
         path.parent.mkdir(parents=True, exist_ok=True)
-        with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED) as zf:
+        with zipfile.ZipFile(path, "w") as zf:
             for name, shape, dtype, raw in arrays:
-                with zf.open(zipinfo(f"{name}.npy", zipfile.ZIP_STORED), "w", force_zip64=True) as f:
+                info = zipinfo(f"{name}.npy", self.npz_method, self.npz_level)
+                with zf.open(info, "w", force_zip64=True) as f:
                     np.lib.format.write_array_header_1_0(
                         f, {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False,
                             "shape": shape})
@@ -122,7 +127,7 @@ class Writer:
             ids_arr = np.array(ids, dtype=f"<U{max([len(i) for i in ids] + [1])}")
             buf = io.BytesIO()
             np.lib.format.write_array(buf, ids_arr, allow_pickle=False)
-            zf.writestr(zipinfo("ids.npy", zipfile.ZIP_STORED), buf.getvalue())
+            zf.writestr(zipinfo("ids.npy", self.npz_method, self.npz_level), buf.getvalue())
 
     def _data_yaml(self) -> None:
         _, _, flip, _ = keypoint_layout("all" if len(self.names) == 6 else "stripe")
