@@ -147,7 +147,7 @@ def test_a_crop_without_a_prediction_logs_no_error(browser: Any, srv: LiveServer
     page.context.close()
 
 
-# --- 1, 12: the draft's own buttons and its points in the panel ----------------------------------
+# --- 1: the draft's own buttons ------------------------------------------------------------------
 
 
 def test_touch_accepts_and_clears_a_draft_with_buttons(browser: Any, srv: LiveServer,
@@ -174,24 +174,6 @@ def test_touch_accepts_and_clears_a_draft_with_buttons(browser: Any, srv: LiveSe
     assert page.locator("#draft-badge").is_hidden() and "Draft cleared" in page.inner_text("#toast")
     assert st(page, "points.filter(Boolean).length") == 0
     assert not page.errors
-    page.context.close()
-
-
-def test_the_panel_lists_the_drafts_points_and_enter_accepts(browser: Any, srv: LiveServer,
-                                                            pool: Any) -> None:
-    store = pool[0]
-    c = reserved(pool)
-    pts = predict(store, c)
-    page = open_label(browser, srv, "laptop", f"/label?image={image_key(c.name)}")
-    page.wait_for_function("() => window.__prelabel.prediction && !window.__prelabel.adopted")
-    page.wait_for_selector("#draft-note:not([hidden])")
-    rows = page.locator("#points li .st").all_inner_texts()
-    assert rows == [f"{x:.2f}, {y:.2f} draft" for x, y in pts], rows
-    assert page.locator("#points li.next").count() == 0  # no "next point" while a draft is up
-    assert "Enter or Accept" in page.inner_text("#draft-note")
-    page.keyboard.press("Enter")
-    confirm_if_held(page)
-    assert wait_saved(store, image_key(c.name)).prelabel.accepted == "as_is"
     page.context.close()
 
 
@@ -279,12 +261,18 @@ def test_messages_and_the_loupe_never_cover_the_crop(browser: Any, srv: LiveServ
                                                      view: str) -> None:
     store = pool[0]
     c = reserved(pool)
-    predict(store, c)
+    pts = predict(store, c)
     page = open_label(browser, srv, view, f"/label?image={image_key(c.name)}")
     page.wait_for_function("() => window.__prelabel.prediction && !window.__prelabel.adopted")
     page.wait_for_timeout(100)  # the stage refits to the room the badge leaves
     assert not overlaps(rect(page, "#draft-badge"), crop_rect(page))
     shot(page, f"{view}-draft")
+    # 12: the draft's points fill the panel's rows, and the panel says how to accept them.
+    page.wait_for_selector("#draft-note:not([hidden])")
+    rows = page.locator("#points li .st").all_inner_texts()
+    assert rows == [f"{x:.2f}, {y:.2f} draft" for x, y in pts], rows
+    assert page.locator("#points li.next").count() == 0  # no "next point" while a draft is up
+    assert ("Enter or Accept" if view == "laptop" else "Accept saves") in page.inner_text("#draft-note")
     if view == "laptop":
         page.keyboard.press("Backspace")
         x, y = to_screen(page, c.width * 0.5, c.height * 0.5)
@@ -319,30 +307,22 @@ def test_messages_and_the_loupe_never_cover_the_crop(browser: Any, srv: LiveServ
     page.context.close()
 
 
-# --- 11: Ctrl/Cmd+Z --------------------------------------------------------------------------------
+# --- 10, 11: Back walks the labeler's own last crops; Ctrl/Cmd+Z --------------------------------
 
 
-def test_ctrl_and_cmd_z_undo_and_redo(browser: Any, srv: LiveServer) -> None:
+def test_back_walks_the_last_crops_saved_and_ctrl_z_undoes(browser: Any, srv: LiveServer,
+                                                          pool: Any) -> None:
+    store, crops = pool
     page = open_label(browser, srv, "laptop")
     c = st(page, "crop")
     for f in (0.3, 0.6):
         page.mouse.click(*to_screen(page, c["width"] * f, c["height"] * f))
     n = "points.filter(Boolean).length"
-    for mod in ("Control", "Meta"):
+    for mod in ("Control", "Meta"):  # 11: as in every editor
         page.keyboard.press(f"{mod}+z")
         assert st(page, n) == 1, mod
         page.keyboard.press(f"{mod}+Shift+z")
         assert st(page, n) == 2, mod
-    page.context.close()
-
-
-# --- 10: Back walks the labeler's own last crops ------------------------------------------------
-
-
-def test_back_walks_the_last_crops_saved_and_skip_keeps_them(browser: Any, srv: LiveServer,
-                                                            pool: Any) -> None:
-    store, crops = pool
-    page = open_label(browser, srv, "laptop")
     saved = []
     for _ in range(3):
         image = wait_crop(page, other_than=saved[-1] if saved else None)

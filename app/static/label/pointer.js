@@ -1,6 +1,6 @@
 // Pointer input on the crop (mouse, pen, fingers): place, drag a point, pan, wheel and pinch zoom.
 import { $, S, HIT_PX, TOUCH_HIT_PX, DRAG_PX, TOUCH_DRAG_PX, nextIndex } from "./state.js";
-import { hideBanner, toast } from "./ui.js";
+import { hideBanner, toast, coarse } from "./ui.js";
 import { layout, render, placeStage, updateInfo, toImage, clampToCrop, zoomAt } from "./view.js";
 import { drawLoupe, hideLoupe } from "./loupe.js";
 import { place } from "./edit.js";
@@ -49,7 +49,8 @@ function onPointerDown(e) {
 function clickAt(clientX, clientY, shift) {
   const i = nextIndex();
   if (i == null) {
-    toast("All six points are set: drag one to move it, press 1–6 to re-place one, or Enter to save.");
+    toast(coarse() ? "All six points are set: drag one to move it, or Save."
+      : "All six points are set: drag one to move it, press 1–6 to re-place one, or Enter to save.");
     return;
   }
   const p = toImage(clientX, clientY);
