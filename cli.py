@@ -113,6 +113,7 @@ def demo(out: str, count: int, seed: int, stereo: bool, frames: int,
     click.echo(f"demo store {out}, {count} crops: "
                + ", ".join(f"{v} {words.get(k, k)}" for k, v in counts.items())
                + (f"; {kept} files already there were left as they were" if kept else ""))
+    click.echo(synth.HARD_CASE_RATES)
 
 
 @main.command()

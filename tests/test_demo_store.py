@@ -13,6 +13,7 @@ import pytest
 from click.testing import CliRunner
 
 from cli import main
+from conedata.hard_cases import CropTags
 from conedata.layout import annotation_key, crop_info_key
 from conedata.schema import CropInfo, parse_crop_info
 from conedata.storage import LocalStore
@@ -155,3 +156,13 @@ def test_demo_refuses_a_store_that_is_not_empty(already: str, tmp_path: Path) ->
     lines = res.output.strip().splitlines()
     assert len(lines) == 1 and "is not empty" in lines[0] and "Traceback" not in res.output
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+
+
+def test_demo_states_its_hard_case_rates_and_counts(tmp_path: Path) -> None:
+    res = CliRunner().invoke(main, ["demo", "--out", str(tmp_path / "d"), "--count", "20"])
+    assert res.exit_code == 0, res.output
+    records = [CropTags.model_validate_json(p.read_bytes())
+               for p in (tmp_path / "d" / "crops").iterdir()]
+    cut, crowded = sum(r.truncated for r in records), sum(r.crowded for r in records)
+    assert f"{cut} truncated, {crowded} crowded" in res.output
+    assert "8 % truncated" in res.output and "6 % crowded" in res.output

@@ -5,6 +5,7 @@ crops apart."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -88,7 +89,7 @@ def hard_store(tmp_path_factory: pytest.TempPathFactory) -> tuple[LocalStore, li
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(synth_crops, "TRUNCATE_P", 0.4)
         mp.setattr(synth_crops, "CROWD_P", 0.3)
-        made = list(synth.generate(60, seed=11))
+        made = list(synth.generate(40, seed=11))
     store = LocalStore(tmp_path_factory.mktemp("hard") / "store")
     for c in made:
         put_crop(store, c)
@@ -135,6 +136,9 @@ def test_train_applies_the_steps_its_flags_ask_for(release: Path, model: Path,
     assert "aug_truncate" in (model / "card.md").read_text()
     # The same seed: only the jitter tells the two runs apart.
     tr, va = (dataset.load_split(release, s) for s in ("train", "val"))
+    # Two batches are enough to tell the runs apart.
+    tr = replace(tr, images=tr.images[:32], keypoints=tr.keypoints[:32],
+                 visibility=tr.visibility[:32], ids=tr.ids[:32], crops=tr.crops[:32])
     base = train.TrainConfig(width=4, epochs=1, batch=16, seed=3)
     nets = [train.fit(cfg, tr, va, progress=False, echo=lambda s: None)[0].state_dict()
             for cfg in (base, base.model_copy(update={f"aug_{k}": v for k, v in FLAGS.items()}),

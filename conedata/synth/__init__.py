@@ -10,11 +10,11 @@
 
 from .cone import MAX_SIZE, MIN_SIZE
 from .crops import SOURCE_PREFIX, SynthCrop, frame_plan, generate, is_synthetic, make_crop
-from .demo import DEMO_TIME, demo_annotation, write_demo_store
+from .demo import DEMO_TIME, HARD_CASE_RATES, demo_annotation, write_demo_store
 from .paint import COLOR_WEIGHTS, Rendered, render_cone
 
 __all__ = [
-    "COLOR_WEIGHTS", "DEMO_TIME", "MAX_SIZE", "MIN_SIZE", "SOURCE_PREFIX", "Rendered", "SynthCrop",
+    "COLOR_WEIGHTS", "DEMO_TIME", "HARD_CASE_RATES", "MAX_SIZE", "MIN_SIZE", "SOURCE_PREFIX", "Rendered", "SynthCrop",
     "demo_annotation", "frame_plan", "generate", "is_synthetic", "make_crop", "render_cone",
     "write_demo_store",
 ]

@@ -27,9 +27,15 @@ from conedata.layout import crop_info_key, image_key
 from conedata.schema import REJECT_REASONS, Annotation
 from conedata.storage import PreconditionFailed
 
+from .cone import CROWD_P, TRUNCATE_P
 from .crops import SynthCrop, generate
 
 LABELED_SHARE, REJECTED_SHARE = 0.5, 0.05
+HARD_CASE_RATES = (f"the paper's failure cases, drawn at stated rates: {TRUNCATE_P * 100:g} % "
+                   f"truncated (the cone cut at an edge, the top included), {CROWD_P * 100:g} % "
+                   "crowded (a second "
+                   "cone partly in the box); crops/<name>.json records which, `evaluate --store` "
+                   "scores them apart")
 
 
 class DemoError(ValueError):
