@@ -47,6 +47,8 @@ def next_crop() -> Any:
         if claim is None:
             return Response(status=204)
         unreadable = None
+        width: int | None
+        height: int | None
         try:
             width, height = images.size(store, claim.name)
             color = context.crop_info(claim.name).color or images.color(store, claim.name)
