@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from conedata import augment
 from conedata.schema import (
     BOUNDS_TOLERANCE,
     FLIP_IDX,
@@ -79,15 +80,30 @@ def check(
     width: int | None = None,
     height: int | None = None,
     color: str | None = None,
+    rotation: int = 0,
 ) -> list[GeometryWarning]:
     """Every plausibility warning for six points on an upright crop; empty when plausible.
 
     Points with visibility 0 are ignored. Checks that need the crop size (outside_crop,
     stripe_height, the relative points_too_close distance) run only when it is given.
+    `rotation`: the crop is an upright one turned that many degrees clockwise (a release's
+    rotated copy), so its points are checked turned back upright.
     """
+    if rotation:
+        keypoints, width, height = upright(keypoints, rotation, width, height)
     if _surely_plausible(keypoints, visibility, width, height, color):
         return []
     return _check(keypoints, visibility, width, height, color)
+
+
+def upright(keypoints: Sequence[Sequence[float]] | np.ndarray, rotation: int, width: int | None,
+            height: int | None) -> tuple[list[tuple[float, float]], int | None, int | None]:
+    """The points, width and height of the upright crop that, turned `rotation` degrees
+    clockwise, gave this one (the size only matters where it is known: for the shift)."""
+    w, h = width or 0, height or 0
+    back = augment.rotate_xy([(float(p[0]), float(p[1])) for p in keypoints],
+                             (360 - rotation) % 360, w, h)
+    return list(back), *((height, width) if rotation in (90, 270) else (width, height))
 
 
 def _check(

@@ -26,6 +26,7 @@ from conedata.ledger import Ledger
 from conedata.pool import THREADS, bounded_map
 from conedata.problems import Problem, report
 from conedata.schema import Annotation, bounds_problems, format_errors, parse_crop_info
+from conedata.split import SPLITS
 from conedata.storage import LocalStore, Store, StoreError
 
 _SCHEMA_REASONS = {
@@ -221,8 +222,10 @@ def decode(key: str, data: bytes) -> np.ndarray | Problem:
         return Problem(e.reason, key, str(e))
 
 
-def check_crop(crop: Crop, width: int, height: int) -> tuple[list[Problem], list[Problem]]:
-    """(errors, warnings) of a labelled crop against its real image size."""
+def check_crop(crop: Crop, width: int, height: int,
+               rotation: int = 0) -> tuple[list[Problem], list[Problem]]:
+    """(errors, warnings) of a labelled crop against its real image size; `rotation`: it is
+    an upright crop turned that far clockwise (geometry.check)."""
     key = crop.annotation_key
     if min(width, height) < MIN_SIDE:
         return [Problem("too_small", crop.image_key, f"{width}x{height} px")], []
@@ -234,7 +237,8 @@ def check_crop(crop: Crop, width: int, height: int) -> tuple[list[Problem], list
         return [Problem("keypoint_outside_image", key, "; ".join(outside))], []
     warnings = [
         Problem(f"geometry:{w.code}", key, w.message)
-        for w in geometry.check(list(crop.keypoints), list(crop.visibility), width, height, crop.color)
+        for w in geometry.check(list(crop.keypoints), list(crop.visibility), width, height,
+                                crop.color, rotation)
     ]
     return [], warnings
 
@@ -291,8 +295,22 @@ def _image_checks(store: Store, names: list[str], threads: int) -> Iterator[
             yield from part
 
 
+def release_rotations(store: Store) -> dict[str, int]:
+    """How far each turned image of a release's legacy/ folder is rotated clockwise, from the
+    release's native rows; {} for any other store (its crops are upright)."""
+    if not (isinstance(store, LocalStore) and store.root.name == "legacy"
+            and (store.root.parent / "manifest.json").is_file()):
+        return {}
+    from conedata import dataset
+
+    return {row["image"].rsplit("/", 1)[-1]: int(row["rotation"])
+            for split in SPLITS for row in dataset.rows(store.root.parent, split).values()
+            if row.get("rotation")}
+
+
 def validate(store: Store, *, threads: int = THREADS, progress: bool = False) -> dict[str, Any]:
-    """Read every annotation and every image; the full report as a JSON-able dict."""
+    """Read every annotation and every image; the full report as a JSON-able dict. A release's
+    legacy/ folder is checked as its native rows say it was turned (release_rotations)."""
     from tqdm import tqdm
 
     bar = tqdm(desc="annotations", unit="file", disable=not progress, leave=False)
@@ -302,6 +320,7 @@ def validate(store: Store, *, threads: int = THREADS, progress: bool = False) ->
     # Said only of a crop a release would take: one with errors is left out anyway.
     no_source = {layout.annotation_name(p.key): p for p in sourceless(store, result, threads)}
     crops = {c.name: c for c in result.crops}
+    turned = release_rotations(store)
     dups = Duplicates()
     too_big = {n for n, size in result.images.items() if size is not None and size > MAX_BYTES}
     problems += [Problem("image_too_large", layout.image_key(n), f"{result.images[n]} bytes")
@@ -317,7 +336,7 @@ def validate(store: Store, *, threads: int = THREADS, progress: bool = False) ->
             found.append(dup)
         crop = crops.get(name)
         if crop is not None and not found and size is not None:
-            errors, warnings = check_crop(crop, *size)
+            errors, warnings = check_crop(crop, size[0], size[1], turned.get(name, 0))
             found += errors + warnings
             if not errors:
                 usable += 1
