@@ -22,7 +22,7 @@ from pathlib import Path
 from bench_build import FLAGS, cached_store, run, s3_server_pids, settle, tree_cpu
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+sys.path[:0] = [str(ROOT)]
 
 # Runs a tree's cli.py with that tree's conedata first on the path.
 ENTRY = "import sys; sys.path.insert(0, sys.argv.pop(1)); import cli; cli.main()"
@@ -37,7 +37,7 @@ def main() -> None:
     trees = dict(t.split("=", 1) for t in args.trees)
     from conedata.pool import bounded_map
     from conedata.storage import s3_client
-    from s3servers import CREDENTIALS, seaweedfs
+    from conedata.storage.loopback import CREDENTIALS, seaweedfs
 
     root = cached_store(args.count)
     env = {**os.environ, **CREDENTIALS}

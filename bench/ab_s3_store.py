@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path[:0] = [str(ROOT / "tests")]
+sys.path[:0] = [str(ROOT)]
 
 # Runs in the tree's own process: that tree's conedata first on the path.
 CHILD = r'''
@@ -60,11 +60,10 @@ def main() -> None:
     ap.add_argument("--requests", type=int, default=3000)
     args = ap.parse_args()
     trees = dict(t.split("=", 1) for t in args.trees)
-    from s3servers import CREDENTIALS, seaweedfs
+    from conedata.storage import s3_client
+    from conedata.storage.loopback import CREDENTIALS, seaweedfs
 
     os.environ.update(CREDENTIALS)
-    sys.path.insert(0, str(ROOT))
-    from conedata.storage import s3_client
 
     results: dict[str, list[dict[str, dict[str, float]]]] = {label: [] for label in trees}
     with seaweedfs() as endpoint:

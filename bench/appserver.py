@@ -20,14 +20,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+sys.path[:0] = [str(ROOT)]
 
 import requests  # noqa: E402
 
 from app.serve import default_threads  # noqa: E402
 from conedata import layout, synth  # noqa: E402
 from conedata.storage import LocalStore, S3Store, Store, s3_client  # noqa: E402
-from s3servers import stop  # noqa: E402
+from conedata.storage.loopback import stop  # noqa: E402
 
 CONEDATA = str(Path(sys.executable).parent / "conedata")
 SECRET = "bench-secret-0123456789abcdef0123"
@@ -136,7 +136,7 @@ def served(kind: str, crops: int, workers: int = 2, threads: int | None = None,
                 store: Store = seed_local(tmp / "store", crops)
                 store_url, endpoint, where = str(tmp / "store"), None, ""
             else:
-                from s3servers import seaweedfs
+                from conedata.storage.loopback import seaweedfs
 
                 endpoint = stack.enter_context(seaweedfs())
                 store, store_url = seed_s3(endpoint, crops)
@@ -157,7 +157,7 @@ def over_stores(args: argparse.Namespace, bench: Callable[[Served, argparse.Name
     """Run `bench` on each of `--stores`, freshly seeded (then `seed`) and served (all of them,
     even after a failure) by `workers` x `threads` of this checkout's code or `tree`'s, with the
     `extra` options of `conedata serve`; the exit code."""
-    from s3servers import CREDENTIALS
+    from conedata.storage.loopback import CREDENTIALS
 
     os.environ.update(CREDENTIALS)
 

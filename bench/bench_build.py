@@ -30,7 +30,6 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
-sys.path.insert(0, str(HERE.parent / "tests"))
 
 from appserver import s3_server_pids, tree_cpu  # noqa: E402
 from floor import folder_chunk  # noqa: E402
@@ -240,7 +239,7 @@ def bench_unlabelled(count: int, labelled: int) -> None:
 def bench_s3(count: int) -> None:
     from conedata.pool import bounded_map
     from conedata.storage import s3_client
-    from s3servers import CREDENTIALS, seaweedfs
+    from conedata.storage.loopback import CREDENTIALS, seaweedfs
 
     root = cached_store(count)
     env = {**os.environ, **CREDENTIALS}

@@ -23,14 +23,14 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+sys.path[:0] = [str(ROOT)]
 
 from app.index import SNAPSHOT_KEY, AnnotationIndex  # noqa: E402
 from conedata import layout, synth  # noqa: E402
 from conedata.layout import annotation_key, image_key  # noqa: E402
 from conedata.schema import Annotation  # noqa: E402
 from conedata.storage import NotFound, S3Store, Store, s3_client  # noqa: E402
-from s3servers import CREDENTIALS, seaweedfs  # noqa: E402
+from conedata.storage.loopback import CREDENTIALS, seaweedfs  # noqa: E402
 
 
 class Counting:

@@ -118,7 +118,7 @@ def bench_predict(n: int, tmp: Path) -> None:
     (model_s, (pts, conf)), model_cpu = _timed(lambda: predict.run_batched(model, images,
                                                                            predict.BATCH))
     scratch = LocalStore(tmp / "scratch")
-    (_, _), write_cpu = _timed(lambda: [predict._write(scratch, model, predict._Ready(
+    (_, _), write_cpu = _timed(lambda: [predict.write_prediction(scratch, model, predict.Ready(
         layout.image_name(k), None, r[0], r[1], r[2]), pts[i], conf[i])
         for i, (k, r) in enumerate(zip(names, ready, strict=True))])
     (full_s, summary), full_cpu = _timed(lambda: predict.predict_store(store, model, only="all",
@@ -201,11 +201,10 @@ def converge(release: str, tmp: Path) -> None:
 
 def _label_run(store: LocalStore, crops: list, prelabel: bool) -> tuple[float, float]:
     """(input events per cone, seconds per cone) of labelling every crop on the page."""
-    sys.path.insert(0, str(ROOT / "tests"))
-    from browser_fixtures import ARGS, CHROMIUM, LiveServer, crop_of, screen_point, wait_crop
     from playwright.sync_api import sync_playwright
 
     from app import create_app
+    from app.live import ARGS, CHROMIUM, LiveServer, crop_of, screen_point, wait_crop
 
     logging.getLogger("werkzeug").setLevel(logging.ERROR)  # a line per request otherwise
     app = create_app({"STORE": store, "NO_AUTH": True, "SECRET_KEY": "bench-model-0123456789abcdef"})

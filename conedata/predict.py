@@ -251,7 +251,7 @@ def predict_store(store: Store, model: OnnxModel, *, only: str = "unlabelled", b
                 first = first or len(ready)
                 pts, conf = model.run(_padded([r.image for r in ready], first))
                 _collect(writing, summary)  # the batch before's writes: one batch in flight at most
-                writing = [pool.submit(_write, store, model, r, pts[i], conf[i])
+                writing = [pool.submit(write_prediction, store, model, r, pts[i], conf[i])
                            for i, r in enumerate(ready)]
             _collect(writing, summary)
     finally:
@@ -269,7 +269,7 @@ def _padded(images: list[np.ndarray], length: int) -> np.ndarray:
 
 
 @dataclass
-class _Ready:
+class Ready:
     """A crop ready for the model: its name, the ETag of the prediction it replaces, the pixels."""
 
     name: str
@@ -281,12 +281,12 @@ class _Ready:
 
 def _batches(pool: ThreadPoolExecutor, store: Store, model: OnnxModel, names: list[str],
              predicted: set[str], batch: int, summary: PredictSummary, bar: tqdm
-             ) -> Iterator[list[_Ready]]:
+             ) -> Iterator[list[Ready]]:
     """Batches of `batch` crops ready for the model, read and decoded by `pool` while the model
     runs the batch before: one batch loading ahead of the one yielded, never more."""
-    ahead: deque[Future[_Ready | str | None]] = deque()
+    ahead: deque[Future[Ready | str | None]] = deque()
     todo = iter(names)
-    ready: list[_Ready] = []
+    ready: list[Ready] = []
     while True:
         while len(ahead) < batch and (name := next(todo, None)) is not None:
             ahead.append(pool.submit(_load, store, model, name, predicted))
@@ -307,7 +307,7 @@ def _batches(pool: ThreadPoolExecutor, store: Store, model: OnnxModel, names: li
         yield ready
 
 
-def _load(store: Store, model: OnnxModel, name: str, predicted: set[str]) -> _Ready | str | None:
+def _load(store: Store, model: OnnxModel, name: str, predicted: set[str]) -> Ready | str | None:
     """The crop ready for the model; None if this model predicted it, its name if unreadable."""
     etag = None
     if name in predicted:
@@ -317,7 +317,7 @@ def _load(store: Store, model: OnnxModel, name: str, predicted: set[str]) -> _Re
     got = prepare(store.read(image_key(name)), image_key(name), model.size)
     if isinstance(got, str):
         return name
-    return _Ready(name, etag, *got)
+    return Ready(name, etag, *got)
 
 
 def _collect(writing: list[Future[tuple[str, str | None, bool]]], summary: PredictSummary) -> None:
@@ -344,8 +344,8 @@ def _record(model: OnnxModel, name: str, pts: np.ndarray, conf: np.ndarray, widt
     ).to_json()
 
 
-def _write(store: Store, model: OnnxModel, crop: _Ready, pts: np.ndarray, conf: np.ndarray
-           ) -> tuple[str, str | None, bool]:
+def write_prediction(store: Store, model: OnnxModel, crop: Ready, pts: np.ndarray,
+                     conf: np.ndarray) -> tuple[str, str | None, bool]:
     """(name, replaced ETag, written?) of the crop's prediction put conditionally; not written
     when another writer got there first."""
     key, data = prediction_key(crop.name), _record(model, crop.name, pts, conf, crop.width,

@@ -1,6 +1,7 @@
 """What the browser tests share (a pytest plugin, registered in conftest.py): one Chromium for the
 session, the app on a free port, pages opened on it (as a no-auth labeler or through the login
-form), and the helpers that find a crop on the page and click on it.
+form), and the helpers that find a crop on the page and click on it (the server and the helpers
+bench/bench_model.py uses too are app/live.py's).
 
 The labeling pages' tests get `crops`, `page_store` (a folder store of those crops) and `server`
 (the app on it, no auth); a module whose page needs other data overrides any of the three.
@@ -8,70 +9,29 @@ The labeling pages' tests get `crops`, `page_store` (a folder store of those cro
 
 from __future__ import annotations
 
-import contextlib
-import socket
-import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-from werkzeug.serving import ThreadedWSGIServer, make_server
 
 from app import create_app
+from app.live import (  # noqa: F401 (the browser tests import them from here too)
+    ARGS,
+    CHROMIUM,
+    LiveServer,
+    crop_of,
+    screen_point,
+    wait_crop,
+)
 from conedata import synth
 from conedata.layout import annotation_key, image_key
 from conedata.schema import parse_annotation
 from conedata.storage import LocalStore
 
-CHROMIUM = "/usr/bin/chromium"
-ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 SECRET = "browser-test-key-0123456789"
 LAPTOP = (1366, 768)
-
-
-class LiveServer:
-    """The app under werkzeug in a thread; stop() really drops every open connection."""
-
-    def __init__(self, app: Any) -> None:
-        self.app = app
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            self.port = s.getsockname()[1]
-        self.url = f"http://127.0.0.1:{self.port}"
-        self._srv: ThreadedWSGIServer | None = None
-        self._socks: list[socket.socket] = []
-
-    @property
-    def running(self) -> bool:
-        return self._srv is not None
-
-    def start(self) -> None:
-        srv = make_server("127.0.0.1", self.port, self.app, threaded=True)
-        socks = self._socks
-        orig = srv.process_request
-
-        def track(request: Any, client_address: Any) -> None:
-            socks.append(request)
-            orig(request, client_address)
-
-        srv.process_request = track  # type: ignore[method-assign]
-        srv.daemon_threads = True
-        self._srv = srv
-        threading.Thread(target=srv.serve_forever, kwargs={"poll_interval": 0.05},
-                         daemon=True).start()
-
-    def stop(self) -> None:
-        assert self._srv is not None
-        self._srv.shutdown()
-        self._srv.server_close()
-        for s in self._socks:  # keep-alive connections too: the server is really gone
-            with contextlib.suppress(OSError):
-                s.shutdown(socket.SHUT_RDWR)
-        self._socks.clear()
-        self._srv = None
 
 
 # --- fixtures ---------------------------------------------------------------------------------
@@ -161,24 +121,6 @@ def log_in(browser: Any, server: LiveServer, name: str, path: str,
     page.click("form button")
     page.wait_for_url(lambda url: path.split("?")[0] in url and "/login" not in url)
     return page
-
-
-def wait_crop(page: Any, other_than: str | None = None) -> str:
-    """Wait until the labeling page shows a crop (other than `other_than`); its image key."""
-    page.wait_for_function(
-        "(prev) => { const c = window.__labeler && window.__labeler.crop;"
-        " return c && c.width && c.image !== prev && document.getElementById('crop').complete; }",
-        arg=other_than, timeout=10000)
-    return page.evaluate("() => window.__labeler.crop.image")  # type: ignore[no-any-return]
-
-
-def crop_of(crops: list[synth.SynthCrop], image: str) -> synth.SynthCrop:
-    return next(c for c in crops if image_key(c.name) == image)
-
-
-def screen_point(page: Any, crop: synth.SynthCrop, x: float, y: float) -> tuple[float, float]:
-    box = page.locator("#crop").bounding_box()
-    return box["x"] + x / crop.width * box["width"], box["y"] + y / crop.height * box["height"]
 
 
 def image_point(page: Any, crop: synth.SynthCrop, sx: float, sy: float) -> tuple[float, float]:

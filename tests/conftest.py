@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from conedata.storage import LocalStore, S3Store, Store, s3_client
-from s3servers import CREDENTIALS, moto_server, seaweedfs, weed_binary
+from conedata.storage.loopback import CREDENTIALS, moto_server, seaweedfs, weed_binary
 
 pytest_plugins = ["browser_fixtures"]
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import socket
 import threading
 
-from s3servers import free_port
+from conedata.storage.loopback import free_port
 
 
 class TcpRelay:

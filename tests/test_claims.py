@@ -23,7 +23,7 @@ from app.claims import Claim, ClaimQueue, TooManyClaims, claim_key
 from conedata.layout import annotation_key
 from conedata.schema import iso
 from conedata.storage import LocalStore, S3Store, Store, s3_client
-from s3servers import stop
+from conedata.storage.loopback import stop
 
 CONEDATA = str(Path(sys.executable).parent / "conedata")
 SECRET = "claims-test-secret-0123456789abcdef"

@@ -104,11 +104,11 @@ def test_predict_holds_three_batches_at_most_and_runs_one_batch_shape(
         store.put(image_key(crop.name), crop.data)
     model = predict.load_model(model_dir)
     lock, held, peak, shapes = threading.Lock(), [0], [0], []
-    load, write, run = predict._load, predict._write, model.run
+    load, write, run = predict._load, predict.write_prediction, model.run
 
     def counted_load(*args):  # noqa: ANN002, ANN202
         got = load(*args)
-        if isinstance(got, predict._Ready):
+        if isinstance(got, predict.Ready):
             with lock:
                 held[0] += 1
                 peak[0] = max(peak[0], held[0])
@@ -125,7 +125,7 @@ def test_predict_holds_three_batches_at_most_and_runs_one_batch_shape(
         return run(images)
 
     monkeypatch.setattr(predict, "_load", counted_load)
-    monkeypatch.setattr(predict, "_write", counted_write)
+    monkeypatch.setattr(predict, "write_prediction", counted_write)
     monkeypatch.setattr(model, "run", shaped_run)
     summary = predict.predict_store(store, model, only="all", batch=4, progress=False)
     assert summary.written == 30 and held[0] == 0
