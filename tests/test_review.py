@@ -280,6 +280,7 @@ def test_the_agreement_figures_never_keep_a_request_waiting_once_known(monkeypat
         time.sleep(0.01)
 
 
+@pytest.mark.parametrize("review_store", ["local_store"], indirect=True)  # a list and gets only
 def test_a_returned_then_fixed_crop_is_listed_as_such_with_its_return(app, labelled) -> None:
     """The fix clears the review; the list still says who returned it, the note and the points
     then, and the review filters tell returned now, fixed since, and ever returned apart."""
