@@ -94,7 +94,7 @@ export async function show(crop, { points = null, color = null } = {}) {
   try { await img.decode(); } catch { decoded = false; }
   if (S.crop !== crop) return;  // another crop was asked for meanwhile
   crop.unreadable = crop.unreadable || (!decoded && !img.naturalWidth);
-  if (crop.unreadable) { showUnreadable(crop); return; }
+  if (crop.unreadable) { showUnreadable(crop); cropShown(crop); return; }
   crop.width = crop.width || img.naturalWidth;
   crop.height = crop.height || img.naturalHeight;
   $("stage").hidden = false;
@@ -104,15 +104,21 @@ export async function show(crop, { points = null, color = null } = {}) {
   render();
   if (S.points.every(Boolean)) liveCheck();
   if (S.mouse.over) drawLoupe(S.mouse.x, S.mouse.y);  // the loupe shows this crop, not the last
+  cropShown(crop);
+  if (crop.mode === "queue" && crop.claim_expires_at && Date.parse(crop.claim_expires_at) - Date.now() < 120000) renewClaim();
+}
+
+function cropShown(crop) {
   for (const fn of S.hooks.cropShown) {
     try { fn(crop); } catch (e) { console.error(e); }
   }
-  if (crop.mode === "queue" && crop.claim_expires_at && Date.parse(crop.claim_expires_at) - Date.now() < 120000) renewClaim();
 }
 
 // A crop the browser cannot decode: say so, and offer what can be done with it.
 function showUnreadable(crop) {
   $("stage").hidden = true;
+  $("points").replaceChildren();  // nothing to place: the last crop's rows go too
+  $("warnings").replaceChildren();
   const name = crop.image.split("/").pop();
   // The server sized it (a claim says how big it is): a reject can be saved; else only a skip.
   const rejectable = Boolean(crop.width) && !crop.readOnly;

@@ -96,7 +96,7 @@ async function load(crop) {
   D.prediction = null;
   D.adopted = false;
   draw();
-  if (labeler.points.some(Boolean)) return;  // an edit or a restored draft: the labeler's points
+  if (crop.unreadable || labeler.points.some(Boolean)) return;  // nothing to draw on; an edit or a restored draft: the labeler's points
   const seq = ++D.seq;
   let pred;
   try {
