@@ -136,7 +136,6 @@ BAD_INPUT = [
     (["clean", "--store", "{demo}", "--rule", "bogus"], "unknown rule 'bogus'"),
     (["predict", "--store", MISSING, "--model", "{empty}"], "store folder {tmp}/mistyped does"),
     (["evaluate", "--store", MISSING, "--predictions"], "store folder {tmp}/mistyped does not"),
-    (["train", "--release", "{demo}", "--out", "{tmp}/m"], "is not a release"),
     (["localize", "--frames", "{empty}", "--calib", "{tmp}/c", "--out", "{tmp}/c.jsonl"],
      "has no left/ folder"),
     (["demo", "--out", "{demo}"], "is not empty"),

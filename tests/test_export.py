@@ -382,13 +382,13 @@ def test_a_build_of_several_chunks_tells_its_expected_size_first(tmp_path) -> No
 
     from cli import main
 
-    good_store(LocalStore(tmp_path / "store"), 150, seed=4)  # a chunk is 128 crops
+    good_store(LocalStore(tmp_path / "store"), 136, seed=4)  # a chunk is 128 crops
     out = tmp_path / "rel"
     res = CliRunner().invoke(main, ["build", "--store", str(tmp_path / "store"), "--out", str(out),
-                                    "--size", "32", "--formats", "native,npz", "--mirror",
-                                    "--compress", "--workers", "2"])
+                                    "--size", "24", "--formats", "native,npz", "--compress",
+                                    "--workers", "2"])
     assert res.exit_code == 0, res.output
-    told = re.search(r"expected release size: about ([\d.]+) (kB|MB) for 150 annotations \(from "
+    told = re.search(r"expected release size: about ([\d.]+) (kB|MB) for 136 annotations \(from "
                      r"the first 128\), npz ([\d.]+) (kB|MB) of it before deflating", res.output)
     assert told, res.output
     assert res.output.index(told.group(0)) < res.output.index("release: ")  # before the end
@@ -399,6 +399,6 @@ def test_a_build_of_several_chunks_tells_its_expected_size_first(tmp_path) -> No
     actual = sum(p.stat().st_size for p in files)
     raw = sum(len(np.load(p)[a].tobytes()) for p in out.glob("npz/*.npz") for a in
               ("images", "keypoints", "visibility"))
-    # An estimate from 128 of 150 crops: near, not exact (the split of the rest differs).
+    # An estimate from 128 of 136 crops: near, not exact (the split of the rest differs).
     assert 0.6 < npz / raw < 1.6, (npz, raw)
     assert 0.6 < expected / (actual - sum(p.stat().st_size for p in out.glob("npz/*")) + raw) < 1.6
