@@ -359,18 +359,21 @@ def test_a_sigkilled_training_resumes_to_the_same_weights(release: Path, tmp_pat
     cfg = train.TrainConfig(width=4, epochs=3, batch=8, seed=2, threads=1)
     train.run(release, whole, cfg, progress=False, echo=lambda s: None)
     killed = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-c", "import cli; cli.main()", "train",
-                             "--release", str(release), "--out", str(killed), *opts],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    log = tmp_path / "stderr"
+    with open(log, "w") as err:
+        proc = subprocess.Popen([sys.executable, "-c", "import cli; cli.main()", "train",
+                                 "--release", str(release), "--out", str(killed), *opts],
+                                stdout=subprocess.DEVNULL, stderr=err)
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 600  # a hang guard only: a loaded machine starts slowly
         while not (killed / "last.pt").exists() and proc.poll() is None:
             assert time.monotonic() < deadline
             time.sleep(0.005)
         proc.send_signal(signal.SIGKILL)  # mid epoch 2: last.pt holds epoch 1
     finally:
         proc.wait()
-    assert proc.returncode == -signal.SIGKILL and not (killed / "model.onnx").exists()
+    assert proc.returncode == -signal.SIGKILL, log.read_text()[-2000:]
+    assert not (killed / "model.onnx").exists()
     done = torch.load(killed / "last.pt", weights_only=False)["epoch"]
     assert done < 3
     # Without --resume the unfinished training is not replaced; other options are refused.
