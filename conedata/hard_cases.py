@@ -105,7 +105,7 @@ def tags(split: dataset.Split, store: Store | None = None) -> Tags:
     cut = np.array([bool(r and r.truncated) for r in records]) | by_points
     crowd = np.array([bool(r and r.crowded) for r in records]) | crowded_by_boxes(records)
     found = sum(r is not None for r in records)
-    return Tags(cut, crowd, f"crops/ records of {store.url} ({found} of {len(records)} "
+    return Tags(cut, crowd, f"crop records in {store.url} ({found} of {len(records)} "
                             "crops have one) and v = 0 points")
 
 

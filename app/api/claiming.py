@@ -66,8 +66,8 @@ def next_crop() -> Any:
             "url": f"/api/images/{claim.image}",
             "width": width,
             "height": height,
-            "unreadable": unreadable,
             "claim_expires_at": iso(claim.expires),
+            **({"unreadable": unreadable} if unreadable else {}),
             **(task.extra if task else {}),
         })
     return Response(status=204)
