@@ -619,7 +619,7 @@ def serve(store_url: str, endpoint_url: str | None, host: str, port: int,
     config.update(OVERLAP=overlap, GOLD_RATE=gold_rate, ORDER=order)
     threads = threads or default_threads(store_url)
     port = listener.getsockname()[1]
-    click.echo(f"serving {store_url} on http://{host}:{port} "
+    click.echo(f"serving {store_url} on http://{f'[{host}]' if ':' in host else host}:{port} "
                f"({'debug' if debug else f'{workers} workers x {threads} threads'}, "
                f"{'no auth' if no_auth else f'users from {users_file}'})")
     run(config, listener=listener, workers=workers, threads=threads, debug=debug,
