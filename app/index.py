@@ -216,6 +216,8 @@ class AnnotationIndex:
         self._changes = 0  # files read and saves made since the last snapshot was started
         self._written_at: float | None = None  # monotonic time of the last snapshot started
         self._writer: threading.Thread | None = None
+        self._version = 0  # bumped by every change of the records (current's sorted copy)
+        self._sorted: tuple[int, list[Record]] | None = None
 
     def _read(self, name: str, listed: str | None) -> Record:
         try:
@@ -291,6 +293,7 @@ class AnnotationIndex:
                 for rows in pool.map(lambda k: list(read_batch(self.store, k)), batches):
                     timings += rows
             with self._lock:
+                self._version += 1
                 for rec in found:
                     if self._records.get(rec.name) is seen.get(rec.name):
                         self._records[rec.name] = rec
@@ -356,6 +359,7 @@ class AnnotationIndex:
                warnings: list[dict[str, Any]]) -> None:
         """Record a save made by this process."""
         with self._lock:
+            self._version += 1
             self._records[name] = Record(name, etag, ann, None, warnings)
             self._changes += 1
             if seconds is not None and ann.labeler:
@@ -365,6 +369,30 @@ class AnnotationIndex:
         self.refresh()
         with self._lock:
             return sorted(self._records.values(), key=lambda r: r.name)
+
+    def current(self) -> list[Record]:
+        """The records by name as held now, refreshed in the background when stale: a request
+        waits for a listing only before the first one (the review list; on S3 a listing of
+        20,000 annotations takes seconds)."""
+        with self._lock:
+            first = self._stamp == 0.0
+            stale = time.monotonic() - self._stamp >= self.max_age
+        if first:
+            self.refresh()
+        elif stale and not self._refreshing.locked():
+            threading.Thread(target=self._refresh_quietly, name="conedata-index-refresh",
+                             daemon=True).start()
+        with self._lock:
+            if self._sorted is None or self._sorted[0] != self._version:
+                self._sorted = (self._version, sorted(self._records.values(),
+                                                      key=lambda r: r.name))
+            return self._sorted[1]
+
+    def _refresh_quietly(self) -> None:
+        try:
+            self.refresh()
+        except StoreError as e:  # the records held stay; the next request tries again
+            log.warning("could not refresh the annotation index: %s", e)
 
     def progress(self, total: int) -> dict[str, Any]:
         """Totals and per-labeler figures."""

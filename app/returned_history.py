@@ -1,108 +1,148 @@
-"""The last time a reviewer returned each crop, from its kept versions (conedata.labels.history),
-so that review shows a crop fixed after a return as such: the note, who returned it, and the
-points then beside the points now.
+"""The last time a reviewer returned each crop, so that review shows a crop fixed after a return as
+such: the note, who returned it, and the points then beside the points now.
 
-A labeler's fix clears the review, so the annotation alone says "not reviewed"; the returned
-version is the one kept in `history/` when the fix replaced it. Kept versions never change, so
-each is read once per process; a refresh lists `history/` and reads only the versions it has not
-seen. A save in this process that replaces a returned version records it at once (`saw`).
+A labeler's fix clears the review, but the one writer of annotations (conedata.labels.write) has
+the fix, and every version after it, carry `last_return` (the returned revision, who returned it,
+when, the note): the list needs nothing but the annotation. The returned points are that revision
+in `history/`, read only for the crops a list page shows (kept versions never change, so each is
+read once per process).
+
+A store written before `last_return` existed has fixes without it: the one-time marking of such
+a store (app.tasks) finds them in `history/` once and records them in `index/markers.json`, which
+each process reads until it finds it there.
 """
 
 from __future__ import annotations
 
 import threading
-from dataclasses import asdict, dataclass
+import time
+from collections.abc import Iterator
 from typing import Any
 
 from conedata.labels import history
-from conedata.labels.returns import is_returned
+from conedata.labels.returns import is_returned, last_return_after, marked_before
+from conedata.layout import history_key
 from conedata.pool import bounded_map
-from conedata.schema import Annotation, SchemaError, iso, parse_annotation
+from conedata.schema import Annotation, LastReturn, SchemaError, iso, parse_annotation
 from conedata.storage import NotFound, Store
 
-from .refreshed import Refreshed
-
-SCAN_SECONDS = 15.0
-
-
-@dataclass(frozen=True)
-class Return:
-    """A returned version of a crop's annotation: its revision, the review and the points."""
-
-    revision: int
-    by: str
-    at: str
-    note: str
-    labeler: str | None
-    keypoints: list[list[float]] | None
-    visibility: list[int] | None
-
-    @classmethod
-    def of(cls, ann: Annotation) -> Return | None:
-        if not is_returned(ann) or ann.review is None:
-            return None
-        return cls(ann.revision, ann.review.by, iso(ann.review.at), ann.review.note or "",
-                   ann.labeler, [list(p) for p in ann.keypoints] if ann.keypoints else None,
-                   list(ann.visibility) if ann.visibility else None)
-
-    def body(self) -> dict[str, Any]:
-        return asdict(self)
+# How often a process looks for the one-time marking's record until it finds it.
+LEGACY_SECONDS = 30.0
 
 
-class ReturnHistory:
-    """Crop name -> its last kept returned version, kept fresh by app.refreshed."""
-
-    def __init__(self, store: Store, seconds: float = SCAN_SECONDS) -> None:
-        self.store = store
-        self._lock = threading.Lock()  # one scan at a time (a first call and a refresh)
-        self._seen: dict[str, Return | None] = {}  # history key -> what it records
-        self._last = Refreshed(self._scan, seconds, "returned crops' history")
-
-    def last(self) -> dict[str, Return]:
-        return self._last.get()
-
-    def saw(self, name: str, replaced: Annotation | None) -> None:
-        """A save in this process replaced `replaced`: if it was a return, it is the last."""
-        ret = Return.of(replaced) if replaced is not None else None
-        if ret is not None:
-            self._last.change(lambda last: {**last, name: ret})
-
-    def _read(self, key: str) -> Return | None:
-        try:
-            return Return.of(parse_annotation(self.store.get(key)[0]))
-        except (NotFound, SchemaError):
-            return None
-
-    def _scan(self) -> dict[str, Return]:
-        with self._lock:
-            kept = history.every_version(self.store)
-            new = [v.key for vs in kept.values() for v in vs if v.key not in self._seen]
-            for key, got in zip(new, bounded_map(self._read, new, 16), strict=True):
-                self._seen[key] = got
-            last: dict[str, Return] = {}
-            for name, vs in kept.items():
-                for v in reversed(vs):  # the newest returned version
-                    if (ret := self._seen.get(v.key)) is not None:
-                        last[name] = ret
-                        break
-            return last
-
-
-def shown(ret: Return | None, current: Annotation | None) -> dict[str, Any] | None:
-    """What the review list says of a crop's last return: nothing while the stored version is
-    itself returned (its own review says so)."""
-    if ret is None or current is None or is_returned(current) or ret.revision >= current.revision:
+def shown(name: str, current: Annotation | None,
+          legacy: dict[str, LastReturn]) -> dict[str, Any] | None:
+    """What the review list says of a crop's last return (without its points): nothing while the
+    stored version is itself returned (its own review says so)."""
+    if current is None or is_returned(current):
         return None
-    return ret.body()
+    ret = current.last_return or legacy.get(name)
+    if ret is None or ret.revision >= current.revision:
+        return None
+    return {"revision": ret.revision, "by": ret.by, "at": iso(ret.at), "note": ret.note,
+            "labeler": ret.labeler}
 
 
-def of_app() -> ReturnHistory:
-    """The running app's ReturnHistory (made on first use)."""
+class ReturnedPoints:
+    """The points of returned versions read from `history/`, on demand, once per process; and
+    the older store's fixes that carry no `last_return`."""
+
+    def __init__(self, store: Store) -> None:
+        self.store = store
+        self._lock = threading.Lock()
+        self._points: dict[tuple[str, int], tuple[Any, Any]] = {}
+        self._legacy: dict[str, LastReturn] | None = None
+        self._legacy_at = 0.0
+
+    def legacy(self) -> dict[str, LastReturn]:
+        """The fixes the one-time marking found without `last_return` (none until it is done)."""
+        with self._lock:
+            if self._legacy is not None:
+                return self._legacy
+            if time.monotonic() - self._legacy_at < LEGACY_SECONDS:
+                return {}
+            self._legacy_at = time.monotonic()
+        done = marked_before(self.store)
+        if done is None:
+            return {}
+        found: dict[str, LastReturn] = {}
+        raw = done.get("returns")
+        for name, fields in (raw.items() if isinstance(raw, dict) else ()):
+            try:
+                found[name] = LastReturn.model_validate(fields)
+            except ValueError:
+                continue
+        with self._lock:
+            self._legacy = found
+        return found
+
+    def _read(self, name: str, revision: int) -> tuple[Any, Any]:
+        plain = history_key(name, revision)
+        for key in self._keys(name, revision, plain):
+            try:
+                ann = parse_annotation(self.store.get(key)[0])
+            except (NotFound, SchemaError):
+                continue
+            if is_returned(ann):
+                return ([list(p) for p in ann.keypoints] if ann.keypoints else None,
+                        list(ann.visibility) if ann.visibility else None)
+        return None, None
+
+    def _keys(self, name: str, revision: int, plain: str) -> Iterator[str]:
+        """The revision's plain key, then (only if that is not it) its other files."""
+        yield plain
+        yield from (v.key for v in history.versions(self.store, name)
+                    if v.revision == revision and v.key != plain)
+
+    def fill(self, items: list[dict[str, Any]]) -> None:
+        """Add `keypoints` and `visibility` of the returned version to each item's last_return."""
+        todo = [(i["name"], i["last_return"]["revision"]) for i in items if i.get("last_return")]
+        with self._lock:
+            missing = [k for k in dict.fromkeys(todo) if k not in self._points]
+        for key, got in zip(missing, bounded_map(lambda k: self._read(*k), missing, 16),
+                            strict=True):
+            with self._lock:
+                self._points[key] = got
+        for item in items:
+            ret = item.get("last_return")
+            if ret:
+                ret["keypoints"], ret["visibility"] = self._points[(item["name"],
+                                                                    ret["revision"])]
+
+
+def find_legacy(store: Store, annotations: list[tuple[str, Annotation]]) -> dict[str, LastReturn]:
+    """The last return of each crop whose annotation was fixed after a return before versions
+    carried `last_return`: one listing of `history/`, then its versions newest first until a
+    returned one (the one-time marking of an older store; never a request)."""
+    todo = {name: ann for name, ann in annotations
+            if ann.last_return is None and not is_returned(ann) and ann.revision > 1}
+    if not todo:
+        return {}
+    kept = history.every_version(store)
+
+    def last(name: str) -> tuple[str, LastReturn | None]:
+        for v in reversed(kept.get(name, [])):
+            if v.revision >= todo[name].revision:
+                continue
+            try:
+                ann = parse_annotation(store.get(v.key)[0])
+            except (NotFound, SchemaError):
+                continue
+            if is_returned(ann):
+                return name, last_return_after(ann)
+        return name, None
+
+    found = bounded_map(last, [n for n in todo if n in kept], 16)
+    return {name: ret for name, ret in found if ret is not None}
+
+
+def of_app() -> ReturnedPoints:
+    """The running app's ReturnedPoints (made on first use)."""
     from flask import current_app
 
     from . import get_store
 
     got = current_app.extensions.get("returned_history")
     if got is None:
-        got = current_app.extensions["returned_history"] = ReturnHistory(get_store())
+        got = current_app.extensions["returned_history"] = ReturnedPoints(get_store())
     return got

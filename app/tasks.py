@@ -17,7 +17,10 @@ know what kind of crop it had; `route` sends it to the right place, in whichever
 
 Finding these crops means listing the store: `returned/` (conedata.labels.returns, a marker per
 returned crop, so the cost is that of the returned crops, not of every annotation), `gold/`, and
-for overlap the annotation index. A request never waits for a listing once its process has a first
+`second-due/` (conedata.labels.second_due, a marker per overlap crop awaiting its second
+labeling). A store an older version wrote has annotations without their markers: the first
+process to look marks them once in the background (reading every annotation) and records it in
+`index/markers.json`, so no later process reads them all for it. A request never waits for a listing once its process has a first
 answer: a stale answer is refreshed in the background and the request uses the last one, so a crop
 returned through another process reaches its labeler a scan later.
 """
@@ -32,18 +35,19 @@ from dataclasses import dataclass
 from typing import Any
 
 from conedata import layout
-from conedata.labels import Precondition, Returned, Saved, gold, overlap, returns
+from conedata.labels import Precondition, Returned, Saved, gold, overlap, returns, second_due
 from conedata.layout import annotation_key, image_key
 from conedata.pool import bounded_map
 from conedata.schema import Annotation, SchemaError, parse_annotation
 from conedata.storage import NotFound, Store, StoreError
 
 from .claims import Claim, ClaimQueue
-from .index import AnnotationIndex, Record
+from .index import AnnotationIndex
 from .refreshed import Refreshed
+from .returned_history import find_legacy
 
-# How often a process lists the returned crops, the overlap crops (from its annotation index,
-# which lists every annotation) and the gold crops.
+# How often a process lists the returned crops, the overlap crops awaiting a second labeling
+# and the gold crops (each a listing of its markers).
 SCAN_SECONDS = 2.0
 OVERLAP_SCAN_SECONDS = 30.0
 GOLD_SCAN_SECONDS = 30.0
@@ -78,10 +82,13 @@ class Tasks:
         self._lock = threading.Lock()
         self._returned = Refreshed(self._returned_now, SCAN_SECONDS, "returned crops")
         self._restored = False
+        self._marking = threading.Lock()  # one marking of an older store at a time
+        self._marked = False
         self._overlap = Refreshed(self._overlap_now, OVERLAP_SCAN_SECONDS, "overlap crops")
         self._gold = Refreshed(lambda: set(gold.gold_names(self.store)), GOLD_SCAN_SECONDS,
                                "gold crops")
         self._seconds: set[str] = set()  # overlap crops known to have their second labeling
+        self._due: dict[str, second_due.Due | None] = {}  # markers read (they never change)
         self._handed: dict[str, int] = {}
 
     # --- what the index and the store say -----------------------------------------------------
@@ -92,29 +99,71 @@ class Tasks:
             restore, self._restored = not self._restored, True
         if restore:
             # A process's first look also marks, in the background, the returned crops that
-            # have no marker (returned by an older version, or edited by hand): that reads every
-            # annotation, which no request should wait for.
-            threading.Thread(target=self._restore, args=(names,), name="conedata-restore",
+            # have no marker (returned by an older version, or edited by hand) in a store not
+            # marked yet: that reads every annotation, which no request should wait for.
+            threading.Thread(target=self._restore, name="conedata-restore",
                              daemon=True).start()
         got = bounded_map(lambda n: returns.read(self.store, n), sorted(names), 8)
         return [r for r in got if r is not None]
 
-    def _restore(self, have: set[str]) -> None:
+    def _restore(self) -> None:
+        """Mark what an older version left unmarked, once per store (and per process at most)."""
+        with self._marking:
+            if not self._marked:
+                self._marked = self._mark_store()
+
+    def _mark_store(self) -> bool:
+        """The one-time marking; whether it is done (or was already)."""
         try:
+            done = returns.marked_before(self.store)
+            if done is not None and _number(done.get("overlap")) >= self.overlap:
+                return True  # this store's annotations were marked once already
             found = [(r.name, r.annotation) for r in self.index.records() if r.annotation]
-            if count := returns.mark_unmarked(self.store, found, have):
+            if count := returns.mark_unmarked(self.store, found, returns.listed(self.store)):
                 log.info("marked %d returned crops that had no marker", count)
+            if self.overlap > 0:
+                finished = {n for k in self.store.list(layout.SECOND)
+                            if (n := layout.json_name(layout.SECOND, k))} | self.gold_names()
+                if marked := second_due.mark_unmarked(self.store, found, self.overlap,
+                                                      second_due.listed(self.store), finished):
+                    log.info("marked %d overlap crops awaiting a second labeling", len(marked))
+            legacy = find_legacy(self.store, found)
+            returns.record_marked(self.store, {
+                "overlap": self.overlap, "at": time.time(),
+                "returns": {n: r.model_dump(mode="json") for n, r in sorted(legacy.items())}})
+            return True
         except StoreError as e:
-            log.warning("could not look for returned crops without a marker: %s", e)
+            log.warning("could not look for crops without their markers: %s", e)
             with self._lock:
                 self._restored = False  # the next scan tries again
+            return False
 
-    def _overlap_now(self) -> list[Record]:
-        golden = self.gold_names()
-        return [r for r in self.index.records()
-                if r.annotation is not None and r.annotation.status == "labeled"
-                and not returns.is_returned(r.annotation) and r.name not in self._seconds
-                and r.name not in golden and overlap.in_overlap(r.name, self.overlap)]
+    def _overlap_now(self) -> list[str]:
+        # The first look in a store not marked yet waits for the marking (as it waited for the
+        # index's first read before the markers): once per store, not per process.
+        self._restore()
+        names = second_due.listed(self.store)
+        with self._lock:
+            for gone in set(self._due) - names:
+                del self._due[gone]
+        return sorted(n for n in names if overlap.in_overlap(n, self.overlap))
+
+    def _due_marker(self, name: str) -> second_due.Due | None:
+        with self._lock:
+            if name in self._due:
+                return self._due[name]
+        got = second_due.read(self.store, name)
+        with self._lock:
+            self._due[name] = got
+        return got
+
+    def _drop_due(self, name: str, due: second_due.Due, *, now: float) -> None:
+        """The crop is not awaiting a second labeling: forget it, and delete its marker once it
+        is old enough that no annotation write can still be on its way after it."""
+        with self._lock:
+            self._seconds.add(name)
+        if now - due.at > STALE_MARKER_SECONDS:
+            second_due.unmark(self.store, name, due.etag)
 
     def gold_names(self) -> set[str]:
         return self._gold.get()
@@ -185,17 +234,29 @@ class Tasks:
 
     def _overlap_task(self, labeler: str, skip: set[str]) -> Handout | None:
         golden = self.gold_names()  # may be newer than the overlap scan
-        for rec in self._overlap.get():
-            a = rec.annotation
-            if image_key(rec.name) in skip or a is None or a.labeler == labeler \
-                    or rec.name in golden:
+        for name in self._overlap.get():
+            if image_key(name) in skip or name in golden or name in self._seconds:
                 continue
-            if self.store.etag(layout.second_key(rec.name)) is not None:
+            due = self._due_marker(name)
+            if due is None or due.labeler == labeler:
+                continue
+            now = time.time()
+            if self.store.etag(layout.second_key(name)) is not None:
                 with self._lock:
-                    self._seconds.add(rec.name)
+                    self._seconds.add(name)
+                second_due.unmark(self.store, name, due.etag)
                 continue
-            if (claim := self._claim(rec.name, labeler)) is not None:
-                return Handout(claim, {})
+            if (claim := self._claim(name, labeler)) is None:
+                continue
+            # The marker is a hint: the annotation says whether the crop awaits a second
+            # labeling, and whose first labeling it is.
+            ann, _ = self._current(name)
+            if ann is None or ann.labeler == labeler or not second_due.awaiting(ann):
+                self.queue.release(name, claim)
+                if ann is None or ann.status != "labeled":
+                    self._drop_due(name, due, now=now)  # a returned one is labelled again
+                continue
+            return Handout(claim, {})
         return None
 
     # --- saving ------------------------------------------------------------------------------
@@ -217,3 +278,7 @@ class Tasks:
         with self._lock:
             self._seconds.add(name)
         return saved
+
+
+def _number(value: object) -> float:
+    return float(value) if isinstance(value, int | float) and not isinstance(value, bool) else -1.0

@@ -8,6 +8,8 @@ after the crop's file name (`<name>`, e.g. `synth_00001_0.jpg`):
     crops/<name>.json            what `conedata crop` knew of it (conedata.schema.CropInfo)
     claims/<name>.json           which labeler holds it now (app state; not copied)
     returned/<name>.json         a crop a reviewer returned, to hand back first (app state)
+    second-due/<name>.json       an overlap crop labelled once, awaiting its second labeling
+                                 (app state)
     stats/<stem>.jsonl           time spent per crop, written in batches by the app
     index/annotations.jsonl.gz   the app's shared review snapshot (app state; not copied)
     predictions/<name>.json      a model's points for the crop
@@ -36,16 +38,20 @@ SECOND = "second/"
 GOLD = "gold/"
 GOLD_ANSWERS = "gold-answers/"
 RETURNED = "returned/"
+SECOND_DUE = "second-due/"
 
 PREFIXES: tuple[str, ...] = (IMAGES, ANNOTATIONS, CROPS, CLAIMS, STATS, INDEX, PREDICTIONS,
-                             HISTORY, SECOND, GOLD, GOLD_ANSWERS, RETURNED)
+                             HISTORY, SECOND, GOLD, GOLD_ANSWERS, RETURNED, SECOND_DUE)
 # What a running app keeps for itself, meaningless in another store or rebuilt there from the
 # annotations, so `copy` leaves it out.
-APP_STATE: tuple[str, ...] = (CLAIMS, INDEX, RETURNED)
+APP_STATE: tuple[str, ...] = (CLAIMS, INDEX, RETURNED, SECOND_DUE)
 # A store is a conedata store when it holds at least one of these.
 DATA_PREFIXES: tuple[str, ...] = (IMAGES, ANNOTATIONS)
 
 INDEX_SNAPSHOT = f"{INDEX}annotations.jsonl.gz"
+# Written once the store's returned/ and second-due/ markers were made for the annotations that an
+# older version wrote without them (app.tasks), so no later process reads every annotation for it.
+MARKERS_DONE = f"{INDEX}markers.json"
 JSON = ".json"
 
 
@@ -76,6 +82,7 @@ prediction_key = _json_key(PREDICTIONS, "a model's points for the crop")
 second_key = _json_key(SECOND, "a second labeling of the crop")
 gold_key = _json_key(GOLD, "the reference labeling of the crop")
 returned_key = _json_key(RETURNED, "a reviewer returned the crop: hand it back first")
+second_due_key = _json_key(SECOND_DUE, "an overlap crop awaiting its second labeling")
 
 
 def gold_answer_key(image_name: str, labeler: str) -> str:

@@ -93,7 +93,7 @@ REVIEW_STATES: tuple[str, ...] = ("accepted", "returned")
 # A short note for the labeler, not an essay: the label page shows it above the crop.
 REVIEW_NOTE_MAX = 500
 # Fields the server writes on a review or a reviewer's edit; old files have none of them.
-REVIEW_FIELDS: tuple[str, ...] = ("review", "edited_by", "edit_px")
+REVIEW_FIELDS: tuple[str, ...] = ("review", "edited_by", "edit_px", "last_return")
 
 # A click on the outer edge of a border pixel may land a hair outside [0, W]; half a pixel
 # is the most a careful labeler can be off without meaning a point outside the crop.
@@ -197,6 +197,20 @@ class Review(BaseModel):
         return self
 
 
+class LastReturn(BaseModel):
+    """The last return of a crop, recorded by the save that ended it (the fix, an acceptance) and
+    carried by every later version: which revision was returned, by whom, when, why, and whose
+    labeling it was. The returned points are that revision in `history/`."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    revision: int = Field(ge=0, le=MAX_INT)
+    by: str = Field(min_length=1, max_length=100)
+    at: datetime
+    note: str = Field(default="", max_length=REVIEW_NOTE_MAX)
+    labeler: str | None = Field(default=None, max_length=100)
+
+
 class Annotation(BaseModel):
     """One crop's annotation: six keypoints, or a rejection with a reason."""
 
@@ -221,6 +235,7 @@ class Annotation(BaseModel):
     # far each point moved from the version the reviewer replaced, in px (None: not comparable).
     edited_by: str | None = Field(default=None, max_length=100)
     edit_px: list[float | None] | None = None
+    last_return: LastReturn | None = None
 
     @model_validator(mode="before")
     @classmethod

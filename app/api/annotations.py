@@ -25,7 +25,7 @@ from conedata.roles import LABELER
 from conedata.schema import SchemaError, iso, parse_prediction
 from conedata.storage import NotFound, StoreError
 
-from .. import auth, geom, get_store, returned_history
+from .. import auth, geom, get_store
 from ..bodies import json_body
 from ..errors import error_response, log
 from . import context
@@ -129,7 +129,8 @@ def put_annotation(image: str) -> Any:
                                    if_match=precondition.if_match)
         saved = routed or save_annotation(get_store(), name, body, labeler=labeler, role=role,
                                           precondition=precondition, size=size, claim=claim,
-                                          return_grace=tasks.return_grace)
+                                          return_grace=tasks.return_grace,
+                                          overlap=tasks.overlap)
     except ClaimedByOther as e:
         return error_response(e.status, e.message, claimed_by=e.extra["claimed_by"],
                               claim_expires_at=iso(e.extra["expires"]))
@@ -145,7 +146,6 @@ def put_annotation(image: str) -> Any:
     seconds = _seconds(mine)
     if routed is None:
         _after_save(name, ann, etag, mine, seconds, report["warnings"])
-        returned_history.of_app().saw(name, saved.previous)  # a fix shows as one at once
     elif mine is not None:
         queue.saved(name, mine)  # the crop's annotation is not this save: the index stays
     resp = jsonify({"annotation": ann.model_dump(mode="json"), "etag": etag,

@@ -10,6 +10,7 @@ from flask import Blueprint, abort, current_app, jsonify, request
 
 from conedata.agreement import seen_by
 from conedata.labels import REVIEWER_ROLES, Conflict, SaveRefused, in_overlap, review_annotation
+from conedata.labels.returns import with_last_return
 from conedata.layout import image_key
 
 from .. import auth, geom, get_store, returned_history
@@ -48,7 +49,7 @@ def post_review(image: str) -> Any:
         return context.conflict(name, e.message)
     except SaveRefused as e:
         abort(e.status, e.message)
-    ann = saved.annotation
+    ann = with_last_return(saved.previous, saved.annotation)  # as the writer stored it
     w, h = (ann.width, ann.height) if ann.width and ann.height else (None, None)
     warnings = geom.report(ann.keypoints or [], ann.visibility or [], w, h, ann.color)["warnings"] \
         if ann.status == "labeled" else []
@@ -86,12 +87,13 @@ def list_annotations() -> Any:
         limit = min(max(int(args.get("limit", 100)), 1), MAX_LIST)
     except ValueError:
         abort(400, "limit must be an integer")
-    returns = returned_history.of_app().last()
+    points = returned_history.of_app()
+    legacy = points.legacy()
     items: list[dict[str, Any]] = []
     matched = 0
     labelers: set[str] = set()
     more = None
-    for rec in context.index().records():
+    for rec in context.index().current():  # never waits for a listing after the first
         a = rec.annotation
         if a is not None and a.labeler:
             labelers.add(a.labeler)
@@ -106,7 +108,7 @@ def list_annotations() -> Any:
             continue  # another's labeling of a gold or overlap crop (conedata.labels.blind)
         if warned is not None and bool(rec.warnings) != warned:
             continue
-        last = returned_history.shown(returns.get(rec.name), a)
+        last = returned_history.shown(rec.name, a, legacy)
         if review is not None and not _review_matches(review, a, last):
             continue
         if disagree is not None and (apart["overlap"].get(rec.name, 0) > DISAGREE_PX) != disagree:
@@ -131,6 +133,7 @@ def list_annotations() -> Any:
             "model_px": apart["model"].get(rec.name),
             "last_return": last,
         })
+    points.fill(items)  # the returned points of the crops on this page, from history/
     return jsonify({"items": items, "matched": matched, "next": more,
                     "labelers": sorted(labelers), "has_predictions": bool(apart["model"])})
 

@@ -3,11 +3,11 @@
 Which crops: those whose name hashes below the fraction, so the set neither moves nor needs a
 list as crops are added. The second labeling is stored in `second/<name>.json`; the crop's
 annotation (`annotations/<name>.json`, the only file validate and build read) stays the first.
+The crops awaiting theirs have a marker each (conedata.labels.second_due).
 """
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Mapping
 from datetime import datetime
 from typing import Any
@@ -15,24 +15,21 @@ from typing import Any
 from .. import layout
 from ..schema import Annotation, SchemaError, parse_annotation
 from ..storage import NotFound, Store
+from . import second_due
 from .saving import Saved, create_labeling
+from .second_due import SALT, in_overlap
 
-SALT = b"conedata-overlap-v1"
-
-
-def in_overlap(name: str, fraction: float) -> bool:
-    """Whether crop `name` is in the overlap set of this `fraction` (0..1), by a hash of its name."""
-    if fraction <= 0:
-        return False
-    digest = hashlib.sha256(SALT + layout.crop_name(name).encode()).digest()
-    return int.from_bytes(digest[:8], "big") / 2**64 < fraction
+__all__ = ["SALT", "in_overlap", "read_second", "record_second"]
 
 
 def record_second(store: Store, name: str, body: Mapping[str, Any], *, labeler: str,
                   size: tuple[int, int], now: datetime | None = None) -> Saved:
-    """Store `labeler`'s second labeling of crop `name` (once: a second save is a Conflict)."""
-    return create_labeling(store, layout.second_key(name), name, body, labeler=labeler,
-                           size=size, now=now, taken="has its second labeling already")
+    """Store `labeler`'s second labeling of crop `name` (once: a second save is a Conflict); the
+    crop no longer awaits it, so its marker goes."""
+    saved = create_labeling(store, layout.second_key(name), name, body, labeler=labeler,
+                            size=size, now=now, taken="has its second labeling already")
+    second_due.unmark(store, name)
+    return saved
 
 
 def read_second(store: Store, name: str) -> tuple[Annotation, str] | None:

@@ -15,9 +15,9 @@ import time
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from ..layout import RETURNED, json_name, returned_key
+from ..layout import MARKERS_DONE, RETURNED, json_name, returned_key
 from ..pool import bounded_map
-from ..schema import Annotation
+from ..schema import Annotation, LastReturn
 from ..storage import NotFound, PreconditionFailed, Store
 
 
@@ -42,6 +42,41 @@ def open_to_anyone(ann: Annotation | None, grace: float | None, now: float | Non
     if grace is None or not is_returned(ann) or ann is None or ann.review is None:
         return False
     return (time.time() if now is None else now) - ann.review.at.timestamp() > grace
+
+
+def last_return_after(before: Annotation | None) -> LastReturn | None:
+    """The `last_return` a version replacing `before` carries: `before`'s own return if it was
+    returned, else the one `before` carried (so a fix, and every edit after it, says what the
+    last return was without a look at `history/`)."""
+    if before is None:
+        return None
+    if is_returned(before) and before.review is not None:
+        return LastReturn(revision=before.revision, by=before.review.by, at=before.review.at,
+                          note=before.review.note or "", labeler=before.labeler)
+    return before.last_return
+
+
+def with_last_return(before: Annotation | None, new: Annotation) -> Annotation:
+    """`new` carrying the last return as of `before` (the one writer calls this on every write)."""
+    last = last_return_after(before)
+    return new if new.last_return == last else new.model_copy(update={"last_return": last})
+
+
+def marked_before(store: Store) -> dict[str, object] | None:
+    """What the one-time marking of an older store recorded (app.tasks), None if not done yet."""
+    try:
+        data, _ = store.get(MARKERS_DONE)
+        got = json.loads(data)
+    except NotFound:
+        return None
+    except ValueError:
+        return None  # unreadable: done again, which rewrites it
+    return got if isinstance(got, dict) else None
+
+
+def record_marked(store: Store, done: dict[str, object]) -> None:
+    """Record that the store's markers were made for every annotation (see `marked_before`)."""
+    store.put(MARKERS_DONE, json.dumps(done, sort_keys=True).encode())
 
 
 def mark(store: Store, name: str, ann: Annotation) -> None:

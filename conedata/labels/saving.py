@@ -20,7 +20,7 @@ from .refusals import ClaimedByOther, Conflict, NotYours, PreconditionRequired
 
 # Fields only the server writes; a client's values for them are ignored.
 SERVER_FIELDS = ("labeler", "updated_at", "revision", "width", "height", "image",
-                 "review", "edited_by", "edit_px")
+                 "review", "edited_by", "edit_px", "last_return")
 
 
 # A crop record (`crops/<name>.json`) is a few hundred bytes; more is not one.
@@ -108,7 +108,8 @@ def save_annotation(store: Store, name: str, body: Mapping[str, Any], *, labeler
                     precondition: Precondition, size: tuple[int, int],
                     claim: HeldClaim | None = None,
                     source: Callable[[], str | None] | None = None,
-                    now: datetime | None = None, return_grace: float | None = None) -> Saved:
+                    now: datetime | None = None, return_grace: float | None = None,
+                    overlap: float = 0.0) -> Saved:
     """Write `body` as the annotation of crop `name` (`size` = its width, height) for `labeler`.
 
     Raises a `SaveRefused` subclass (claimed by someone else, not this labeler's crop, a stale
@@ -116,6 +117,7 @@ def save_annotation(store: Store, name: str, body: Mapping[str, Any], *, labeler
     crop's source when neither the body nor the previous version has one (by default the one
     `crops/<name>.json` records, as the build takes it). A crop returned more
     than `return_grace` seconds ago is any labeler's to redo (None: only its own labeler's).
+    `overlap`: the app's overlap fraction (an overlap crop's first labeling gets its marker).
     """
     key = image_key(name)
     if claim is not None and claim.live() and claim.labeler != labeler:
@@ -168,7 +170,7 @@ def save_annotation(store: Store, name: str, body: Mapping[str, Any], *, labeler
     ann = parse_annotation(fields)
     try:
         written = write.annotation(
-            store, name, ann, old=cur_bytes, etag=cur_etag, before=previous,
+            store, name, ann, old=cur_bytes, etag=cur_etag, before=previous, overlap=overlap,
             conflict=f"{key} was saved by someone else meanwhile" if precondition.create
             else f"{key} changed while saving")
     except Conflict:
@@ -181,7 +183,7 @@ def save_annotation(store: Store, name: str, body: Mapping[str, Any], *, labeler
             if again is not None:
                 return again
         raise
-    return Saved(ann, written.etag, precondition.create, previous)
+    return Saved(written.annotation or ann, written.etag, precondition.create, previous)
 
 
 def _saved_before(store: Store, name: str, body: Mapping[str, Any], labeler: str,
@@ -205,6 +207,8 @@ def _saved_before(store: Store, name: str, body: Mapping[str, Any], labeler: str
         fields["prelabel"] = current.prelabel.model_dump(mode="json")  # kept, as save_annotation does
     fields.update(image=image_key(name), width=size[0], height=size[1], labeler=labeler,
                   updated_at=current.updated_at, revision=current.revision)
+    if current.last_return is not None:  # the writer's, never the body's
+        fields["last_return"] = current.last_return.model_dump(mode="json")
     try:
         if parse_annotation(fields) != current:
             return None

@@ -10,7 +10,11 @@ is one sequence, kept here and nowhere else (tests/test_one_writer.py fails on a
    a marker whose annotation says otherwise, which the app drops when it looks), and a write
    that ends a return deletes the marker after it;
 3. the put is conditional on the ETag of the version read (`If-None-Match: *` where none was);
-4. a failed precondition is a `Conflict`, with the caller's message.
+4. a failed precondition is a `Conflict`, with the caller's message;
+5. the new version carries the crop's last return (`last_return`: the replaced version's return,
+   or the one it carried), so review tells a fixed crop without listing `history/`; and an
+   overlap crop's first labeling gets its `second-due/` marker before it (conedata.labels.overlap),
+   so the app finds the crops awaiting a second labeling without listing every annotation.
 
 History objects are written once and never changed. Two different files with one revision (a
 hand-edited file, an old file without a revision) are both kept: the second one's key carries
@@ -29,7 +33,7 @@ from ..bounded_json import load_json
 from ..layout import annotation_key, annotation_name, history_key
 from ..schema import Annotation
 from ..storage import NotFound, PreconditionFailed, Store, md5_etag
-from . import returns
+from . import returns, second_due
 from .refusals import Conflict
 
 
@@ -68,22 +72,29 @@ def keep(store: Store, image: str, data: bytes) -> str:
 
 @dataclass(frozen=True)
 class Written:
-    """An annotation written: its ETag, and the history key of the version it replaced."""
+    """An annotation written: its ETag, the history key of the version it replaced, and what was
+    written (the given annotation with its `last_return`)."""
 
     etag: str
     kept: str | None
+    annotation: Annotation | None = None
 
 
 def annotation(store: Store, name: str, new: Annotation, *, old: bytes | None,
-               etag: str | None, before: Annotation | None, conflict: str) -> Written:
+               etag: str | None, before: Annotation | None, conflict: str,
+               overlap: float = 0.0) -> Written:
     """Write `new` as crop `name`'s annotation over `old`, the bytes read with ETag `etag` (both
     None: there was none, and there must still be none); `before` is `old` parsed (None if it
-    is not a valid annotation). `Conflict(conflict)` if the file changed since."""
+    is not a valid annotation); `overlap`: the app's overlap fraction (its saves pass it).
+    `Conflict(conflict)` if the file changed since."""
     if (old is None) != (etag is None):  # an update without its ETag would be unconditional
         raise ValueError("give the bytes read and their ETag, or neither (a first save)")
+    new = returns.with_last_return(before, new)
     kept = keep(store, name, old) if old is not None else None
     if returns.is_returned(new):
         returns.mark(store, name, new)
+    if overlap_due(name, new, before, overlap):
+        second_due.mark(store, name, new)
     try:
         got = store.put(annotation_key(name), new.to_json(), if_match=etag,
                         if_none_match=etag is None)
@@ -91,7 +102,16 @@ def annotation(store: Store, name: str, new: Annotation, *, old: bytes | None,
         raise Conflict(conflict) from None
     if returns.is_returned(before) and not returns.is_returned(new):
         returns.unmark(store, name)
-    return Written(got, kept)
+    return Written(got, kept, new)
+
+
+def overlap_due(name: str, new: Annotation, before: Annotation | None, fraction: float) -> bool:
+    """Whether this write makes `name` an overlap crop labelled once (a first labeling, or a
+    labeling after a rejection): its marker goes before it. A returned crop keeps its marker
+    through the return, so its fix needs none."""
+    return (new.status == "labeled" and not returns.is_returned(new)
+            and (before is None or before.status != "labeled")
+            and second_due.in_overlap(name, fraction))
 
 
 class Puts(Protocol):
