@@ -25,6 +25,9 @@ REFRESH_SECONDS = 15.0
 META_REFRESH_SECONDS = 300.0
 # Served processes split each page of names into blocks of this many and shuffle the blocks.
 BLOCK = 32
+# The lap drops the names known saved once this many (and a quarter of the names) are, so that a
+# `next` near the end of a large store walks the crops left, not every crop it has passed.
+COMPACT_AFTER = 256
 
 
 class SortedKeys:
@@ -80,6 +83,8 @@ class CropCursor:
         self._rng = random.Random() if shuffle else None
         self.names: list[str] = []  # cone_img/ names read so far (per page: blocks shuffled)
         self.pos = 0
+        self._dropped = 0  # names dropped from `names` as saved (compact)
+        self._done_at_compact = 0
         self.complete = False
         self._listing: Iterator[str] | None = None
         self._last_listed: str | None = None
@@ -141,6 +146,19 @@ class CropCursor:
             self.complete = False
             self.more()
 
+    def compact(self) -> None:
+        """Drop the names known saved from the lap, once enough are (amortised: each name is
+        dropped once, so the cost per `next` does not grow with the store)."""
+        newly = len(self.done.names) - self._done_at_compact
+        if newly < max(COMPACT_AFTER, len(self.names) // 4):
+            return
+        done = self.done.names
+        before = sum(1 for n in self.names[:self.pos] if n not in done)
+        kept = [n for n in self.names if n not in done]
+        self._dropped += len(self.names) - len(kept)
+        self.names, self.pos = kept, before
+        self._done_at_compact = len(done)
+
     def lap(self) -> Iterator[str]:
         """Names from the cursor on, one full lap, reading more pages as it goes."""
         seen = 0
@@ -169,7 +187,7 @@ class CropCursor:
 
     def left(self) -> int | None:
         """About how many crops are unlabelled, once the whole listing is read; else None."""
-        return len(self.names) - len(self.done.names) if self.complete else None
+        return len(self.names) + self._dropped - len(self.done.names) if self.complete else None
 
     def has_meta(self, name: str) -> bool:
         """Whether `crops/<name>.json` exists (a record `conedata crop` left)."""

@@ -105,8 +105,10 @@ class ClaimQueue:
         skipped = self._skipped.get(labeler, set())
         mine = self._mine.get(labeler, {})  # resumed by _resume, or let go by this labeler
         for name in self._freed_names():
+            if name in self.cursor.done.names:
+                continue  # saved since: nobody's (kept, it would be walked on every claim)
             if name in skipped or name in mine or IMG_PREFIX + name in exclude \
-                    or name in self._inflight or name in self.cursor.done.names:
+                    or name in self._inflight:
                 self._freed.append(name)  # someone else may want it
                 continue
             yield name
@@ -256,6 +258,7 @@ class ClaimQueue:
     def _claim_new(self, labeler: str, exclude: Names, prefetch: Prefetch) -> Claim | None:
         while True:
             with self._lock:
+                self.cursor.compact()
                 name = next(self._candidates(labeler, exclude), None)
                 if name is None:
                     return None
