@@ -175,7 +175,7 @@ def test_evaluate_scores_the_hard_cases_apart(release: Path, model: Path,
                                         str(model / "hard.json")])
     assert res.exit_code == 0, res.output
     hard = json.loads((model / "hard.json").read_text())["hard_cases"]
-    assert "crops/ records" in hard["tags"] and "hard cases" in res.output
+    assert f"crop records in {store.root}" in hard["tags"] and "hard cases" in res.output
     assert [hard[g]["crops"] for g in hard_cases.GROUPS] == \
         [int((~cut & ~crowd).sum()), int(cut.sum()), int(crowd.sum())]
     # Each group's figures are conedata.metrics' on that group's crops, nothing else.
