@@ -81,7 +81,7 @@ def evaluate_store(store: Store, seen: TrainedOn | None = None) -> tuple[dict[st
     frames = other_models = 0
     keys = list(store.list(predict.PREDICTIONS))
     if not keys:
-        raise predict.ModelError(f"{store!r} holds no predictions/: run conedata predict first")
+        raise predict.ModelError(f"{store.url} holds no predictions/: run conedata predict first")
     for key in keys:
         name = layout.json_name(layout.PREDICTIONS, key)
         if name is None:

@@ -236,7 +236,7 @@ def predict_store(store: Store, model: OnnxModel, *, only: str = "unlabelled", b
     # a thousandth of what a batch of images holds per crop.
     names = [layout.image_name(k) for k in store.list(layout.IMAGES)]
     if not names:
-        raise ModelError(f"{store!r} holds no crops under {layout.IMAGES}")
+        raise ModelError(f"{store.url} holds no crops under {layout.IMAGES}")
     if only == "unlabelled":
         labelled = {layout.annotation_name(k) for k in store.list(layout.ANNOTATIONS)}
         summary.labelled = sum(1 for n in names if n in labelled)

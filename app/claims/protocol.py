@@ -39,7 +39,7 @@ from .listing import CropCursor
 # A labeler's cached claims: how many to resume before handing out new ones.
 MAX_HELD = 8
 # Live claims one labeler may hold in one process: the crop on screen, the page's two preloaded
-# ones (label.js AHEAD), the server's spare and one whose save is still on its way. More is a
+# ones (label/state.js AHEAD), the server's spare and one whose save is still on its way. More is a
 # labeler hoarding crops.
 MAX_LIVE = 5
 # No claiming ahead once fewer crops than this may be left: a spare held in one process while

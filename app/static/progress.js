@@ -105,7 +105,7 @@ async function loadAgreement() {
   if (!rows.length) body.append(el("tr", {}, el("td", { colspan: 13, class: "hint", text: "No gold answers or twice-labelled crops yet (conedata gold add, conedata serve --overlap F)." })));
 }
 
-// Pre-labels (prelabel.js): per labeler and overall, accepted as is / corrected / mean px moved.
+// Pre-labels (label/draft.js): per labeler and overall, accepted as is / corrected / mean px moved.
 function renderPrelabels(p) {
   const row = (who, f) => el("tr", {},
     el("td", { text: who }),

@@ -125,7 +125,7 @@ def _load(store: Store, item: Annotated, cfg: BuildConfig) -> tuple[CropResult, 
         res.problems.append(Problem("image_too_large", got.image_key, f"{data.size} bytes"))
         return res, None
     if isinstance(data, Exception):
-        res.problems.append(Problem("unreadable", got.image_key, f"{type(data).__name__}: {data}"))
+        res.problems.append(Problem("unreadable", got.image_key, str(data)))
         return res, None
     return res, data
 
