@@ -18,6 +18,7 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
+from conedata.bounded_json import load_json
 from conedata.layout import STATS as PREFIX
 from conedata.storage import NotFound, Store, StoreError
 
@@ -84,7 +85,7 @@ def read_batch(store: Store, key: str) -> Iterator[tuple[str, str, float]]:
         return
     for line in data.decode(errors="replace").splitlines():
         try:
-            r = json.loads(line)
+            r = load_json(line)
             yield str(r["image"]).rsplit("/", 1)[-1], str(r["labeler"]), float(r["seconds"])
         except (ValueError, KeyError, TypeError):
             continue

@@ -1,15 +1,13 @@
-"""JSON read within bounds: the parser for stored labelings (annotations through
-`schema.parse_annotation`, second labelings, gold labels and answers, predictions) and for
-request bodies.
+"""JSON read within bounds: the parser for what the store holds (annotations through
+`schema.parse_annotation`, second labelings, gold labels and answers, predictions, and the app's
+own claims, returned and second-labeling markers and stats batches) and for request bodies.
 
 An annotation nests three levels ({"keypoints": [[x, y], ...]}) and its numbers have a few
 digits; a stored file may hold anything, and a recursing parser or a float() of a 400-digit
 integer must fail here, as the file's problem, not deep in whatever reads it next.
 
-Not every JSON read goes through here: the app's own records (claims, returned-crop markers,
-stats batches) are parsed with `json.loads`, the index snapshot with its pydantic models, and
-files conedata writes for itself (a release's manifest and labels, a build config) with
-`json.loads`.
+Not through here: the index snapshot (its pydantic models) and the files conedata writes for
+itself outside the store (a release's manifest and labels, a build config), with `json.loads`.
 """
 
 from __future__ import annotations

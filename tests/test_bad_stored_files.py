@@ -103,3 +103,18 @@ def test_review_lists_it_flagged(kind: str, local_store: Store) -> None:
     assert (one.json["raw"] is None) == (kind in ("deeply_nested", "nested_past_the_schema",
                                                   "huge_width", "huge_coordinate",
                                                   "huge_revision", "not_utf8"))
+
+
+@pytest.mark.parametrize("kind", ["deeply_nested", "a_list", "not_utf8", "huge_width"])
+def test_the_apps_own_records_survive_it(kind: str, local_store: Store) -> None:
+    """A claim or a returned marker is the store's file too: a bad one protects nothing and
+    marks nothing, it never raises (a deep one used to raise RecursionError)."""
+    from app.claims.claim import Claim
+    from conedata.labels import returns
+    from conedata.layout import returned_key
+
+    data = bad_files()[kind]
+    assert Claim.parse(BAD_NAME, data, None).expires == 0.0
+    local_store.put(returned_key(BAD_NAME), data)
+    got = returns.read(local_store, BAD_NAME)
+    assert got is not None and got.labeler is None

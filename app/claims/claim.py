@@ -6,6 +6,7 @@ import json
 import time
 from dataclasses import dataclass, field
 
+from conedata.bounded_json import load_json
 from conedata.labels import gold, overlap
 from conedata.layout import IMAGES as IMG_PREFIX
 from conedata.layout import annotation_key
@@ -55,7 +56,7 @@ class Claim:
     @classmethod
     def parse(cls, name: str, data: bytes, etag: str | None) -> Claim:
         try:
-            d = json.loads(data)
+            d = load_json(data)
             return cls(name, str(d["labeler"]), float(d["claimed_ts"]), float(d["expires_ts"]), etag)
         except (ValueError, KeyError, TypeError):
             # An unreadable claim protects nothing: treat it as long expired.

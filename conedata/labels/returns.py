@@ -15,6 +15,8 @@ import time
 from collections.abc import Iterable
 from dataclasses import dataclass
 
+from conedata.bounded_json import load_json
+
 from ..layout import MARKERS_DONE, RETURNED, json_name, returned_key
 from ..pool import bounded_map
 from ..schema import Annotation, LastReturn
@@ -66,7 +68,7 @@ def marked_before(store: Store) -> dict[str, object] | None:
     """What the one-time marking of an older store recorded (app.tasks), None if not done yet."""
     try:
         data, _ = store.get(MARKERS_DONE)
-        got = json.loads(data)
+        got = load_json(data)
     except NotFound:
         return None
     except ValueError:
@@ -104,7 +106,7 @@ def read(store: Store, name: str) -> Returned | None:
     except NotFound:
         return None
     try:
-        fields = json.loads(data)
+        fields = load_json(data)
         labeler, at = fields.get("labeler"), float(fields.get("at", 0.0))
     except (ValueError, TypeError, AttributeError):
         return Returned(name, None, 0.0, etag)
