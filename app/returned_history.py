@@ -53,6 +53,7 @@ class ReturnedPoints:
         self._points: dict[tuple[str, int], tuple[Any, Any]] = {}
         self._legacy: dict[str, LastReturn] | None = None
         self._legacy_at = 0.0
+        self._none: dict[str, LastReturn] = {}  # one object while none is found (list caches)
 
     def legacy(self) -> dict[str, LastReturn]:
         """The fixes the one-time marking found without `last_return` (none until it is done)."""
@@ -60,11 +61,11 @@ class ReturnedPoints:
             if self._legacy is not None:
                 return self._legacy
             if time.monotonic() - self._legacy_at < LEGACY_SECONDS:
-                return {}
+                return self._none
             self._legacy_at = time.monotonic()
         done = marked_before(self.store)
         if done is None:
-            return {}
+            return self._none
         found: dict[str, LastReturn] = {}
         raw = done.get("returns")
         for name, fields in (raw.items() if isinstance(raw, dict) else ()):

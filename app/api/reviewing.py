@@ -3,6 +3,7 @@ and progress."""
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Callable
 from typing import Any
 
@@ -74,7 +75,7 @@ def list_annotations() -> Any:
     # DISAGREE_PX apart at some point (conedata.agreement).
     disagree = _flag(args.get("disagreement"), "disagreement")
     by_model = _flag(args.get("model"), "model")
-    apart = _agreement().disagreements()
+    apart = raw = _agreement().disagreements()
     me, role = auth.logged_in()
     hidden = None if role in REVIEWER_ROLES else _compared(apart)
     if hidden is not None:  # a labeler: not which crops are compared, nor how far apart
@@ -89,11 +90,50 @@ def list_annotations() -> Any:
         abort(400, "limit must be an integer")
     points = returned_history.of_app()
     legacy = points.legacy()
-    items: list[dict[str, Any]] = []
-    matched = 0
+    records = context.index().current()  # never waits for a listing after the first
+    # Paging through one query (the review page's `after`) filters the same records again: the
+    # matches are kept per query while the index, the figures and the old fixes stay the same.
+    key = (status, review, disagree, by_model, who, color, warned)
+    cache: dict[Any, Any] = current_app.extensions.setdefault("review_lists", {})
+    got = cache.get(key) if hidden is None else None
+    if got is None or got[0] is not records or got[1] is not raw or got[2] is not legacy:
+        matches, labelers = _matching(records, status, review, disagree, by_model, who, color,
+                                      warned, hidden, me, apart, legacy)
+        if hidden is None:
+            if len(cache) >= 32:
+                cache.clear()
+            cache[key] = (records, raw, legacy, matches, labelers)
+    else:
+        matches, labelers = got[3], got[4]
+    start = bisect.bisect_right(matches, after, key=lambda m: m[0].name) if after else 0
+    page = matches[start:start + limit]
+    more = page[-1][0].name if start + limit < len(matches) else None
+    items = [{
+        "name": rec.name,
+        "image": image_key(rec.name),
+        "url": f"/api/images/{image_key(rec.name)}",
+        "etag": rec.etag,
+        "annotation": rec.annotation.model_dump(mode="json") if rec.annotation else None,
+        "error": rec.error,
+        "warnings": rec.warnings,
+        "disagreement_px": apart["overlap"].get(rec.name),
+        "model_px": apart["model"].get(rec.name),
+        "last_return": dict(last) if last else None,
+    } for rec, last in page]
+    points.fill(items)  # the returned points of the crops on this page, from history/
+    return jsonify({"items": items, "matched": len(matches), "next": more,
+                    "labelers": sorted(labelers), "has_predictions": bool(apart["model"])})
+
+
+def _matching(records: list[Any], status: str | None, review: str | None,
+              disagree: bool | None, by_model: bool | None, who: str | None,
+              color: str | None, warned: bool | None, hidden: Callable[[str], bool] | None,
+              me: str, apart: dict[str, dict[str, float]],
+              legacy: Any) -> tuple[list[tuple[Any, dict[str, Any] | None]], set[str]]:
+    """The records the filters keep, by name, each with its last return; every labeler seen."""
+    out: list[tuple[Any, dict[str, Any] | None]] = []
     labelers: set[str] = set()
-    more = None
-    for rec in context.index().current():  # never waits for a listing after the first
+    for rec in records:
         a = rec.annotation
         if a is not None and a.labeler:
             labelers.add(a.labeler)
@@ -115,27 +155,8 @@ def list_annotations() -> Any:
             continue
         if by_model is not None and (apart["model"].get(rec.name, 0) > DISAGREE_PX) != by_model:
             continue
-        matched += 1
-        if rec.name <= after:
-            continue
-        if len(items) >= limit:
-            more = more or items[-1]["name"]
-            continue
-        items.append({
-            "name": rec.name,
-            "image": image_key(rec.name),
-            "url": f"/api/images/{image_key(rec.name)}",
-            "etag": rec.etag,
-            "annotation": a.model_dump(mode="json") if a is not None else None,
-            "error": rec.error,
-            "warnings": rec.warnings,
-            "disagreement_px": apart["overlap"].get(rec.name),
-            "model_px": apart["model"].get(rec.name),
-            "last_return": last,
-        })
-    points.fill(items)  # the returned points of the crops on this page, from history/
-    return jsonify({"items": items, "matched": matched, "next": more,
-                    "labelers": sorted(labelers), "has_predictions": bool(apart["model"])})
+        out.append((rec, last))
+    return out, labelers
 
 
 def _review_matches(review: str, a: Any, last: dict[str, Any] | None) -> bool:
