@@ -21,6 +21,11 @@ by default, and then it draws nothing, so a run without it is the run it was):
 Points move with the pixels through augment.py's one convention; a point that leaves the crop
 becomes v = 0 on the nearest border point (augment.leave_crop), the datacard's rule, so the
 loss (points with v > 0) leaves it out. Pixels a warp brings in repeat the border's.
+
+Measured on a 5000-crop demo (`--split 60,15,25`; test: 510 whole, 54 truncated, 40 crowded
+crops), the default UNet, 8 epochs, mean error in px: without jitter whole 0.775, truncated 1.496
+(1.93x), crowded 1.147; `--aug-truncate 0.5 --aug-shift 0.3` whole 0.831, truncated 1.200
+(1.44x), crowded 0.998; all four at 0.3: 0.850, 1.329 (1.56x), 1.079.
 """
 
 from __future__ import annotations
