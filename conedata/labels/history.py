@@ -108,6 +108,6 @@ def restore(store: Store, image: str, revision: int | None = None) -> Restored:
     except SchemaError:
         before = None
     written = write.annotation(store, name, restored, old=current, etag=etag, before=before,
-                               conflict=f"{annotation_key(name)} changed while restoring it; "
+                               as_kept=True, conflict=f"{annotation_key(name)} changed while restoring it; "
                                "nothing was restored (run restore again)")
     return Restored(name, pick.revision, new_revision, written.kept)

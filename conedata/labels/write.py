@@ -12,7 +12,8 @@ is one sequence, kept here and nowhere else (tests/test_one_writer.py fails on a
 3. the put is conditional on the ETag of the version read (`If-None-Match: *` where none was);
 4. a failed precondition is a `Conflict`, with the caller's message;
 5. the new version carries the crop's last return (`last_return`: the replaced version's return,
-   or the one it carried), so review tells a fixed crop without listing `history/`; and an
+   or the one it carried; a restored version goes back as it was kept), so review tells a fixed
+   crop without listing `history/`; and an
    overlap crop's first labeling gets its `second-due/` marker before it (conedata.labels.overlap),
    so the app finds the crops awaiting a second labeling without listing every annotation.
 
@@ -82,14 +83,16 @@ class Written:
 
 def annotation(store: Store, name: str, new: Annotation, *, old: bytes | None,
                etag: str | None, before: Annotation | None, conflict: str,
-               overlap: float = 0.0) -> Written:
+               overlap: float = 0.0, as_kept: bool = False) -> Written:
     """Write `new` as crop `name`'s annotation over `old`, the bytes read with ETag `etag` (both
     None: there was none, and there must still be none); `before` is `old` parsed (None if it
-    is not a valid annotation); `overlap`: the app's overlap fraction (its saves pass it).
+    is not a valid annotation); `overlap`: the app's overlap fraction (its saves pass it);
+    `as_kept`: `new` is a kept version put back (`restore`), with the last return it had then.
     `Conflict(conflict)` if the file changed since."""
     if (old is None) != (etag is None):  # an update without its ETag would be unconditional
         raise ValueError("give the bytes read and their ETag, or neither (a first save)")
-    new = returns.with_last_return(before, new)
+    if not as_kept:
+        new = returns.with_last_return(before, new)
     kept = keep(store, name, old) if old is not None else None
     if returns.is_returned(new):
         returns.mark(store, name, new)
