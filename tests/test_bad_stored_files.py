@@ -110,11 +110,14 @@ def test_the_apps_own_records_survive_it(kind: str, local_store: Store) -> None:
     """A claim or a returned marker is the store's file too: a bad one protects nothing and
     marks nothing, it never raises (a deep one used to raise RecursionError)."""
     from app.claims.claim import Claim
-    from conedata.labels import returns
-    from conedata.layout import returned_key
+    from conedata.labels import returns, second_due
+    from conedata.layout import returned_key, second_due_key
 
     data = bad_files()[kind]
     assert Claim.parse(BAD_NAME, data, None).expires == 0.0
     local_store.put(returned_key(BAD_NAME), data)
     got = returns.read(local_store, BAD_NAME)
     assert got is not None and got.labeler is None
+    local_store.put(second_due_key(BAD_NAME), data)
+    due = second_due.read(local_store, BAD_NAME)
+    assert due is not None and due.labeler is None

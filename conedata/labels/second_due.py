@@ -21,6 +21,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 from .. import layout
+from ..bounded_json import load_json
 from ..layout import SECOND_DUE, json_name, second_due_key
 from ..pool import bounded_map
 from ..schema import Annotation
@@ -71,7 +72,7 @@ def read(store: Store, name: str) -> Due | None:
     except NotFound:
         return None
     try:
-        fields = json.loads(data)
+        fields = load_json(data)
         labeler, at = fields.get("labeler"), float(fields.get("at", 0.0))
     except (ValueError, TypeError, AttributeError):
         return Due(name, None, 0.0, etag)
