@@ -9,29 +9,20 @@ after a write that ends a return (a labeler's fix, a reviewer's acceptance).
 
 from __future__ import annotations
 
-import contextlib
 import json
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass
 
 from conedata.bounded_json import load_json
 
-from ..layout import MARKERS_DONE, RETURNED, json_name, returned_key
+from ..layout import MARKERS_DONE, RETURNED, returned_key
 from ..pool import bounded_map
 from ..schema import Annotation, LastReturn
-from ..storage import NotFound, PreconditionFailed, Store
+from ..storage import NotFound, Store
+from .markers import Marker, Markers
 
-
-@dataclass(frozen=True)
-class Returned:
-    """A returned crop's marker: whose labeling it was, when (epoch seconds) it was returned,
-    and the marker's ETag."""
-
-    name: str
-    labeler: str | None
-    at: float
-    etag: str | None = None
+Returned = Marker  # a returned crop's marker: whose labeling, when it was returned
+MARKERS = Markers(RETURNED, returned_key)
 
 
 def is_returned(ann: Annotation | None) -> bool:
@@ -83,34 +74,10 @@ def record_marked(store: Store, done: dict[str, object]) -> None:
 
 def mark(store: Store, name: str, ann: Annotation) -> None:
     """Write the marker of `ann`, an annotation of crop `name` that a reviewer returned."""
-    at = ann.review.at.timestamp() if ann.review is not None else 0.0
-    store.put(returned_key(name), json.dumps({"labeler": ann.labeler, "at": at}).encode())
+    MARKERS.mark(store, name, ann.labeler, ann.review.at.timestamp() if ann.review else 0.0)
 
 
-def unmark(store: Store, name: str, etag: str | None = None) -> None:
-    """Delete the marker of crop `name` (only the version `etag`, if given)."""
-    with contextlib.suppress(NotFound, PreconditionFailed):
-        store.delete(returned_key(name), if_match=etag)
-
-
-def listed(store: Store) -> set[str]:
-    """The names of the crops that have a marker."""
-    return {name for key in store.list(RETURNED) if (name := json_name(RETURNED, key))}
-
-
-def read(store: Store, name: str) -> Returned | None:
-    """The marker of crop `name`; None if it is gone. One that cannot be read names nobody (the
-    annotation, read before the crop is handed out, says whose it is)."""
-    try:
-        data, etag = store.get(returned_key(name))
-    except NotFound:
-        return None
-    try:
-        fields = load_json(data)
-        labeler, at = fields.get("labeler"), float(fields.get("at", 0.0))
-    except (ValueError, TypeError, AttributeError):
-        return Returned(name, None, 0.0, etag)
-    return Returned(name, labeler if isinstance(labeler, str) else None, at, etag)
+unmark, listed, read = MARKERS.unmark, MARKERS.listed, MARKERS.read
 
 
 def mark_unmarked(store: Store, annotations: Iterable[tuple[str, Annotation]],

@@ -13,19 +13,16 @@ is labelled again.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
-import json
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass
 
 from .. import layout
-from ..bounded_json import load_json
-from ..layout import SECOND_DUE, json_name, second_due_key
+from ..layout import SECOND_DUE, second_due_key
 from ..pool import bounded_map
 from ..schema import Annotation
-from ..storage import NotFound, PreconditionFailed, Store
+from ..storage import Store
+from .markers import Marker, Markers
 
 SALT = b"conedata-overlap-v1"
 
@@ -38,45 +35,16 @@ def in_overlap(name: str, fraction: float) -> bool:
     return int.from_bytes(digest[:8], "big") / 2**64 < fraction
 
 
-@dataclass(frozen=True)
-class Due:
-    """A marker: whose first labeling it is, when (epoch seconds) it was put, and its ETag."""
-
-    name: str
-    labeler: str | None
-    at: float
-    etag: str | None = None
+Due = Marker  # whose first labeling it is, when it was put
+MARKERS = Markers(SECOND_DUE, second_due_key)
 
 
 def mark(store: Store, name: str, ann: Annotation) -> None:
     """Write the marker of crop `name`, whose first labeling `ann` is about to be written."""
-    store.put(second_due_key(name),
-              json.dumps({"labeler": ann.labeler, "at": time.time()}).encode())
+    MARKERS.mark(store, name, ann.labeler, time.time())
 
 
-def unmark(store: Store, name: str, etag: str | None = None) -> None:
-    """Delete the marker of crop `name` (only the version `etag`, if given)."""
-    with contextlib.suppress(NotFound, PreconditionFailed):
-        store.delete(second_due_key(name), if_match=etag)
-
-
-def listed(store: Store) -> set[str]:
-    """The names of the crops that have a marker."""
-    return {name for key in store.list(SECOND_DUE) if (name := json_name(SECOND_DUE, key))}
-
-
-def read(store: Store, name: str) -> Due | None:
-    """The marker of crop `name`; None if it is gone. One that cannot be read names nobody."""
-    try:
-        data, etag = store.get(second_due_key(name))
-    except NotFound:
-        return None
-    try:
-        fields = load_json(data)
-        labeler, at = fields.get("labeler"), float(fields.get("at", 0.0))
-    except (ValueError, TypeError, AttributeError):
-        return Due(name, None, 0.0, etag)
-    return Due(name, labeler if isinstance(labeler, str) else None, at, etag)
+unmark, listed, read = MARKERS.unmark, MARKERS.listed, MARKERS.read
 
 
 def awaiting(ann: Annotation | None) -> bool:
