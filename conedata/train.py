@@ -473,7 +473,7 @@ def _curve_png(curve: list[EpochRow], path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.ticker import FormatStrFormatter, MaxNLocator
+    from matplotlib.ticker import LogFormatter, MaxNLocator
 
     fig, ax = plt.subplots(figsize=(6, 3.6), dpi=100, layout="constrained")
     epochs = [r.epoch for r in curve]
@@ -488,9 +488,9 @@ def _curve_png(curve: list[EpochRow], path: Path) -> None:
     ax2.set_ylabel("val mean error (px)")
     ax2.set_yscale("log")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    for axis in (ax.yaxis, ax2.yaxis):  # 3, 4 px rather than 3 x 10^0
-        axis.set_major_formatter(FormatStrFormatter("%g"))
-        axis.set_minor_formatter(FormatStrFormatter("%g"))
+    for axis in (ax.yaxis, ax2.yaxis):  # 3, 4 px rather than 3 x 10^0; minor ticks labelled
+        axis.set_major_formatter(LogFormatter())  # some where it spans two decades or less
+        axis.set_minor_formatter(LogFormatter(minor_thresholds=(2, 0.5)))
     # Below the axes, outside them: inside it covered the curves and the right axis.
     fig.legend(loc="outside lower center", ncols=3, frameon=False)
     fig.savefig(path)
