@@ -9,7 +9,8 @@ there, no crop was handed to or labelled by two labelers, every JSON is valid. T
 once every labeler is logged in (bench/loadgen.py), so a short run reports real figures too.
 
     python bench/bench_app.py [--labelers 20] [--seconds 20] [--crops 100000] [--stores local,s3]
-                              [--think 0.5] [--workers 2] [--threads N] [--tree DIR]
+                              [--think 0.5] [--paced-only] [--stagger] [--windows S]
+                              [--workers 2] [--threads N] [--tree DIR]
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from typing import Any
 sys.path[:0] = [str(Path(__file__).resolve().parent)]
 
 from appserver import Served, arguments, over_stores, s3_server_pids, tree_cpu  # noqa: E402
-from loadgen import Labeling, by_route, labelers, print_routes, refused, run  # noqa: E402
+from loadgen import Labeling, by_route, labelers, pct, print_routes, refused, run  # noqa: E402
 
 from conedata import layout  # noqa: E402
 from conedata.schema import SchemaError, parse_annotation  # noqa: E402
@@ -46,6 +47,24 @@ def report(kind: str, results: list[dict[str, Any]], wall: float, label: str) ->
     target = TARGET_P95_MS[kind]
     print(f"  worst p95 {worst:.1f} ms (target < {target} ms): {'OK' if worst < target else 'MISSED'}")
     return worst
+
+
+def windows(results: list[dict[str, Any]], width: float) -> None:
+    """p95 per route in each `width` seconds of the run (by when the request was sent)."""
+    sent = [(at, route, took) for r in results for route, ats in r["sent"].items()
+            for at, took in zip(ats, r["times"][route], strict=True)]
+    if not sent:
+        return
+    start = min(at for at, _, _ in sent)
+    cells: dict[tuple[int, str], list[float]] = defaultdict(list)
+    for at, route, took in sent:
+        cells[int((at - start) // width), route].append(took)
+    routes = sorted({route for _, route in cells})
+    print(f"  p95 ms per {width:g} s window: " + ", ".join(routes))
+    for w in sorted({w for w, _ in cells}):
+        print(f"    {w * width:5.0f}-{(w + 1) * width:<5.0f}s " + " ".join(
+            f"{pct(cells[w, route], 0.95):8.1f} (n {len(cells[w, route]):5d})"
+            if cells.get((w, route)) else f"{'-':>8} (n     0)" for route in routes))
 
 
 def verify(store: Store, results: list[dict[str, Any]]) -> bool:
@@ -95,8 +114,8 @@ def phases(kind: str, url: str, server_pid: int, endpoint: str | None,
            args: argparse.Namespace) -> list[dict[str, Any]]:
     """A stress run (no pause between requests), then a paced one (labelers look at a crop)."""
     s3 = s3_server_pids(endpoint)
-    return [r for think in dict.fromkeys([0.0, args.think])
-            for r in phase(kind, url, [server_pid], s3, args, think)]
+    thinks = [args.think] if args.paced_only else list(dict.fromkeys([0.0, args.think]))
+    return [r for think in thinks for r in phase(kind, url, [server_pid], s3, args, think)]
 
 
 def phase(kind: str, url: str, server: list[int], s3: list[int], args: argparse.Namespace,
@@ -104,11 +123,14 @@ def phase(kind: str, url: str, server: list[int], s3: list[int], args: argparse.
     """One run; prints where the machine's CPU went in its window, per crop saved."""
     label = "stress, no think time" if not think else f"paced, {think:g} s per crop"
     before: list[float] = []
-    results, wall, client_cpu = run(url, labelers(args.labelers, Labeling(think=think)),
+    results, wall, client_cpu = run(url, labelers(args.labelers,
+                                             Labeling(think=think, stagger=args.stagger)),
                                     args.seconds,
                                     lambda _: before.extend([tree_cpu(server), tree_cpu(s3)]))
     used = tree_cpu(server) - before[0], tree_cpu(s3) - before[1], client_cpu
     report(kind, results, wall, label)
+    if args.windows:
+        windows(results, args.windows)
     crops = max(sum(len(r["saved"]) for r in results), 1)
     print(f"  CPU per crop saved: server {used[0] / crops * 1e3:.2f} ms, S3 server "
           f"{used[1] / crops * 1e3:.2f} ms, load generator {used[2] / crops * 1e3:.2f} ms; "
@@ -127,6 +149,13 @@ def main() -> int:
                    help="threads per gunicorn worker (default: what `conedata serve` picks)")
     p.add_argument("--think", type=float, default=0.5,
                    help="seconds a labeler looks at a crop in the paced run (0: stress only)")
+    p.add_argument("--paced-only", action="store_true",
+                   help="no stress run first: the paced run starts on the cold, freshly seeded "
+                        "server and store (500 labelers taking a store down to its last crops)")
+    p.add_argument("--stagger", action="store_true",
+                   help="paced labelers start after a random part of --think, not all in step")
+    p.add_argument("--windows", type=float, default=0,
+                   help="also print each route's p95 per this many seconds of the run")
     p.add_argument("--tree", default=None,
                    help="serve the code of this checkout (an A/B against an older commit)")
     args = p.parse_args()

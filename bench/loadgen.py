@@ -117,6 +117,8 @@ class Person:
     name: str
     client: Client = field(init=False)
     times: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    # when each of `times` was sent, on the machine's monotonic clock
+    sent: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
     statuses: Counter[str] = field(default_factory=Counter)
     claimed: list[str] = field(default_factory=list)  # crops handed out for a first labeling
     returned: list[tuple[str, str]] = field(default_factory=list)  # (crop, its labeler)
@@ -133,6 +135,7 @@ class Person:
     def call(self, route: str, method: str, path: str, body: Any = None,
              headers: dict[str, str] | None = None) -> tuple[int, bytes]:
         """One request, timed under `route`; status 0 when there was no answer."""
+        self.sent[route].append(time.monotonic())
         t0 = time.perf_counter()
         try:
             status, data, _ = self.client.request(method, path, body, headers)
@@ -157,7 +160,8 @@ class Person:
         raise RuntimeError(f"{self.name} could not log in")
 
     def result(self) -> dict[str, Any]:
-        return {"who": self.name, "times": dict(self.times), "statuses": dict(self.statuses),
+        return {"who": self.name, "times": dict(self.times), "sent": dict(self.sent),
+                "statuses": dict(self.statuses),
                 "claimed": self.claimed, "returned": self.returned, "saved": self.saved,
                 "conflicts": self.conflicts, "reviews": self.reviews, "handouts": self.handouts}
 
@@ -177,11 +181,16 @@ class Labeling:
     reject: float = 0.1  # share of crops rejected instead of labelled
     retry_for: float = 0.0  # a save answered 5xx or cut off is sent again, for this long after
     wait_when_empty: bool = False  # on 204 wait and ask again (returned crops may come) or stop
+    # Start after a random part of `think`, so that paced labelers are not all in step (all
+    # claiming in the same instant every `think` seconds measures a thundering herd).
+    stagger: bool = False
 
 
 def label(p: Person, stop_at: float, how: Labeling, seed: int) -> None:
     """Claim, fetch, look, save (a returned crop on its ETag) until `stop_at`."""
     rng = random.Random(seed)
+    if how.stagger:
+        time.sleep(rng.uniform(0, how.think))
     while time.monotonic() < stop_at:
         status, data = p.call("POST /api/next", "POST", "/api/next", {})
         p.statuses[f"next {status}"] += 1
@@ -283,6 +292,7 @@ def _group(url: str, jobs: list[Job], seconds: float, ready: Any, out: Any) -> N
         list(pool.map(lambda p: p.log_in(time.monotonic() + 60), people))
     for p in people:  # the login's answers are not part of the window
         p.times.clear()
+        p.sent.clear()
     ready.wait(timeout=300)
     cpu = time.process_time()
     stop_at = time.monotonic() + seconds
