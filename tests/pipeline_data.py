@@ -32,6 +32,12 @@ def annotation(crop: synth.SynthCrop, **changes: Any) -> dict[str, Any]:
     return ann
 
 
+def answer(crop: synth.SynthCrop) -> dict[str, Any]:
+    """What a labeler's save sends for `crop`: its true points, no server fields."""
+    body = annotation(crop)
+    return {k: body[k] for k in ("status", "keypoints", "visibility", "color")}
+
+
 def put_crop(store: Store, crop: synth.SynthCrop, **changes: Any) -> None:
     store.put(image_key(crop.name), crop.data)
     data = Annotation.model_validate(annotation(crop, **changes)).to_json()

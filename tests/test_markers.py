@@ -11,7 +11,7 @@ from typing import Any
 
 import pytest
 from api_users import User, team_app
-from pipeline_data import annotation, put_crop
+from pipeline_data import answer, put_crop
 
 from app.index import AnnotationIndex
 from conedata import synth
@@ -26,11 +26,6 @@ from conedata.layout import (
 )
 from conedata.schema import parse_annotation
 from conedata.storage import LocalStore
-
-
-def answer(crop: synth.SynthCrop) -> dict[str, Any]:
-    body = annotation(crop)
-    return {k: body[k] for k in ("status", "keypoints", "visibility", "color")}
 
 
 def no_full_read(monkeypatch: pytest.MonkeyPatch) -> list[str]:

@@ -7,11 +7,10 @@ import json
 import time
 from collections import Counter
 from pathlib import Path
-from typing import Any
 
 import requests
 from api_users import User, team_app
-from pipeline_data import annotation, put_crop
+from pipeline_data import annotation, answer, put_crop
 from test_claims import _login, fill, serve
 
 from app import skips
@@ -27,11 +26,6 @@ from conedata.layout import (
 )
 from conedata.schema import parse_annotation
 from conedata.storage import LocalStore
-
-
-def answer(crop: synth.SynthCrop) -> dict[str, Any]:
-    body = annotation(crop)
-    return {k: body[k] for k in ("status", "keypoints", "visibility", "color")}
 
 
 def test_a_gold_crop_in_the_overlap_set_is_handed_out_once_per_labeler(
