@@ -143,7 +143,7 @@ def report(split: dataset.Split, found: np.ndarray, confidence: np.ndarray | Non
             whole_mean = o.mean
         ratio = (f"{o.mean / whole_mean:>9.2f}x" if whole_mean and o.mean is not None
                  else f"{'':>10}")
-        ap = f"{o.oks_ap:>7.3f}" if o.oks_ap is not None else f"{'-':>7}"
+        ap = f"{metrics.cell(o.oks_ap, 3):>7}"
         lines.append(f"{name:<10} {n:>6} {o.mean:>8.3f} {o.rmse:>7.3f} {o.within_3px:>7.3f} "
                      f"{o.oks_ar:>7.3f} {ap} {ratio}")
     return out, "\n".join(lines)

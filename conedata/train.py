@@ -219,10 +219,11 @@ def fit(cfg: TrainConfig, train: dataset.Split, val: dataset.Split, progress: bo
         total, seen = 0.0, 0
         bar = tqdm(_batches(len(train), cfg.batch, rng), desc=f"epoch {epoch}/{cfg.epochs}",
                    unit="batch", disable=not progress, leave=True)
+        augment = train_data.Augment.of(cfg)
         for idx in bar:
             flips = rng.random(len(idx)) < 0.5 if cfg.mirror else np.zeros(len(idx), bool)
             images, pts, vis = _mirrored(train, idx, flips)
-            images, pts, vis = train_data.Augment.of(cfg).batch(images, pts, vis, rng)
+            images, pts, vis = augment.batch(images, pts, vis, rng)
             pred, spread, _ = net(to_tensor(images, cfg.device))
             loss = point_loss(pred, spread, torch.from_numpy(pts).float().to(cfg.device),
                               torch.from_numpy(vis).to(cfg.device), cfg.loss)
