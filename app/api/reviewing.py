@@ -11,7 +11,6 @@ from flask import Blueprint, abort, current_app, jsonify, request
 
 from conedata.agreement import seen_by
 from conedata.labels import REVIEWER_ROLES, Conflict, SaveRefused, in_overlap, review_annotation
-from conedata.labels.returns import with_last_return
 from conedata.layout import image_key
 
 from .. import auth, geom, get_store, returned_history
@@ -50,7 +49,7 @@ def post_review(image: str) -> Any:
         return context.conflict(name, e.message)
     except SaveRefused as e:
         abort(e.status, e.message)
-    ann = with_last_return(saved.previous, saved.annotation)  # as the writer stored it
+    ann = saved.annotation  # as the writer stored it
     w, h = (ann.width, ann.height) if ann.width and ann.height else (None, None)
     warnings = geom.report(ann.keypoints or [], ann.visibility or [], w, h, ann.color)["warnings"] \
         if ann.status == "labeled" else []

@@ -84,4 +84,4 @@ def review_annotation(store: Store, name: str, body: Any, *, by: str, role: str,
     reviewed = parse_annotation(fields)
     written = write.annotation(store, name, reviewed, old=data, etag=etag, before=current,
                                conflict=f"{image_key(name)} changed while saving the review")
-    return Saved(reviewed, written.etag, False, current)
+    return Saved(written.annotation or reviewed, written.etag, False, current)

@@ -22,6 +22,7 @@ from ..layout import SECOND_DUE, second_due_key
 from ..pool import bounded_map
 from ..schema import Annotation
 from ..storage import Store
+from . import returns
 from .markers import Marker, Markers
 
 SALT = b"conedata-overlap-v1"
@@ -49,8 +50,7 @@ unmark, listed, read = MARKERS.unmark, MARKERS.listed, MARKERS.read
 
 def awaiting(ann: Annotation | None) -> bool:
     """Whether an annotation is one a second labeling may follow (labelled, not returned)."""
-    return (ann is not None and ann.status == "labeled"
-            and not (ann.review is not None and ann.review.state == "returned"))
+    return ann is not None and ann.status == "labeled" and not returns.is_returned(ann)
 
 
 def mark_unmarked(store: Store, annotations: Iterable[tuple[str, Annotation]], fraction: float,

@@ -112,7 +112,7 @@ def overlap_due(name: str, new: Annotation, before: Annotation | None, fraction:
     """Whether this write makes `name` an overlap crop labelled once (a first labeling, or a
     labeling after a rejection): its marker goes before it. A returned crop keeps its marker
     through the return, so its fix needs none."""
-    return (new.status == "labeled" and not returns.is_returned(new)
+    return (second_due.awaiting(new)
             and (before is None or before.status != "labeled")
             and second_due.in_overlap(name, fraction))
 
