@@ -24,7 +24,14 @@ import jinja2
 import numpy as np
 
 from conedata import dataset, geometry, layout, pool, validate
-from conedata.schema import CONE_COLORS, KEYPOINT_COLORS, SKELETON, point_name
+from conedata.schema import (
+    CONE_COLORS,
+    KEYPOINT_COLORS,
+    KEYPOINT_NAMES,
+    SKELETON,
+    STRIPE_IDX,
+    point_name,
+)
 from conedata.split import DEFAULT_SALT, SPLITS, assign, group_of
 from conedata.storage import Store, StoreError
 
@@ -227,7 +234,7 @@ def shape_plot(data: Data) -> str | None:
     if not pts:
         return None
     k = len(pts[0][0])
-    which = range(6) if k == 6 else (1, 2, 3, 4)  # a stripe release keeps points 2-5
+    which = range(len(KEYPOINT_NAMES)) if k == len(KEYPOINT_NAMES) else STRIPE_IDX
     colors = [KEYPOINT_COLORS[j] for j in which]
     fig, ax = plt.subplots(figsize=(5.2, 6))
     means = []

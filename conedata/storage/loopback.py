@@ -68,8 +68,9 @@ def _wait_s3(endpoint: str, timeout: float, proc: subprocess.Popen[bytes], log: 
 
 
 def _creds() -> dict[str, str]:
-    return {"aws_access_key_id": "testing", "aws_secret_access_key": "testing",
-            "region_name": "us-east-1"}
+    return {"aws_access_key_id": CREDENTIALS["AWS_ACCESS_KEY_ID"],
+            "aws_secret_access_key": CREDENTIALS["AWS_SECRET_ACCESS_KEY"],
+            "region_name": CREDENTIALS["AWS_DEFAULT_REGION"]}
 
 
 def stop(proc: subprocess.Popen[bytes], timeout: float = 15) -> None:
